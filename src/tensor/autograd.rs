@@ -1,0 +1,3 @@
+//! placeholder
+pub struct Tape<T>(std::marker::PhantomData<T>);
+impl<T> Tape<T> { pub fn new() -> Self { Tape(std::marker::PhantomData) } }

@@ -1,0 +1,7 @@
+//! The tensor engine: storage, the tape, the ops, and `gradcheck`.
+
+pub mod autograd;
+pub mod element;
+pub mod gemm;
+
+pub use element::Element;
