@@ -9,6 +9,7 @@ pub mod error;
 pub mod image;
 pub mod kitti;
 pub mod png_io;
+pub mod synth;
 
 pub use error::{DataError, Result};
 pub use image::ImageF32;
