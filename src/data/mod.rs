@@ -8,6 +8,7 @@
 pub mod error;
 pub mod image;
 pub mod kitti;
+pub mod loader;
 pub mod png_io;
 pub mod synth;
 

@@ -1,0 +1,860 @@
+//! Training batches of consecutive stereo pairs `(I^L_t, I^R_t, I^L_{t+1}, I^R_{t+1})` with K
+//! and the baseline, from KITTI raw drives, odometry sequences, KITTI-2015-layout folders
+//! (real or synthetic) or synthetic pairs rendered on the fly.
+//!
+//! - Resizing to the training resolution scales the intrinsics: `fx' = sx·fx`, `fy' = sy·fy`
+//!   and, by default, the exact pixel-centre rule `cx' = sx·(cx + 0.5) − 0.5`
+//!   ([`CxRule::Exact`]; [`CxRule::SfmLearner`] gives SfMLearner's `cx' = sx·cx`). Images are
+//!   area-averaged when shrinking and bilinearly interpolated otherwise.
+//! - Augmentation (SPEC §1): a stereo-aware horizontal flip (both images mirrored, left and
+//!   right swapped so disparities stay positive, `cx → W − 1 − cx`), time reversal (t and t+1
+//!   swapped), and an optional colour jitter applied identically to all four images (so
+//!   brightness constancy between them is kept).
+//! - Determinism: the epoch's order is a ChaCha8 shuffle of `(seed, epoch)`; each item's
+//!   augmentation is drawn from its own ChaCha8 stream of `(seed, epoch, item)`, so batches do
+//!   not depend on thread timing. Batches are assembled on a background thread and handed over
+//!   through a bounded channel (`prefetch` batches ahead).
+//! - [`Dataset::split`] assigns whole groups (a raw drive, an odometry sequence, a scene-flow
+//!   pair, a synthetic pair) to either train or validation, never both.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, sync_channel};
+use std::thread::JoinHandle;
+
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::error::{DataError, Result};
+use super::image::ImageF32;
+use super::kitti::{
+    Calib, CxRule, DispKind, DispMap, FlowMap, OdometrySequence, SceneFlowDataset, StereoQuad,
+    check_size, list_raw_drives, list_sequences,
+};
+use super::synth::{SynthConfig, render_pair};
+
+/// Where training pairs come from.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Source {
+    /// KITTI raw: `root/DATE/DATE_drive_NNNN_sync/…`; every consecutive frame pair of every
+    /// drive. Group = drive.
+    RawDrives {
+        /// The folder holding the `DATE` folders.
+        root: PathBuf,
+    },
+    /// KITTI odometry (or the generator's sequences): `root/sequences/SS/…`; consecutive
+    /// frame pairs. Group = sequence.
+    Odometry {
+        /// The folder holding `sequences/` (and `poses/`).
+        root: PathBuf,
+        /// Sequence ids to use; empty = all.
+        sequences: Vec<String>,
+    },
+    /// A KITTI-2015-layout split (`root/training` or `root` itself): pairs `_10` → `_11`,
+    /// with `disp_occ_0` / `flow_occ` ground truth when present. Group = pair.
+    SceneFlow {
+        /// The KITTI 2015 root or its split folder.
+        root: PathBuf,
+    },
+    /// Synthetic pairs `0..pairs` of `config`, rendered on the fly (all ground truth for both
+    /// eyes and both directions, so flips and reversals keep it). Group = pair.
+    Synthetic {
+        /// Generator configuration (its size is the source resolution).
+        config: SynthConfig,
+        /// Number of pairs.
+        pairs: usize,
+    },
+}
+
+#[derive(Clone, Debug)]
+enum ItemKind {
+    Frames {
+        paths: [PathBuf; 4],
+        expected: Option<(usize, usize)>,
+        calib: Calib,
+    },
+    SceneFlow {
+        ds: Arc<SceneFlowDataset>,
+        index: usize,
+    },
+    Synth {
+        config: Arc<SynthConfig>,
+        index: u64,
+    },
+}
+
+/// One consecutive stereo pair of a source.
+#[derive(Clone, Debug)]
+pub struct Item {
+    /// The split group (drive, sequence or pair) it belongs to.
+    pub group: String,
+    kind: ItemKind,
+}
+
+/// An indexed list of stereo pairs.
+#[derive(Clone, Debug, Default)]
+pub struct Dataset {
+    items: Vec<Item>,
+}
+
+impl Dataset {
+    /// Indexes every pair of every source (reading calibrations and listing frames now, images
+    /// later). Errors from the KITTI readers (missing files, malformed calibration, …).
+    pub fn open(sources: &[Source]) -> Result<Dataset> {
+        let mut items = Vec::new();
+        for s in sources {
+            match s {
+                Source::RawDrives { root } => {
+                    for d in list_raw_drives(root)? {
+                        for i in 0..d.frames.len().saturating_sub(1) {
+                            items.push(Item {
+                                group: format!("raw:{}", d.name),
+                                kind: ItemKind::Frames {
+                                    paths: [
+                                        d.left_path(i),
+                                        d.right_path(i),
+                                        d.left_path(i + 1),
+                                        d.right_path(i + 1),
+                                    ],
+                                    expected: Some(d.image_size),
+                                    calib: d.calib,
+                                },
+                            });
+                        }
+                    }
+                }
+                Source::Odometry { root, sequences } => {
+                    let ids = if sequences.is_empty() {
+                        list_sequences(root)?
+                    } else {
+                        sequences.clone()
+                    };
+                    for id in ids {
+                        let q = OdometrySequence::open(root, &id)?;
+                        for i in 0..q.frames.len().saturating_sub(1) {
+                            items.push(Item {
+                                group: format!("odometry:{}:{id}", root.display()),
+                                kind: ItemKind::Frames {
+                                    paths: [
+                                        q.left_path(i),
+                                        q.right_path(i),
+                                        q.left_path(i + 1),
+                                        q.right_path(i + 1),
+                                    ],
+                                    expected: None,
+                                    calib: q.calib,
+                                },
+                            });
+                        }
+                    }
+                }
+                Source::SceneFlow { root } => {
+                    let ds = Arc::new(SceneFlowDataset::open(root)?);
+                    for &index in &ds.indices {
+                        items.push(Item {
+                            group: format!("sceneflow:{}:{index:06}", ds.dir.display()),
+                            kind: ItemKind::SceneFlow {
+                                ds: Arc::clone(&ds),
+                                index,
+                            },
+                        });
+                    }
+                }
+                Source::Synthetic { config, pairs } => {
+                    config.validate()?;
+                    let config = Arc::new(config.clone());
+                    for index in 0..*pairs as u64 {
+                        items.push(Item {
+                            group: format!("synth:{}:{index}", config.seed),
+                            kind: ItemKind::Synth {
+                                config: Arc::clone(&config),
+                                index,
+                            },
+                        });
+                    }
+                }
+            }
+        }
+        Ok(Dataset { items })
+    }
+
+    /// Number of pairs.
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    /// Whether there are no pairs.
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+
+    /// The pairs.
+    pub fn items(&self) -> &[Item] {
+        &self.items
+    }
+
+    /// The distinct groups, sorted.
+    pub fn groups(&self) -> Vec<String> {
+        let mut g: Vec<String> = self.items.iter().map(|i| i.group.clone()).collect();
+        g.sort();
+        g.dedup();
+        g
+    }
+
+    /// `(train, validation)`: the items of the groups in `val_groups` go to validation, the
+    /// rest to train.
+    pub fn split_by_groups(&self, val_groups: &[String]) -> (Dataset, Dataset) {
+        let (val, train): (Vec<Item>, Vec<Item>) = self
+            .items
+            .iter()
+            .cloned()
+            .partition(|i| val_groups.contains(&i.group));
+        (Dataset { items: train }, Dataset { items: val })
+    }
+
+    /// `(train, validation)` with about `val_fraction` of the groups (at least one, at most
+    /// all but one) drawn by a ChaCha8 shuffle of `seed`. No group is in both.
+    /// Errors when `val_fraction` is outside (0, 1) or there are fewer than two groups.
+    pub fn split(&self, val_fraction: f64, seed: u64) -> Result<(Dataset, Dataset)> {
+        if !(val_fraction > 0.0 && val_fraction < 1.0) {
+            return Err(DataError::Config(format!(
+                "validation fraction {val_fraction} not in (0, 1)"
+            )));
+        }
+        let mut groups = self.groups();
+        if groups.len() < 2 {
+            return Err(DataError::Config(format!(
+                "cannot split {} group(s) into train and validation without sharing one",
+                groups.len()
+            )));
+        }
+        groups.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+        let n = ((groups.len() as f64 * val_fraction).round() as usize).clamp(1, groups.len() - 1);
+        Ok(self.split_by_groups(&groups[..n]))
+    }
+
+    /// Loads item `i` at its source resolution with the ground truth it has.
+    pub fn load_raw(&self, i: usize, with_gt: bool) -> Result<RawSample> {
+        let item = self.items.get(i).ok_or_else(|| {
+            DataError::Config(format!(
+                "item {i} out of range (dataset has {})",
+                self.items.len()
+            ))
+        })?;
+        match &item.kind {
+            ItemKind::Frames {
+                paths,
+                expected,
+                calib,
+            } => {
+                let q = StereoQuad::load([&paths[0], &paths[1], &paths[2], &paths[3]])?;
+                if let Some(e) = expected {
+                    check_size(&paths[0], "S_rect_02 of calib_cam_to_cam.txt", *e, q.size())?;
+                }
+                Ok(RawSample::from_quad(q, *calib))
+            }
+            ItemKind::SceneFlow { ds, index } => {
+                let q = ds.load_images(*index)?;
+                let size = Some(q.size());
+                let calib = ds.load_calib(*index)?;
+                let mut s = RawSample::from_quad(q, calib);
+                if with_gt {
+                    if ds.dir.join(DispKind::Occ0.folder()).is_dir() {
+                        s.disp[0][0] = Some(ds.load_disp(*index, DispKind::Occ0, size)?);
+                    }
+                    if ds.dir.join("flow_occ").is_dir() {
+                        s.flow[0][0] = Some(ds.load_flow(*index, true, size)?);
+                    }
+                }
+                Ok(s)
+            }
+            ItemKind::Synth { config, index } => {
+                let p = render_pair(config, *index)?;
+                let [l0, l1] = p.left;
+                let [r0, r1] = p.right;
+                Ok(RawSample {
+                    images: [[l0.image, l1.image], [r0.image, r1.image]],
+                    calib: p.calib,
+                    disp: [
+                        [Some(l0.disp_occ), Some(l1.disp_occ)],
+                        [Some(r0.disp_occ), Some(r1.disp_occ)],
+                    ],
+                    flow: [
+                        [Some(l0.flow_occ), Some(l1.flow_occ)],
+                        [Some(r0.flow_occ), Some(r1.flow_occ)],
+                    ],
+                })
+            }
+        }
+    }
+}
+
+/// A pair at its source resolution, indexed `[eye][time]` (eye 0 = left, 1 = right; time 0 =
+/// t, 1 = t+1). `flow[e][k]` goes from time `k` to the other time, in eye `e`; a right-eye
+/// disparity is right-aligned.
+#[derive(Clone, Debug)]
+pub struct RawSample {
+    /// Images `[eye][time]`.
+    pub images: [[ImageF32; 2]; 2],
+    /// Left-camera calibration.
+    pub calib: Calib,
+    /// Disparity ground truth `[eye][time]`, where available.
+    pub disp: [[Option<DispMap>; 2]; 2],
+    /// Flow ground truth `[eye][time]` (to the other time), where available.
+    pub flow: [[Option<FlowMap>; 2]; 2],
+}
+
+impl RawSample {
+    fn from_quad(q: StereoQuad, calib: Calib) -> Self {
+        RawSample {
+            images: [[q.left_t, q.left_t1], [q.right_t, q.right_t1]],
+            calib,
+            disp: [[None, None], [None, None]],
+            flow: [[None, None], [None, None]],
+        }
+    }
+}
+
+/// Photometric jitter ranges, applied identically to the four images of a sample.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ColorJitter {
+    /// Brightness factor drawn from `[1 − b, 1 + b]`.
+    pub brightness: f64,
+    /// Contrast factor (around the mean grey) from `[1 − c, 1 + c]`.
+    pub contrast: f64,
+    /// Saturation factor (around the per-pixel grey) from `[1 − s, 1 + s]`.
+    pub saturation: f64,
+    /// Gamma from `[1 − g, 1 + g]`.
+    pub gamma: f64,
+}
+
+impl Default for ColorJitter {
+    fn default() -> Self {
+        ColorJitter {
+            brightness: 0.2,
+            contrast: 0.2,
+            saturation: 0.2,
+            gamma: 0.1,
+        }
+    }
+}
+
+/// The drawn jitter factors.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct JitterParams {
+    /// Brightness factor.
+    pub brightness: f32,
+    /// Contrast factor.
+    pub contrast: f32,
+    /// Saturation factor.
+    pub saturation: f32,
+    /// Gamma.
+    pub gamma: f32,
+}
+
+/// The augmentation of one sample.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Augment {
+    /// Stereo-aware horizontal flip.
+    pub flip: bool,
+    /// Swap t and t+1.
+    pub reverse: bool,
+    /// Colour jitter, if any.
+    pub jitter: Option<JitterParams>,
+}
+
+impl Augment {
+    /// No augmentation.
+    pub const NONE: Augment = Augment {
+        flip: false,
+        reverse: false,
+        jitter: None,
+    };
+}
+
+/// Loader configuration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoaderConfig {
+    /// Training width (default 416).
+    pub width: usize,
+    /// Training height (default 128).
+    pub height: usize,
+    /// Samples per batch (default 4, SPEC §7).
+    pub batch_size: usize,
+    /// Seed of order and augmentation (default 0).
+    pub seed: u64,
+    /// Shuffle each epoch (default true).
+    pub shuffle: bool,
+    /// Drop a last incomplete batch (default true).
+    pub drop_last: bool,
+    /// Probability of the stereo-aware flip (default 0.5).
+    pub flip_prob: f64,
+    /// Probability of time reversal (default 0.5).
+    pub reverse_prob: f64,
+    /// Optional colour jitter (default none).
+    pub color_jitter: Option<ColorJitter>,
+    /// Principal-point rule when resizing (default exact).
+    pub cx_rule: CxRule,
+    /// Batches prepared ahead by the background thread (default 2).
+    pub prefetch: usize,
+    /// Put ground-truth disparity and flow (where the source has them) into batches
+    /// (default false).
+    pub with_gt: bool,
+}
+
+impl Default for LoaderConfig {
+    fn default() -> Self {
+        LoaderConfig {
+            width: 416,
+            height: 128,
+            batch_size: 4,
+            seed: 0,
+            shuffle: true,
+            drop_last: true,
+            flip_prob: 0.5,
+            reverse_prob: 0.5,
+            color_jitter: None,
+            cx_rule: CxRule::Exact,
+            prefetch: 2,
+            with_gt: false,
+        }
+    }
+}
+
+/// Where a sample came from and how it was augmented.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SampleMeta {
+    /// Dataset item index.
+    pub item: usize,
+    /// Its group.
+    pub group: String,
+    /// The augmentation applied.
+    pub augment: Augment,
+}
+
+/// One training sample at the training resolution.
+#[derive(Clone, Debug)]
+pub struct Sample {
+    /// `I^L_t`.
+    pub left_t: ImageF32,
+    /// `I^R_t`.
+    pub right_t: ImageF32,
+    /// `I^L_{t+1}`.
+    pub left_t1: ImageF32,
+    /// `I^R_{t+1}`.
+    pub right_t1: ImageF32,
+    /// Intrinsics at this resolution (after the flip, if any) and baseline.
+    pub calib: Calib,
+    /// Ground-truth disparity of `left_t` (values in pixels of this resolution), if requested
+    /// and available.
+    pub disp: Option<DispMap>,
+    /// Ground-truth flow `left_t → left_t1`, if requested and available.
+    pub flow: Option<FlowMap>,
+    /// Provenance.
+    pub meta: SampleMeta,
+}
+
+/// Source pixel holding the output pixel centre, per output index.
+fn nearest_index(n: usize, m: usize) -> Vec<usize> {
+    (0..m)
+        .map(|o| (((o as f64 + 0.5) * n as f64 / m as f64).floor() as usize).min(n - 1))
+        .collect()
+}
+
+fn resize_image(img: &ImageF32, w: usize, h: usize) -> ImageF32 {
+    if img.width == w && img.height == h {
+        img.clone()
+    } else if w <= img.width && h <= img.height {
+        img.resize_area(w, h)
+    } else {
+        img.resize_bilinear(w, h)
+    }
+}
+
+/// Nearest-neighbour resize of a disparity map, values scaled by `w / W` (optionally mirrored).
+fn resize_disp(d: &DispMap, w: usize, h: usize, flip: bool) -> DispMap {
+    let (xs, ys) = (nearest_index(d.width, w), nearest_index(d.height, h));
+    let s = w as f32 / d.width as f32;
+    let mut out = DispMap::new(w, h);
+    for (y, &sy) in ys.iter().enumerate() {
+        for x in 0..w {
+            let sx = xs[if flip { w - 1 - x } else { x }];
+            let i = sy * d.width + sx;
+            out.disp[y * w + x] = d.disp[i] * s;
+            out.valid[y * w + x] = d.valid[i];
+        }
+    }
+    out
+}
+
+/// Nearest-neighbour resize of a flow map, `u` scaled by `w / W`, `v` by `h / H`; mirrored
+/// (with `u → −u`) when `flip`.
+fn resize_flow(f: &FlowMap, w: usize, h: usize, flip: bool) -> FlowMap {
+    let (xs, ys) = (nearest_index(f.width, w), nearest_index(f.height, h));
+    let (su, sv) = (w as f32 / f.width as f32, h as f32 / f.height as f32);
+    let mut out = FlowMap::new(w, h);
+    for (y, &sy) in ys.iter().enumerate() {
+        for x in 0..w {
+            let sx = xs[if flip { w - 1 - x } else { x }];
+            let i = sy * f.width + sx;
+            let o = y * w + x;
+            out.u[o] = if flip { -f.u[i] * su } else { f.u[i] * su };
+            out.v[o] = f.v[i] * sv;
+            out.valid[o] = f.valid[i];
+        }
+    }
+    out
+}
+
+fn apply_jitter(img: &mut ImageF32, j: &JitterParams, mean: f32) {
+    let n = img.pixels();
+    for i in 0..n {
+        let mut rgb = [img.data[i], img.data[n + i], img.data[2 * n + i]];
+        let grey = 0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2];
+        for v in rgb.iter_mut() {
+            let mut x = grey + (*v - grey) * j.saturation;
+            x = mean + (x - mean) * j.contrast;
+            x *= j.brightness;
+            *v = x.clamp(0.0, 1.0).powf(j.gamma);
+        }
+        img.data[i] = rgb[0];
+        img.data[n + i] = rgb[1];
+        img.data[2 * n + i] = rgb[2];
+    }
+}
+
+/// Applies augmentation `a` to `raw` and resizes to `w × h` (see the module docs).
+pub fn augment_and_resize(
+    raw: &RawSample,
+    a: &Augment,
+    w: usize,
+    h: usize,
+    rule: CxRule,
+) -> Sample {
+    // New left = old right when flipped; new t = old t+1 when reversed.
+    let eye_l = usize::from(a.flip);
+    let eye_r = 1 - eye_l;
+    let (t0, t1) = if a.reverse { (1, 0) } else { (0, 1) };
+    let prep = |img: &ImageF32| {
+        let r = resize_image(img, w, h);
+        if a.flip { r.flip_horizontal() } else { r }
+    };
+    let mut imgs = [
+        prep(&raw.images[eye_l][t0]),
+        prep(&raw.images[eye_r][t0]),
+        prep(&raw.images[eye_l][t1]),
+        prep(&raw.images[eye_r][t1]),
+    ];
+    if let Some(j) = &a.jitter {
+        // One contrast pivot for all four images (the mean of I^L_t), so the same colour
+        // maps to the same colour in every image.
+        let first = &imgs[0].data;
+        let mean = first.iter().sum::<f32>() / first.len().max(1) as f32;
+        for img in imgs.iter_mut() {
+            apply_jitter(img, j, mean);
+        }
+    }
+    let (w0, h0) = (raw.images[0][0].width, raw.images[0][0].height);
+    let mut calib = raw
+        .calib
+        .scaled(w as f64 / w0 as f64, h as f64 / h0 as f64, rule);
+    if a.flip {
+        calib = calib.flipped(w);
+    }
+    let disp = raw.disp[eye_l][t0]
+        .as_ref()
+        .map(|d| resize_disp(d, w, h, a.flip));
+    let flow = raw.flow[eye_l][t0]
+        .as_ref()
+        .map(|f| resize_flow(f, w, h, a.flip));
+    let [left_t, right_t, left_t1, right_t1] = imgs;
+    Sample {
+        left_t,
+        right_t,
+        left_t1,
+        right_t1,
+        calib,
+        disp,
+        flow,
+        meta: SampleMeta {
+            item: usize::MAX,
+            group: String::new(),
+            augment: *a,
+        },
+    }
+}
+
+/// A batch: four NCHW image tensors `B×3×H×W` (row-major f32), `K` as `B×3×3`, the baseline
+/// per sample, optional ground truth.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Batch {
+    /// B.
+    pub batch_size: usize,
+    /// H.
+    pub height: usize,
+    /// W.
+    pub width: usize,
+    /// `I^L_t`, `B×3×H×W`.
+    pub left_t: Vec<f32>,
+    /// `I^R_t`, `B×3×H×W`.
+    pub right_t: Vec<f32>,
+    /// `I^L_{t+1}`, `B×3×H×W`.
+    pub left_t1: Vec<f32>,
+    /// `I^R_{t+1}`, `B×3×H×W`.
+    pub right_t1: Vec<f32>,
+    /// Intrinsics, `B×3×3` row-major.
+    pub k: Vec<f32>,
+    /// Baselines in metres, `B`.
+    pub baseline: Vec<f32>,
+    /// Ground-truth disparity of `left_t`, `B×1×H×W` (0 where invalid), when requested.
+    pub disp: Option<Vec<f32>>,
+    /// Its validity, `B×1×H×W` of 0/1, when requested.
+    pub disp_valid: Option<Vec<f32>>,
+    /// Ground-truth flow `left_t → left_t1`, `B×2×H×W` (0 where invalid), when requested.
+    pub flow: Option<Vec<f32>>,
+    /// Its validity, `B×1×H×W` of 0/1, when requested.
+    pub flow_valid: Option<Vec<f32>>,
+    /// Per-sample provenance.
+    pub meta: Vec<SampleMeta>,
+}
+
+impl Batch {
+    /// `[B, 3, H, W]`.
+    pub fn image_shape(&self) -> [usize; 4] {
+        [self.batch_size, 3, self.height, self.width]
+    }
+
+    /// `[B, 3, 3]`.
+    pub fn k_shape(&self) -> [usize; 3] {
+        [self.batch_size, 3, 3]
+    }
+
+    /// Stacks samples of equal size; `with_gt` adds the ground-truth arrays (a sample without
+    /// ground truth contributes zeros with validity 0).
+    pub fn from_samples(samples: &[Sample], with_gt: bool) -> Batch {
+        let (w, h) = (samples[0].left_t.width, samples[0].left_t.height);
+        let cat = |f: &dyn Fn(&Sample) -> &ImageF32| -> Vec<f32> {
+            samples
+                .iter()
+                .flat_map(|s| f(s).data.iter().copied())
+                .collect()
+        };
+        let n = w * h;
+        let (mut disp, mut disp_valid, mut flow, mut flow_valid) = (None, None, None, None);
+        if with_gt {
+            let mut d = vec![0.0; samples.len() * n];
+            let mut dv = vec![0.0; samples.len() * n];
+            let mut f = vec![0.0; samples.len() * 2 * n];
+            let mut fv = vec![0.0; samples.len() * n];
+            for (b, s) in samples.iter().enumerate() {
+                if let Some(m) = &s.disp {
+                    for i in 0..n {
+                        if m.valid[i] {
+                            d[b * n + i] = m.disp[i];
+                            dv[b * n + i] = 1.0;
+                        }
+                    }
+                }
+                if let Some(m) = &s.flow {
+                    for i in 0..n {
+                        if m.valid[i] {
+                            f[b * 2 * n + i] = m.u[i];
+                            f[b * 2 * n + n + i] = m.v[i];
+                            fv[b * n + i] = 1.0;
+                        }
+                    }
+                }
+            }
+            (disp, disp_valid, flow, flow_valid) = (Some(d), Some(dv), Some(f), Some(fv));
+        }
+        Batch {
+            batch_size: samples.len(),
+            height: h,
+            width: w,
+            left_t: cat(&|s| &s.left_t),
+            right_t: cat(&|s| &s.right_t),
+            left_t1: cat(&|s| &s.left_t1),
+            right_t1: cat(&|s| &s.right_t1),
+            k: samples
+                .iter()
+                .flat_map(|s| s.calib.k_row_major_f32())
+                .collect(),
+            baseline: samples.iter().map(|s| s.calib.baseline as f32).collect(),
+            disp,
+            disp_valid,
+            flow,
+            flow_valid,
+            meta: samples.iter().map(|s| s.meta.clone()).collect(),
+        }
+    }
+}
+
+/// Mixes `(seed, a, b)` into one 64-bit seed (SplitMix64 finaliser).
+fn mix_seed(seed: u64, a: u64, b: u64) -> u64 {
+    let mut z = seed
+        ^ a.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ b.wrapping_mul(0xD1B5_4A32_D192_ED03).rotate_left(17);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Batches of a [`Dataset`] under a [`LoaderConfig`].
+#[derive(Clone, Debug)]
+pub struct Loader {
+    dataset: Arc<Dataset>,
+    cfg: LoaderConfig,
+}
+
+impl Loader {
+    /// Errors when the dataset is empty or the configuration is out of range.
+    pub fn new(dataset: Dataset, cfg: LoaderConfig) -> Result<Loader> {
+        if dataset.is_empty() {
+            return Err(DataError::Config("the dataset has no pairs".into()));
+        }
+        if cfg.width < 2 || cfg.height < 2 || cfg.batch_size == 0 {
+            return Err(DataError::Config(format!(
+                "loader size {}x{} batch {}",
+                cfg.width, cfg.height, cfg.batch_size
+            )));
+        }
+        let p_ok = |p: f64| (0.0..=1.0).contains(&p);
+        if !p_ok(cfg.flip_prob) || !p_ok(cfg.reverse_prob) {
+            return Err(DataError::Config(
+                "augmentation probabilities must be in [0, 1]".into(),
+            ));
+        }
+        Ok(Loader {
+            dataset: Arc::new(dataset),
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &LoaderConfig {
+        &self.cfg
+    }
+
+    /// The dataset.
+    pub fn dataset(&self) -> &Dataset {
+        &self.dataset
+    }
+
+    /// Batches per epoch.
+    pub fn batches_per_epoch(&self) -> usize {
+        let (n, b) = (self.dataset.len(), self.cfg.batch_size);
+        if self.cfg.drop_last {
+            n / b
+        } else {
+            n.div_ceil(b)
+        }
+    }
+
+    /// The item order of `epoch`.
+    pub fn order(&self, epoch: u64) -> Vec<usize> {
+        let mut order: Vec<usize> = (0..self.dataset.len()).collect();
+        if self.cfg.shuffle {
+            order.shuffle(&mut ChaCha8Rng::seed_from_u64(mix_seed(
+                self.cfg.seed,
+                epoch,
+                u64::MAX,
+            )));
+        }
+        order
+    }
+
+    /// The augmentation of `item` in `epoch` (its own random stream).
+    pub fn augment_for(&self, epoch: u64, item: usize) -> Augment {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix_seed(self.cfg.seed, epoch, item as u64));
+        let flip = rng.gen_bool(self.cfg.flip_prob);
+        let reverse = rng.gen_bool(self.cfg.reverse_prob);
+        let jitter = self.cfg.color_jitter.map(|j| {
+            let mut draw = |r: f64| 1.0 + rng.gen_range(-1.0..=1.0) * r;
+            JitterParams {
+                brightness: draw(j.brightness) as f32,
+                contrast: draw(j.contrast) as f32,
+                saturation: draw(j.saturation) as f32,
+                gamma: draw(j.gamma) as f32,
+            }
+        });
+        Augment {
+            flip,
+            reverse,
+            jitter,
+        }
+    }
+
+    /// Loads `item` with an explicit augmentation, at the training resolution.
+    pub fn load_with(&self, item: usize, a: &Augment) -> Result<Sample> {
+        let raw = self.dataset.load_raw(item, self.cfg.with_gt)?;
+        let mut s = augment_and_resize(&raw, a, self.cfg.width, self.cfg.height, self.cfg.cx_rule);
+        s.meta.item = item;
+        s.meta.group = self.dataset.items[item].group.clone();
+        Ok(s)
+    }
+
+    /// Batch `b` of `epoch`, built on the calling thread.
+    pub fn batch(&self, epoch: u64, b: usize) -> Result<Batch> {
+        let order = self.order(epoch);
+        let bs = self.cfg.batch_size;
+        let items = order
+            .get(b * bs..((b + 1) * bs).min(order.len()))
+            .unwrap_or(&[]);
+        if items.is_empty() || b >= self.batches_per_epoch() {
+            return Err(DataError::Config(format!(
+                "batch {b} out of range ({} per epoch)",
+                self.batches_per_epoch()
+            )));
+        }
+        let samples: Vec<Sample> = items
+            .par_iter()
+            .map(|&i| self.load_with(i, &self.augment_for(epoch, i)))
+            .collect::<Result<_>>()?;
+        Ok(Batch::from_samples(&samples, self.cfg.with_gt))
+    }
+
+    /// All batches of `epoch`, prepared on a background thread at most `prefetch` ahead.
+    /// The iterator stops after the first error (which it yields).
+    pub fn epoch(&self, epoch: u64) -> BatchIter {
+        let (tx, rx) = sync_channel(self.cfg.prefetch.max(1));
+        let me = self.clone();
+        let handle = std::thread::spawn(move || {
+            for b in 0..me.batches_per_epoch() {
+                let r = me.batch(epoch, b);
+                let stop = r.is_err();
+                if tx.send(r).is_err() || stop {
+                    break;
+                }
+            }
+        });
+        BatchIter {
+            rx: Some(rx),
+            handle: Some(handle),
+        }
+    }
+}
+
+/// Iterator over an epoch's batches (see [`Loader::epoch`]); dropping it stops the producer.
+pub struct BatchIter {
+    rx: Option<Receiver<Result<Batch>>>,
+    handle: Option<JoinHandle<()>>,
+}
+
+impl Iterator for BatchIter {
+    type Item = Result<Batch>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        self.rx.as_ref()?.recv().ok()
+    }
+}
+
+impl Drop for BatchIter {
+    fn drop(&mut self) {
+        self.rx = None;
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
+}
