@@ -3,5 +3,6 @@
 pub mod autograd;
 pub mod element;
 pub mod gemm;
+pub mod kernels;
 
 pub use element::Element;

@@ -1,0 +1,680 @@
+//! The slice-level convolution kernels (`resflow::tensor::kernels::conv`) against naive
+//! nested loops written here, over awkward geometries (odd sizes, strides that do not divide,
+//! C == H == W, batch 1, dilation, rectangular kernels, 2-D and 3-D, 1×1 fast path) and
+//! awkward tilings (tiles of a few columns, tiles cut mid-row, serial / parallel / nested in
+//! a rayon pool of 1, 2 or 3 threads); plus adjointness in f64:
+//! ⟨conv(x), y⟩ = ⟨x, convᵀ(y)⟩, ⟨conv(x; w), y⟩ = ⟨w, dW(x, y)⟩, ⟨im2col x, c⟩ = ⟨x, col2im c⟩,
+//! and the transposed convolution against its own naive scatter formula (PyTorch's).
+
+use proptest::prelude::*;
+use resflow::tensor::kernels::conv::{
+    ConvGeom, ConvOptions, bias_backward, col2im, conv_backward_input, conv_backward_weight,
+    conv_forward, conv_transpose_forward, im2col,
+};
+
+// ---------------------------------------------------------------------------------------------
+// naive references (f64)
+
+/// Index of input element (c, id, ih, iw) read by output (od, oh, ow) and tap (a, b, e), or None in the padding.
+fn tap(g: &ConvGeom, o: [usize; 3], k: [usize; 3]) -> Option<usize> {
+    let mut idx = 0usize;
+    for ax in 0..3 {
+        let i = (o[ax] * g.stride[ax] + k[ax] * g.dilation[ax]) as isize - g.padding[ax] as isize;
+        if i < 0 || i >= g.input[ax] as isize {
+            return None;
+        }
+        idx = idx * g.input[ax] + i as usize;
+    }
+    Some(idx)
+}
+
+/// Calls f(n, o_channel, c_channel, out_pos_index, w_index, x_index) for every non-padding term.
+fn for_each_term(g: &ConvGeom, mut f: impl FnMut(usize, usize, usize, usize, usize, usize)) {
+    let [dout, hout, wout] = g.output;
+    let [kd, kh, kw] = g.kernel;
+    let (s_in, p, ks) = (
+        g.input.iter().product::<usize>(),
+        g.output.iter().product::<usize>(),
+        kd * kh * kw,
+    );
+    for n in 0..g.batch {
+        for o in 0..g.c_out {
+            for od in 0..dout {
+                for oh in 0..hout {
+                    for ow in 0..wout {
+                        let q = (od * hout + oh) * wout + ow;
+                        for c in 0..g.c_in {
+                            for a in 0..kd {
+                                for b in 0..kh {
+                                    for e in 0..kw {
+                                        if let Some(i) = tap(g, [od, oh, ow], [a, b, e]) {
+                                            let wi =
+                                                ((o * g.c_in + c) * kd + a) * kh * kw + b * kw + e;
+                                            debug_assert!(wi < g.c_out * g.c_in * ks);
+                                            f(
+                                                n,
+                                                o,
+                                                c,
+                                                (n * g.c_out + o) * p + q,
+                                                wi,
+                                                (n * g.c_in + c) * s_in + i,
+                                            );
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn naive_forward(x: &[f64], w: &[f64], bias: Option<&[f64]>, g: &ConvGeom) -> Vec<f64> {
+    let p = g.out_spatial();
+    let mut y = vec![0.0; g.y_len()];
+    if let Some(b) = bias {
+        for (i, v) in y.iter_mut().enumerate() {
+            *v = b[(i / p) % g.c_out];
+        }
+    }
+    for_each_term(g, |_, _, _, yi, wi, xi| y[yi] += w[wi] * x[xi]);
+    y
+}
+
+fn naive_backward_input(dy: &[f64], w: &[f64], g: &ConvGeom) -> Vec<f64> {
+    let mut dx = vec![0.0; g.x_len()];
+    for_each_term(g, |_, _, _, yi, wi, xi| dx[xi] += w[wi] * dy[yi]);
+    dx
+}
+
+fn naive_backward_weight(x: &[f64], dy: &[f64], g: &ConvGeom) -> Vec<f64> {
+    let mut dw = vec![0.0; g.w_len()];
+    for_each_term(g, |_, _, _, yi, wi, xi| dw[wi] += dy[yi] * x[xi]);
+    dw
+}
+
+/// PyTorch's transposed convolution written directly (not through the adjoint):
+/// `y[n, co, i·s − p + k·d] += x[n, ci, i] · w[ci, co, k]`, output size
+/// `(in − 1)s − 2p + d(k − 1) + op + 1`, weight `(Cin_t, Cout_t, k..)`. Calls
+/// `f(x_index, w_index, y_index)` for every term and returns the output size.
+#[derive(Clone, Copy, Debug)]
+struct TGeom {
+    n: usize,
+    cin: usize,
+    cout: usize,
+    inp: [usize; 3],
+    k: [usize; 3],
+    s: [usize; 3],
+    p: [usize; 3],
+    op: [usize; 3],
+    d: [usize; 3],
+}
+
+impl TGeom {
+    fn out(&self) -> [usize; 3] {
+        let mut out = [0; 3];
+        for a in 0..3 {
+            out[a] = (self.inp[a] - 1) * self.s[a] + self.d[a] * (self.k[a] - 1) + self.op[a] + 1
+                - 2 * self.p[a];
+        }
+        out
+    }
+    fn for_each_term(&self, mut f: impl FnMut(usize, usize, usize)) {
+        let t = *self;
+        let out = t.out();
+        let so: usize = out.iter().product();
+        let si: usize = t.inp.iter().product();
+        let ks: usize = t.k.iter().product();
+        for b_ in 0..t.n {
+            for ci in 0..t.cin {
+                for id in 0..t.inp[0] {
+                    for ih in 0..t.inp[1] {
+                        for iw in 0..t.inp[2] {
+                            let xi = (b_ * t.cin + ci) * si + (id * t.inp[1] + ih) * t.inp[2] + iw;
+                            for co in 0..t.cout {
+                                for a in 0..t.k[0] {
+                                    for bb in 0..t.k[1] {
+                                        for e in 0..t.k[2] {
+                                            let pos = [
+                                                id * t.s[0] + a * t.d[0],
+                                                ih * t.s[1] + bb * t.d[1],
+                                                iw * t.s[2] + e * t.d[2],
+                                            ];
+                                            let mut ok = true;
+                                            let mut idx = 0usize;
+                                            for ax in 0..3 {
+                                                let v = pos[ax] as isize - t.p[ax] as isize;
+                                                if v < 0 || v >= out[ax] as isize {
+                                                    ok = false;
+                                                } else {
+                                                    idx = idx * out[ax] + v as usize;
+                                                }
+                                            }
+                                            if ok {
+                                                let wi = (ci * t.cout + co) * ks
+                                                    + (a * t.k[1] + bb) * t.k[2]
+                                                    + e;
+                                                f(xi, wi, (b_ * t.cout + co) * so + idx);
+                                            }
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// helpers
+
+fn lcg_vec(seed: &mut u64, n: usize) -> Vec<f64> {
+    (0..n)
+        .map(|_| {
+            *seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((*seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// max_i |got − want| / (max_i |want| + tiny): a relative error over the whole tensor.
+fn rel_err(got: &[f64], want: &[f64]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())) + 1e-300;
+    got.iter()
+        .zip(want)
+        .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()))
+        / scale
+}
+
+fn to32(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+fn to64(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| x as f64).collect()
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Pool {
+    Global,
+    Threads(usize),
+    /// inside a task of a 2-thread pool (the "nested" path: no parallel GEMMs)
+    Nested,
+}
+
+fn in_pool<R: Send>(pool: Pool, f: impl FnOnce() -> R + Send) -> R {
+    match pool {
+        Pool::Global => f(),
+        Pool::Threads(t) => rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .unwrap()
+            .install(f),
+        Pool::Nested => {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(2)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let (r, _) = rayon::join(f, || ());
+                r
+            })
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// strategies
+
+fn geom() -> impl Strategy<Value = ConvGeom> {
+    let two_d = (
+        (1usize..4, 1usize..5, 1usize..5),
+        (1usize..10, 1usize..10),
+        (1usize..5, 1usize..5),
+        (1usize..4, 1usize..4),
+        (0usize..3, 0usize..3),
+        (1usize..3, 1usize..3),
+    )
+        .prop_filter_map(
+            "kernel larger than padded input",
+            |((n, ci, co), (h, w), (kh, kw), (sh, sw), (ph, pw), (dh, dw))| {
+                ConvGeom::new(
+                    n,
+                    ci,
+                    co,
+                    [1, h, w],
+                    [1, kh, kw],
+                    [1, sh, sw],
+                    [0, ph, pw],
+                    [1, dh, dw],
+                )
+                .ok()
+            },
+        );
+    let three_d = (
+        1usize..3,
+        1usize..4,
+        1usize..4,
+        [1usize..6, 1usize..6, 1usize..6],
+        [1usize..4, 1usize..4, 1usize..4],
+        [1usize..3, 1usize..3, 1usize..3],
+        [0usize..2, 0usize..2, 0usize..2],
+        [1usize..3, 1usize..2, 1usize..2],
+    )
+        .prop_filter_map(
+            "kernel larger than padded input",
+            |(n, ci, co, i, k, s, p, d)| ConvGeom::new(n, ci, co, i, k, s, p, d).ok(),
+        );
+    // 1×1 stride 1 pad 0 (the no-im2col path), 2-D or 3-D
+    let pointwise = (
+        1usize..4,
+        1usize..6,
+        1usize..6,
+        1usize..4,
+        1usize..8,
+        1usize..8,
+    )
+        .prop_map(|(n, ci, co, d, h, w)| {
+            ConvGeom::new(
+                n,
+                ci,
+                co,
+                [d, h, w],
+                [1, 1, 1],
+                [1, 1, 1],
+                [0, 0, 0],
+                [1, 1, 1],
+            )
+            .unwrap()
+        });
+    // C == H == W
+    let cube = (1usize..3, 2usize..7, 1usize..4, 1usize..3, 0usize..2).prop_filter_map(
+        "kernel too large",
+        |(n, c, k, s, p)| {
+            ConvGeom::new(
+                n,
+                c,
+                c,
+                [1, c, c],
+                [1, k, k],
+                [1, s, s],
+                [0, p, p],
+                [1, 1, 1],
+            )
+            .ok()
+        },
+    );
+    prop_oneof![4 => two_d, 2 => three_d, 1 => pointwise, 1 => cube]
+}
+
+fn opts() -> impl Strategy<Value = ConvOptions> {
+    prop_oneof![
+        Just(ConvOptions::default()),
+        (1usize..6, 1usize..14, any::<bool>()).prop_map(|(min, max, parallel)| ConvOptions {
+            scratch_bytes: 1,
+            min_tile_cols: min,
+            max_tile_cols: max,
+            parallel
+        }),
+        (1usize..4096, any::<bool>()).prop_map(|(bytes, parallel)| ConvOptions {
+            scratch_bytes: bytes,
+            min_tile_cols: 1,
+            max_tile_cols: usize::MAX,
+            parallel
+        }),
+    ]
+}
+
+fn pool() -> impl Strategy<Value = Pool> {
+    prop_oneof![3 => Just(Pool::Global), 1 => Just(Pool::Threads(1)), 1 => Just(Pool::Threads(3)), 1 => Just(Pool::Nested)]
+}
+
+// ---------------------------------------------------------------------------------------------
+// convolution vs naive
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(300))]
+
+    #[test]
+    fn conv_matches_naive_f64(g in geom(), o in opts(), pl in pool(), with_bias: bool, acc: bool, seed: u64) {
+        let mut s = seed;
+        let x = lcg_vec(&mut s, g.x_len());
+        let w = lcg_vec(&mut s, g.w_len());
+        let b = lcg_vec(&mut s, g.c_out);
+        let dy = lcg_vec(&mut s, g.y_len());
+        let dx0 = lcg_vec(&mut s, g.x_len());
+        let dw0 = lcg_vec(&mut s, g.w_len());
+        let bias = with_bias.then_some(&b[..]);
+
+        let (y, dx, dw) = in_pool(pl, || {
+            let mut y = vec![f64::NAN; g.y_len()];
+            conv_forward(&x, &w, bias, &mut y, &g, &o);
+            let mut dx = if acc { dx0.clone() } else { vec![f64::NAN; g.x_len()] };
+            conv_backward_input(&dy, &w, &mut dx, &g, acc, &o);
+            let mut dw = if acc { dw0.clone() } else { vec![f64::NAN; g.w_len()] };
+            conv_backward_weight(&x, &dy, &mut dw, &g, acc, &o);
+            (y, dx, dw)
+        });
+
+        let y_ref = naive_forward(&x, &w, bias, &g);
+        let mut dx_ref = naive_backward_input(&dy, &w, &g);
+        let mut dw_ref = naive_backward_weight(&x, &dy, &g);
+        if acc {
+            dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
+            dw_ref.iter_mut().zip(&dw0).for_each(|(a, b)| *a += b);
+        }
+        prop_assert!(rel_err(&y, &y_ref) <= 1e-10, "forward: rel err {:e} for {g:?} {o:?}", rel_err(&y, &y_ref));
+        prop_assert!(rel_err(&dx, &dx_ref) <= 1e-10, "input grad: rel err {:e} for {g:?} {o:?}", rel_err(&dx, &dx_ref));
+        prop_assert!(rel_err(&dw, &dw_ref) <= 1e-10, "weight grad: rel err {:e} for {g:?} {o:?}", rel_err(&dw, &dw_ref));
+    }
+
+    #[test]
+    fn conv_matches_naive_f32(g in geom(), o in opts(), pl in pool(), with_bias: bool, seed: u64) {
+        let mut s = seed;
+        // exact f32 inputs; the reference sees the same values in f64
+        let x = to64(&to32(&lcg_vec(&mut s, g.x_len())));
+        let w = to64(&to32(&lcg_vec(&mut s, g.w_len())));
+        let b = to64(&to32(&lcg_vec(&mut s, g.c_out)));
+        let dy = to64(&to32(&lcg_vec(&mut s, g.y_len())));
+        let bias = with_bias.then_some(&b[..]);
+        let b32 = to32(&b);
+        let (y, dx, dw) = in_pool(pl, || {
+            let mut y = vec![0.0f32; g.y_len()];
+            conv_forward(&to32(&x), &to32(&w), with_bias.then_some(&b32[..]), &mut y, &g, &o);
+            let mut dx = vec![0.0f32; g.x_len()];
+            conv_backward_input(&to32(&dy), &to32(&w), &mut dx, &g, false, &o);
+            let mut dw = vec![0.0f32; g.w_len()];
+            conv_backward_weight(&to32(&x), &to32(&dy), &mut dw, &g, false, &o);
+            (to64(&y), to64(&dx), to64(&dw))
+        });
+        let e = [
+            rel_err(&y, &naive_forward(&x, &w, bias, &g)),
+            rel_err(&dx, &naive_backward_input(&dy, &w, &g)),
+            rel_err(&dw, &naive_backward_weight(&x, &dy, &g)),
+        ];
+        prop_assert!(e.iter().all(|&v| v <= 1e-4), "f32 rel errors (y, dx, dw) {e:?} for {g:?} {o:?}");
+    }
+
+    /// Transposed convolution vs PyTorch's scatter formula, and its backward (input gradient
+    /// = conv of the cotangent, weight gradient = dW with x and dy swapped) vs the naive
+    /// gradients of that formula: `gx[xi] += gy[yi]·w[wi]`, `gw[wi] += gy[yi]·x[xi]`.
+    #[test]
+    fn conv_transpose_matches_naive(n in 1usize..3, cin in 1usize..4, cout in 1usize..4, three_d: bool,
+                                    inp in [1usize..5, 1usize..6, 1usize..6], k in [1usize..4, 1usize..4, 1usize..5],
+                                    s in [1usize..4, 1usize..4, 1usize..4], p in [0usize..3, 0usize..3, 0usize..3],
+                                    opr in [0usize..3, 0usize..3, 0usize..3], d in [1usize..3, 1usize..3, 1usize..3],
+                                    with_bias: bool, o in opts(), pl in pool(), seed: u64) {
+        let (mut inp, mut k, mut s, mut p, mut d) = (inp, k, s, p, d);
+        if !three_d {
+            inp[0] = 1; k[0] = 1; s[0] = 1; p[0] = 0; d[0] = 1;
+        }
+        let op = [opr[0] % s[0].max(d[0]), opr[1] % s[1].max(d[1]), opr[2] % s[2].max(d[2])];
+        let Ok(g) = ConvGeom::transposed(n, cin, cout, inp, k, s, p, op, d) else { return Ok(()) };
+        let t = TGeom { n, cin, cout, inp, k, s, p, op, d };
+        prop_assert_eq!(g.output, inp);
+        prop_assert_eq!(g.input, t.out());
+        let mut sd = seed;
+        let x = lcg_vec(&mut sd, n * cin * inp.iter().product::<usize>());
+        let w = lcg_vec(&mut sd, cin * cout * k.iter().product::<usize>());
+        let b = lcg_vec(&mut sd, cout);
+        let ylen = n * cout * t.out().iter().product::<usize>();
+        let gy = lcg_vec(&mut sd, ylen);
+        let bias = with_bias.then_some(&b[..]);
+        let so: usize = t.out().iter().product();
+        let mut y_ref: Vec<f64> = (0..ylen).map(|i| if with_bias { b[(i / so) % cout] } else { 0.0 }).collect();
+        let mut gx_ref = vec![0.0; x.len()];
+        let mut gw_ref = vec![0.0; w.len()];
+        t.for_each_term(|xi, wi, yi| {
+            y_ref[yi] += x[xi] * w[wi];
+            gx_ref[xi] += gy[yi] * w[wi];
+            gw_ref[wi] += gy[yi] * x[xi];
+        });
+        let (y, gx, gw) = in_pool(pl, || {
+            let mut y = vec![f64::NAN; ylen];
+            conv_transpose_forward(&x, &w, bias, &mut y, &g, &o);
+            let mut gx = vec![0.0; x.len()];
+            conv_forward(&gy, &w, None, &mut gx, &g, &o);
+            let mut gw = vec![0.0; w.len()];
+            conv_backward_weight(&gy, &x, &mut gw, &g, false, &o);
+            (y, gx, gw)
+        });
+        prop_assert!(rel_err(&y, &y_ref) <= 1e-10, "transposed forward: {:e} {g:?}", rel_err(&y, &y_ref));
+        prop_assert!(rel_err(&gx, &gx_ref) <= 1e-10, "transposed grad_x: {:e} {g:?}", rel_err(&gx, &gx_ref));
+        prop_assert!(rel_err(&gw, &gw_ref) <= 1e-10, "transposed grad_w: {:e} {g:?}", rel_err(&gw, &gw_ref));
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// adjointness (f64)
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(200))]
+
+    #[test]
+    fn conv_input_gradient_is_the_adjoint(g in geom(), o in opts(), seed: u64) {
+        let mut s = seed;
+        let x = lcg_vec(&mut s, g.x_len());
+        let w = lcg_vec(&mut s, g.w_len());
+        let y = lcg_vec(&mut s, g.y_len());
+        let mut ax = vec![0.0; g.y_len()];
+        conv_forward(&x, &w, None, &mut ax, &g, &o);
+        let mut aty = vec![0.0; g.x_len()];
+        conv_backward_input(&y, &w, &mut aty, &g, false, &o);
+        let (l, r) = (dot(&ax, &y), dot(&x, &aty));
+        let scale: f64 = ax.iter().zip(&y).map(|(a, b)| (a * b).abs()).sum::<f64>() + 1e-300;
+        prop_assert!((l - r).abs() <= 1e-12 * scale, "⟨Ax,y⟩ = {l}, ⟨x,Aᵀy⟩ = {r}, {g:?}");
+        // the transposed convolution is that same adjoint
+        let mut t = vec![0.0; g.x_len()];
+        conv_transpose_forward(&y, &w, None, &mut t, &g, &o);
+        prop_assert_eq!(t, aty);
+    }
+
+    #[test]
+    fn conv_weight_gradient_is_the_adjoint(g in geom(), o in opts(), seed: u64) {
+        let mut s = seed;
+        let x = lcg_vec(&mut s, g.x_len());
+        let w = lcg_vec(&mut s, g.w_len());
+        let y = lcg_vec(&mut s, g.y_len());
+        let mut ax = vec![0.0; g.y_len()];
+        conv_forward(&x, &w, None, &mut ax, &g, &o);
+        let mut dw = vec![0.0; g.w_len()];
+        conv_backward_weight(&x, &y, &mut dw, &g, false, &o);
+        let (l, r) = (dot(&ax, &y), dot(&w, &dw));
+        let scale: f64 = ax.iter().zip(&y).map(|(a, b)| (a * b).abs()).sum::<f64>() + 1e-300;
+        prop_assert!((l - r).abs() <= 1e-12 * scale, "⟨A(w)x,y⟩ = {l}, ⟨w,dW⟩ = {r}, {g:?}");
+    }
+
+    #[test]
+    fn col2im_is_the_adjoint_of_im2col(g in geom(), seed: u64) {
+        let mut s = seed;
+        let xn = lcg_vec(&mut s, g.c_in * g.in_spatial());
+        let c = lcg_vec(&mut s, g.col_rows() * g.out_spatial());
+        let mut col = vec![f64::NAN; c.len()];
+        im2col(&xn, &g, &mut col);
+        let mut back = vec![0.0; xn.len()];
+        col2im(&c, &g, &mut back);
+        let (l, r) = (dot(&col, &c), dot(&xn, &back));
+        let scale: f64 = col.iter().zip(&c).map(|(a, b)| (a * b).abs()).sum::<f64>() + 1e-300;
+        prop_assert!((l - r).abs() <= 1e-12 * scale, "⟨im2col x, c⟩ = {l}, ⟨x, col2im c⟩ = {r}, {g:?}");
+        // and im2col itself against its definition
+        let (p, ks) = (g.out_spatial(), g.kernel_spatial());
+        let single = ConvGeom { batch: 1, ..g };
+        for r_ in 0..g.col_rows() {
+            let (ch, kk) = (r_ / ks, r_ % ks);
+            let kidx = [kk / (g.kernel[1] * g.kernel[2]), (kk / g.kernel[2]) % g.kernel[1], kk % g.kernel[2]];
+            for q in 0..p {
+                let o = [q / (g.output[1] * g.output[2]), (q / g.output[2]) % g.output[1], q % g.output[2]];
+                let want = tap(&single, o, kidx).map_or(0.0, |i| xn[ch * g.in_spatial() + i]);
+                prop_assert_eq!(col[r_ * p + q], want);
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// fixed cases
+
+#[test]
+fn bias_gradient_sums_batch_and_positions() {
+    let dy: Vec<f64> = (0..2 * 3 * 4).map(|i| i as f64).collect();
+    let mut db = vec![10.0; 3];
+    bias_backward(&dy, &mut db, 2, 3, 4, false);
+    // channel o: Σ_n Σ_q (n·12 + o·4 + q)
+    assert_eq!(
+        db,
+        vec![
+            (0..4).map(|q| q + 12 + q).sum::<usize>() as f64,
+            (0..4).map(|q| 4 + q + 16 + q).sum::<usize>() as f64,
+            (0..4).map(|q| 8 + q + 20 + q).sum::<usize>() as f64
+        ]
+    );
+    bias_backward(&dy, &mut db, 2, 3, 4, true);
+    assert_eq!(db[0], 2.0 * 60.0);
+}
+
+#[test]
+fn output_size_formula_and_misuse() {
+    let g = ConvGeom::new(
+        1,
+        3,
+        8,
+        [1, 11, 7],
+        [1, 3, 3],
+        [1, 2, 3],
+        [0, 1, 1],
+        [1, 1, 2],
+    )
+    .unwrap();
+    // floor((11 + 2 − 2 − 1)/2) + 1 = 6; floor((7 + 2 − 4 − 1)/3) + 1 = 2
+    assert_eq!(g.output, [1, 6, 2]);
+    assert!(
+        ConvGeom::new(
+            1,
+            3,
+            8,
+            [1, 2, 2],
+            [1, 5, 5],
+            [1, 1, 1],
+            [0, 1, 1],
+            [1, 1, 1]
+        )
+        .unwrap_err()
+        .contains("larger than the padded input")
+    );
+    assert!(
+        ConvGeom::new(
+            1,
+            3,
+            8,
+            [1, 4, 4],
+            [1, 3, 3],
+            [1, 0, 1],
+            [0, 0, 0],
+            [1, 1, 1]
+        )
+        .is_err()
+    );
+    // PSMNet hourglass: transposed 3-D conv k3 s2 p1 op1 doubles each axis
+    let t = ConvGeom::transposed(
+        1,
+        64,
+        32,
+        [12, 16, 20],
+        [3, 3, 3],
+        [2, 2, 2],
+        [1, 1, 1],
+        [1, 1, 1],
+        [1, 1, 1],
+    )
+    .unwrap();
+    assert_eq!(
+        (t.input, t.output, t.c_in, t.c_out),
+        ([24, 32, 40], [12, 16, 20], 32, 64)
+    );
+    assert!(
+        ConvGeom::transposed(
+            1,
+            4,
+            4,
+            [5, 5, 5],
+            [3, 3, 3],
+            [2, 2, 2],
+            [1, 1, 1],
+            [2, 0, 0],
+            [1, 1, 1]
+        )
+        .is_err()
+    );
+}
+
+/// A mid-sized case through every pool shape and the default options, so the real tile
+/// planner (not the tiny test tiles) and the task splitting are exercised: batch 1 (channel
+/// groups for the input gradient, tile splitting for the forward), batch 3 on 2 threads.
+#[test]
+fn realistic_sizes_all_pools() {
+    for &(n, ci, co, h, w, k, st, pd) in &[
+        (
+            1usize, 16usize, 24usize, 37usize, 53usize, 3usize, 1usize, 1usize,
+        ),
+        (3, 8, 16, 30, 41, 5, 2, 2),
+        (1, 32, 16, 20, 20, 1, 1, 0),
+        (2, 12, 8, 64, 70, 7, 2, 3),
+    ] {
+        let g = ConvGeom::new(
+            n,
+            ci,
+            co,
+            [1, h, w],
+            [1, k, k],
+            [1, st, st],
+            [0, pd, pd],
+            [1, 1, 1],
+        )
+        .unwrap();
+        let mut s = 99u64;
+        let x = lcg_vec(&mut s, g.x_len());
+        let wt = lcg_vec(&mut s, g.w_len());
+        let dy = lcg_vec(&mut s, g.y_len());
+        let y_ref = naive_forward(&x, &wt, None, &g);
+        let dx_ref = naive_backward_input(&dy, &wt, &g);
+        let dw_ref = naive_backward_weight(&x, &dy, &g);
+        for pl in [
+            Pool::Global,
+            Pool::Threads(1),
+            Pool::Threads(3),
+            Pool::Nested,
+        ] {
+            for o in [
+                ConvOptions::default(),
+                ConvOptions {
+                    scratch_bytes: 8 << 10,
+                    ..ConvOptions::default()
+                },
+            ] {
+                let (y, dx, dw) = in_pool(pl, || {
+                    let mut y = vec![0.0; g.y_len()];
+                    conv_forward(&x, &wt, None, &mut y, &g, &o);
+                    let mut dx = vec![0.0; g.x_len()];
+                    conv_backward_input(&dy, &wt, &mut dx, &g, false, &o);
+                    let mut dw = vec![0.0; g.w_len()];
+                    conv_backward_weight(&x, &dy, &mut dw, &g, false, &o);
+                    (y, dx, dw)
+                });
+                assert!(rel_err(&y, &y_ref) < 1e-12, "{g:?} {pl:?}");
+                assert!(rel_err(&dx, &dx_ref) < 1e-12, "{g:?} {pl:?}");
+                assert!(rel_err(&dw, &dw_ref) < 1e-12, "{g:?} {pl:?}");
+            }
+        }
+    }
+}
