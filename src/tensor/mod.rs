@@ -1,7 +1,25 @@
 //! The tensor engine: storage, the tape, the ops, and `gradcheck`.
+//!
+//! ```
+//! use resflow::tensor::Tensor;
+//! let x = Tensor::<f64>::from_vec(vec![1.0, 2.0, 3.0], &[3]).requires_grad();
+//! let y = x.square().sum(); // y = Σ x²
+//! y.backward();
+//! assert_eq!(x.grad().unwrap().to_vec(), vec![2.0, 4.0, 6.0]);
+//! ```
 
 pub mod autograd;
 pub mod element;
 pub mod gemm;
+pub mod gradcheck;
+pub mod kernels;
+pub mod ops;
+pub mod shape;
+#[allow(clippy::module_inception)]
+mod tensor;
 
+pub use autograd::{clear_tape, is_grad_enabled, no_grad, tape_len, NoGradGuard};
 pub use element::Element;
+pub use gradcheck::{gradcheck, GradcheckError, GradcheckOptions, GradcheckReport};
+pub use ops::custom::CustomOp;
+pub use tensor::Tensor;

@@ -1,0 +1,1 @@
+//! Slice-level compute kernels shared by the ops (convolution lowering, pooling, sampling, …).
