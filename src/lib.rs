@@ -12,13 +12,13 @@
 //!   training phases, KITTI metrics, pictures.
 //! - [`cli`]: the `resflow` command line.
 
-pub mod tensor;
-pub mod nn;
+pub mod cli;
+pub mod data;
+pub mod eval;
 pub mod geometry;
 pub mod losses;
 pub mod models;
-pub mod data;
+pub mod nn;
+pub mod tensor;
 pub mod train;
-pub mod eval;
 pub mod vis;
-pub mod cli;

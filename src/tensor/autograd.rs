@@ -61,7 +61,10 @@ pub struct Leaf<T: Element> {
 
 impl<T: Element> Leaf<T> {
     pub(crate) fn new() -> Self {
-        Leaf { grad: Mutex::new(None), node: Mutex::new(None) }
+        Leaf {
+            grad: Mutex::new(None),
+            node: Mutex::new(None),
+        }
     }
     /// Adds `g` into the accumulated gradient (in place once a gradient exists).
     pub(crate) fn accumulate(&self, g: Tensor<T>) {
@@ -72,7 +75,10 @@ impl<T: Element> Leaf<T> {
         }
     }
     pub(crate) fn grad(&self) -> Option<Tensor<T>> {
-        self.grad.lock().expect("leaf gradient lock poisoned").clone()
+        self.grad
+            .lock()
+            .expect("leaf gradient lock poisoned")
+            .clone()
     }
     pub(crate) fn set_grad(&self, g: Option<Tensor<T>>) {
         *self.grad.lock().expect("leaf gradient lock poisoned") = g;
@@ -113,7 +119,10 @@ impl<T: Element> Default for Tape<T> {
 impl<T: Element> Tape<T> {
     /// An empty tape with a fresh id.
     pub fn new() -> Self {
-        Tape { id: NEXT_TAPE_ID.fetch_add(1, Ordering::Relaxed), nodes: Vec::new() }
+        Tape {
+            id: NEXT_TAPE_ID.fetch_add(1, Ordering::Relaxed),
+            nodes: Vec::new(),
+        }
     }
 
     /// Number of recorded nodes (leaves included).
@@ -134,7 +143,11 @@ impl<T: Element> Tape<T> {
                 match *slot {
                     Some((tape, id)) if tape == self.id => Some(id),
                     _ => {
-                        self.nodes.push(Node { op: Op::Leaf(leaf.clone()), inputs: vec![], shape: t.shape().to_vec() });
+                        self.nodes.push(Node {
+                            op: Op::Leaf(leaf.clone()),
+                            inputs: vec![],
+                            shape: t.shape().to_vec(),
+                        });
                         let id = self.nodes.len() - 1;
                         *slot = Some((self.id, id));
                         Some(id)
@@ -168,14 +181,25 @@ pub fn tape_len<T: Element>() -> usize {
 
 /// Records an op whose output has `shape`, if recording is on and any input needs gradient.
 /// `op` is only built (and only then saves its tensors) when the node is recorded.
-pub(crate) fn record<T: Element>(inputs: &[&Tensor<T>], shape: &[usize], op: impl FnOnce() -> Op<T>) -> GradState<T> {
+pub(crate) fn record<T: Element>(
+    inputs: &[&Tensor<T>],
+    shape: &[usize],
+    op: impl FnOnce() -> Op<T>,
+) -> GradState<T> {
     if !is_grad_enabled() || inputs.iter().all(|t| matches!(t.grad, GradState::None)) {
         return GradState::None;
     }
     T::with_tape(|tape| {
         let ids: Vec<Option<usize>> = inputs.iter().map(|t| tape.node_of(t)).collect();
-        tape.nodes.push(Node { op: op(), inputs: ids, shape: shape.to_vec() });
-        GradState::Node { tape: tape.id, id: tape.nodes.len() - 1 }
+        tape.nodes.push(Node {
+            op: op(),
+            inputs: ids,
+            shape: shape.to_vec(),
+        });
+        GradState::Node {
+            tape: tape.id,
+            id: tape.nodes.len() - 1,
+        }
     })
 }
 
@@ -222,7 +246,11 @@ pub(crate) fn backward<T: Element>(root: &Tensor<T>, seed: Tensor<T>) {
                 let needs: Vec<bool> = inputs.iter().map(Option::is_some).collect();
                 let input_grads = op.backward(&g, &needs);
                 drop(g);
-                assert_eq!(input_grads.len(), inputs.len(), "autograd: an op's backward returned the wrong number of gradients");
+                assert_eq!(
+                    input_grads.len(),
+                    inputs.len(),
+                    "autograd: an op's backward returned the wrong number of gradients"
+                );
                 for (input, gi) in inputs.iter().zip(input_grads) {
                     if let (Some(j), Some(gi)) = (input, gi) {
                         assert_eq!(

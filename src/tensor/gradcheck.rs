@@ -11,8 +11,8 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::autograd::no_grad;
 use super::Tensor;
+use super::autograd::no_grad;
 
 /// Settings of [`gradcheck`].
 #[derive(Clone, Debug)]
@@ -31,14 +31,23 @@ pub struct GradcheckOptions {
 
 impl Default for GradcheckOptions {
     fn default() -> Self {
-        GradcheckOptions { eps: 1e-6, tol: 1e-6, floor: 1e-3, seed: 0, directions: None }
+        GradcheckOptions {
+            eps: 1e-6,
+            tol: 1e-6,
+            floor: 1e-3,
+            seed: 0,
+            directions: None,
+        }
     }
 }
 
 impl GradcheckOptions {
     /// The directional variant with `k` random directions per input (for large inputs).
     pub fn directional(k: usize) -> Self {
-        GradcheckOptions { directions: Some(k), ..Self::default() }
+        GradcheckOptions {
+            directions: Some(k),
+            ..Self::default()
+        }
     }
 }
 
@@ -74,7 +83,11 @@ pub struct GradcheckError {
 
 /// Checks the tape's gradient of `f` at `inputs` against central differences (see the module
 /// docs). Inputs are used as constants (their own `requires_grad` is ignored).
-pub fn gradcheck<F>(f: F, inputs: &[Tensor<f64>], opts: &GradcheckOptions) -> Result<GradcheckReport, GradcheckError>
+pub fn gradcheck<F>(
+    f: F,
+    inputs: &[Tensor<f64>],
+    opts: &GradcheckOptions,
+) -> Result<GradcheckReport, GradcheckError>
 where
     F: Fn(&[Tensor<f64>]) -> Tensor<f64>,
 {
@@ -92,17 +105,28 @@ where
     // analytic
     let leaves: Vec<Tensor<f64>> = consts.iter().map(|t| t.detach().requires_grad()).collect();
     let y = f(&leaves);
-    assert_eq!(y.shape(), &shape[..], "gradcheck: f returned shapes that differ between calls");
+    assert_eq!(
+        y.shape(),
+        &shape[..],
+        "gradcheck: f returned shapes that differ between calls"
+    );
     if y.needs_grad() {
         y.backward_with(cot.clone());
     }
     let analytic: Vec<Vec<f64>> = leaves
         .iter()
-        .map(|l| l.grad().map(|g| g.to_vec()).unwrap_or_else(|| vec![0.0; l.numel()]))
+        .map(|l| {
+            l.grad()
+                .map(|g| g.to_vec())
+                .unwrap_or_else(|| vec![0.0; l.numel()])
+        })
         .collect();
 
     let rel = |a: f64, n: f64| (a - n).abs() / a.abs().max(n.abs()).max(opts.floor);
-    let mut worst = GradcheckReport { max_rel_error: 0.0, checked: 0 };
+    let mut worst = GradcheckReport {
+        max_rel_error: 0.0,
+        checked: 0,
+    };
     let fail = |input, entry, a: f64, n: f64| GradcheckError {
         input,
         entry,
@@ -118,12 +142,19 @@ where
         };
         for e in 0..entries {
             let dir: Vec<f64> = match opts.directions {
-                None => (0..x.numel()).map(|j| if j == e { 1.0 } else { 0.0 }).collect(),
+                None => (0..x.numel())
+                    .map(|j| if j == e { 1.0 } else { 0.0 })
+                    .collect(),
                 Some(_) => (0..x.numel()).map(|_| rng.gen_range(-1.0..1.0)).collect(),
             };
             let shifted = |sign: f64| -> Vec<Tensor<f64>> {
                 let mut xs = consts.clone();
-                let v: Vec<f64> = x.data().iter().zip(&dir).map(|(a, d)| a + sign * opts.eps * d).collect();
+                let v: Vec<f64> = x
+                    .data()
+                    .iter()
+                    .zip(&dir)
+                    .map(|(a, d)| a + sign * opts.eps * d)
+                    .collect();
                 xs[i] = Tensor::from_vec(v, x.shape());
                 xs
             };

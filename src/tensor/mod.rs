@@ -18,8 +18,10 @@ pub mod shape;
 #[allow(clippy::module_inception)]
 mod tensor;
 
-pub use autograd::{clear_tape, is_grad_enabled, no_grad, tape_len, NoGradGuard};
+pub use autograd::{NoGradGuard, clear_tape, is_grad_enabled, no_grad, tape_len};
 pub use element::Element;
-pub use gradcheck::{gradcheck, GradcheckError, GradcheckOptions, GradcheckReport};
+pub use gradcheck::{GradcheckError, GradcheckOptions, GradcheckReport, gradcheck};
 pub use ops::custom::CustomOp;
+pub use ops::pad::PadMode;
+pub use ops::sample::Padding;
 pub use tensor::Tensor;

@@ -22,8 +22,16 @@ pub fn broadcast_shapes(op: &str, a: &[usize], b: &[usize]) -> Vec<usize> {
     let n = a.len().max(b.len());
     let mut out = vec![0; n];
     for i in 0..n {
-        let da = if i + a.len() >= n { a[i + a.len() - n] } else { 1 };
-        let db = if i + b.len() >= n { b[i + b.len() - n] } else { 1 };
+        let da = if i + a.len() >= n {
+            a[i + a.len() - n]
+        } else {
+            1
+        };
+        let db = if i + b.len() >= n {
+            b[i + b.len() - n]
+        } else {
+            1
+        };
         out[i] = if da == db {
             da
         } else if da == 1 {
@@ -56,7 +64,12 @@ pub fn broadcast_strides(shape: &[usize], target: &[usize]) -> Vec<usize> {
 /// Calls `f(out_index, offset_a, offset_b)` for every element of `shape` in row-major order,
 /// where the offsets advance by `sa` and `sb` per dimension. This is the one strided walk
 /// behind broadcasting binary ops and axis reductions.
-pub fn for_each_offset2(shape: &[usize], sa: &[usize], sb: &[usize], mut f: impl FnMut(usize, usize, usize)) {
+pub fn for_each_offset2(
+    shape: &[usize],
+    sa: &[usize],
+    sb: &[usize],
+    mut f: impl FnMut(usize, usize, usize),
+) {
     let n = shape.len();
     let total = numel(shape);
     if total == 0 {
@@ -102,7 +115,10 @@ pub fn for_each_offset2(shape: &[usize], sa: &[usize], sb: &[usize], mut f: impl
 /// Normalises a possibly negative axis (`-1` = last) for a tensor of rank `rank`.
 pub fn norm_axis(op: &str, axis: isize, rank: usize) -> usize {
     let a = if axis < 0 { axis + rank as isize } else { axis };
-    assert!(a >= 0 && (a as usize) < rank, "{op}: axis {axis} out of range for a rank-{rank} tensor");
+    assert!(
+        a >= 0 && (a as usize) < rank,
+        "{op}: axis {axis} out of range for a rank-{rank} tensor"
+    );
     a as usize
 }
 
@@ -123,6 +139,16 @@ mod tests {
     fn offsets_walk_in_order() {
         let mut seen = vec![];
         for_each_offset2(&[2, 3], &[3, 1], &[0, 1], |o, a, b| seen.push((o, a, b)));
-        assert_eq!(seen, vec![(0, 0, 0), (1, 1, 1), (2, 2, 2), (3, 3, 0), (4, 4, 1), (5, 5, 2)]);
+        assert_eq!(
+            seen,
+            vec![
+                (0, 0, 0),
+                (1, 1, 1),
+                (2, 2, 2),
+                (3, 3, 0),
+                (4, 4, 1),
+                (5, 5, 2)
+            ]
+        );
     }
 }

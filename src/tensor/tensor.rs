@@ -6,10 +6,10 @@ use std::sync::Arc;
 
 use rand::Rng;
 
+use super::Element;
 use super::autograd::{self, GradState, Leaf};
 use super::ops::Op;
 use super::shape;
-use super::Element;
 
 /// An n-dimensional array of `T` (row-major, contiguous) that can take part in reverse-mode
 /// autodiff. Cloning is cheap (the storage is shared); ops never mutate their inputs.
@@ -23,7 +23,13 @@ pub struct Tensor<T: Element = f32> {
 impl<T: Element> fmt::Debug for Tensor<T> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let n = self.numel().min(8);
-        write!(f, "Tensor<{}>{:?}{:?}", T::NAME, self.shape, &self.data[..n])?;
+        write!(
+            f,
+            "Tensor<{}>{:?}{:?}",
+            T::NAME,
+            self.shape,
+            &self.data[..n]
+        )?;
         if self.numel() > n {
             write!(f, "…")?;
         }
@@ -48,7 +54,11 @@ impl<T: Element> Tensor<T> {
             data.len(),
             shape
         );
-        Tensor { data: Arc::new(data), shape: shape.to_vec(), grad: GradState::None }
+        Tensor {
+            data: Arc::new(data),
+            shape: shape.to_vec(),
+            grad: GradState::None,
+        }
     }
 
     /// A constant built from `f64` values (handy in tests and fixtures).
@@ -79,7 +89,10 @@ impl<T: Element> Tensor<T> {
     /// Uniform samples in `[lo, hi)` from `rng` (seed it for determinism).
     pub fn rand_uniform(shape: &[usize], lo: f64, hi: f64, rng: &mut impl Rng) -> Self {
         let n = shape::numel(shape);
-        Self::from_vec((0..n).map(|_| T::of(rng.gen_range(lo..hi))).collect(), shape)
+        Self::from_vec(
+            (0..n).map(|_| T::of(rng.gen_range(lo..hi))).collect(),
+            shape,
+        )
     }
 
     /// Standard normal samples (Box–Muller) from `rng`, times `std`.
@@ -100,10 +113,19 @@ impl<T: Element> Tensor<T> {
 
     /// The output of an op: `data` of `shape`, recorded on the tape with `inputs` if any of
     /// them needs gradient. `op` is built only when the node is recorded.
-    pub(crate) fn from_op(data: Vec<T>, shape: Vec<usize>, inputs: &[&Tensor<T>], op: impl FnOnce() -> Op<T>) -> Self {
+    pub(crate) fn from_op(
+        data: Vec<T>,
+        shape: Vec<usize>,
+        inputs: &[&Tensor<T>],
+        op: impl FnOnce() -> Op<T>,
+    ) -> Self {
         debug_assert_eq!(data.len(), shape::numel(&shape));
         let grad = autograd::record(inputs, &shape, op);
-        Tensor { data: Arc::new(data), shape, grad }
+        Tensor {
+            data: Arc::new(data),
+            shape,
+            grad,
+        }
     }
 
     /// Like [`Tensor::from_op`], for ops whose backward needs their own output: `op` receives
@@ -115,7 +137,11 @@ impl<T: Element> Tensor<T> {
         op: impl FnOnce(Tensor<T>) -> Op<T>,
     ) -> Self {
         debug_assert_eq!(data.len(), shape::numel(&shape));
-        let mut out = Tensor { data: Arc::new(data), shape, grad: GradState::None };
+        let mut out = Tensor {
+            data: Arc::new(data),
+            shape,
+            grad: GradState::None,
+        };
         let view = out.detach();
         let shape = view.shape.clone();
         out.grad = autograd::record(inputs, &shape, || op(view));
@@ -141,7 +167,12 @@ impl<T: Element> Tensor<T> {
 
     /// The shape as a fixed-size array; panics naming `op` if the rank is not `N`.
     pub fn dims<const N: usize>(&self, op: &str) -> [usize; N] {
-        assert_eq!(self.shape.len(), N, "{op}: expected a {N}-d tensor, got shape {:?}", self.shape);
+        assert_eq!(
+            self.shape.len(),
+            N,
+            "{op}: expected a {N}-d tensor, got shape {:?}",
+            self.shape
+        );
         let mut d = [0; N];
         d.copy_from_slice(&self.shape);
         d
@@ -159,7 +190,12 @@ impl<T: Element> Tensor<T> {
 
     /// The single value of a one-element tensor.
     pub fn item(&self) -> T {
-        assert_eq!(self.numel(), 1, "item: tensor of shape {:?} has more than one element", self.shape);
+        assert_eq!(
+            self.numel(),
+            1,
+            "item: tensor of shape {:?} has more than one element",
+            self.shape
+        );
         self.data[0]
     }
 
@@ -170,7 +206,10 @@ impl<T: Element> Tensor<T> {
 
     /// A constant copy in another element type (no gradient).
     pub fn cast<U: Element>(&self) -> Tensor<U> {
-        Tensor::from_vec(self.data.iter().map(|v| U::of(v.as_f64())).collect(), &self.shape)
+        Tensor::from_vec(
+            self.data.iter().map(|v| U::of(v.as_f64())).collect(),
+            &self.shape,
+        )
     }
 
     /// Whether every element is finite.
@@ -201,7 +240,10 @@ impl<T: Element> Tensor<T> {
             (GradState::None, true) => self.grad = GradState::Leaf(Arc::new(Leaf::new())),
             (GradState::Leaf(_), false) => self.grad = GradState::None,
             (GradState::Node { .. }, _) => {
-                panic!("set_requires_grad: tensor of shape {:?} is not a leaf", self.shape)
+                panic!(
+                    "set_requires_grad: tensor of shape {:?} is not a leaf",
+                    self.shape
+                )
             }
             _ => {}
         }
@@ -219,7 +261,11 @@ impl<T: Element> Tensor<T> {
 
     /// The same values as a constant, cut from the graph (shares storage).
     pub fn detach(&self) -> Self {
-        Tensor { data: self.data.clone(), shape: self.shape.clone(), grad: GradState::None }
+        Tensor {
+            data: self.data.clone(),
+            shape: self.shape.clone(),
+            grad: GradState::None,
+        }
     }
 
     /// The gradient accumulated into this leaf by `backward()` calls, if any.
@@ -263,7 +309,11 @@ impl<T: Element> Tensor<T> {
 
     /// `self += other` elementwise, in place (same shape).
     pub(crate) fn add_assign_(&mut self, other: &Tensor<T>) {
-        assert_eq!(self.shape, other.shape, "add_assign_: shapes {:?} and {:?} differ", self.shape, other.shape);
+        assert_eq!(
+            self.shape, other.shape,
+            "add_assign_: shapes {:?} and {:?} differ",
+            self.shape, other.shape
+        );
         let dst = self.data_mut();
         for (d, s) in dst.iter_mut().zip(other.data.iter()) {
             *d += *s;
@@ -273,7 +323,13 @@ impl<T: Element> Tensor<T> {
     /// Replaces the values (same number of elements), keeping the tensor's autodiff identity —
     /// how an optimiser writes a parameter.
     pub fn assign_values(&mut self, values: &[T]) {
-        assert_eq!(values.len(), self.numel(), "assign_values: {} values for shape {:?}", values.len(), self.shape);
+        assert_eq!(
+            values.len(),
+            self.numel(),
+            "assign_values: {} values for shape {:?}",
+            values.len(),
+            self.shape
+        );
         self.data_mut().copy_from_slice(values);
     }
 

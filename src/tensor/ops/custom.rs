@@ -14,7 +14,14 @@ pub trait CustomOp<T: Element> {
 
 impl<T: Element> Tensor<T> {
     /// Wraps a forward result computed by user code as a differentiable op with `backward`.
-    pub fn custom_op(data: Vec<T>, shape: &[usize], inputs: &[&Tensor<T>], backward: impl CustomOp<T> + 'static) -> Tensor<T> {
-        Tensor::from_op(data, shape.to_vec(), inputs, || super::Op::Custom(Box::new(backward)))
+    pub fn custom_op(
+        data: Vec<T>,
+        shape: &[usize],
+        inputs: &[&Tensor<T>],
+        backward: impl CustomOp<T> + 'static,
+    ) -> Tensor<T> {
+        Tensor::from_op(data, shape.to_vec(), inputs, || {
+            super::Op::Custom(Box::new(backward))
+        })
     }
 }

@@ -24,7 +24,10 @@ pub(crate) fn map<T: Element>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
 pub(crate) fn zip_map<T: Element>(a: &[T], b: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
     debug_assert_eq!(a.len(), b.len());
     if a.len() >= PAR_MIN {
-        a.par_iter().zip(b.par_iter()).map(|(&x, &y)| f(x, y)).collect()
+        a.par_iter()
+            .zip(b.par_iter())
+            .map(|(&x, &y)| f(x, y))
+            .collect()
     } else {
         a.iter().zip(b.iter()).map(|(&x, &y)| f(x, y)).collect()
     }
@@ -96,7 +99,10 @@ impl<T: Element> Unary<T> {
 
     /// Whether the derivative is computed from the output (true) or the input (false).
     fn saves_output(self) -> bool {
-        matches!(self, Unary::Exp | Unary::Sqrt | Unary::Sigmoid | Unary::Tanh | Unary::Relu)
+        matches!(
+            self,
+            Unary::Exp | Unary::Sqrt | Unary::Sigmoid | Unary::Tanh | Unary::Relu
+        )
     }
 
     /// Whether the derivative needs no saved tensor.
@@ -324,7 +330,12 @@ pub(crate) struct BinaryOp<T: Element> {
 }
 
 /// Computes `f(a, b)` broadcast to the common shape.
-fn broadcast_apply<T: Element>(f: impl Fn(T, T) -> T + Sync, a: &Tensor<T>, b: &Tensor<T>, out_shape: &[usize]) -> Vec<T> {
+fn broadcast_apply<T: Element>(
+    f: impl Fn(T, T) -> T + Sync,
+    a: &Tensor<T>,
+    b: &Tensor<T>,
+    out_shape: &[usize],
+) -> Vec<T> {
     if a.shape() == b.shape() {
         return zip_map(a.data(), b.data(), f);
     }
@@ -372,10 +383,16 @@ impl<T: Element> BinaryOp<T> {
         let g = grad.data();
         let (ga, gb): (Option<Vec<T>>, Option<Vec<T>>) = match self.f {
             Binary::Add => (needs[0].then(|| g.to_vec()), needs[1].then(|| g.to_vec())),
-            Binary::Sub => (needs[0].then(|| g.to_vec()), needs[1].then(|| map(g, |v| -v))),
+            Binary::Sub => (
+                needs[0].then(|| g.to_vec()),
+                needs[1].then(|| map(g, |v| -v)),
+            ),
             Binary::Mul => {
                 let (av, bv) = (bcast(&self.a), bcast(&self.b));
-                (needs[0].then(|| zip_map(g, &bv, |g, b| g * b)), needs[1].then(|| zip_map(g, &av, |g, a| g * a)))
+                (
+                    needs[0].then(|| zip_map(g, &bv, |g, b| g * b)),
+                    needs[1].then(|| zip_map(g, &av, |g, a| g * a)),
+                )
             }
             Binary::Div => {
                 let (av, bv) = (bcast(&self.a), bcast(&self.b));
@@ -389,10 +406,23 @@ impl<T: Element> BinaryOp<T> {
             Binary::Maximum | Binary::Minimum => {
                 let (av, bv) = (bcast(&self.a), bcast(&self.b));
                 let is_max = self.f == Binary::Maximum;
-                let first: Vec<bool> =
-                    av.iter().zip(&bv).map(|(&a, &b)| if is_max { a >= b } else { a <= b }).collect();
-                let ga = needs[0].then(|| g.iter().zip(&first).map(|(&g, &f)| if f { g } else { T::zero() }).collect());
-                let gb = needs[1].then(|| g.iter().zip(&first).map(|(&g, &f)| if f { T::zero() } else { g }).collect());
+                let first: Vec<bool> = av
+                    .iter()
+                    .zip(&bv)
+                    .map(|(&a, &b)| if is_max { a >= b } else { a <= b })
+                    .collect();
+                let ga = needs[0].then(|| {
+                    g.iter()
+                        .zip(&first)
+                        .map(|(&g, &f)| if f { g } else { T::zero() })
+                        .collect()
+                });
+                let gb = needs[1].then(|| {
+                    g.iter()
+                        .zip(&first)
+                        .map(|(&g, &f)| if f { T::zero() } else { g })
+                        .collect()
+                });
                 (ga, gb)
             }
         };

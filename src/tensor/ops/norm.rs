@@ -1,4 +1,4 @@
-//! (norm ops: being written.)
+//! (norm ops: being written. LEAD-FIXED SIGNATURES below: keep them exactly, other modules code against them.)
 
 use crate::tensor::{Element, Tensor};
 
@@ -13,5 +13,23 @@ impl<T: Element> NormOp<T> {
         match self {
             NormOp::Never(n, _) => match n {},
         }
+    }
+}
+
+impl<T: Element> Tensor<T> {
+    /// Batch normalisation over all dims but C of (N,C,...) with affine gamma/beta (C), updating
+    /// the running statistics in training mode.
+    #[allow(clippy::too_many_arguments)]
+    pub fn batch_norm(
+        &self,
+        _gamma: &Tensor<T>,
+        _beta: &Tensor<T>,
+        _running_mean: &mut Tensor<T>,
+        _running_var: &mut Tensor<T>,
+        _training: bool,
+        _momentum: f64,
+        _eps: f64,
+    ) -> Tensor<T> {
+        unimplemented!("batch_norm: being written")
     }
 }

@@ -24,7 +24,11 @@ pub(crate) fn expand_values<T: Element>(g: &Tensor<T>, shape: &[usize]) -> Vec<T
 }
 
 impl ReduceOp {
-    pub(crate) fn backward<T: Element>(self, grad: &Tensor<T>, _needs: &[bool]) -> Vec<Option<Tensor<T>>> {
+    pub(crate) fn backward<T: Element>(
+        self,
+        grad: &Tensor<T>,
+        _needs: &[bool],
+    ) -> Vec<Option<Tensor<T>>> {
         let g = grad.reshape(&self.keep_shape);
         let mut v = expand_values(&g, &self.in_shape);
         if self.scale != 1.0 {
@@ -40,13 +44,27 @@ impl<T: Element> Tensor<T> {
         let rank = self.rank();
         let mut reduced = vec![false; rank];
         for &a in axes {
-            assert!(a < rank, "{op}: axis {a} out of range for shape {:?}", self.shape());
+            assert!(
+                a < rank,
+                "{op}: axis {a} out of range for shape {:?}",
+                self.shape()
+            );
             assert!(!reduced[a], "{op}: axis {a} given twice");
             reduced[a] = true;
         }
-        let keep_shape: Vec<usize> =
-            self.shape().iter().zip(&reduced).map(|(&d, &r)| if r { 1 } else { d }).collect();
-        let count: usize = self.shape().iter().zip(&reduced).filter(|(_, r)| **r).map(|(d, _)| *d).product();
+        let keep_shape: Vec<usize> = self
+            .shape()
+            .iter()
+            .zip(&reduced)
+            .map(|(&d, &r)| if r { 1 } else { d })
+            .collect();
+        let count: usize = self
+            .shape()
+            .iter()
+            .zip(&reduced)
+            .filter(|(_, r)| **r)
+            .map(|(d, _)| *d)
+            .product();
         let mut out = vec![T::zero(); numel(&keep_shape)];
         let si = strides(self.shape());
         let so = broadcast_strides(&keep_shape, self.shape());
@@ -60,10 +78,19 @@ impl<T: Element> Tensor<T> {
         let out_shape: Vec<usize> = if keepdim {
             keep_shape.clone()
         } else {
-            self.shape().iter().zip(&reduced).filter(|(_, r)| !**r).map(|(d, _)| *d).collect()
+            self.shape()
+                .iter()
+                .zip(&reduced)
+                .filter(|(_, r)| !**r)
+                .map(|(d, _)| *d)
+                .collect()
         };
         Tensor::from_op(out, out_shape, &[self], || {
-            Op::Reduce(ReduceOp { in_shape: self.shape().to_vec(), keep_shape, scale })
+            Op::Reduce(ReduceOp {
+                in_shape: self.shape().to_vec(),
+                keep_shape,
+                scale,
+            })
         })
     }
 

@@ -7,12 +7,28 @@ use crate::tensor::{Element, Tensor};
 
 /// A recorded layout op and what its adjoint needs (shapes and indices only — never data).
 pub(crate) enum ShapeOp<T: Element> {
-    Reshape { in_shape: Vec<usize> },
-    Permute { perm: Vec<usize> },
-    Narrow { axis: usize, start: usize, in_shape: Vec<usize> },
-    Cat { axis: usize, sizes: Vec<usize> },
-    Expand { in_shape: Vec<usize> },
-    MaskSelect { indices: Vec<usize>, in_shape: Vec<usize> },
+    Reshape {
+        in_shape: Vec<usize>,
+    },
+    Permute {
+        perm: Vec<usize>,
+    },
+    Narrow {
+        axis: usize,
+        start: usize,
+        in_shape: Vec<usize>,
+    },
+    Cat {
+        axis: usize,
+        sizes: Vec<usize>,
+    },
+    Expand {
+        in_shape: Vec<usize>,
+    },
+    MaskSelect {
+        indices: Vec<usize>,
+        in_shape: Vec<usize>,
+    },
     #[allow(dead_code)]
     _Type(std::marker::PhantomData<T>),
 }
@@ -29,7 +45,14 @@ fn permute_values<T: Element>(x: &Tensor<T>, perm: &[usize]) -> (Vec<T>, Vec<usi
 }
 
 /// Copies `src` (shape `src_shape`) into `dst` (shape `dst_shape`) at offset `start` along `axis`.
-fn place_along<T: Element>(dst: &mut [T], dst_shape: &[usize], src: &[T], src_shape: &[usize], axis: usize, start: usize) {
+fn place_along<T: Element>(
+    dst: &mut [T],
+    dst_shape: &[usize],
+    src: &[T],
+    src_shape: &[usize],
+    axis: usize,
+    start: usize,
+) {
     let outer: usize = src_shape[..axis].iter().product();
     let inner: usize = src_shape[axis + 1..].iter().product();
     let (ls, ld) = (src_shape[axis], dst_shape[axis]);
@@ -41,7 +64,13 @@ fn place_along<T: Element>(dst: &mut [T], dst_shape: &[usize], src: &[T], src_sh
 }
 
 /// Reads the block `[start, start+len)` along `axis` of `src`.
-fn take_along<T: Element>(src: &[T], shape: &[usize], axis: usize, start: usize, len: usize) -> Vec<T> {
+fn take_along<T: Element>(
+    src: &[T],
+    shape: &[usize],
+    axis: usize,
+    start: usize,
+    len: usize,
+) -> Vec<T> {
     let outer: usize = shape[..axis].iter().product();
     let inner: usize = shape[axis + 1..].iter().product();
     let l = shape[axis];
@@ -64,7 +93,11 @@ impl<T: Element> ShapeOp<T> {
                 }
                 vec![Some(grad.permute(&inv))]
             }
-            ShapeOp::Narrow { axis, start, in_shape } => {
+            ShapeOp::Narrow {
+                axis,
+                start,
+                in_shape,
+            } => {
                 let mut g = vec![T::zero(); numel(&in_shape)];
                 place_along(&mut g, &in_shape, grad.data(), grad.shape(), axis, start);
                 vec![Some(Tensor::from_vec(g, &in_shape))]
@@ -83,7 +116,10 @@ impl<T: Element> ShapeOp<T> {
                     .collect()
             }
             ShapeOp::Expand { in_shape } => {
-                vec![Some(super::elementwise::reduce_to(grad.detach(), &in_shape))]
+                vec![Some(super::elementwise::reduce_to(
+                    grad.detach(),
+                    &in_shape,
+                ))]
             }
             ShapeOp::MaskSelect { indices, in_shape } => {
                 let mut g = vec![T::zero(); numel(&in_shape)];
@@ -100,18 +136,30 @@ impl<T: Element> ShapeOp<T> {
 impl<T: Element> Tensor<T> {
     /// The same elements in a new shape with the same element count.
     pub fn reshape(&self, shape: &[usize]) -> Tensor<T> {
-        assert_eq!(numel(shape), self.numel(), "reshape: cannot view shape {:?} as {:?}", self.shape(), shape);
+        assert_eq!(
+            numel(shape),
+            self.numel(),
+            "reshape: cannot view shape {:?} as {:?}",
+            self.shape(),
+            shape
+        );
         if shape == self.shape() {
             return self.clone();
         }
         Tensor::from_op(self.to_vec(), shape.to_vec(), &[self], || {
-            Op::Shape(ShapeOp::Reshape { in_shape: self.shape().to_vec() })
+            Op::Shape(ShapeOp::Reshape {
+                in_shape: self.shape().to_vec(),
+            })
         })
     }
 
     /// Inserts a size-1 axis at `axis`.
     pub fn unsqueeze(&self, axis: usize) -> Tensor<T> {
-        assert!(axis <= self.rank(), "unsqueeze: axis {axis} out of range for shape {:?}", self.shape());
+        assert!(
+            axis <= self.rank(),
+            "unsqueeze: axis {axis} out of range for shape {:?}",
+            self.shape()
+        );
         let mut s = self.shape().to_vec();
         s.insert(axis, 1);
         self.reshape(&s)
@@ -134,18 +182,29 @@ impl<T: Element> Tensor<T> {
         let r = self.rank();
         let mut seen = vec![false; r];
         assert!(
-            perm.len() == r && perm.iter().all(|&p| p < r && !std::mem::replace(&mut seen[p], true)),
+            perm.len() == r
+                && perm
+                    .iter()
+                    .all(|&p| p < r && !std::mem::replace(&mut seen[p], true)),
             "permute: {perm:?} is not a permutation of the axes of shape {:?}",
             self.shape()
         );
         let (out, shape) = permute_values(self, perm);
-        Tensor::from_op(out, shape, &[self], || Op::Shape(ShapeOp::Permute { perm: perm.to_vec() }))
+        Tensor::from_op(out, shape, &[self], || {
+            Op::Shape(ShapeOp::Permute {
+                perm: perm.to_vec(),
+            })
+        })
     }
 
     /// Swaps two axes.
     pub fn transpose(&self, a: usize, b: usize) -> Tensor<T> {
         let mut perm: Vec<usize> = (0..self.rank()).collect();
-        assert!(a < self.rank() && b < self.rank(), "transpose: axes {a}, {b} out of range for shape {:?}", self.shape());
+        assert!(
+            a < self.rank() && b < self.rank(),
+            "transpose: axes {a}, {b} out of range for shape {:?}",
+            self.shape()
+        );
         perm.swap(a, b);
         self.permute(&perm)
     }
@@ -162,7 +221,11 @@ impl<T: Element> Tensor<T> {
         shape[axis] = len;
         let out = take_along(self.data(), self.shape(), axis, start, len);
         Tensor::from_op(out, shape, &[self], || {
-            Op::Shape(ShapeOp::Narrow { axis, start, in_shape: self.shape().to_vec() })
+            Op::Shape(ShapeOp::Narrow {
+                axis,
+                start,
+                in_shape: self.shape().to_vec(),
+            })
         })
     }
 
@@ -176,14 +239,24 @@ impl<T: Element> Tensor<T> {
     pub fn cat(tensors: &[&Tensor<T>], axis: usize) -> Tensor<T> {
         assert!(!tensors.is_empty(), "cat: no tensors given");
         let first = tensors[0].shape();
-        assert!(axis < first.len(), "cat: axis {axis} out of range for shape {first:?}");
+        assert!(
+            axis < first.len(),
+            "cat: axis {axis} out of range for shape {first:?}"
+        );
         for t in tensors {
             let ok = t.rank() == first.len()
-                && t.shape().iter().zip(first).enumerate().all(|(i, (a, b))| i == axis || a == b);
+                && t.shape()
+                    .iter()
+                    .zip(first)
+                    .enumerate()
+                    .all(|(i, (a, b))| i == axis || a == b);
             assert!(
                 ok,
                 "cat: shapes {:?} cannot be concatenated along axis {axis}",
-                tensors.iter().map(|t| t.shape().to_vec()).collect::<Vec<_>>()
+                tensors
+                    .iter()
+                    .map(|t| t.shape().to_vec())
+                    .collect::<Vec<_>>()
             );
         }
         let sizes: Vec<usize> = tensors.iter().map(|t| t.shape()[axis]).collect();
@@ -195,7 +268,9 @@ impl<T: Element> Tensor<T> {
             place_along(&mut out, &shape, t.data(), t.shape(), axis, start);
             start += t.shape()[axis];
         }
-        Tensor::from_op(out, shape, tensors, || Op::Shape(ShapeOp::Cat { axis, sizes }))
+        Tensor::from_op(out, shape, tensors, || {
+            Op::Shape(ShapeOp::Cat { axis, sizes })
+        })
     }
 
     /// Stacks equal-shaped tensors along a new axis.
@@ -209,21 +284,48 @@ impl<T: Element> Tensor<T> {
     /// Broadcasts to `shape` (NumPy rules), materialising the copies.
     pub fn expand(&self, shape: &[usize]) -> Tensor<T> {
         let target = broadcast_shapes("expand", self.shape(), shape);
-        assert_eq!(target, shape, "expand: shape {:?} cannot be broadcast to {:?}", self.shape(), shape);
+        assert_eq!(
+            target,
+            shape,
+            "expand: shape {:?} cannot be broadcast to {:?}",
+            self.shape(),
+            shape
+        );
         if shape == self.shape() {
             return self.clone();
         }
         let out = super::reduce::expand_values(self, shape);
-        Tensor::from_op(out, shape.to_vec(), &[self], || Op::Shape(ShapeOp::Expand { in_shape: self.shape().to_vec() }))
+        Tensor::from_op(out, shape.to_vec(), &[self], || {
+            Op::Shape(ShapeOp::Expand {
+                in_shape: self.shape().to_vec(),
+            })
+        })
     }
 
     /// The elements where `mask` (same shape, a constant) is nonzero, as a 1-D tensor in
     /// row-major order (PyTorch's `masked_select`).
     pub fn mask_select(&self, mask: &Tensor<T>) -> Tensor<T> {
-        assert_eq!(self.shape(), mask.shape(), "mask_select: mask shape {:?} differs from {:?}", mask.shape(), self.shape());
-        let indices: Vec<usize> = mask.data().iter().enumerate().filter(|(_, m)| **m != T::zero()).map(|(i, _)| i).collect();
+        assert_eq!(
+            self.shape(),
+            mask.shape(),
+            "mask_select: mask shape {:?} differs from {:?}",
+            mask.shape(),
+            self.shape()
+        );
+        let indices: Vec<usize> = mask
+            .data()
+            .iter()
+            .enumerate()
+            .filter(|(_, m)| **m != T::zero())
+            .map(|(i, _)| i)
+            .collect();
         let out: Vec<T> = indices.iter().map(|&i| self.data()[i]).collect();
         let n = out.len();
-        Tensor::from_op(out, vec![n], &[self], || Op::Shape(ShapeOp::MaskSelect { indices, in_shape: self.shape().to_vec() }))
+        Tensor::from_op(out, vec![n], &[self], || {
+            Op::Shape(ShapeOp::MaskSelect {
+                indices,
+                in_shape: self.shape().to_vec(),
+            })
+        })
     }
 }

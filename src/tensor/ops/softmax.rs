@@ -1,4 +1,4 @@
-//! (softmax ops: being written.)
+//! (softmax ops: being written. LEAD-FIXED SIGNATURES below: keep them exactly, other modules code against them.)
 
 use crate::tensor::{Element, Tensor};
 
@@ -13,5 +13,16 @@ impl<T: Element> SoftmaxOp<T> {
         match self {
             SoftmaxOp::Never(n, _) => match n {},
         }
+    }
+}
+
+impl<T: Element> Tensor<T> {
+    /// Softmax along `axis`.
+    pub fn softmax(&self, _axis: usize) -> Tensor<T> {
+        unimplemented!("softmax: being written")
+    }
+    /// Log-softmax along `axis`.
+    pub fn log_softmax(&self, _axis: usize) -> Tensor<T> {
+        unimplemented!("log_softmax: being written")
     }
 }
