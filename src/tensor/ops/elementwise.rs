@@ -376,10 +376,17 @@ impl<T: Element> BinaryOp<T> {
     pub(crate) fn backward(self, grad: &Tensor<T>, needs: &[bool]) -> Vec<Option<Tensor<T>>> {
         let out_shape = grad.shape().to_vec();
         // values of a and b broadcast to the output shape, when the derivative needs them
-        let bcast = |t: &Option<Tensor<T>>| -> Vec<T> {
+        fn bcast<'a, T: Element>(
+            t: &'a Option<Tensor<T>>,
+            out_shape: &[usize],
+        ) -> std::borrow::Cow<'a, [T]> {
             let t = t.as_ref().expect("binary backward: saved input missing");
-            broadcast_apply(|x, _| x, t, &Tensor::zeros(&[]), &out_shape)
-        };
+            if t.shape() == &out_shape[..] {
+                std::borrow::Cow::Borrowed(t.data())
+            } else {
+                std::borrow::Cow::Owned(super::reduce::expand_values(t, out_shape))
+            }
+        }
         let g = grad.data();
         let (ga, gb): (Option<Vec<T>>, Option<Vec<T>>) = match self.f {
             Binary::Add => (needs[0].then(|| g.to_vec()), needs[1].then(|| g.to_vec())),
@@ -388,14 +395,14 @@ impl<T: Element> BinaryOp<T> {
                 needs[1].then(|| map(g, |v| -v)),
             ),
             Binary::Mul => {
-                let (av, bv) = (bcast(&self.a), bcast(&self.b));
+                let (av, bv) = (bcast(&self.a, &out_shape), bcast(&self.b, &out_shape));
                 (
                     needs[0].then(|| zip_map(g, &bv, |g, b| g * b)),
                     needs[1].then(|| zip_map(g, &av, |g, a| g * a)),
                 )
             }
             Binary::Div => {
-                let (av, bv) = (bcast(&self.a), bcast(&self.b));
+                let (av, bv) = (bcast(&self.a, &out_shape), bcast(&self.b, &out_shape));
                 let ga = needs[0].then(|| zip_map(g, &bv, |g, b| g / b));
                 let gb = needs[1].then(|| {
                     let t = zip_map(g, &av, |g, a| g * a);
@@ -404,11 +411,11 @@ impl<T: Element> BinaryOp<T> {
                 (ga, gb)
             }
             Binary::Maximum | Binary::Minimum => {
-                let (av, bv) = (bcast(&self.a), bcast(&self.b));
+                let (av, bv) = (bcast(&self.a, &out_shape), bcast(&self.b, &out_shape));
                 let is_max = self.f == Binary::Maximum;
                 let first: Vec<bool> = av
                     .iter()
-                    .zip(&bv)
+                    .zip(bv.iter())
                     .map(|(&a, &b)| if is_max { a >= b } else { a <= b })
                     .collect();
                 let ga = needs[0].then(|| {
