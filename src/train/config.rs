@@ -1,0 +1,407 @@
+//! The training configuration: every setting of a run, and every **(choice)** of SPEC, in one
+//! TOML file (serde), with presets `demo`, `cpu-small` and `paper`.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Errors reading a configuration file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("config {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The TOML is malformed, has an unknown key or a wrong type (the message names the key).
+    #[error("config {path}: {message}")]
+    Parse {
+        /// The file.
+        path: String,
+        /// toml's message, naming the key and the line.
+        message: String,
+    },
+    /// A value is out of range.
+    #[error("config {path}: {key}: {message}")]
+    Invalid {
+        /// The file (or the preset name).
+        path: String,
+        /// The offending key.
+        key: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// No such preset.
+    #[error("unknown preset {0:?} (expected demo, cpu-small or paper)")]
+    UnknownPreset(String),
+}
+
+/// Loss weights Λ = {λ_rig, λ_tot, λ_das} of one phase (SPEC Eq. 8).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LambdaConfig {
+    /// Weight of the rigid warping loss L_rig.
+    pub rig: f64,
+    /// Weight of the total warping loss L_tot.
+    pub tot: f64,
+    /// Weight of the depth-aware smoothness L_das.
+    pub das: f64,
+}
+
+/// One training phase.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhaseConfig {
+    /// Loss weights.
+    pub lambda: LambdaConfig,
+    /// Adam learning rate at the start of the phase.
+    pub lr: f64,
+    /// Number of epochs (passes over the training split).
+    pub epochs: usize,
+    /// Optional cap on optimiser steps (0 = no cap); the demo uses it to fit its time budget.
+    pub max_steps: usize,
+}
+
+/// Everything about a run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Preset this configuration started from (informational).
+    pub preset: String,
+    /// Seed of every random choice (data order, augmentation, initialisation).
+    pub seed: u64,
+    /// Training width in pixels (multiple of 8 recommended; ResFlowNet pads to 64).
+    pub width: usize,
+    /// Training height in pixels.
+    pub height: usize,
+    /// Batch size (the paper: 4).
+    pub batch_size: usize,
+    /// Number of pyramid scales of the losses (the paper: 4).
+    pub num_scales: usize,
+    /// Halve the learning rate every this many epochs (the paper: 30).
+    pub lr_halve_every: usize,
+    /// Adam β1.
+    pub beta1: f64,
+    /// Adam β2.
+    pub beta2: f64,
+    /// Photometric SSIM weight α (the paper: 0.7; references use 0.85). (choice)
+    pub alpha: f64,
+    /// Forward-backward mask γ1 (UnFlow: 0.01).
+    pub gamma1: f64,
+    /// Forward-backward mask γ2 (UnFlow: 0.5).
+    pub gamma2: f64,
+    /// Also mask pixels whose flow leaves the image. (choice)
+    pub mask_out_of_image: bool,
+    /// Cut PoseNet's gradient through ResFlowNet's rigid inputs in phase 3. (choice)
+    pub detach_input: bool,
+    /// Use ground-truth depth instead of the stereo network (when the budget does not allow
+    /// stereo pre-training; reported as such).
+    pub use_gt_depth: bool,
+    /// Width multiplier of ResFlowNet's encoder and decoder (1.0 = the paper's 58.5 M network).
+    pub resflownet_width: f64,
+    /// Whether every ResFlowNet block has a 1×1 projection shortcut (GeoNet; the reference).
+    pub always_project: bool,
+    /// StereoNet preset: `full`, `small` or `tiny`.
+    pub stereo_preset: String,
+    /// Stereo pre-training epochs.
+    pub stereo_epochs: usize,
+    /// Stereo pre-training step cap (0 = none).
+    pub stereo_max_steps: usize,
+    /// Stereo learning rate.
+    pub stereo_lr: f64,
+    /// Synthetic data: number of sequences to generate when no dataset is given.
+    pub synth_sequences: usize,
+    /// Synthetic data: frames per sequence.
+    pub synth_frames: usize,
+    /// Fraction of sequences held back for validation.
+    pub val_fraction: f64,
+    /// Augment with stereo-aware horizontal flips.
+    pub flip: bool,
+    /// Augment with time reversal.
+    pub time_reversal: bool,
+    /// Phase 1: PoseNet alone, Λ1 = {0.2, 0, 0}.
+    pub phase1: PhaseConfig,
+    /// Phase 2: ResFlowNet with PoseNet frozen, Λ2 = {0, 1.0, 0.2}, L_tot masked by M^rig.
+    pub phase2: PhaseConfig,
+    /// Phase 3: both, Λ3 = {0.1, 1.0, 0.2}, L_tot masked by M^tot.
+    pub phase3: PhaseConfig,
+}
+
+impl TrainConfig {
+    /// The paper's schedule at 832×256 (for users with time).
+    pub fn paper() -> Self {
+        TrainConfig {
+            preset: "paper".into(),
+            seed: 0,
+            width: 832,
+            height: 256,
+            batch_size: 4,
+            num_scales: 4,
+            lr_halve_every: 30,
+            beta1: 0.9,
+            beta2: 0.999,
+            alpha: 0.7,
+            gamma1: 0.01,
+            gamma2: 0.5,
+            mask_out_of_image: true,
+            detach_input: false,
+            use_gt_depth: false,
+            resflownet_width: 1.0,
+            always_project: true,
+            stereo_preset: "full".into(),
+            stereo_epochs: 300,
+            stereo_max_steps: 0,
+            stereo_lr: 1e-3,
+            synth_sequences: 20,
+            synth_frames: 100,
+            val_fraction: 0.1,
+            flip: true,
+            time_reversal: true,
+            phase1: PhaseConfig {
+                lambda: LambdaConfig {
+                    rig: 0.2,
+                    tot: 0.0,
+                    das: 0.0,
+                },
+                lr: 2e-4,
+                epochs: 70,
+                max_steps: 0,
+            },
+            phase2: PhaseConfig {
+                lambda: LambdaConfig {
+                    rig: 0.0,
+                    tot: 1.0,
+                    das: 0.2,
+                },
+                lr: 2e-4,
+                epochs: 40,
+                max_steps: 0,
+            },
+            phase3: PhaseConfig {
+                lambda: LambdaConfig {
+                    rig: 0.1,
+                    tot: 1.0,
+                    das: 0.2,
+                },
+                lr: 1e-4,
+                epochs: 30,
+                max_steps: 0,
+            },
+        }
+    }
+
+    /// About an hour on 2 cores: 208×64, narrow ResFlowNet, small StereoNet.
+    pub fn cpu_small() -> Self {
+        let mut c = Self::paper();
+        c.preset = "cpu-small".into();
+        c.width = 208;
+        c.height = 64;
+        c.resflownet_width = 0.25;
+        c.stereo_preset = "small".into();
+        c.stereo_epochs = 10;
+        c.stereo_max_steps = 600;
+        c.synth_sequences = 8;
+        c.synth_frames = 24;
+        c.lr_halve_every = 10;
+        c.phase1.epochs = 15;
+        c.phase2.epochs = 10;
+        c.phase3.epochs = 10;
+        c
+    }
+
+    /// Minutes on 2 cores: 128×64 (rounded by ResFlowNet), tiny networks, few steps.
+    pub fn demo() -> Self {
+        let mut c = Self::paper();
+        c.preset = "demo".into();
+        c.width = 128;
+        c.height = 64;
+        c.batch_size = 2;
+        c.resflownet_width = 0.125;
+        c.stereo_preset = "tiny".into();
+        c.stereo_epochs = 4;
+        c.stereo_max_steps = 150;
+        c.synth_sequences = 4;
+        c.synth_frames = 12;
+        c.val_fraction = 0.25;
+        c.lr_halve_every = 1000;
+        c.phase1.epochs = 8;
+        c.phase1.max_steps = 150;
+        c.phase1.lr = 1e-3;
+        c.phase2.epochs = 8;
+        c.phase2.max_steps = 120;
+        c.phase2.lr = 5e-4;
+        c.phase3.epochs = 8;
+        c.phase3.max_steps = 80;
+        c.phase3.lr = 2.5e-4;
+        c
+    }
+
+    /// A preset by name.
+    pub fn preset(name: &str) -> Result<Self, ConfigError> {
+        match name {
+            "demo" => Ok(Self::demo()),
+            "cpu-small" => Ok(Self::cpu_small()),
+            "paper" => Ok(Self::paper()),
+            other => Err(ConfigError::UnknownPreset(other.into())),
+        }
+    }
+
+    /// The phase settings (1, 2 or 3).
+    pub fn phase(&self, n: u8) -> &PhaseConfig {
+        match n {
+            1 => &self.phase1,
+            2 => &self.phase2,
+            _ => &self.phase3,
+        }
+    }
+
+    /// Parses TOML text (every key required, unknown keys rejected) and validates it.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        let c: TrainConfig = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.into(),
+            message: e.to_string(),
+        })?;
+        c.validate(origin)?;
+        Ok(c)
+    }
+
+    /// Reads and validates a TOML file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// The configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("a TrainConfig always serialises")
+    }
+
+    /// Checks ranges; the error names the key.
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let bad = |key: &str, message: &str| {
+            Err(ConfigError::Invalid {
+                path: origin.into(),
+                key: key.into(),
+                message: message.into(),
+            })
+        };
+        if self.width < 16 || self.height < 16 {
+            return bad("width/height", "must be at least 16 pixels");
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size", "must be positive");
+        }
+        if !(1..=6).contains(&self.num_scales) {
+            return bad("num_scales", "must be between 1 and 6");
+        }
+        if !(0.0..=1.0).contains(&self.alpha) {
+            return bad("alpha", "must be in [0, 1]");
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            return bad("val_fraction", "must be in [0, 1)");
+        }
+        if self.resflownet_width <= 0.0 || self.resflownet_width > 1.0 {
+            return bad("resflownet_width", "must be in (0, 1]");
+        }
+        if !["full", "small", "tiny"].contains(&self.stereo_preset.as_str()) {
+            return bad("stereo_preset", "must be full, small or tiny");
+        }
+        for (k, p) in [
+            ("phase1", &self.phase1),
+            ("phase2", &self.phase2),
+            ("phase3", &self.phase3),
+        ] {
+            if !(p.lr > 0.0 && p.lr.is_finite()) {
+                return bad(&format!("{k}.lr"), "must be positive");
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_round_trip_through_toml() {
+        for name in ["demo", "cpu-small", "paper"] {
+            let c = TrainConfig::preset(name).unwrap();
+            let back = TrainConfig::from_toml(&c.to_toml(), name).unwrap();
+            assert_eq!(c, back);
+        }
+    }
+
+    #[test]
+    fn paper_preset_has_the_papers_lambdas_and_rates() {
+        let c = TrainConfig::paper();
+        assert_eq!(
+            c.phase1.lambda,
+            LambdaConfig {
+                rig: 0.2,
+                tot: 0.0,
+                das: 0.0
+            }
+        );
+        assert_eq!(
+            c.phase2.lambda,
+            LambdaConfig {
+                rig: 0.0,
+                tot: 1.0,
+                das: 0.2
+            }
+        );
+        assert_eq!(
+            c.phase3.lambda,
+            LambdaConfig {
+                rig: 0.1,
+                tot: 1.0,
+                das: 0.2
+            }
+        );
+        assert_eq!((c.phase1.lr, c.phase2.lr, c.phase3.lr), (2e-4, 2e-4, 1e-4));
+        assert_eq!(
+            (c.width, c.height, c.batch_size, c.lr_halve_every),
+            (832, 256, 4, 30)
+        );
+    }
+
+    #[test]
+    fn unknown_key_is_an_error_naming_the_key() {
+        let text = TrainConfig::demo()
+            .to_toml()
+            .replace("seed = 0", "seed = 0\nsede = 3");
+        let e = TrainConfig::from_toml(&text, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sede"), "{e}");
+        assert!(e.contains("x.toml"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_is_an_error_naming_the_key() {
+        let text = TrainConfig::demo()
+            .to_toml()
+            .replace("batch_size = 2", "batch_size = \"two\"");
+        let e = TrainConfig::from_toml(&text, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("batch_size"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_value_names_the_key() {
+        let text = TrainConfig::demo()
+            .to_toml()
+            .replace("alpha = 0.7", "alpha = 1.5");
+        let e = TrainConfig::from_toml(&text, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("alpha"), "{e}");
+    }
+}
