@@ -1,0 +1,265 @@
+//! The command line of `resflow`, as clap derive structs. Every option is documented here and
+//! shows in `--help`.
+
+use clap::{Args, Parser, Subcommand};
+use std::path::PathBuf;
+
+/// Learning residual flow as dynamic motion from stereo videos (Lee et al., IROS 2019), on a CPU.
+#[derive(Parser, Debug)]
+#[command(name = "resflow", version, about, long_about = None)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Generate KITTI-layout synthetic stereo videos with exact ground truth.
+    Synth(SynthArgs),
+    /// Pre-train the stereo network (PSMNet) on data with ground-truth disparity.
+    TrainStereo(TrainStereoArgs),
+    /// Train PoseNet and ResFlowNet without labels, in the paper's phases.
+    Train(TrainArgs),
+    /// Evaluate a trained run on a dataset, KITTI-style.
+    #[command(subcommand)]
+    Eval(EvalCommand),
+    /// Score KITTI-format predictions made by anything (like the KITTI devkit).
+    #[command(subcommand)]
+    Score(ScoreCommand),
+    /// Run a trained system on one stereo pair sequence (t, t+1).
+    Infer(InferArgs),
+    /// Time the standard workloads (same names as the PyTorch reference's bench.py).
+    Bench(BenchArgs),
+    /// The main job: synthetic data → stereo → phases 1–3 → evaluation → a report folder.
+    Demo(DemoArgs),
+}
+
+/// `resflow synth`.
+#[derive(Args, Debug, Clone)]
+pub struct SynthArgs {
+    /// Output folder (created); gets `kitti2015/` (pairs) and `odometry/` (sequences).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of KITTI-2015-layout pairs.
+    #[arg(long, default_value_t = 20)]
+    pub pairs: usize,
+    /// Number of odometry-layout sequences.
+    #[arg(long, default_value_t = 2)]
+    pub sequences: usize,
+    /// Frames per sequence.
+    #[arg(long, default_value_t = 20)]
+    pub frames: usize,
+    /// Image width in pixels.
+    #[arg(long, default_value_t = 208)]
+    pub width: usize,
+    /// Image height in pixels.
+    #[arg(long, default_value_t = 64)]
+    pub height: usize,
+    /// Seed: the same seed writes byte-identical files.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Where training data comes from.
+#[derive(Args, Debug, Clone)]
+pub struct DataArgs {
+    /// Dataset root: a KITTI raw folder, a KITTI odometry folder or `resflow synth` output.
+    /// Without it, synthetic sequences are generated in memory from the config's seed.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+}
+
+/// `resflow train-stereo`.
+#[derive(Args, Debug, Clone)]
+pub struct TrainStereoArgs {
+    /// Run folder (checkpoints, logs, curves).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Preset: demo, cpu-small or paper.
+    #[arg(long, default_value = "demo")]
+    pub preset: String,
+    /// A TOML configuration file (overrides --preset).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Data source.
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Continue from the run's last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `resflow train`.
+#[derive(Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Phase to run: 1, 2, 3 or all (1 → 2 → 3, each from the previous checkpoint).
+    #[arg(long, default_value = "all")]
+    pub phase: String,
+    /// Run folder (checkpoints, logs, curves); must hold a stereo checkpoint unless the config
+    /// uses ground-truth depth.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Preset: demo, cpu-small or paper.
+    #[arg(long, default_value = "demo")]
+    pub preset: String,
+    /// A TOML configuration file (overrides --preset).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Data source.
+    #[command(flatten)]
+    pub data: DataArgs,
+    /// Continue the phase from its last checkpoint, exactly.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `resflow eval …`.
+#[derive(Subcommand, Debug, Clone)]
+pub enum EvalCommand {
+    /// Optical flow on a KITTI-2015-layout folder: writes PRED/flow/NNNNNN_10.png, prints EPE/Fl.
+    Flow(EvalArgs),
+    /// Visual odometry on a KITTI-odometry sequence: writes PRED/SS.txt, prints ATE.
+    Odom(EvalOdomArgs),
+    /// Stereo disparity on a KITTI-2015-layout folder: writes PRED/disp_0/, prints EPE/D1.
+    Stereo(EvalArgs),
+    /// 3D motion of moving objects on generator output with known object motion.
+    Motion(EvalArgs),
+}
+
+/// `resflow eval flow|stereo|motion`.
+#[derive(Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// KITTI-2015-layout root (the folder holding `training/`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Trained run folder.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Where to write predictions in KITTI format.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also write the metric table as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `resflow eval odom`.
+#[derive(Args, Debug, Clone)]
+pub struct EvalOdomArgs {
+    /// KITTI-odometry-layout root (the folder holding `sequences/` and `poses/`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Sequence id, e.g. 09.
+    #[arg(long)]
+    pub seq: String,
+    /// Trained run folder.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Where to write SS.txt (KITTI pose format).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also write the metric table as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `resflow score …`.
+#[derive(Subcommand, Debug, Clone)]
+pub enum ScoreCommand {
+    /// Flow PNGs (PRED/NNNNNN_10.png) against flow_noc/flow_occ (GT root = the `training/` folder).
+    Flow(ScoreDirArgs),
+    /// A KITTI pose file against ground truth.
+    Odom(ScoreOdomArgs),
+    /// Disparity PNGs against disp_noc_0/disp_occ_0.
+    Stereo(ScoreDirArgs),
+}
+
+/// `resflow score flow|stereo`.
+#[derive(Args, Debug, Clone)]
+pub struct ScoreDirArgs {
+    /// Folder of predictions.
+    #[arg(long)]
+    pub pred: PathBuf,
+    /// Ground-truth `training/` folder.
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Also write the metric table as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `resflow score odom`.
+#[derive(Args, Debug, Clone)]
+pub struct ScoreOdomArgs {
+    /// Predicted poses (KITTI format, 12 numbers a line).
+    #[arg(long)]
+    pub pred: PathBuf,
+    /// Ground-truth poses.
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Also write the metric table as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `resflow infer`.
+#[derive(Args, Debug, Clone)]
+pub struct InferArgs {
+    /// Left image at t.
+    #[arg(long)]
+    pub left_t: PathBuf,
+    /// Right image at t.
+    #[arg(long)]
+    pub right_t: PathBuf,
+    /// Left image at t+1.
+    #[arg(long)]
+    pub left_t1: PathBuf,
+    /// Right image at t+1.
+    #[arg(long)]
+    pub right_t1: PathBuf,
+    /// Calibration file (KITTI calib_cam_to_cam or odometry calib.txt).
+    #[arg(long)]
+    pub calib: PathBuf,
+    /// Trained run folder.
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Frame interval in seconds (KITTI: 0.1) for speeds in m/s.
+    #[arg(long, default_value_t = 0.1)]
+    pub dt: f64,
+}
+
+/// `resflow bench`.
+#[derive(Args, Debug, Clone)]
+pub struct BenchArgs {
+    /// Only these workloads (comma-separated names); default all.
+    #[arg(long)]
+    pub only: Option<String>,
+    /// Iterations per workload (median reported).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    /// Only the 208×64 resolution.
+    #[arg(long)]
+    pub quick: bool,
+    /// Write the table as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `resflow demo`.
+#[derive(Args, Debug, Clone)]
+pub struct DemoArgs {
+    /// Report folder.
+    #[arg(long, default_value = "demo-report")]
+    pub out: PathBuf,
+    /// Time budget in minutes for the whole demo on this machine.
+    #[arg(long, default_value_t = 15.0)]
+    pub minutes: f64,
+    /// Seed of the data and the training.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
