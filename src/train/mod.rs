@@ -3,6 +3,7 @@
 pub mod atomic;
 pub mod config;
 pub mod guard;
+pub mod log;
 
 pub use config::{ConfigError, LambdaConfig, PhaseConfig, TrainConfig};
 pub use guard::RunError;
