@@ -44,6 +44,8 @@ proptest! {
         // exp, tanh, sigmoid, square, neg, scalars, elu on positive and negative values: smooth
         check1(|x| x.exp(), rand_t(&shape, -2.0, 2.0, seed));
         check1(|x| x.tanh(), rand_t(&shape, -2.0, 2.0, seed));
+        check1(|x| x.sin(), rand_t(&shape, -4.0, 4.0, seed));
+        check1(|x| x.cos(), rand_t(&shape, -4.0, 4.0, seed));
         check1(|x| x.sigmoid(), rand_t(&shape, -3.0, 3.0, seed));
         check1(|x| x.square().neg().add_scalar(0.5).mul_scalar(-1.5), rand_t(&shape, -2.0, 2.0, seed));
         // log, sqrt and powf need positive inputs: keep them in [0.2, 3]

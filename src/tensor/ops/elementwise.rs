@@ -47,6 +47,8 @@ pub(crate) enum Unary<T> {
     Elu(T),
     Sigmoid,
     Tanh,
+    Sin,
+    Cos,
     /// `min(max(x, lo), hi)`; gradient passes on the closed interval `[lo, hi]` (as PyTorch).
     Clamp(T, T),
     AddScalar(T),
@@ -83,6 +85,8 @@ impl<T: Element> Unary<T> {
             }
             Unary::Sigmoid => T::one() / (T::one() + (-x).exp()),
             Unary::Tanh => x.tanh(),
+            Unary::Sin => x.sin(),
+            Unary::Cos => x.cos(),
             Unary::Clamp(lo, hi) => x.max(lo).min(hi),
             Unary::AddScalar(c) => x + c,
             Unary::MulScalar(c) => x * c,
@@ -145,6 +149,8 @@ impl<T: Element> Unary<T> {
             }
             Unary::Sigmoid => s * (one - s),
             Unary::Tanh => one - s * s,
+            Unary::Sin => s.cos(),
+            Unary::Cos => -s.sin(),
             Unary::Clamp(lo, hi) => {
                 if s >= lo && s <= hi {
                     one
@@ -244,6 +250,14 @@ impl<T: Element> Tensor<T> {
     /// `tanh x`.
     pub fn tanh(&self) -> Tensor<T> {
         self.unary(Unary::Tanh)
+    }
+    /// `sin x`.
+    pub fn sin(&self) -> Tensor<T> {
+        self.unary(Unary::Sin)
+    }
+    /// `cos x`.
+    pub fn cos(&self) -> Tensor<T> {
+        self.unary(Unary::Cos)
     }
     /// `min(max(x, lo), hi)`; gradient 1 on the closed interval, as PyTorch.
     pub fn clamp(&self, lo: f64, hi: f64) -> Tensor<T> {
