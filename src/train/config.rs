@@ -99,8 +99,10 @@ pub struct TrainConfig {
     /// Use ground-truth depth instead of the stereo network (when the budget does not allow
     /// stereo pre-training; reported as such).
     pub use_gt_depth: bool,
-    /// Width multiplier of ResFlowNet's encoder and decoder (1.0 = the paper's 58.5 M network).
-    pub resflownet_width: f64,
+    /// PoseNet preset: `full` (the paper's 1.59 M parameters), `small` or `tiny`.
+    pub posenet_preset: String,
+    /// ResFlowNet preset: `full` (58.5 M, GeoNet-style ResNet-50), `small` (widths / 4) or `tiny`.
+    pub resflownet_preset: String,
     /// Whether every ResFlowNet block has a 1×1 projection shortcut (GeoNet; the reference).
     pub always_project: bool,
     /// StereoNet preset: `full`, `small` or `tiny`.
@@ -148,7 +150,8 @@ impl TrainConfig {
             mask_out_of_image: true,
             detach_input: false,
             use_gt_depth: false,
-            resflownet_width: 1.0,
+            posenet_preset: "full".into(),
+            resflownet_preset: "full".into(),
             always_project: true,
             stereo_preset: "full".into(),
             stereo_epochs: 300,
@@ -198,7 +201,7 @@ impl TrainConfig {
         c.preset = "cpu-small".into();
         c.width = 208;
         c.height = 64;
-        c.resflownet_width = 0.25;
+        c.resflownet_preset = "small".into();
         c.stereo_preset = "small".into();
         c.stereo_epochs = 10;
         c.stereo_max_steps = 600;
@@ -211,14 +214,15 @@ impl TrainConfig {
         c
     }
 
-    /// Minutes on 2 cores: 128×64 (rounded by ResFlowNet), tiny networks, few steps.
+    /// Minutes on 2 cores: 128×64, small PoseNet, tiny ResFlowNet and StereoNet, few steps.
     pub fn demo() -> Self {
         let mut c = Self::paper();
         c.preset = "demo".into();
         c.width = 128;
         c.height = 64;
         c.batch_size = 2;
-        c.resflownet_width = 0.125;
+        c.posenet_preset = "small".into();
+        c.resflownet_preset = "tiny".into();
         c.stereo_preset = "tiny".into();
         c.stereo_epochs = 4;
         c.stereo_max_steps = 150;
@@ -305,11 +309,14 @@ impl TrainConfig {
         if !(0.0..1.0).contains(&self.val_fraction) {
             return bad("val_fraction", "must be in [0, 1)");
         }
-        if self.resflownet_width <= 0.0 || self.resflownet_width > 1.0 {
-            return bad("resflownet_width", "must be in (0, 1]");
-        }
-        if !["full", "small", "tiny"].contains(&self.stereo_preset.as_str()) {
-            return bad("stereo_preset", "must be full, small or tiny");
+        for (key, v) in [
+            ("posenet_preset", &self.posenet_preset),
+            ("resflownet_preset", &self.resflownet_preset),
+            ("stereo_preset", &self.stereo_preset),
+        ] {
+            if !["full", "small", "tiny"].contains(&v.as_str()) {
+                return bad(key, "must be full, small or tiny");
+            }
         }
         for (k, p) in [
             ("phase1", &self.phase1),
