@@ -1,1 +1,5 @@
 //! Slice-level compute kernels shared by the ops (convolution lowering, pooling, sampling, …).
+pub mod norm;
+pub mod pool;
+pub mod resize;
+pub mod sample;
