@@ -17,6 +17,7 @@ pub mod bench;
 pub mod posenet;
 pub mod resflownet;
 pub mod stereo;
+pub mod system;
 pub mod torchvision;
 
 pub use posenet::{PoseNet, PoseNetConfig};

@@ -18,7 +18,10 @@ impl MetricsLog {
     pub fn open(run_dir: &Path) -> std::io::Result<Self> {
         std::fs::create_dir_all(run_dir)?;
         let path = run_dir.join("metrics.jsonl");
-        let file = std::fs::OpenOptions::new().create(true).append(true).open(&path)?;
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)?;
         Ok(MetricsLog { path, file })
     }
 
@@ -45,21 +48,30 @@ pub struct PhaseProgress {
 impl PhaseProgress {
     /// A bar of `total` steps labelled `label` (e.g. "phase 2").
     pub fn new(label: &str, total: usize, quiet: bool) -> Self {
-        let bar = if quiet { ProgressBar::hidden() } else { ProgressBar::new(total as u64) };
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(total as u64)
+        };
         bar.set_style(
             ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} {msg} (ETA {eta})")
                 .expect("valid template")
                 .progress_chars("=> "),
         );
         bar.set_prefix(label.to_string());
-        PhaseProgress { bar, start: Instant::now(), images: 0 }
+        PhaseProgress {
+            bar,
+            start: Instant::now(),
+            images: 0,
+        }
     }
 
     /// Advances one step that processed `images` images, showing `losses`.
     pub fn step(&mut self, images: usize, losses: &str) {
         self.images += images;
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
-        self.bar.set_message(format!("{losses} {:.1} img/s", self.images as f64 / secs));
+        self.bar
+            .set_message(format!("{losses} {:.1} img/s", self.images as f64 / secs));
         self.bar.inc(1);
     }
 
