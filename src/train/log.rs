@@ -75,6 +75,11 @@ impl PhaseProgress {
         self.bar.inc(1);
     }
 
+    /// Moves the bar to `pos` steps (after a resume).
+    pub fn step_to(&mut self, pos: usize) {
+        self.bar.set_position(pos as u64);
+    }
+
     /// Prints a line above the bar.
     pub fn println(&self, line: &str) {
         self.bar.println(line);
