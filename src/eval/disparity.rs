@@ -1,0 +1,199 @@
+//! Disparity metrics of KITTI 2015: end-point error and D1.
+//!
+//! EPE(p) = |d(p) − d_gt(p)| over valid ground-truth pixels; a pixel is a D1 outlier when
+//! EPE > 3 px **and** EPE > 5% of |d_gt(p)| ([`OutlierRule`], as the devkit's
+//! `disparityErrorsOutlier`).
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use super::resize::{ResizeMode, resize_bilinear};
+use super::stats::{
+    ErrorAccumulator, ImageErrors, OutlierMetrics, OutlierRule, check_object_map, require_dense,
+};
+use super::{Result, check};
+
+/// A borrowed disparity map (pixels, left image), row-major `width × height`, with an
+/// optional validity mask (`None` = all valid).
+#[derive(Clone, Copy, Debug)]
+pub struct DispView<'a> {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Disparity, `width·height` values.
+    pub disp: &'a [f32],
+    /// Validity per pixel; `None` means every pixel is valid.
+    pub valid: Option<&'a [bool]>,
+}
+
+impl<'a> DispView<'a> {
+    /// A dense disparity map (every pixel valid).
+    pub fn dense(width: usize, height: usize, disp: &'a [f32]) -> Self {
+        Self {
+            width,
+            height,
+            disp,
+            valid: None,
+        }
+    }
+
+    /// Whether pixel `i` is valid.
+    pub fn is_valid(&self, i: usize) -> bool {
+        self.valid.is_none_or(|v| v[i])
+    }
+
+    pub(crate) fn check(&self, what: &'static str) -> Result<usize> {
+        let n = check::pixel_count(what, self.width, self.height)?;
+        check::len(what, self.disp.len(), n)?;
+        if let Some(valid) = self.valid {
+            check::len(what, valid.len(), n)?;
+        }
+        check::finite_where(what, self.disp, self.valid)?;
+        Ok(n)
+    }
+}
+
+/// An owned dense disparity map (the result of [`resize_disparity`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DispMap {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Disparity in pixels of this width.
+    pub disp: Vec<f32>,
+}
+
+impl DispMap {
+    /// A dense view of this map.
+    pub fn view(&self) -> DispView<'_> {
+        DispView::dense(self.width, self.height, &self.disp)
+    }
+}
+
+/// Resizes a dense predicted disparity to `width × height` by bilinear interpolation
+/// ([`ResizeMode`]) and rescales it to the new pixel units: d' = d·W_gt/W (disparity is a
+/// horizontal displacement).
+pub fn resize_disparity(
+    pred: &DispView<'_>,
+    width: usize,
+    height: usize,
+    mode: ResizeMode,
+) -> Result<DispMap> {
+    pred.check("predicted disparity")?;
+    require_dense("predicted disparity", pred.valid)?;
+    check::pixel_count("target size", width, height)?;
+    let s = width as f64 / pred.width as f64;
+    let disp = resize_bilinear(pred.disp, pred.width, pred.height, width, height, mode)
+        .into_iter()
+        .map(|d| (f64::from(d) * s) as f32)
+        .collect();
+    Ok(DispMap {
+        width,
+        height,
+        disp,
+    })
+}
+
+/// EPE and D1 counts of one image: `pred` and `gt` of the same size, the prediction dense;
+/// `obj_map` (0 = background) splits into background and foreground.
+///
+/// EPE(p) = |d − d_gt|; outlier iff `rule.is_outlier(EPE, |d_gt|)`.
+pub fn disparity_errors(
+    pred: &DispView<'_>,
+    gt: &DispView<'_>,
+    obj_map: Option<&[u32]>,
+    rule: &OutlierRule,
+) -> Result<ImageErrors> {
+    rule.validate()?;
+    let n = gt.check("ground-truth disparity")?;
+    pred.check("predicted disparity")?;
+    require_dense("predicted disparity", pred.valid)?;
+    check::len(
+        "predicted disparity (ground-truth width)",
+        pred.width,
+        gt.width,
+    )?;
+    check::len(
+        "predicted disparity (ground-truth height)",
+        pred.height,
+        gt.height,
+    )?;
+    check_object_map(obj_map, n)?;
+    let mut errors = ImageErrors::new(obj_map.is_some());
+    for i in (0..n).filter(|&i| gt.is_valid(i)) {
+        let dg = f64::from(gt.disp[i]);
+        let epe = (f64::from(pred.disp[i]) - dg).abs();
+        errors.push(epe, rule.is_outlier(epe, dg.abs()), obj_map.map(|m| m[i]));
+    }
+    Ok(errors)
+}
+
+/// Settings of a disparity evaluation.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct DispEvalConfig {
+    /// D1 rule (KITTI: 3 px and 5%).
+    pub rule: OutlierRule,
+    /// How predictions of another size are resized to the ground truth.
+    pub resize: ResizeMode,
+}
+
+/// The disparity metrics table: EPE and D1, KITTI-pooled and per-image mean, all pixels and
+/// background/foreground.
+pub type DispMetrics = OutlierMetrics;
+
+/// Takes disparity maps one by one and produces [`DispMetrics`].
+#[derive(Clone, Debug)]
+pub struct DispAccumulator {
+    label: String,
+    config: DispEvalConfig,
+    acc: ErrorAccumulator,
+}
+
+impl DispAccumulator {
+    /// A new accumulator; `label` names the table (e.g. "disp occ 0").
+    pub fn new(label: impl Into<String>, config: DispEvalConfig) -> Self {
+        Self {
+            label: label.into(),
+            config,
+            acc: ErrorAccumulator::default(),
+        }
+    }
+
+    /// Adds one image (resizing `pred` to the ground-truth size when they differ). Returns that
+    /// image's counts; on error nothing is accumulated.
+    pub fn add(
+        &mut self,
+        pred: &DispView<'_>,
+        gt: &DispView<'_>,
+        obj_map: Option<&[u32]>,
+    ) -> Result<ImageErrors> {
+        let errors = if (pred.width, pred.height) == (gt.width, gt.height) {
+            disparity_errors(pred, gt, obj_map, &self.config.rule)?
+        } else {
+            gt.check("ground-truth disparity")?;
+            let resized = resize_disparity(pred, gt.width, gt.height, self.config.resize)?;
+            disparity_errors(&resized.view(), gt, obj_map, &self.config.rule)?
+        };
+        self.acc.add(&errors);
+        Ok(errors)
+    }
+
+    /// Number of images added.
+    pub fn images(&self) -> usize {
+        self.acc.images()
+    }
+
+    /// The metrics table so far.
+    pub fn metrics(&self) -> DispMetrics {
+        self.acc.metrics(&self.label, "D1", self.config.rule)
+    }
+}
+
+impl fmt::Display for DispAccumulator {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        self.metrics().fmt(f)
+    }
+}
