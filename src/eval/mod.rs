@@ -20,6 +20,7 @@
 mod check;
 pub mod disparity;
 pub mod flow;
+pub mod odometry;
 pub mod resize;
 pub mod stats;
 
@@ -29,6 +30,11 @@ pub use disparity::{
 };
 pub use flow::{
     FlowAccumulator, FlowEvalConfig, FlowField, FlowMetrics, FlowView, flow_errors, resize_flow,
+};
+pub use odometry::{
+    Alignment, KittiOdometryConfig, KittiOdometryMetrics, MeanStd, RelativePoseErrors, Sim3,
+    SnippetAte, SnippetAteConfig, TrajectoryAte, chain_relative_poses, kitti_odometry_metrics,
+    relative_pose_errors, relative_poses, snippet_ate, trajectory_ate, umeyama,
 };
 pub use resize::ResizeMode;
 pub use stats::{ErrorCounts, ImageErrors, OutlierMetrics, OutlierRule, RegionMetrics};
