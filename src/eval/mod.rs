@@ -20,7 +20,9 @@
 mod check;
 pub mod disparity;
 pub mod flow;
+pub mod motion;
 pub mod odometry;
+mod pinhole;
 pub mod resize;
 pub mod stats;
 
@@ -30,6 +32,11 @@ pub use disparity::{
 };
 pub use flow::{
     FlowAccumulator, FlowEvalConfig, FlowField, FlowMetrics, FlowView, flow_errors, resize_flow,
+};
+pub use motion::{
+    InstanceMotion, MotionConfig, MotionDirection, MotionError, MotionEstimate, MotionScene,
+    RansacConfig, RansacMotion, Refinement, instance_motion, instance_motions, motion_error,
+    motion_vectors, ransac_motion,
 };
 pub use odometry::{
     Alignment, KittiOdometryConfig, KittiOdometryMetrics, MeanStd, RelativePoseErrors, Sim3,

@@ -1,0 +1,446 @@
+//! 3D motion of moving objects (SPEC §8, the paper's Eq. 9–10).
+//!
+//! For a pixel p of instance i at time t, with total flow F^tot_{t,t+1}, depth maps D_t,
+//! D_{t+1} and camera motion [R|T] = T_{t→t+1} (X_{t+1} = R·X_t + T for a static point):
+//!
+//! p̂ = p + F^tot(p),  M(p) = [R|T]⁻¹·Ω(D_{t+1}, p̂) − Ω(D_t, p),  Ω(D, p) = D(p)·K⁻¹·p̃,
+//!
+//! with [R|T]⁻¹·X = Rᵀ·(X − T) and D_{t+1} sampled bilinearly at p̂. A static point gives
+//! M = 0; a point that moved by m (in camera-t coordinates) gives M = m. Pixels whose p̂ falls
+//! outside [0, W−1]×[0, H−1], or whose depth (at p, or at a bilinear tap of p̂) is ≤ 0, give no
+//! vector. One motion per instance comes from [`ransac_motion`].
+
+use std::collections::BTreeMap;
+
+use nalgebra::{Isometry3, Matrix3, Point3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::pinhole::{back_project, depth_ok, inverse_intrinsics, sample_depth};
+use super::{EvalError, Result, check};
+
+/// The inputs of Eq. 10 for one frame pair; all maps row-major `width × height`.
+#[derive(Clone, Copy, Debug)]
+pub struct MotionScene<'a> {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// D_t in metres (≤ 0 = invalid).
+    pub depth_t: &'a [f32],
+    /// D_{t+1} in metres (≤ 0 = invalid).
+    pub depth_t1: &'a [f32],
+    /// F^tot_{t,t+1}, horizontal component (pixels).
+    pub flow_u: &'a [f32],
+    /// F^tot_{t,t+1}, vertical component (pixels).
+    pub flow_v: &'a [f32],
+    /// K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]].
+    pub intrinsics: Matrix3<f64>,
+    /// [R|T] = T_{t→t+1}: camera-t coordinates to camera-(t+1) coordinates.
+    pub camera_motion: Isometry3<f64>,
+}
+
+impl MotionScene<'_> {
+    /// Validates sizes and values; returns the pixel count and K⁻¹.
+    fn check(&self) -> Result<(usize, Matrix3<f64>)> {
+        let n = check::pixel_count("motion scene", self.width, self.height)?;
+        for (what, map) in [
+            ("depth D_t", self.depth_t),
+            ("depth D_t+1", self.depth_t1),
+            ("total flow u", self.flow_u),
+            ("total flow v", self.flow_v),
+        ] {
+            check::len(what, map.len(), n)?;
+            check::finite(what, map)?;
+        }
+        let t = self.camera_motion.translation.vector;
+        let q = self.camera_motion.rotation.coords;
+        check::finite_f64("camera motion", [t.x, t.y, t.z, q.x, q.y, q.z, q.w])?;
+        Ok((n, inverse_intrinsics(&self.intrinsics)?))
+    }
+
+    /// M(p) for pixel index `i`, or `None` when p̂ leaves the image or a depth is invalid.
+    fn vector_at(
+        &self,
+        k_inv: &Matrix3<f64>,
+        inverse_motion: &Isometry3<f64>,
+        i: usize,
+    ) -> Option<Vector3<f64>> {
+        let d_t = self.depth_t[i];
+        if !depth_ok(d_t) {
+            return None;
+        }
+        let (x, y) = ((i % self.width) as f64, (i / self.width) as f64);
+        let (xh, yh) = (x + f64::from(self.flow_u[i]), y + f64::from(self.flow_v[i]));
+        let d_t1 = sample_depth(self.depth_t1, self.width, self.height, xh, yh)?;
+        let x_t = back_project(k_inv, x, y, f64::from(d_t));
+        let x_t1 = back_project(k_inv, xh, yh, d_t1);
+        Some(inverse_motion.transform_point(&Point3::from(x_t1)).coords - x_t)
+    }
+}
+
+/// Eq. 10: the motion vectors M(p) (metres per frame, camera-t coordinates) of the pixels
+/// where `mask` is true, in raster order; pixels without a valid vector are skipped.
+///
+/// Errors: mis-sized or non-finite inputs, invalid K.
+pub fn motion_vectors(scene: &MotionScene<'_>, mask: &[bool]) -> Result<Vec<Vector3<f64>>> {
+    let (n, k_inv) = scene.check()?;
+    check::len("instance mask", mask.len(), n)?;
+    let inverse_motion = scene.camera_motion.inverse();
+    Ok((0..n)
+        .filter(|&i| mask[i])
+        .filter_map(|i| scene.vector_at(&k_inv, &inverse_motion, i))
+        .collect())
+}
+
+/// How the inliers of the best hypothesis are combined into the motion.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Refinement {
+    /// Mean of the inlier vectors (least squares). The default.
+    #[default]
+    Mean,
+    /// Component-wise median of the inlier vectors.
+    Median,
+}
+
+/// RANSAC settings for one representative motion per instance.
+///
+/// Hypothesis: a rigidly translating object has one motion vector, so the minimal sample is a
+/// single vector h (a translation hypothesis). Vector v is an inlier of h when
+/// ‖v − h‖ ≤ max(`inlier_abs_m`, `inlier_rel`·‖h‖). The hypothesis with most inliers wins
+/// (ties: smaller sum of inlier residuals, then the earlier one). With at most `iterations`
+/// vectors every vector is tried once (exhaustive, no randomness); otherwise `iterations`
+/// vectors are drawn uniformly with replacement from a `ChaCha8Rng` seeded with `seed`.
+/// Refinement: the [`Refinement`] of the winner's inliers, then one re-estimation round
+/// (inliers of the refined motion under the same threshold, refined again).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RansacConfig {
+    /// Number of hypotheses (default 200).
+    pub iterations: usize,
+    /// Absolute inlier radius in metres per frame (default 0.1).
+    pub inlier_abs_m: f64,
+    /// Relative inlier radius as a fraction of ‖h‖ (default 0.1).
+    pub inlier_rel: f64,
+    /// RNG seed (default 0).
+    pub seed: u64,
+    /// Combination of the inliers (default mean).
+    pub refinement: Refinement,
+}
+
+impl Default for RansacConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 200,
+            inlier_abs_m: 0.1,
+            inlier_rel: 0.1,
+            seed: 0,
+            refinement: Refinement::Mean,
+        }
+    }
+}
+
+impl RansacConfig {
+    fn validate(&self) -> Result<()> {
+        if self.iterations == 0 {
+            return Err(EvalError::Invalid {
+                what: "RANSAC iterations",
+                reason: "must be at least 1".into(),
+            });
+        }
+        check::non_negative("RANSAC inlier_abs_m", self.inlier_abs_m)?;
+        check::non_negative("RANSAC inlier_rel", self.inlier_rel)
+    }
+
+    /// The inlier radius around hypothesis h: max(abs, rel·‖h‖).
+    pub fn inlier_radius(&self, h: &Vector3<f64>) -> f64 {
+        self.inlier_abs_m.max(self.inlier_rel * h.norm())
+    }
+}
+
+/// The RANSAC estimate of one instance.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RansacMotion {
+    /// Representative motion (metres per frame, camera-t coordinates).
+    pub motion: Vector3<f64>,
+    /// Vectors combined into `motion`.
+    pub inliers: usize,
+    /// Vectors given.
+    pub vectors: usize,
+}
+
+fn inliers_of(
+    vectors: &[Vector3<f64>],
+    h: &Vector3<f64>,
+    config: &RansacConfig,
+) -> Vec<Vector3<f64>> {
+    let radius = config.inlier_radius(h);
+    vectors
+        .iter()
+        .filter(|v| (*v - h).norm() <= radius)
+        .copied()
+        .collect()
+}
+
+fn refine(inliers: &[Vector3<f64>], refinement: Refinement) -> Vector3<f64> {
+    match refinement {
+        Refinement::Mean => inliers.iter().sum::<Vector3<f64>>() / inliers.len() as f64,
+        Refinement::Median => Vector3::from_fn(|c, _| {
+            let mut xs: Vec<f64> = inliers.iter().map(|v| v[c]).collect();
+            xs.sort_by(f64::total_cmp);
+            let mid = xs.len() / 2;
+            if xs.len() % 2 == 1 {
+                xs[mid]
+            } else {
+                0.5 * (xs[mid - 1] + xs[mid])
+            }
+        }),
+    }
+}
+
+/// One representative motion among an instance's vectors ([`RansacConfig`] documents the
+/// hypothesis, threshold, sampling and refinement).
+///
+/// Errors: no vectors, non-finite vectors, invalid config.
+pub fn ransac_motion(vectors: &[Vector3<f64>], config: &RansacConfig) -> Result<RansacMotion> {
+    config.validate()?;
+    if vectors.is_empty() {
+        return Err(EvalError::Empty {
+            what: "motion vectors",
+        });
+    }
+    check::finite_f64("motion vectors", vectors.iter().flatten().copied())?;
+    let score = |h: &Vector3<f64>| -> (usize, f64) {
+        let radius = config.inlier_radius(h);
+        vectors.iter().fold((0, 0.0), |(count, sum), v| {
+            let r = (v - h).norm();
+            if r <= radius {
+                (count + 1, sum + r)
+            } else {
+                (count, sum)
+            }
+        })
+    };
+    let candidates: Vec<usize> = if vectors.len() <= config.iterations {
+        (0..vectors.len()).collect()
+    } else {
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        (0..config.iterations)
+            .map(|_| rng.gen_range(0..vectors.len()))
+            .collect()
+    };
+    let mut best = (vectors[candidates[0]], score(&vectors[candidates[0]]));
+    for &c in &candidates[1..] {
+        let s = score(&vectors[c]);
+        if s.0 > best.1.0 || (s.0 == best.1.0 && s.1 < best.1.1) {
+            best = (vectors[c], s);
+        }
+    }
+    let first = inliers_of(vectors, &best.0, config);
+    let mut motion = refine(&first, config.refinement);
+    let mut used = first.len();
+    let second = inliers_of(vectors, &motion, config);
+    if !second.is_empty() {
+        motion = refine(&second, config.refinement);
+        used = second.len();
+    }
+    Ok(RansacMotion {
+        motion,
+        inliers: used,
+        vectors: vectors.len(),
+    })
+}
+
+/// Direction of a motion in camera coordinates (x right, y down, z forward).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MotionDirection {
+    /// m/‖m‖.
+    pub unit: [f64; 3],
+    /// Heading in the x–z (ground) plane, atan2(x, z) in degrees: 0 = forward (+z),
+    /// +90 = to the right (+x), ±180 = towards the camera.
+    pub heading_deg: f64,
+    /// Elevation above the x–z plane, atan2(−y, √(x² + z²)) in degrees: positive = upwards
+    /// (y points down).
+    pub elevation_deg: f64,
+}
+
+impl MotionDirection {
+    /// The direction of `m`; `None` for a zero (or non-finite) vector.
+    pub fn of(m: &Vector3<f64>) -> Option<Self> {
+        let norm = m.norm();
+        if !(norm.is_finite() && norm > 0.0) {
+            return None;
+        }
+        let u = m / norm;
+        Some(Self {
+            unit: [u.x, u.y, u.z],
+            heading_deg: u.x.atan2(u.z).to_degrees(),
+            elevation_deg: (-u.y).atan2(u.x.hypot(u.z)).to_degrees(),
+        })
+    }
+}
+
+/// A motion estimate in physical units.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MotionEstimate {
+    /// m in metres per frame, camera-t coordinates.
+    pub motion_m_per_frame: [f64; 3],
+    /// m / Δt in m/s.
+    pub velocity_m_s: [f64; 3],
+    /// ‖m‖ / Δt in m/s.
+    pub speed_m_s: f64,
+    /// Direction of m; `None` when m = 0.
+    pub direction: Option<MotionDirection>,
+}
+
+impl MotionEstimate {
+    /// Speed, velocity and direction of a per-frame motion `m` for frame interval `dt` (s).
+    pub fn new(m: &Vector3<f64>, dt: f64) -> Self {
+        let v = m / dt;
+        Self {
+            motion_m_per_frame: [m.x, m.y, m.z],
+            velocity_m_s: [v.x, v.y, v.z],
+            speed_m_s: v.norm(),
+            direction: MotionDirection::of(m),
+        }
+    }
+}
+
+/// Settings of the per-instance motion estimation.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MotionConfig {
+    /// RANSAC settings. Instance `id` uses seed `ransac.seed + id` (wrapping), so its result
+    /// does not depend on the other instances.
+    pub ransac: RansacConfig,
+    /// Frame interval Δt in seconds (KITTI: 0.1).
+    pub frame_interval_s: f64,
+    /// Fewest valid vectors for an estimate (default 5); instances with fewer get none.
+    pub min_vectors: usize,
+}
+
+impl Default for MotionConfig {
+    fn default() -> Self {
+        Self {
+            ransac: RansacConfig::default(),
+            frame_interval_s: 0.1,
+            min_vectors: 5,
+        }
+    }
+}
+
+/// The 3D motion of one instance.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InstanceMotion {
+    /// Instance id (as in the instance map).
+    pub id: u32,
+    /// Pixels of the instance mask.
+    pub pixels: usize,
+    /// Pixels that gave a valid motion vector.
+    pub vectors: usize,
+    /// RANSAC inliers combined into the estimate (0 without an estimate).
+    pub inliers: usize,
+    /// The estimate; `None` with fewer than `min_vectors` valid vectors.
+    pub estimate: Option<MotionEstimate>,
+}
+
+/// The motion of the instance given by `mask` (id `id` in the result).
+///
+/// Errors: as [`motion_vectors`]; invalid config.
+pub fn instance_motion(
+    scene: &MotionScene<'_>,
+    mask: &[bool],
+    id: u32,
+    config: &MotionConfig,
+) -> Result<InstanceMotion> {
+    check::positive("frame interval", config.frame_interval_s)?;
+    config.ransac.validate()?;
+    let vectors = motion_vectors(scene, mask)?;
+    estimate_instance(id, mask.iter().filter(|&&m| m).count(), &vectors, config)
+}
+
+/// The motion of every instance of `instance_map` (ids > 0; 0 = background), sorted by id.
+///
+/// Errors: as [`motion_vectors`]; invalid config.
+pub fn instance_motions(
+    scene: &MotionScene<'_>,
+    instance_map: &[u32],
+    config: &MotionConfig,
+) -> Result<Vec<InstanceMotion>> {
+    check::positive("frame interval", config.frame_interval_s)?;
+    config.ransac.validate()?;
+    let (n, k_inv) = scene.check()?;
+    check::len("instance map", instance_map.len(), n)?;
+    let inverse_motion = scene.camera_motion.inverse();
+    let mut instances: BTreeMap<u32, (usize, Vec<Vector3<f64>>)> = BTreeMap::new();
+    for (i, &id) in instance_map.iter().enumerate().filter(|(_, id)| **id > 0) {
+        let entry = instances.entry(id).or_default();
+        entry.0 += 1;
+        if let Some(v) = scene.vector_at(&k_inv, &inverse_motion, i) {
+            entry.1.push(v);
+        }
+    }
+    instances
+        .into_iter()
+        .map(|(id, (pixels, vectors))| estimate_instance(id, pixels, &vectors, config))
+        .collect()
+}
+
+fn estimate_instance(
+    id: u32,
+    pixels: usize,
+    vectors: &[Vector3<f64>],
+    config: &MotionConfig,
+) -> Result<InstanceMotion> {
+    let mut motion = InstanceMotion {
+        id,
+        pixels,
+        vectors: vectors.len(),
+        inliers: 0,
+        estimate: None,
+    };
+    if !vectors.is_empty() && vectors.len() >= config.min_vectors {
+        let ransac = RansacConfig {
+            seed: config.ransac.seed.wrapping_add(u64::from(id)),
+            ..config.ransac
+        };
+        let r = ransac_motion(vectors, &ransac)?;
+        motion.inliers = r.inliers;
+        motion.estimate = Some(MotionEstimate::new(&r.motion, config.frame_interval_s));
+    }
+    Ok(motion)
+}
+
+/// Error of an estimated motion against the ground-truth motion of the object.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MotionError {
+    /// |‖m‖ − ‖m_gt‖| / ‖m_gt‖ · 100.
+    pub speed_error_percent: f64,
+    /// Angle between m and m_gt in degrees; `None` when m = 0.
+    pub direction_error_deg: Option<f64>,
+    /// ‖m − m_gt‖ in the units of the inputs.
+    pub endpoint_error: f64,
+}
+
+/// Compares an estimated motion with the ground truth (same units, e.g. metres per frame).
+///
+/// Errors: non-finite values; ‖m_gt‖ = 0 (relative speed error undefined).
+pub fn motion_error(estimate: &Vector3<f64>, ground_truth: &Vector3<f64>) -> Result<MotionError> {
+    check::finite_f64("estimated motion", estimate.iter().copied())?;
+    check::finite_f64("ground-truth motion", ground_truth.iter().copied())?;
+    let (ne, ng) = (estimate.norm(), ground_truth.norm());
+    if ng == 0.0 {
+        return Err(EvalError::Invalid {
+            what: "ground-truth motion",
+            reason: "zero motion has no direction and no relative speed error".into(),
+        });
+    }
+    let direction_error_deg = (ne > 0.0).then(|| {
+        let cos = (estimate.dot(ground_truth) / (ne * ng)).clamp(-1.0, 1.0);
+        cos.acos().to_degrees()
+    });
+    Ok(MotionError {
+        speed_error_percent: 100.0 * (ne - ng).abs() / ng,
+        direction_error_deg,
+        endpoint_error: (estimate - ground_truth).norm(),
+    })
+}
