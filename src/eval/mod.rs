@@ -24,6 +24,7 @@ pub mod motion;
 pub mod odometry;
 mod pinhole;
 pub mod resize;
+pub mod segment;
 pub mod stats;
 
 pub use disparity::{
@@ -44,6 +45,10 @@ pub use odometry::{
     relative_pose_errors, relative_poses, snippet_ate, trajectory_ate, umeyama,
 };
 pub use resize::ResizeMode;
+pub use segment::{
+    Connectivity, PrecisionRecall, SegmentConfig, SegmentInstance, Segmentation, precision_recall,
+    segment_residual_flow,
+};
 pub use stats::{ErrorCounts, ImageErrors, OutlierMetrics, OutlierRule, RegionMetrics};
 
 /// Why a metric could not be computed from the inputs it was given.

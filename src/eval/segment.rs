@@ -1,0 +1,455 @@
+//! Instance masks from the residual flow (the paper's future work: "dynamic region
+//! segmentation"), and their precision/recall against an object map.
+//!
+//! Segmentation rule:
+//! 1. **3D motion implied by the residual flow.** Each pixel is back-projected at its own depth
+//!    before and after the residual displacement: m(p) = Ω(D, p + F^res(p)) − Ω(D, p)
+//!    = D(p)·K⁻¹·(Δu, Δv, 0)ᵀ (same depth twice). This is the lateral part of the object's
+//!    motion in metres per frame; motion along the viewing ray (which barely moves the pixel)
+//!    is not seen. It needs only F^res, D_t and K — no D_{t+1} or camera motion.
+//! 2. **Significant given the depth.** p is moving when ‖m(p)‖ ≥ `min_motion_m` and
+//!    ‖F^res(p)‖ ≥ `min_flow_px` (so that a far pixel needs a larger flow than a near one to
+//!    count as moving, and sub-pixel noise never does). Pixels with depth ≤ 0 or invalid flow are
+//!    not moving.
+//! 3. **Connected components** of the moving pixels (4- or 8-connected).
+//! 4. **Merge** two components when some pixels of each lie within `merge_radius_px`
+//!    (Chebyshev distance) of each other and their mean motions agree:
+//!    ‖m̄_a − m̄_b‖ ≤ max(`merge_abs_m`, `merge_rel`·max(‖m̄_a‖, ‖m̄_b‖)) (union-find, means of
+//!    the original components).
+//! 5. **Drop** merged regions smaller than `min_region_px`; number the rest 1, 2, … in raster
+//!    order of their first pixel (0 = background).
+
+use std::collections::HashMap;
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use super::flow::FlowView;
+use super::pinhole::{depth_ok, inverse_intrinsics};
+use super::{EvalError, Result, check};
+
+/// Pixel neighbourhood of the connected components.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Connectivity {
+    /// Left, right, up, down.
+    Four,
+    /// The 4 neighbours and the diagonals. The default.
+    #[default]
+    Eight,
+}
+
+/// Settings of [`segment_residual_flow`] (see the module doc for the rule).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SegmentConfig {
+    /// Smallest 3D motion ‖m(p)‖ of a moving pixel, metres per frame (default 0.1, i.e. 1 m/s
+    /// at KITTI's 10 Hz).
+    pub min_motion_m: f64,
+    /// Smallest residual flow ‖F^res(p)‖ of a moving pixel, pixels (default 0.5).
+    pub min_flow_px: f64,
+    /// Neighbourhood of the components (default 8-connected).
+    pub connectivity: Connectivity,
+    /// Smallest region kept, pixels (default 30).
+    pub min_region_px: usize,
+    /// Components closer than this (Chebyshev distance, pixels) are merge candidates
+    /// (default 2; 0 disables merging).
+    pub merge_radius_px: usize,
+    /// Absolute agreement of mean motions for a merge, metres per frame (default 0.1).
+    pub merge_abs_m: f64,
+    /// Relative agreement of mean motions for a merge (default 0.2).
+    pub merge_rel: f64,
+}
+
+impl Default for SegmentConfig {
+    fn default() -> Self {
+        Self {
+            min_motion_m: 0.1,
+            min_flow_px: 0.5,
+            connectivity: Connectivity::Eight,
+            min_region_px: 30,
+            merge_radius_px: 2,
+            merge_abs_m: 0.1,
+            merge_rel: 0.2,
+        }
+    }
+}
+
+impl SegmentConfig {
+    fn validate(&self) -> Result<()> {
+        check::non_negative("min_motion_m", self.min_motion_m)?;
+        check::non_negative("min_flow_px", self.min_flow_px)?;
+        check::non_negative("merge_abs_m", self.merge_abs_m)?;
+        check::non_negative("merge_rel", self.merge_rel)
+    }
+}
+
+/// One segmented moving region.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SegmentInstance {
+    /// Label in [`Segmentation::labels`] (1, 2, …).
+    pub id: u32,
+    /// Pixels of the region.
+    pub pixels: usize,
+    /// Mean of m(p) over the region, metres per frame (camera coordinates).
+    pub mean_motion_m: [f64; 3],
+    /// Bounding box [x_min, y_min, x_max, y_max], inclusive.
+    pub bbox: [usize; 4],
+}
+
+/// An instance label map (0 = static background) and its regions.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Segmentation {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Label per pixel, row-major: 0 = background, k = `instances[k − 1]`.
+    pub labels: Vec<u32>,
+    /// The regions, by id.
+    pub instances: Vec<SegmentInstance>,
+}
+
+/// Step 1 of the rule: m(p) = D(p)·K⁻¹·(Δu, Δv, 0)ᵀ per pixel, `None` where the flow is
+/// invalid or D(p) ≤ 0.
+///
+/// Errors: mis-sized or non-finite inputs, invalid K.
+pub fn residual_motion_3d(
+    residual_flow: &FlowView<'_>,
+    depth: &[f32],
+    intrinsics: &Matrix3<f64>,
+) -> Result<Vec<Option<Vector3<f64>>>> {
+    let n = residual_flow.check("residual flow")?;
+    check::len("depth", depth.len(), n)?;
+    check::finite("depth", depth)?;
+    let k_inv = inverse_intrinsics(intrinsics)?;
+    Ok((0..n)
+        .map(|i| {
+            (residual_flow.is_valid(i) && depth_ok(depth[i])).then(|| {
+                let d = Vector3::new(
+                    f64::from(residual_flow.u[i]),
+                    f64::from(residual_flow.v[i]),
+                    0.0,
+                );
+                f64::from(depth[i]) * (k_inv * d)
+            })
+        })
+        .collect())
+}
+
+/// Connected components of `mask` (`width × height`, row-major): labels 1…count in raster
+/// order of each component's first pixel, 0 outside the mask. Returns (labels, count).
+/// `mask.len()` must be `width·height`.
+pub fn connected_components(
+    mask: &[bool],
+    width: usize,
+    height: usize,
+    connectivity: Connectivity,
+) -> (Vec<u32>, u32) {
+    assert_eq!(mask.len(), width * height, "mask size");
+    let offsets: &[(isize, isize)] = match connectivity {
+        Connectivity::Four => &[(-1, 0), (1, 0), (0, -1), (0, 1)],
+        Connectivity::Eight => &[
+            (-1, -1),
+            (0, -1),
+            (1, -1),
+            (-1, 0),
+            (1, 0),
+            (-1, 1),
+            (0, 1),
+            (1, 1),
+        ],
+    };
+    let mut labels = vec![0u32; mask.len()];
+    let mut count = 0;
+    let mut stack = Vec::new();
+    for start in 0..mask.len() {
+        if !mask[start] || labels[start] != 0 {
+            continue;
+        }
+        count += 1;
+        labels[start] = count;
+        stack.push(start);
+        while let Some(i) = stack.pop() {
+            let (x, y) = ((i % width) as isize, (i / width) as isize);
+            for &(dx, dy) in offsets {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx < 0 || ny < 0 || nx >= width as isize || ny >= height as isize {
+                    continue;
+                }
+                let j = ny as usize * width + nx as usize;
+                if mask[j] && labels[j] == 0 {
+                    labels[j] = count;
+                    stack.push(j);
+                }
+            }
+        }
+    }
+    (labels, count)
+}
+
+fn find(parent: &mut [usize], mut a: usize) -> usize {
+    while parent[a] != a {
+        parent[a] = parent[parent[a]];
+        a = parent[a];
+    }
+    a
+}
+
+/// Segments moving objects from the residual flow F^res_{t,t+1} and the depth D_t (module doc:
+/// steps 1–5).
+///
+/// Errors: mis-sized or non-finite inputs, invalid K or config.
+pub fn segment_residual_flow(
+    residual_flow: &FlowView<'_>,
+    depth: &[f32],
+    intrinsics: &Matrix3<f64>,
+    config: &SegmentConfig,
+) -> Result<Segmentation> {
+    config.validate()?;
+    let motion = residual_motion_3d(residual_flow, depth, intrinsics)?;
+    let (width, height) = (residual_flow.width, residual_flow.height);
+    let moving: Vec<bool> = motion
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            m.is_some_and(|m| {
+                let flow = f64::from(residual_flow.u[i]).hypot(f64::from(residual_flow.v[i]));
+                m.norm() >= config.min_motion_m && flow >= config.min_flow_px
+            })
+        })
+        .collect();
+    let (components, count) = connected_components(&moving, width, height, config.connectivity);
+    let count = count as usize;
+
+    // Mean motion and size of each component (index = label).
+    let mut sums = vec![Vector3::zeros(); count + 1];
+    let mut sizes = vec![0usize; count + 1];
+    for (i, &l) in components.iter().enumerate().filter(|(_, l)| **l > 0) {
+        sums[l as usize] += motion[i].expect("moving pixels have motion");
+        sizes[l as usize] += 1;
+    }
+    let means: Vec<Vector3<f64>> = sums
+        .iter()
+        .zip(&sizes)
+        .map(|(s, &n)| if n > 0 { s / n as f64 } else { *s })
+        .collect();
+    let agree = |a: usize, b: usize| {
+        let (ma, mb) = (means[a], means[b]);
+        (ma - mb).norm()
+            <= config
+                .merge_abs_m
+                .max(config.merge_rel * ma.norm().max(mb.norm()))
+    };
+
+    // Merge nearby components with agreeing motions.
+    let mut parent: Vec<usize> = (0..=count).collect();
+    let r = config.merge_radius_px as isize;
+    if r > 0 {
+        for (i, &a) in components.iter().enumerate().filter(|(_, l)| **l > 0) {
+            let (x, y) = ((i % width) as isize, (i / width) as isize);
+            for ny in (y - r).max(0)..=(y + r).min(height as isize - 1) {
+                for nx in (x - r).max(0)..=(x + r).min(width as isize - 1) {
+                    let b = components[ny as usize * width + nx as usize];
+                    if b > a && agree(a as usize, b as usize) {
+                        let (ra, rb) =
+                            (find(&mut parent, a as usize), find(&mut parent, b as usize));
+                        if ra != rb {
+                            parent[ra.max(rb)] = ra.min(rb);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    // Sizes of merged groups, then renumber the large ones in raster order.
+    let mut group_size = vec![0usize; count + 1];
+    for (l, &size) in sizes.iter().enumerate().skip(1) {
+        let root = find(&mut parent, l);
+        group_size[root] += size;
+    }
+    let mut new_id: HashMap<usize, u32> = HashMap::new();
+    let mut labels = vec![0u32; components.len()];
+    let mut acc: Vec<(usize, Vector3<f64>, [usize; 4])> = Vec::new();
+    for (i, &l) in components.iter().enumerate() {
+        if l == 0 {
+            continue;
+        }
+        let root = find(&mut parent, l as usize);
+        if group_size[root] < config.min_region_px {
+            continue;
+        }
+        let next = new_id.len() as u32 + 1;
+        let id = *new_id.entry(root).or_insert(next);
+        if id as usize > acc.len() {
+            acc.push((0, Vector3::zeros(), [usize::MAX, usize::MAX, 0, 0]));
+        }
+        let (x, y) = (i % width, i / width);
+        let entry = &mut acc[id as usize - 1];
+        entry.0 += 1;
+        entry.1 += motion[i].expect("moving pixels have motion");
+        entry.2 = [
+            entry.2[0].min(x),
+            entry.2[1].min(y),
+            entry.2[2].max(x),
+            entry.2[3].max(y),
+        ];
+        labels[i] = id;
+    }
+    let instances = acc
+        .into_iter()
+        .enumerate()
+        .map(|(k, (pixels, sum, bbox))| {
+            let m = sum / pixels as f64;
+            SegmentInstance {
+                id: k as u32 + 1,
+                pixels,
+                mean_motion_m: [m.x, m.y, m.z],
+                bbox,
+            }
+        })
+        .collect();
+    Ok(Segmentation {
+        width,
+        height,
+        labels,
+        instances,
+    })
+}
+
+/// Pixel-level scores: moving (label > 0) against object (id > 0).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PixelScores {
+    /// Predicted moving and ground-truth object.
+    pub true_positives: u64,
+    /// Predicted moving, ground-truth background.
+    pub false_positives: u64,
+    /// Predicted background, ground-truth object.
+    pub false_negatives: u64,
+    /// TP / (TP + FP); `None` without predicted pixels.
+    pub precision: Option<f64>,
+    /// TP / (TP + FN); `None` without ground-truth object pixels.
+    pub recall: Option<f64>,
+}
+
+/// Instance-level scores: one-to-one matches with IoU ≥ the threshold.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InstanceScores {
+    /// Predicted instances (with at least one evaluated pixel).
+    pub predicted: usize,
+    /// Ground-truth instances (with at least one evaluated pixel).
+    pub ground_truth: usize,
+    /// Matched pairs.
+    pub matched: usize,
+    /// matched / predicted; `None` without predictions.
+    pub precision: Option<f64>,
+    /// matched / ground_truth; `None` without ground-truth instances.
+    pub recall: Option<f64>,
+    /// Mean IoU of the matched pairs; `None` without matches.
+    pub mean_matched_iou: Option<f64>,
+}
+
+/// Pixel- and instance-level precision/recall of a segmentation.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PrecisionRecall {
+    /// IoU threshold of an instance match.
+    pub iou_threshold: f64,
+    /// Pixel level.
+    pub pixel: PixelScores,
+    /// Instance level.
+    pub instance: InstanceScores,
+}
+
+fn ratio(num: u64, den: u64) -> Option<f64> {
+    (den > 0).then(|| num as f64 / den as f64)
+}
+
+/// Precision and recall of predicted instance labels (0 = background) against a ground-truth
+/// object map (KITTI `obj_map`: 0 = background, k > 0 = object k), over the pixels where
+/// `valid` is true (all without a mask).
+///
+/// Pixel level: label > 0 vs id > 0. Instance level: IoU(a, b) = |a ∩ b| / |a ∪ b| over the
+/// evaluated pixels; pairs with IoU ≥ `iou_threshold` (commonly 0.5) are matched one-to-one,
+/// greedily by decreasing IoU.
+///
+/// Errors: mis-sized or empty inputs, a threshold outside (0, 1].
+pub fn precision_recall(
+    pred_labels: &[u32],
+    gt_obj_map: &[u32],
+    width: usize,
+    height: usize,
+    valid: Option<&[bool]>,
+    iou_threshold: f64,
+) -> Result<PrecisionRecall> {
+    let n = check::pixel_count("segmentation", width, height)?;
+    check::len("predicted labels", pred_labels.len(), n)?;
+    check::len("ground-truth object map", gt_obj_map.len(), n)?;
+    if let Some(valid) = valid {
+        check::len("validity mask", valid.len(), n)?;
+    }
+    if !(iou_threshold > 0.0 && iou_threshold <= 1.0) {
+        return Err(EvalError::Invalid {
+            what: "IoU threshold",
+            reason: format!("must be in (0, 1], got {iou_threshold}"),
+        });
+    }
+    let (mut tp, mut fp, mut fn_) = (0u64, 0u64, 0u64);
+    let mut pred_area: HashMap<u32, u64> = HashMap::new();
+    let mut gt_area: HashMap<u32, u64> = HashMap::new();
+    let mut overlap: HashMap<(u32, u32), u64> = HashMap::new();
+    for i in (0..n).filter(|&i| valid.is_none_or(|v| v[i])) {
+        let (p, g) = (pred_labels[i], gt_obj_map[i]);
+        match (p > 0, g > 0) {
+            (true, true) => tp += 1,
+            (true, false) => fp += 1,
+            (false, true) => fn_ += 1,
+            (false, false) => {}
+        }
+        if p > 0 {
+            *pred_area.entry(p).or_default() += 1;
+        }
+        if g > 0 {
+            *gt_area.entry(g).or_default() += 1;
+        }
+        if p > 0 && g > 0 {
+            *overlap.entry((p, g)).or_default() += 1;
+        }
+    }
+    let mut pairs: Vec<(f64, u32, u32)> = overlap
+        .iter()
+        .map(|(&(p, g), &inter)| {
+            let union = pred_area[&p] + gt_area[&g] - inter;
+            (inter as f64 / union as f64, p, g)
+        })
+        .filter(|&(iou, _, _)| iou >= iou_threshold)
+        .collect();
+    pairs.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let (mut used_p, mut used_g) = (Vec::new(), Vec::new());
+    let mut ious = Vec::new();
+    for (iou, p, g) in pairs {
+        if !used_p.contains(&p) && !used_g.contains(&g) {
+            used_p.push(p);
+            used_g.push(g);
+            ious.push(iou);
+        }
+    }
+    let matched = ious.len();
+    let (predicted, ground_truth) = (pred_area.len(), gt_area.len());
+    Ok(PrecisionRecall {
+        iou_threshold,
+        pixel: PixelScores {
+            true_positives: tp,
+            false_positives: fp,
+            false_negatives: fn_,
+            precision: ratio(tp, tp + fp),
+            recall: ratio(tp, tp + fn_),
+        },
+        instance: InstanceScores {
+            predicted,
+            ground_truth,
+            matched,
+            precision: ratio(matched as u64, predicted as u64),
+            recall: ratio(matched as u64, ground_truth as u64),
+            mean_matched_iou: (matched > 0).then(|| ious.iter().sum::<f64>() / matched as f64),
+        },
+    })
+}
