@@ -136,10 +136,20 @@ fn nearby_regions_with_agreeing_motion_merge() {
 #[test]
 fn connectivity() {
     let mask = [true, false, false, false, true, false, false, false, true];
-    assert_eq!(connected_components(&mask, 3, 3, Connectivity::Eight).1, 1);
-    let (labels, n) = connected_components(&mask, 3, 3, Connectivity::Four);
+    assert_eq!(
+        connected_components(&mask, 3, 3, Connectivity::Eight)
+            .unwrap()
+            .1,
+        1
+    );
+    let (labels, n) = connected_components(&mask, 3, 3, Connectivity::Four).unwrap();
     assert_eq!(n, 3);
     assert_eq!(labels, vec![1, 0, 0, 0, 2, 0, 0, 0, 3]);
+    let r = connected_components(&mask, 4, 3, Connectivity::Four);
+    assert!(
+        matches!(r, Err(EvalError::SizeMismatch { what: "mask", .. })),
+        "{r:?}"
+    );
 }
 
 /// pred [1 1 0 0 / 2 2 0 3], gt [1 1 1 0 / 0 2 0 0].

@@ -137,14 +137,16 @@ pub fn residual_motion_3d(
 
 /// Connected components of `mask` (`width × height`, row-major): labels 1…count in raster
 /// order of each component's first pixel, 0 outside the mask. Returns (labels, count).
-/// `mask.len()` must be `width·height`.
+///
+/// Errors: an empty image, `mask.len() ≠ width·height`.
 pub fn connected_components(
     mask: &[bool],
     width: usize,
     height: usize,
     connectivity: Connectivity,
-) -> (Vec<u32>, u32) {
-    assert_eq!(mask.len(), width * height, "mask size");
+) -> Result<(Vec<u32>, u32)> {
+    let n = check::pixel_count("mask", width, height)?;
+    check::len("mask", mask.len(), n)?;
     let offsets: &[(isize, isize)] = match connectivity {
         Connectivity::Four => &[(-1, 0), (1, 0), (0, -1), (0, 1)],
         Connectivity::Eight => &[
@@ -183,7 +185,7 @@ pub fn connected_components(
             }
         }
     }
-    (labels, count)
+    Ok((labels, count))
 }
 
 fn find(parent: &mut [usize], mut a: usize) -> usize {
@@ -217,7 +219,7 @@ pub fn segment_residual_flow(
             })
         })
         .collect();
-    let (components, count) = connected_components(&moving, width, height, config.connectivity);
+    let (components, count) = connected_components(&moving, width, height, config.connectivity)?;
     let count = count as usize;
 
     // Mean motion and size of each component (index = label).

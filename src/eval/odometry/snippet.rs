@@ -11,6 +11,11 @@
 //!
 //! and reports the mean ± population standard deviation (`np.std`) over snippets. Stereo
 //! gives metric scale, so the same error with s = 1 is reported too.
+//!
+//! Positions are camera centres in the first camera's frame, as in SfMLearner's ground-truth
+//! snippet files. monodepth2's re-implementation differs in two details that are *not*
+//! reproduced: its `dump_xyz` multiplies the relative matrices as given (not their inverses),
+//! and it also scores the shorter snippets at the end of a sequence.
 
 use nalgebra::{Isometry3, Vector3};
 use serde::{Deserialize, Serialize};
