@@ -17,7 +17,7 @@ pub enum ResizeMode {
 
 impl ResizeMode {
     /// Input coordinate sampled by output coordinate `dst` when resizing `src_len → dst_len`.
-    pub fn source_coordinate(self, dst: usize, src_len: usize, dst_len: usize) -> f64 {
+    pub(crate) fn source_coordinate(self, dst: usize, src_len: usize, dst_len: usize) -> f64 {
         let max = (src_len - 1) as f64;
         let x = match self {
             ResizeMode::HalfPixel => (dst as f64 + 0.5) * src_len as f64 / dst_len as f64 - 0.5,
@@ -30,8 +30,10 @@ impl ResizeMode {
 
 /// Bilinear resize of one row-major channel `src` (`src_w × src_h`) to `dst_w × dst_h`,
 /// sample positions as [`ResizeMode`], no anti-aliasing (as `cv2.resize` with
-/// `INTER_LINEAR`). Sizes must be non-zero and `src.len() == src_w·src_h` (checked by callers).
-pub fn resize_bilinear(
+/// `INTER_LINEAR`). Sizes must be non-zero and `src.len() == src_w·src_h`: callers check this
+/// (use [`resize_flow`](super::flow::resize_flow) or
+/// [`resize_disparity`](super::disparity::resize_disparity) from outside).
+pub(crate) fn resize_bilinear(
     src: &[f32],
     src_w: usize,
     src_h: usize,
