@@ -162,7 +162,7 @@ where
             let a: f64 = analytic[i].iter().zip(&dir).map(|(g, d)| g * d).sum();
             let r = rel(a, numeric);
             worst.checked += 1;
-            if !(r <= opts.tol) {
+            if r.is_nan() || r > opts.tol {
                 return Err(fail(i, e, a, numeric));
             }
             worst.max_rel_error = worst.max_rel_error.max(r);

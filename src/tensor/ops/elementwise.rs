@@ -395,7 +395,7 @@ impl<T: Element> BinaryOp<T> {
             out_shape: &[usize],
         ) -> std::borrow::Cow<'a, [T]> {
             let t = t.as_ref().expect("binary backward: saved input missing");
-            if t.shape() == &out_shape[..] {
+            if t.shape() == out_shape {
                 std::borrow::Cow::Borrowed(t.data())
             } else {
                 std::borrow::Cow::Owned(super::reduce::expand_values(t, out_shape))
