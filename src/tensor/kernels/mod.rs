@@ -1,0 +1,6 @@
+//! Slice-level compute kernels shared by the ops (convolution lowering, pooling, sampling, …).
+pub mod conv;
+pub mod norm;
+pub mod pool;
+pub mod resize;
+pub mod sample;
