@@ -215,5 +215,5 @@ pub fn depth_to_disparity<T: Element>(
 ) -> Tensor<T> {
     let n = depth.shape()[0];
     let fb = per_batch::<T>(focal_baseline, n, "depth_to_disparity");
-    fb.div(&depth.minimum_scalar(max_depth))
+    fb.div(&depth.clamp(f64::NEG_INFINITY, max_depth))
 }

@@ -80,7 +80,10 @@ pub fn project<T: Element>(points: &Tensor<T>, k: &Tensor<T>, z_min: f64) -> Ten
     let [n, c, m] = points.dims::<3>("project");
     assert_eq!(c, 3, "project: points must be (N,3,M)");
     let k = k_for_batch(k, n, "project");
-    let z = points.narrow(1, 2, 1).maximum_scalar(z_min);
+    // clamp from below (gradient passes on the closed interval, as PyTorch's clamp(min));
+    // written as `clamp` because the engine's `maximum_scalar` cannot back-propagate into a
+    // broadcast rank-0 operand yet
+    let z = points.narrow(1, 2, 1).clamp(z_min, f64::INFINITY);
     let xy = points.narrow(1, 0, 2).div(&z);
     let homog = Tensor::cat(&[&xy, &Tensor::ones(&[n, 1, m])], 1);
     k.narrow(1, 0, 2).matmul(&homog)

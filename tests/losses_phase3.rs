@@ -1,0 +1,525 @@
+//! The multi-scale objective end to end: the PyTorch vectors of `phase3_loss.json` (ResFlowNet
+//! input, masks per scale, every term, the loss and its gradients w.r.t. the pose and the four
+//! residual flows), a central-difference check of the whole objective in f64, and the phase
+//! settings, `detach_input` and swapped terms.
+
+use resflow::geometry::{MaskConfig, validity_mask};
+use resflow::losses::{
+    DepthAwareSmoothness, FirstOrderSmoothness, FramePair, Lambda, LossConfig, MultiScaleLoss,
+    Photometric, TotalMask, depth_aware_smoothness, first_order_smoothness, masked_mean,
+    multi_scale_loss, phase3_loss, resflownet_input, total_flow, total_warping_loss, warping_loss,
+};
+use resflow::tensor::{Element, GradcheckOptions, Tensor, gradcheck};
+use serde_json::Value;
+
+// ----- fixture helpers -------------------------------------------------------------------
+
+fn fixture() -> Value {
+    let path = format!(
+        "{}/tests/fixtures/torch/phase3_loss.json",
+        env!("CARGO_MANIFEST_DIR")
+    );
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    v["cases"][0].clone()
+}
+
+fn values(t: &Value) -> Vec<f64> {
+    t["data"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+fn tensor<T: Element>(t: &Value) -> Tensor<T> {
+    let shape: Vec<usize> = t["shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap() as usize)
+        .collect();
+    // inputs are exact f32 decimals: cast through f32 so f64 runs see the same values
+    let v: Vec<f64> = values(t).iter().map(|&x| x as f32 as f64).collect();
+    Tensor::from_f64s(&v, &shape)
+}
+
+fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = 0.0f64;
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let e = (g - w).abs() / (atol + rtol * w.abs());
+        assert!(
+            e <= 1.0,
+            "{what}[{i}]: got {g}, want {w} (rtol {rtol}, atol {atol})"
+        );
+        worst = worst.max(e);
+    }
+    eprintln!("{what}: worst error {worst:.3} of tolerance (rtol {rtol}, atol {atol})");
+}
+
+/// The fixture's inputs in element type `T`.
+struct Inputs<T: Element> {
+    tgt: Tensor<T>,
+    src: Tensor<T>,
+    depth_t: Tensor<T>,
+    depth_s: Tensor<T>,
+    pose: Tensor<T>,
+    k: Tensor<T>,
+    res: Vec<Tensor<T>>,
+}
+
+impl<T: Element> Inputs<T> {
+    fn load(c: &Value) -> Self {
+        let i = &c["inputs"];
+        Inputs {
+            tgt: tensor(&i["tgt"]),
+            src: tensor(&i["src"]),
+            depth_t: tensor(&i["depth_t"]),
+            depth_s: tensor(&i["depth_s"]),
+            pose: tensor(&i["pose"]),
+            k: tensor(&i["K"]),
+            res: (0..4)
+                .map(|s| tensor(&i[format!("res_flow_s{s}")]))
+                .collect(),
+        }
+    }
+
+    fn pair<'a>(&'a self, pose: &'a Tensor<T>) -> FramePair<'a, T> {
+        FramePair {
+            tgt: &self.tgt,
+            src: &self.src,
+            depth_t: &self.depth_t,
+            depth_s: &self.depth_s,
+            pose,
+            k: &self.k,
+        }
+    }
+}
+
+/// The reference pipeline: `rigid_stage` then `phase3_loss` reusing its scale-0 flows.
+fn run<T: Element>(
+    inp: &Inputs<T>,
+    pose: &Tensor<T>,
+    res: &[Tensor<T>],
+    cfg: &LossConfig,
+) -> MultiScaleLoss<T> {
+    let pair = inp.pair(pose);
+    let stage = resflownet_input(&pair, &Photometric::default(), cfg, false);
+    multi_scale_loss(
+        &pair,
+        Some(res),
+        Some(&stage),
+        cfg,
+        &Photometric::default(),
+        &DepthAwareSmoothness,
+    )
+}
+
+// ----- PyTorch vectors -------------------------------------------------------------------
+
+#[test]
+fn torch_phase3_loss() {
+    let c = fixture();
+    let p = &c["params"];
+    // the fixture's settings, set explicitly (they are also our phase-3 defaults)
+    let cfg = LossConfig {
+        lambda: Lambda {
+            rig: p["lambda"]["rig"].as_f64().unwrap(),
+            tot: p["lambda"]["tot"].as_f64().unwrap(),
+            das: p["lambda"]["das"].as_f64().unwrap(),
+        },
+        total_mask: TotalMask::Total,
+        num_scales: p["num_scales"].as_u64().unwrap() as usize,
+        mask: MaskConfig {
+            gamma1: 0.01,
+            gamma2: 0.5,
+            out_of_image: true,
+        },
+        ..LossConfig::phase3()
+    };
+    assert_eq!(cfg, LossConfig::phase3());
+    assert_eq!(p["warp_padding"], "zeros");
+
+    let inp = Inputs::<f32>::load(&c);
+    let pose = inp.pose.detach().requires_grad();
+    let res: Vec<Tensor<f32>> = inp.res.iter().map(|r| r.detach().requires_grad()).collect();
+    let pair = inp.pair(&pose);
+    let stage = resflownet_input(&pair, &Photometric::default(), &cfg, false);
+    let o = &c["outputs"];
+    // inputs in [0,1], flows up to a few px, errors < 1: absolute 2e-5 covers f32 cancellation
+    assert_close(
+        "resflownet_input",
+        &stage.input.to_f64_vec(),
+        &values(&o["resflownet_input"]),
+        1e-5,
+        2e-5,
+    );
+    assert_close(
+        "fwd_rigid_flow_s0",
+        &stage.fwd_flow.to_f64_vec(),
+        &values(&o["fwd_rigid_flow_s0"]),
+        1e-5,
+        1e-5,
+    );
+    assert_close(
+        "bwd_rigid_flow_s0",
+        &stage.bwd_flow.to_f64_vec(),
+        &values(&o["bwd_rigid_flow_s0"]),
+        1e-5,
+        1e-5,
+    );
+
+    let out = multi_scale_loss(
+        &pair,
+        Some(&res),
+        Some(&stage),
+        &cfg,
+        &Photometric::default(),
+        &DepthAwareSmoothness,
+    );
+    for t in &out.scales {
+        let s = t.scale;
+        let m = |name: &str| values(&o[format!("{name}_s{s}")]);
+        // every mask decision is ≥ 5e-4 from flipping in the fixture: masks match exactly
+        assert_eq!(
+            t.mask_rig_fwd.to_f64_vec(),
+            m("mask_rig_fwd"),
+            "mask_rig_fwd s{s}"
+        );
+        assert_eq!(
+            t.mask_rig_bwd.to_f64_vec(),
+            m("mask_rig_bwd"),
+            "mask_rig_bwd s{s}"
+        );
+        assert_eq!(
+            t.mask_tot_fwd.as_ref().unwrap().to_f64_vec(),
+            m("mask_tot_fwd"),
+            "mask_tot_fwd s{s}"
+        );
+        assert_eq!(
+            t.mask_tot_bwd.as_ref().unwrap().to_f64_vec(),
+            m("mask_tot_bwd"),
+            "mask_tot_bwd s{s}"
+        );
+        let term = |name: &str| values(&o[format!("{name}{s}")]);
+        assert_close(
+            &format!("rig{s}"),
+            &[t.rig.item() as f64],
+            &term("rig"),
+            1e-5,
+            0.0,
+        );
+        assert_close(
+            &format!("tot{s}"),
+            &[t.tot.as_ref().unwrap().item() as f64],
+            &term("tot"),
+            1e-5,
+            0.0,
+        );
+        assert_close(
+            &format!("das{s}"),
+            &[t.das.as_ref().unwrap().item() as f64],
+            &term("das"),
+            1e-5,
+            0.0,
+        );
+    }
+    assert_close(
+        "loss",
+        &[out.loss.item() as f64],
+        &values(&o["loss"]),
+        1e-5,
+        0.0,
+    );
+    let logged = out.values();
+    assert_eq!(logged.len(), 13);
+    assert_eq!(logged.last().unwrap().0, "loss");
+
+    out.loss.backward();
+    let g = &c["grads"];
+    assert_close(
+        "grad_pose",
+        &pose.grad().unwrap().to_f64_vec(),
+        &values(&g["grad_pose"]),
+        1e-4,
+        1e-4,
+    );
+    for (s, r) in res.iter().enumerate() {
+        assert_close(
+            &format!("grad_res_flow_s{s}"),
+            &r.grad().unwrap().to_f64_vec(),
+            &values(&g[format!("grad_res_flow_s{s}")]),
+            1e-4,
+            1e-6,
+        );
+    }
+}
+
+#[test]
+fn recomputing_scale_zero_equals_reusing_the_rigid_stage() {
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let cfg = LossConfig::phase3();
+    let reused = run(&inp, &inp.pose, &inp.res, &cfg).loss.item();
+    let recomputed = phase3_loss(&inp.pair(&inp.pose), &inp.res, None)
+        .loss
+        .item();
+    assert!(
+        (reused - recomputed).abs() < 1e-12,
+        "{reused} vs {recomputed}"
+    );
+    // and the f64 value agrees with the reference (computed in f64 from the same inputs)
+    let want = values(&c["outputs"]["loss"])[0];
+    assert!(
+        (reused - want).abs() < 1e-10 * want.abs(),
+        "{reused} vs {want}"
+    );
+}
+
+// ----- gradient of the whole objective ---------------------------------------------------
+
+#[test]
+fn phase3_objective_gradient() {
+    // f64 central differences through pose → rigid flows (4 scales) → warps, SSIM, masks,
+    // smoothness. The fixture's inputs are used because every mask decision there is ≥ 5e-4
+    // from flipping (ε = 1e-6 cannot flip a mask). Full check for the pose, 6 random
+    // directions for each residual flow.
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let cfg = LossConfig::phase3();
+    let f = |x: &[Tensor<f64>]| run(&inp, &x[0], &x[1..5], &cfg).loss;
+    let mut xs = vec![inp.pose.clone()];
+    xs.extend(inp.res.iter().cloned());
+    let r = gradcheck(|x| f(x), &xs, &GradcheckOptions::directional(6)).unwrap();
+    eprintln!("phase-3 objective, directional: {r:?}");
+    let pose_only = |x: &[Tensor<f64>]| {
+        let mut all = vec![x[0].clone()];
+        all.extend(inp.res.iter().cloned());
+        f(&all)
+    };
+    let r = gradcheck(
+        pose_only,
+        std::slice::from_ref(&inp.pose),
+        &GradcheckOptions::default(),
+    )
+    .unwrap();
+    eprintln!("phase-3 objective, w.r.t. the pose: {r:?}");
+}
+
+// ----- phases, detach_input, swapped terms -----------------------------------------------
+
+#[test]
+fn phase_settings() {
+    assert_eq!(
+        LossConfig::phase(1).lambda,
+        Lambda {
+            rig: 0.2,
+            tot: 0.0,
+            das: 0.0
+        }
+    );
+    assert_eq!(
+        LossConfig::phase(2).lambda,
+        Lambda {
+            rig: 0.0,
+            tot: 1.0,
+            das: 0.2
+        }
+    );
+    assert_eq!(
+        LossConfig::phase(3).lambda,
+        Lambda {
+            rig: 0.1,
+            tot: 1.0,
+            das: 0.2
+        }
+    );
+    assert_eq!(LossConfig::phase(2).total_mask, TotalMask::Rigid);
+    assert_eq!(LossConfig::phase(3).total_mask, TotalMask::Total);
+
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+
+    // phase 1: no residual flows, only L_rig, weighted 0.2
+    let pose = inp.pose.detach().requires_grad();
+    let pair = inp.pair(&pose);
+    let p1 = multi_scale_loss(
+        &pair,
+        None,
+        None,
+        &LossConfig::phase1(),
+        &Photometric::default(),
+        &DepthAwareSmoothness,
+    );
+    let sum_rig: f64 = p1.scales.iter().map(|t| t.rig.item()).sum();
+    assert!((p1.loss.item() - 0.2 * sum_rig).abs() < 1e-12);
+    assert!(p1.scales.iter().all(|t| t.tot.is_none() && t.das.is_none()));
+    p1.loss.backward();
+    assert!(pose.grad().unwrap().data().iter().any(|g| *g != 0.0));
+
+    // phase 2: L_tot masked by M^rig; L_rig (λ = 0) only logged, off the graph
+    let pose = inp.pose.detach().requires_grad();
+    let pair = inp.pair(&pose);
+    let p2 = multi_scale_loss(
+        &pair,
+        Some(&inp.res),
+        None,
+        &LossConfig::phase2(),
+        &Photometric::default(),
+        &DepthAwareSmoothness,
+    );
+    let t0 = &p2.scales[0];
+    assert!(t0.mask_tot_fwd.is_none() && !t0.rig.needs_grad());
+    let rf = inp.res[0].narrow(0, 0, 1);
+    let rb = inp.res[0].narrow(0, 1, 1);
+    let pe = Photometric::default();
+    let want = 0.5
+        * (total_warping_loss(
+            &inp.tgt,
+            &inp.src,
+            &t0.fwd_rigid_flow,
+            &rf,
+            &t0.mask_rig_fwd,
+            &pe,
+            resflow::geometry::WARP_PADDING,
+        )
+        .item()
+            + total_warping_loss(
+                &inp.src,
+                &inp.tgt,
+                &t0.bwd_rigid_flow,
+                &rb,
+                &t0.mask_rig_bwd,
+                &pe,
+                resflow::geometry::WARP_PADDING,
+            )
+            .item());
+    assert!((t0.tot.as_ref().unwrap().item() - want).abs() < 1e-12);
+    // phase 3 masks L_tot with M^tot instead — a different number on this pair
+    let p3 = phase3_loss(&pair, &inp.res, None);
+    let m = validity_mask(
+        &total_flow(&t0.fwd_rigid_flow, &rf),
+        &total_flow(&t0.bwd_rigid_flow, &rb),
+        &MaskConfig::default(),
+    );
+    assert_eq!(
+        p3.scales[0].mask_tot_fwd.as_ref().unwrap().to_vec(),
+        m.to_vec()
+    );
+    assert!(m.to_vec() != t0.mask_rig_fwd.to_vec());
+    // L_das at scale s carries 1/2^s
+    let ds = resflow::geometry::pyramid(&inp.depth_t, 4);
+    let ss = resflow::geometry::pyramid(&inp.depth_s, 4);
+    for t in &p3.scales {
+        let s = t.scale;
+        let r = &inp.res[s];
+        let want = 0.5
+            * (depth_aware_smoothness(&r.narrow(0, 0, 1), &ds[s]).item()
+                + depth_aware_smoothness(&r.narrow(0, 1, 1), &ss[s]).item())
+            / f64::powi(2.0, s as i32);
+        assert!((t.das.as_ref().unwrap().item() - want).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn detach_input_cuts_only_the_resflownet_input() {
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let cfg = LossConfig::phase3();
+    let mut grads = Vec::new();
+    for detach in [false, true] {
+        let pose = inp.pose.detach().requires_grad();
+        let pair = inp.pair(&pose);
+        let stage = resflownet_input(&pair, &Photometric::default(), &cfg, detach);
+        assert_eq!(stage.input.shape(), &[2, 12, 24, 32]);
+        assert_eq!(stage.input.needs_grad(), !detach);
+        assert!(stage.fwd_flow.needs_grad() && stage.fwd_error.needs_grad());
+        // a stand-in for ResFlowNet: residual flows that depend on its input
+        let res: Vec<Tensor<f64>> = (0..4)
+            .map(|s| {
+                let f = 1 << s;
+                let x = stage.input.narrow(1, 9, 2); // the rigid-flow channels
+                let x = if s == 0 { x } else { x.avg_pool2d(f, f) };
+                &x * 0.1
+            })
+            .collect();
+        let out = multi_scale_loss(
+            &pair,
+            Some(&res),
+            Some(&stage),
+            &cfg,
+            &Photometric::default(),
+            &DepthAwareSmoothness,
+        );
+        out.loss.backward();
+        grads.push(pose.grad().unwrap().to_vec());
+    }
+    // with the input detached, PoseNet loses the path through the residual flows
+    assert!(
+        grads[0]
+            .iter()
+            .zip(&grads[1])
+            .any(|(a, b)| (a - b).abs() > 1e-6)
+    );
+}
+
+#[test]
+fn terms_can_be_swapped() {
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let pair = inp.pair(&inp.pose);
+    let cfg = LossConfig::phase3();
+    // a plain L1 photometric closure and the first-order smoothness
+    let l1 = |a: &Tensor<f64>, b: &Tensor<f64>| a.sub(b).abs().mean_axes(&[1], true);
+    let out = multi_scale_loss(
+        &pair,
+        Some(&inp.res),
+        None,
+        &cfg,
+        &l1,
+        &FirstOrderSmoothness,
+    );
+    let t0 = &out.scales[0];
+    let rf = inp.res[0].narrow(0, 0, 1);
+    let rb = inp.res[0].narrow(0, 1, 1);
+    let ff = total_flow(&t0.fwd_rigid_flow, &rf);
+    let bf = total_flow(&t0.bwd_rigid_flow, &rb);
+    let pad = cfg.padding;
+    let tot = 0.5
+        * (warping_loss(
+            &inp.tgt,
+            &inp.src,
+            &ff,
+            t0.mask_tot_fwd.as_ref().unwrap(),
+            &l1,
+            pad,
+        )
+        .item()
+            + warping_loss(
+                &inp.src,
+                &inp.tgt,
+                &bf,
+                t0.mask_tot_bwd.as_ref().unwrap(),
+                &l1,
+                pad,
+            )
+            .item());
+    assert!((t0.tot.as_ref().unwrap().item() - tot).abs() < 1e-12);
+    let das = 0.5
+        * (first_order_smoothness(&rf, &inp.tgt).item()
+            + first_order_smoothness(&rb, &inp.src).item());
+    assert!((t0.das.as_ref().unwrap().item() - das).abs() < 1e-12);
+    // a closure smoothness too
+    let zero = |f: &Tensor<f64>, _d: &Tensor<f64>, _i: &Tensor<f64>| f.sum() * 0.0;
+    let out2 = multi_scale_loss(&pair, Some(&inp.res), None, &cfg, &l1, &zero);
+    assert!(
+        out2.scales
+            .iter()
+            .all(|t| t.das.as_ref().unwrap().item() == 0.0)
+    );
+    // masked_mean is what normalises each direction
+    let (_, e) = resflow::losses::warp_error(&inp.tgt, &inp.src, &ff, &l1, pad);
+    let direct = masked_mean(&e, t0.mask_tot_fwd.as_ref().unwrap()).item();
+    assert!(direct > 0.0);
+}
