@@ -6,7 +6,7 @@
 //!   disparity ↔ depth.
 //! - [`projection`]: back-projection `Ω(D, p) = D(p)·K⁻¹p̃`, projection `π`, and the rigid
 //!   flow of Eq. 2.
-//! - [`warp`]: backward warping (the engine's fused bilinear `flow_warp`).
+//! - [`warp`](mod@warp): backward warping (the engine's fused bilinear `flow_warp`).
 //! - [`mask`]: the forward–backward validity mask of Eq. 4.
 //! - [`pyramid`](mod@pyramid): area-averaged image/depth pyramids and per-level intrinsics.
 //! - [`trig`]: differentiable `sin`/`cos` (custom ops; the engine has none).

@@ -265,7 +265,7 @@ fn weighted<R>(lambda: f64, f: impl FnOnce() -> R) -> R {
 /// The multi-scale objective (Eq. 8, SPEC §4–7; the reference's `phase3_loss` for any phase).
 ///
 /// Per scale `s < cfg.num_scales`: images and depths area-averaged by `2^s`
-/// ([`pyramid`]), `K_s = K/2^s`, rigid flows recomputed at that scale (scale 0 reuses
+/// ([`pyramid`](fn@crate::geometry::pyramid)), `K_s = K/2^s`, rigid flows recomputed at that scale (scale 0 reuses
 /// `rigid0` if given), and with `R_f`, `R_b` the residual flows of that scale
 /// (`residual_flows[s]`, `(2N,2,H/2^s,W/2^s)`, forward rows first):
 /// - `M^rig_f = validity_mask(F^rig_f, F^rig_b)`, `M^rig_b = validity_mask(F^rig_b, F^rig_f)`;

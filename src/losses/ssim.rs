@@ -39,7 +39,9 @@ pub fn reflect_pad1<T: Element>(x: &Tensor<T>) -> Tensor<T> {
 
 /// The 3×3 mean (÷9, stride 1, no padding) of `(N,C,H+2,W+2)` → `(N,C,H,W)`: separable sums of
 /// three shifted slices along W, then along H. Exact and differentiable (the engine's
-/// `narrow`/`add`), equal to `avg_pool2d(3, 1)`.
+/// `narrow`/`add`), equal to `avg_pool2d(3, 1)` — and, measured on a 4×3×128×416 f32 batch
+/// (forward + backward of the whole SSIM), no slower than the kernels' `pad2d(Reflect)` +
+/// `avg_pool2d(3, 1)`, so SSIM keeps this form.
 pub fn box_mean3<T: Element>(xp: &Tensor<T>) -> Tensor<T> {
     let [_, _, hp, wp] = xp.dims::<4>("box_mean3");
     assert!(hp >= 3 && wp >= 3, "box_mean3: input smaller than 3×3");
