@@ -25,4 +25,6 @@ pub use stereo::{
     HourglassPresqu, PsmNet, PsmNetConfig, PsmTrace, StereoNet, concat_cost_volume,
     disparity_regression, psmnet_loss,
 };
-pub use torchvision::{TorchvisionReport, load_torchvision_resnet50, torchvision_to_resflownet};
+pub use torchvision::{
+    TorchvisionReport, load_torchvision_resnet50, load_torchvision_state, torchvision_to_resflownet,
+};

@@ -67,6 +67,14 @@ pub fn load_torchvision_resnet50<T: Element>(
     path: impl AsRef<Path>,
 ) -> Result<TorchvisionReport, CheckpointError> {
     let (file, _) = read_safetensors::<T>(path.as_ref())?;
+    Ok(load_torchvision_state(net, file))
+}
+
+/// [`load_torchvision_resnet50`] from an in-memory state dict with torchvision names.
+pub fn load_torchvision_state<T: Element>(
+    net: &mut ResFlowNet<T>,
+    file: StateDict<T>,
+) -> TorchvisionReport {
     let ours = state_dict(net);
     let mut mapped: StateDict<T> = StateDict::new();
     let mut report = TorchvisionReport::default();
@@ -105,5 +113,5 @@ pub fn load_torchvision_resnet50<T: Element>(
         .filter(|k| !loaded.contains(k))
         .cloned()
         .collect();
-    Ok(report)
+    report
 }

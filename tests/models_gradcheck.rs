@@ -1,0 +1,89 @@
+//! Gradient checks in f64 through whole tiny networks (central differences along random
+//! directions vs the tape) w.r.t. the input — every layer's backward is on the path — and
+//! the cost volume's own backward exactly.
+
+use std::cell::RefCell;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use resflow::models::{
+    PoseNet, PoseNetConfig, PsmNet, PsmNetConfig, ResFlowNet, ResFlowNetConfig, concat_cost_volume,
+};
+use resflow::nn::Module;
+use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
+
+fn opts() -> GradcheckOptions {
+    GradcheckOptions {
+        tol: 1e-5,
+        ..GradcheckOptions::directional(3)
+    }
+}
+
+fn rand(shape: &[usize], seed: u64) -> Tensor<f64> {
+    Tensor::rand_uniform(shape, 0.0, 1.0, &mut ChaCha8Rng::seed_from_u64(seed))
+}
+
+#[test]
+fn cost_volume_backward_is_exact() {
+    let l = rand(&[2, 3, 2, 5], 1);
+    let r = rand(&[2, 3, 2, 5], 2);
+    let rep = gradcheck(
+        |x| concat_cost_volume(&x[0], &x[1], 7),
+        &[l, r],
+        &GradcheckOptions::default(),
+    )
+    .unwrap();
+    assert!(rep.max_rel_error < 1e-8);
+}
+
+#[test]
+fn posenet_input_gradient() {
+    let net = RefCell::new(PoseNet::<f64>::new(
+        PoseNetConfig::tiny(),
+        &mut ChaCha8Rng::seed_from_u64(0),
+    ));
+    let x = rand(&[2, 6, 12, 20], 3);
+    gradcheck(
+        |x| net.borrow_mut().forward(&x[0]).mul_scalar(100.0),
+        &[x],
+        &opts(),
+    )
+    .unwrap();
+}
+
+#[test]
+fn resflownet_input_gradient_in_training_mode() {
+    let mut n = ResFlowNet::<f64>::new(ResFlowNetConfig::tiny(), &mut ChaCha8Rng::seed_from_u64(0));
+    n.train();
+    let net = RefCell::new(n);
+    let x = rand(&[2, 12, 20, 28], 4);
+    gradcheck(
+        |x| {
+            let outs = net.borrow_mut().forward(&x[0]);
+            let parts: Vec<Tensor<f64>> = outs.iter().map(|o| o.reshape(&[o.numel()])).collect();
+            let refs: Vec<&Tensor<f64>> = parts.iter().collect();
+            Tensor::cat(&refs, 0)
+        },
+        &[x],
+        &opts(),
+    )
+    .unwrap();
+}
+
+#[test]
+fn psmnet_input_gradient_in_training_mode() {
+    let mut n = PsmNet::<f64>::new(PsmNetConfig::tiny(), &mut ChaCha8Rng::seed_from_u64(0));
+    n.train();
+    let net = RefCell::new(n);
+    let l = rand(&[1, 3, 32, 64], 5);
+    let r = rand(&[1, 3, 32, 64], 6);
+    gradcheck(
+        |x| {
+            let outs = net.borrow_mut().forward(&x[0], &x[1]);
+            Tensor::cat(&outs.iter().collect::<Vec<_>>(), 1)
+        },
+        &[l, r],
+        &opts(),
+    )
+    .unwrap();
+}

@@ -1,0 +1,133 @@
+//! Output shapes at several input sizes, including sizes that are not multiples of 64
+//! (ResFlowNet, PoseNet) or that make PSMNet's SPP pools clamp; plus the input checks.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use resflow::models::{
+    PoseNet, PoseNetConfig, PsmNet, PsmNetConfig, ResFlowNet, ResFlowNetConfig, bench,
+};
+use resflow::nn::Module;
+use resflow::tensor::{Tensor, no_grad};
+
+fn rng() -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(0)
+}
+
+fn input(shape: &[usize]) -> Tensor<f32> {
+    Tensor::rand_uniform(shape, 0.0, 1.0, &mut ChaCha8Rng::seed_from_u64(1))
+}
+
+#[test]
+fn posenet_gives_one_pose_per_sample_at_any_size() {
+    let mut net = PoseNet::<f32>::new(PoseNetConfig::small(), &mut rng());
+    for (n, h, w) in [(1, 64, 64), (2, 13, 21), (3, 128, 416), (1, 1, 1)] {
+        let y = no_grad(|| net.forward(&input(&[n, 6, h, w])));
+        assert_eq!(y.shape(), &[n, 6], "input {h}x{w}");
+        assert!(y.all_finite());
+    }
+}
+
+#[test]
+fn resflownet_flows_have_the_four_scales_at_sizes_not_divisible_by_64() {
+    let mut net = ResFlowNet::<f32>::new(ResFlowNetConfig::tiny(), &mut rng());
+    net.eval();
+    let ceil = |n: usize, k: usize| n.div_ceil(k);
+    for (n, h, w) in [
+        (1, 64, 64),
+        (2, 28, 44),
+        (1, 13, 21),
+        (1, 100, 37),
+        (1, 1, 1),
+    ] {
+        let outs = no_grad(|| net.forward(&input(&[n, 12, h, w])));
+        assert_eq!(outs.len(), 4);
+        for (s, o) in outs.iter().enumerate() {
+            let k = 1 << s;
+            assert_eq!(
+                o.shape(),
+                &[n, 2, ceil(h, k), ceil(w, k)],
+                "input {h}x{w}, scale 1/{k}"
+            );
+            assert!(o.all_finite());
+        }
+    }
+    // training mode (batch statistics) at an odd size
+    net.train();
+    let outs = net.forward(&input(&[2, 12, 36, 52]));
+    assert_eq!(outs[3].shape(), &[2, 2, 5, 7]);
+    resflow::tensor::clear_tape::<f32>();
+}
+
+#[test]
+fn resflownet_small_preset_runs_at_the_teaching_size() {
+    let mut net = ResFlowNet::<f32>::new(ResFlowNetConfig::small(), &mut rng());
+    net.eval();
+    let outs = no_grad(|| net.forward(&input(&[1, 12, 64, 208])));
+    assert_eq!(outs[0].shape(), &[1, 2, 64, 208]);
+    assert_eq!(outs[3].shape(), &[1, 2, 8, 26]);
+}
+
+#[test]
+fn psmnet_gives_one_disparity_per_hourglass_in_training_and_one_in_eval() {
+    let mut net = PsmNet::<f32>::new(PsmNetConfig::tiny(), &mut rng());
+    for (h, w) in [(32, 64), (16, 32), (48, 80)] {
+        net.eval();
+        let d = no_grad(|| net.forward(&input(&[1, 3, h, w]), &input(&[1, 3, h, w])));
+        assert_eq!(d.len(), 1);
+        assert_eq!(d[0].shape(), &[1, 1, h, w]);
+        let (lo, hi) = d[0]
+            .data()
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
+        assert!(
+            lo >= 0.0 && hi <= 15.0,
+            "disparity in [0, maxdisp-1]: {lo} {hi}"
+        );
+    }
+    net.train();
+    let d = no_grad(|| net.forward(&input(&[2, 3, 32, 64]), &input(&[2, 3, 32, 64])));
+    assert_eq!(d.len(), 3);
+    assert!(d.iter().all(|x| x.shape() == [2, 1, 32, 64]));
+}
+
+#[test]
+fn psmnet_small_preset_runs_at_208x64() {
+    let mut net = PsmNet::<f32>::new(PsmNetConfig::small(), &mut rng());
+    net.eval();
+    let d = no_grad(|| net.forward(&input(&[1, 3, 64, 208]), &input(&[1, 3, 64, 208])));
+    assert_eq!(d[0].shape(), &[1, 1, 64, 208]);
+}
+
+#[test]
+#[should_panic(expected = "multiples of 16")]
+fn psmnet_rejects_sizes_not_divisible_by_16() {
+    let mut net = PsmNet::<f32>::new(PsmNetConfig::tiny(), &mut rng());
+    net.eval();
+    no_grad(|| net.forward(&input(&[1, 3, 30, 64]), &input(&[1, 3, 30, 64])));
+}
+
+#[test]
+fn bench_harness_produces_one_row_per_workload_and_resolution() {
+    let opts = bench::BenchOptions {
+        resolutions: vec![(64, 32), (32, 16)],
+        batch: 2,
+        warmup: 0,
+        iters: 1,
+        only: None,
+        nets: bench::BenchNets::tiny(),
+        seed: 0,
+    };
+    let rows = bench::run_benchmarks(&opts);
+    assert_eq!(rows.len(), 10);
+    assert_eq!(rows[0].name, "posenet_fwd");
+    assert_eq!(rows[0].resolution, "64x32");
+    assert!(
+        rows.iter()
+            .all(|r| r.median_ms > 0.0 && r.min_ms <= r.median_ms && r.peak_rss_mb > 0.0)
+    );
+    assert_eq!(
+        resflow::tensor::tape_len::<f32>(),
+        0,
+        "a workload left a graph behind"
+    );
+}
