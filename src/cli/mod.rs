@@ -2,7 +2,15 @@
 
 pub mod args;
 
+use std::path::Path;
+
 pub use args::{Cli, Command};
+use args::*;
+
+use crate::train::demo::{run_demo, DemoOptions};
+use crate::train::phases::RunOptions;
+use crate::train::runner::{run_phases, DataSource};
+use crate::train::{guard, TrainConfig};
 
 /// Any failure of a command, with a message for the user.
 #[derive(Debug, thiserror::Error)]
@@ -15,9 +23,120 @@ pub enum CliError {
     Failed(String),
 }
 
+impl From<crate::train::RunError> for CliError {
+    fn from(e: crate::train::RunError) -> Self {
+        CliError::Failed(e.to_string())
+    }
+}
+
+impl From<crate::train::ConfigError> for CliError {
+    fn from(e: crate::train::ConfigError) -> Self {
+        CliError::Usage(e.to_string())
+    }
+}
+
+fn config(preset: &str, file: Option<&Path>) -> Result<TrainConfig, CliError> {
+    Ok(match file {
+        Some(p) => TrainConfig::load(p)?,
+        None => TrainConfig::preset(preset)?,
+    })
+}
+
+fn source(d: &DataArgs) -> DataSource {
+    match &d.data {
+        Some(p) => DataSource::Folder(p.clone()),
+        None => DataSource::Synthetic,
+    }
+}
+
+fn phases(arg: &str) -> Result<Vec<u8>, CliError> {
+    match arg {
+        "1" => Ok(vec![1]),
+        "2" => Ok(vec![2]),
+        "3" => Ok(vec![3]),
+        "all" => Ok(vec![1, 2, 3]),
+        other => Err(CliError::Usage(format!("--phase {other:?}: expected 1, 2, 3 or all"))),
+    }
+}
+
 /// Runs a parsed command line.
 pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
+        Command::Synth(a) => {
+            let cfg = crate::data::synth::SynthConfig {
+                width: a.width,
+                height: a.height,
+                pairs: a.pairs,
+                sequences: a.sequences,
+                frames: a.frames,
+                seed: a.seed,
+                ..Default::default()
+            };
+            let s = crate::data::synth::generate(&cfg, &a.out, true).map_err(|e| CliError::Failed(e.to_string()))?;
+            println!("{}", serde_json::to_string_pretty(&s).map_err(|e| CliError::Failed(e.to_string()))?);
+            Ok(())
+        }
+        Command::TrainStereo(a) => {
+            guard::install_ctrlc_handler();
+            let cfg = config(&a.preset, a.config.as_deref())?;
+            let opts = RunOptions { resume: a.resume, ..Default::default() };
+            for r in run_phases(&cfg, &source(&a.data), &a.run, &[0], &opts)? {
+                println!("stereo: {} steps, loss {:.4} → {:.4}, checkpoint {}", r.steps, r.first_loss, r.last_loss, r.checkpoint.display());
+            }
+            Ok(())
+        }
+        Command::Train(a) => {
+            guard::install_ctrlc_handler();
+            let cfg = config(&a.preset, a.config.as_deref())?;
+            let opts = RunOptions { resume: a.resume, ..Default::default() };
+            for r in run_phases(&cfg, &source(&a.data), &a.run, &phases(&a.phase)?, &opts)? {
+                let v = r.validation.as_ref().map(|v| format!(", val EPE {:.3} px, Fl {:.2}%", v.epe, v.fl)).unwrap_or_default();
+                println!(
+                    "phase {}: {} steps in {:.0} s, loss {:.4} → {:.4}{v}{}",
+                    r.phase,
+                    r.steps,
+                    r.seconds,
+                    r.first_loss,
+                    r.last_loss,
+                    if r.interrupted { " (interrupted; --resume continues)" } else { "" }
+                );
+            }
+            Ok(())
+        }
+        Command::Demo(a) => {
+            guard::install_ctrlc_handler();
+            if !(a.minutes > 0.0) {
+                return Err(CliError::Usage(format!("--minutes {}: must be positive", a.minutes)));
+            }
+            run_demo(&DemoOptions { out: a.out, minutes: a.minutes, seed: a.seed, quiet: false })?;
+            Ok(())
+        }
+        Command::Eval(EvalCommand::Flow(a)) => eval_kitti(&a, false),
+        Command::Eval(EvalCommand::Stereo(a)) => eval_kitti(&a, true),
         other => Err(CliError::Failed(format!("{other:?}: not wired yet"))),
     }
+}
+
+/// `resflow eval flow|stereo`: runs the trained system on a KITTI-2015-layout folder, writes
+/// KITTI-format predictions if asked, prints the tables (and writes them as JSON).
+fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
+    let (cfg, mut sys, ckpt) = crate::train::runner::load_trained(&a.run)?;
+    eprintln!("evaluating {} on {}", ckpt.display(), a.data.display());
+    let (report, _) = crate::train::evaluate::evaluate_kitti2015(&mut sys, &a.data, &cfg, a.out.as_deref(), 0)?;
+    if stereo {
+        match &report.disparity {
+            Some(d) => println!("{d}"),
+            None => return Err(CliError::Failed(format!("{}: no disp_occ_0 ground truth", a.data.display()))),
+        }
+    } else {
+        println!("{}\n{}\n{}", report.flow_noc, report.flow_occ, report.rigid_occ);
+        if let (Some(t), Some(r)) = (report.pose_translation_error_m, report.pose_rotation_error_deg) {
+            println!("camera motion error: {t:.4} m/frame, {r:.3} deg/frame (mean over {} pairs)", report.pairs);
+        }
+    }
+    if let Some(j) = &a.json {
+        let text = serde_json::to_string_pretty(&report).map_err(|e| CliError::Failed(e.to_string()))?;
+        crate::train::atomic::atomic_write(j, text.as_bytes()).map_err(|e| CliError::Failed(format!("{}: {e}", j.display())))?;
+    }
+    Ok(())
 }

@@ -264,6 +264,9 @@ impl Dataset {
                     if ds.dir.join(DispKind::Occ0.folder()).is_dir() {
                         s.disp[0][0] = Some(ds.load_disp(*index, DispKind::Occ0, size)?);
                     }
+                    if ds.dir.join(DispKind::Occ1.folder()).is_dir() {
+                        s.disp[0][1] = Some(ds.load_disp(*index, DispKind::Occ1, size)?);
+                    }
                     if ds.dir.join("flow_occ").is_dir() {
                         s.flow[0][0] = Some(ds.load_flow(*index, true, size)?);
                     }
@@ -450,6 +453,9 @@ pub struct Sample {
     /// Ground-truth disparity of `left_t` (values in pixels of this resolution), if requested
     /// and available.
     pub disp: Option<DispMap>,
+    /// Ground-truth disparity of `left_t1`, if requested and available (depth at t+1 for
+    /// training with ground-truth depth).
+    pub disp_t1: Option<DispMap>,
     /// Ground-truth flow `left_t → left_t1`, if requested and available.
     pub flow: Option<FlowMap>,
     /// Provenance.
@@ -566,6 +572,9 @@ pub fn augment_and_resize(
     let disp = raw.disp[eye_l][t0]
         .as_ref()
         .map(|d| resize_disp(d, w, h, a.flip));
+    let disp_t1 = raw.disp[eye_l][t1]
+        .as_ref()
+        .map(|d| resize_disp(d, w, h, a.flip));
     let flow = raw.flow[eye_l][t0]
         .as_ref()
         .map(|f| resize_flow(f, w, h, a.flip));
@@ -577,6 +586,7 @@ pub fn augment_and_resize(
         right_t1,
         calib,
         disp,
+        disp_t1,
         flow,
         meta: SampleMeta {
             item: usize::MAX,
@@ -612,6 +622,10 @@ pub struct Batch {
     pub disp: Option<Vec<f32>>,
     /// Its validity, `B×1×H×W` of 0/1, when requested.
     pub disp_valid: Option<Vec<f32>>,
+    /// Ground-truth disparity of `left_t1`, `B×1×H×W` (0 where invalid), when requested.
+    pub disp_t1: Option<Vec<f32>>,
+    /// Its validity, `B×1×H×W` of 0/1, when requested.
+    pub disp_t1_valid: Option<Vec<f32>>,
     /// Ground-truth flow `left_t → left_t1`, `B×2×H×W` (0 where invalid), when requested.
     pub flow: Option<Vec<f32>>,
     /// Its validity, `B×1×H×W` of 0/1, when requested.
@@ -643,7 +657,21 @@ impl Batch {
         };
         let n = w * h;
         let (mut disp, mut disp_valid, mut flow, mut flow_valid) = (None, None, None, None);
+        let (mut disp_t1, mut disp_t1_valid) = (None, None);
         if with_gt {
+            let mut d1 = vec![0.0; samples.len() * n];
+            let mut dv1 = vec![0.0; samples.len() * n];
+            for (b, s) in samples.iter().enumerate() {
+                if let Some(m) = &s.disp_t1 {
+                    for i in 0..n {
+                        if m.valid[i] {
+                            d1[b * n + i] = m.disp[i];
+                            dv1[b * n + i] = 1.0;
+                        }
+                    }
+                }
+            }
+            (disp_t1, disp_t1_valid) = (Some(d1), Some(dv1));
             let mut d = vec![0.0; samples.len() * n];
             let mut dv = vec![0.0; samples.len() * n];
             let mut f = vec![0.0; samples.len() * 2 * n];
@@ -684,6 +712,8 @@ impl Batch {
             baseline: samples.iter().map(|s| s.calib.baseline as f32).collect(),
             disp,
             disp_valid,
+            disp_t1,
+            disp_t1_valid,
             flow,
             flow_valid,
             meta: samples.iter().map(|s| s.meta.clone()).collect(),

@@ -1,9 +1,13 @@
-//! Training: stereo pre-training, the three phases, checkpoints, logging, the demo.
+//! Training: stereo pre-training, the three phases, checkpoints, logging, evaluation, the demo.
 
 pub mod atomic;
 pub mod config;
+pub mod demo;
+pub mod evaluate;
 pub mod guard;
 pub mod log;
+pub mod phases;
+pub mod runner;
 
 pub use config::{ConfigError, LambdaConfig, PhaseConfig, TrainConfig};
 pub use guard::RunError;

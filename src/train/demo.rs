@@ -1,0 +1,206 @@
+//! `resflow demo`: the whole method on built-in synthetic data, within a time budget.
+//!
+//! 1. Generates a held-out KITTI-2015-layout evaluation set with exact ground truth; training
+//!    pairs are rendered on the fly from the seed (no download).
+//! 2. Pre-trains the stereo network on ground-truth disparity — or, if the budget is too small
+//!    (under 4 minutes), uses ground-truth depth and says so on screen and in the report.
+//! 3. Runs phases 1 → 2 → 3, each from the previous phase's best checkpoint, each within its
+//!    share of the budget.
+//! 4. Evaluates after each phase on the held-out pairs (EPE-noc, EPE-all, Fl-all, Fl-fg, pose
+//!    error) and writes a report folder: `report.md`, `report.json`, pictures of flow,
+//!    residual flow, mask and depth, and the loss curves.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use super::config::TrainConfig;
+use super::evaluate::{evaluate_kitti2015, flow_map, EvalReport, PairOutput};
+use super::guard::RunError;
+use super::phases::{best_checkpoint, run_phase, Phase, RunOptions};
+use super::runner::{build_system, load_previous, loaders, DataSource};
+use crate::data::synth::{generate, SynthConfig};
+use crate::geometry::validity_mask;
+use crate::nn::load_module;
+use crate::vis;
+
+/// Settings of the demo.
+#[derive(Clone, Debug)]
+pub struct DemoOptions {
+    /// Report folder.
+    pub out: PathBuf,
+    /// Time budget in minutes.
+    pub minutes: f64,
+    /// Seed of data and training.
+    pub seed: u64,
+    /// Hide progress bars.
+    pub quiet: bool,
+}
+
+/// One row of the report table.
+#[derive(Clone, Debug, Serialize)]
+pub struct DemoRow {
+    /// "stereo", "phase 1", …
+    pub stage: String,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Wall time of the training stage, seconds.
+    pub train_seconds: f64,
+    /// First and last tenth mean losses.
+    pub loss_first: f64,
+    /// See `loss_first`.
+    pub loss_last: f64,
+    /// Held-out evaluation after the stage (phases only).
+    pub eval: Option<EvalReport>,
+}
+
+/// The demo's result.
+#[derive(Clone, Debug, Serialize)]
+pub struct DemoReport {
+    /// Whether ground-truth depth replaced the stereo network.
+    pub gt_depth: bool,
+    /// One row per stage.
+    pub rows: Vec<DemoRow>,
+    /// The configuration used.
+    pub config: String,
+    /// Total seconds.
+    pub seconds: f64,
+    /// Where the report is.
+    pub report: PathBuf,
+}
+
+fn pooled(m: &crate::eval::flow::FlowMetrics, fg: bool) -> (f64, f64) {
+    let r = if fg { m.foreground.as_ref() } else { m.all.as_ref() };
+    r.map(|r| (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent)).unwrap_or((f64::NAN, f64::NAN))
+}
+
+/// The markdown table of the report.
+pub fn report_table(rows: &[DemoRow]) -> String {
+    let mut s = String::from(
+        "| stage | steps | train s | loss first → last | EPE-noc | EPE-all | Fl-all % | Fl-fg % | rigid EPE-all | pose err (m, °) |\n|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for r in rows {
+        let (cells, pose) = match &r.eval {
+            Some(e) => {
+                let (noc, _) = pooled(&e.flow_noc, false);
+                let (all, fl) = pooled(&e.flow_occ, false);
+                let (_, flfg) = pooled(&e.flow_occ, true);
+                let (rig, _) = pooled(&e.rigid_occ, false);
+                let pose = match (e.pose_translation_error_m, e.pose_rotation_error_deg) {
+                    (Some(t), Some(rr)) => format!("{t:.4}, {rr:.3}"),
+                    _ => "—".into(),
+                };
+                (format!("{noc:.3} | {all:.3} | {fl:.2} | {flfg:.2} | {rig:.3}"), pose)
+            }
+            None => ("— | — | — | — | —".into(), "—".into()),
+        };
+        s += &format!(
+            "| {} | {} | {:.0} | {:.4} → {:.4} | {} | {} |\n",
+            r.stage, r.steps, r.train_seconds, r.loss_first, r.loss_last, cells, pose
+        );
+    }
+    s
+}
+
+fn pictures(dir: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError> {
+    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+    std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
+    for o in outs {
+        let p = &o.prediction;
+        let total = vis::flow_color::flow_to_image(&flow_map(&p.total_flow, 0), None);
+        let rigid = vis::flow_color::flow_to_image(&flow_map(&p.rigid_flow, 0), None);
+        let residual = vis::flow_color::flow_to_image(&flow_map(&p.residual_flow, 0), None);
+        let [_, _, h, w] = p.depth_t.dims::<4>("pictures");
+        let depth = vis::colormap::colorize(p.depth_t.data(), &vec![true; w * h], w, h, vis::colormap::Colormap::Magma, None);
+        let mask = validity_mask(&p.total_flow, &p.total_flow_bwd, &Default::default());
+        let m: Vec<bool> = mask.data().iter().map(|v| *v < 0.5).collect();
+        let masked = vis::panel::overlay_mask(&o.image, &m, [1.0, 0.0, 0.0], 0.5);
+        let panel = vis::panel::grid(&[&o.image, &depth, &rigid, &residual, &total, &masked], 2, 2);
+        let name = format!("{stage}_{:06}", o.index);
+        panel.save_png(dir.join(format!("{name}_panel.png"))).map_err(|e| io(&e))?;
+        total.save_png(dir.join(format!("{name}_total_flow.png"))).map_err(|e| io(&e))?;
+        residual.save_png(dir.join(format!("{name}_residual_flow.png"))).map_err(|e| io(&e))?;
+        depth.save_png(dir.join(format!("{name}_depth.png"))).map_err(|e| io(&e))?;
+        masked.save_png(dir.join(format!("{name}_mask_tot.png"))).map_err(|e| io(&e))?;
+    }
+    Ok(())
+}
+
+/// Runs the demo (see the module docs).
+pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
+    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+    let start = Instant::now();
+    let budget = Duration::from_secs_f64((opts.minutes * 60.0).max(30.0));
+    let mut cfg = TrainConfig::demo();
+    cfg.seed = opts.seed;
+    let gt_depth = opts.minutes < 4.0;
+    cfg.use_gt_depth = gt_depth;
+    let say = |s: &str| {
+        if !opts.quiet {
+            eprintln!("{s}");
+        }
+    };
+    std::fs::create_dir_all(&opts.out).map_err(|e| io(&format!("{}: {e}", opts.out.display())))?;
+    let run = opts.out.join("run");
+    let eval_root = opts.out.join("data");
+    say(&format!("resflow demo: {}×{}, budget {:.1} min, report in {}", cfg.width, cfg.height, opts.minutes, opts.out.display()));
+    say("generating the held-out evaluation set (KITTI-2015 layout, exact ground truth)…");
+    let scfg = SynthConfig { width: cfg.width, height: cfg.height, pairs: 8, sequences: 0, seed: opts.seed.wrapping_add(1_000_003), ..SynthConfig::default() };
+    generate(&scfg, &eval_root, false).map_err(|e| io(&e))?;
+    if gt_depth {
+        say("NOTE: the time budget does not allow stereo pre-training: using ground-truth depth.");
+    }
+    let (train, val) = loaders(&cfg, &DataSource::Synthetic, true)?;
+    let mut sys = build_system(&cfg)?;
+    let stages: Vec<(Phase, f64)> = if gt_depth {
+        vec![(1, 0.25), (2, 0.30), (3, 0.30)]
+    } else {
+        vec![(0, 0.25), (1, 0.18), (2, 0.24), (3, 0.20)]
+    };
+    let mut rows = Vec::new();
+    let mut last_outs = Vec::new();
+    for (phase, share) in stages {
+        let deadline = Instant::now() + budget.mul_f64(share);
+        load_previous(&mut sys, &run, phase)?;
+        let ro = RunOptions { quiet: opts.quiet, deadline: Some(deadline), ..RunOptions::default() };
+        let r = run_phase(&mut sys, phase, &cfg, &train, Some(&val), &run, &ro)?;
+        let name = if phase == 0 { "stereo".to_string() } else { format!("phase {phase}") };
+        say(&format!("{name}: {} steps in {:.0} s, loss {:.4} → {:.4}", r.steps, r.seconds, r.first_loss, r.last_loss));
+        let eval = if phase > 0 {
+            load_module(&mut sys, best_checkpoint(&run, phase)).map_err(|e| io(&e))?;
+            let (e, outs) = evaluate_kitti2015(&mut sys, &eval_root, &cfg, None, 2)?;
+            pictures(&opts.out.join("pictures"), &outs, &format!("phase{phase}"))?;
+            last_outs = outs;
+            Some(e)
+        } else {
+            None
+        };
+        if let Ok(bytes) = std::fs::read(super::phases::phase_dir(&run, phase).join("loss_curve.png")) {
+            let _ = std::fs::write(opts.out.join(format!("loss_curve_{}.png", name.replace(' ', ""))), bytes);
+        }
+        rows.push(DemoRow { stage: name, steps: r.steps, train_seconds: r.seconds, loss_first: r.first_loss, loss_last: r.last_loss, eval });
+    }
+    let _ = last_outs;
+    let table = report_table(&rows);
+    let mut md = String::from("# resflow demo report\n\n");
+    md += &format!(
+        "Synthetic stereo videos at {}×{}; depth from {}. Evaluated on {} held-out pairs (`data/`), \
+         KITTI-pooled EPE in pixels, Fl = EPE > 3 px and > 5 %.\n\n",
+        cfg.width,
+        cfg.height,
+        if gt_depth { "**ground truth** (the budget did not allow stereo pre-training)" } else { "the pre-trained stereo network" },
+        rows.iter().rev().find_map(|r| r.eval.as_ref().map(|e| e.pairs)).unwrap_or(0)
+    );
+    md += &table;
+    md += "\nPictures: `pictures/` (image, depth, rigid, residual and total flow, and M^tot over the image in red where it rejects). Loss curves: `loss_curve_*.png`.\n";
+    super::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes()).map_err(|e| io(&e))?;
+    let report = DemoReport { gt_depth, rows, config: cfg.to_toml(), seconds: start.elapsed().as_secs_f64(), report: opts.out.join("report.md") };
+    let json = serde_json::to_string_pretty(&report).map_err(|e| io(&e))?;
+    super::atomic::atomic_write(&opts.out.join("report.json"), json.as_bytes()).map_err(|e| io(&e))?;
+    if !opts.quiet {
+        println!("{table}");
+        println!("report: {}", opts.out.join("report.md").display());
+    }
+    Ok(report)
+}

@@ -1,0 +1,208 @@
+//! Evaluating a trained system on a KITTI-2015-layout folder (KITTI's own or the generator's),
+//! the way the paper and KITTI measure it: flow EPE / Fl on `flow_noc` and `flow_occ` with the
+//! `obj_map` background/foreground split, disparity EPE / D1 on `disp_occ_0`, and — when the
+//! generator's `motion/NNNNNN.json` is present — the camera-motion error.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use super::config::TrainConfig;
+use super::guard::RunError;
+use super::phases::{loss_config, photometric};
+use crate::data::image::ImageF32;
+use crate::data::kitti::scene_flow::SceneFlowDataset;
+use crate::data::kitti::{write_disp_png, write_flow_png, Calib, CxRule, DispMap, FlowMap};
+use crate::data::synth::MotionFile;
+use crate::eval::disparity::DispAccumulator;
+use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowMetrics, FlowView};
+use crate::models::system::{Prediction, ResidualFlowSystem};
+use crate::tensor::Tensor;
+
+/// Everything [`evaluate_kitti2015`] measures.
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    /// Pairs evaluated.
+    pub pairs: usize,
+    /// Total flow against `flow_noc`.
+    pub flow_noc: FlowMetrics,
+    /// Total flow against `flow_occ` (all pixels).
+    pub flow_occ: FlowMetrics,
+    /// Rigid flow alone against `flow_occ` (what phase 1 gives).
+    pub rigid_occ: FlowMetrics,
+    /// Disparity against `disp_occ_0`.
+    pub disparity: Option<crate::eval::disparity::DispMetrics>,
+    /// Camera motion error: mean translation error (m/frame) and rotation error (degrees),
+    /// when the generator's motion files are present.
+    pub pose_translation_error_m: Option<f64>,
+    /// See `pose_translation_error_m`.
+    pub pose_rotation_error_deg: Option<f64>,
+}
+
+/// Per-pair outputs kept for pictures and 3D motion.
+pub struct PairOutput {
+    /// Pair index.
+    pub index: usize,
+    /// The inference result at the evaluation resolution.
+    pub prediction: Prediction,
+    /// The left image at t at that resolution.
+    pub image: ImageF32,
+    /// Scaled calibration.
+    pub calib: Calib,
+}
+
+/// Planar CHW image to a `(1,3,H,W)` tensor.
+pub fn image_tensor(img: &ImageF32) -> Tensor<f32> {
+    Tensor::from_vec(img.data.clone(), &[1, 3, img.height, img.width])
+}
+
+/// Row `i` of an `(N,2,H,W)` flow tensor as a KITTI flow map (all valid).
+pub fn flow_map(flow: &Tensor<f32>, i: usize) -> FlowMap {
+    let [_, _, h, w] = flow.dims::<4>("flow_map");
+    let n = h * w;
+    let d = &flow.data()[i * 2 * n..(i + 1) * 2 * n];
+    FlowMap { width: w, height: h, u: d[..n].to_vec(), v: d[n..].to_vec(), valid: vec![true; n] }
+}
+
+/// Resizes a flow map's field to `w × h` (bilinear through the metric code's resize) —
+/// used to write predictions at the ground truth's size, as KITTI's devkit expects.
+fn upscale_flow(f: &FlowMap, w: usize, h: usize) -> Result<FlowMap, RunError> {
+    if (f.width, f.height) == (w, h) {
+        return Ok(f.clone());
+    }
+    let view = FlowView::dense(f.width, f.height, &f.u, &f.v);
+    let r = crate::eval::flow::resize_flow(&view, w, h, Default::default()).map_err(|e| RunError::Io(e.to_string()))?;
+    Ok(FlowMap { width: w, height: h, u: r.u, v: r.v, valid: vec![true; w * h] })
+}
+
+/// Runs `sys` on every pair of a KITTI-2015-layout folder at the configuration's resolution
+/// and scores it. With `out`, writes `out/flow/NNNNNN_10.png` and `out/disp_0/NNNNNN_10.png`
+/// in KITTI format at the ground truth's size. `keep` pairs' outputs are returned for
+/// pictures.
+pub fn evaluate_kitti2015(
+    sys: &mut ResidualFlowSystem,
+    root: &Path,
+    cfg: &TrainConfig,
+    out: Option<&Path>,
+    keep: usize,
+) -> Result<(EvalReport, Vec<PairOutput>), RunError> {
+    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+    let ds = SceneFlowDataset::open(root).map_err(|e| io(&e))?;
+    let fcfg = FlowEvalConfig::default();
+    let (mut noc, mut occ, mut rig) =
+        (FlowAccumulator::new("flow noc", fcfg), FlowAccumulator::new("flow occ (all)", fcfg), FlowAccumulator::new("rigid flow occ", fcfg));
+    let mut disp_acc = DispAccumulator::new("disparity occ", Default::default());
+    let mut any_disp = false;
+    let (mut terr, mut rerr, mut npose) = (0.0, 0.0, 0usize);
+    let mut kept = Vec::new();
+    if let Some(o) = out {
+        for sub in ["flow", "disp_0"] {
+            std::fs::create_dir_all(o.join(sub)).map_err(|e| io(&format!("{}: {e}", o.join(sub).display())))?;
+        }
+    }
+    let lc = loss_config(cfg, 3);
+    let photo = photometric(cfg);
+    let (w, h) = (cfg.width, cfg.height);
+    for &index in &ds.indices {
+        let s = ds.load_sample(index).map_err(|e| io(&e))?;
+        let (gw, gh) = s.images.size();
+        let calib = s.calib.scaled(w as f64 / gw as f64, h as f64 / gh as f64, CxRule::Exact);
+        let prep = |img: &ImageF32| image_tensor(&if (img.width, img.height) == (w, h) { img.clone() } else { img.resize_area(w, h) });
+        let (lt, rt, lt1, rt1) = (prep(&s.images.left_t), prep(&s.images.right_t), prep(&s.images.left_t1), prep(&s.images.right_t1));
+        let k = Tensor::from_vec(calib.k_row_major_f32().to_vec(), &[1, 3, 3]);
+        let fb = [calib.fx * calib.baseline];
+        let gt_depth = if cfg.use_gt_depth {
+            let d0 = s.disp_occ_0.as_ref().ok_or_else(|| io(&format!("pair {index}: use_gt_depth needs disp_occ_0")))?;
+            let d1 = s.disp_occ_1.as_ref().ok_or_else(|| io(&format!("pair {index}: use_gt_depth needs disp_occ_1")))?;
+            Some((depth_of(d0, &calib, w, h), depth_of(d1, &calib, w, h)))
+        } else {
+            None
+        };
+        let pred = sys.predict(&lt, &rt, &lt1, &rt1, &k, &fb, gt_depth.as_ref().map(|(a, b)| (a, b)), &lc, &photo);
+        let obj = s.obj_map.as_ref().map(|m| m.ids.iter().map(|&v| v as u32).collect::<Vec<u32>>());
+        let total = upscale_flow(&flow_map(&pred.total_flow, 0), gw, gh)?;
+        let rigid = upscale_flow(&flow_map(&pred.rigid_flow, 0), gw, gh)?;
+        fn view(f: &FlowMap) -> FlowView<'_> {
+            FlowView::dense(f.width, f.height, &f.u, &f.v)
+        }
+        fn gtv(f: &FlowMap) -> FlowView<'_> {
+            FlowView { width: f.width, height: f.height, u: &f.u, v: &f.v, valid: Some(&f.valid) }
+        }
+        if let Some(g) = &s.flow_noc {
+            noc.add(&view(&total), &gtv(g), obj.as_deref()).map_err(|e| io(&e))?;
+        }
+        if let Some(g) = &s.flow_occ {
+            occ.add(&view(&total), &gtv(g), obj.as_deref()).map_err(|e| io(&e))?;
+            rig.add(&view(&rigid), &gtv(g), obj.as_deref()).map_err(|e| io(&e))?;
+        }
+        // disparity at the ground truth's size, values rescaled to its pixels
+        let dm = {
+            let d = &pred.disp_t;
+            let n = w * h;
+            let m = FlowMap { width: w, height: h, u: d.data()[..n].to_vec(), v: vec![0.0; n], valid: vec![true; n] };
+            let up = upscale_flow(&m, gw, gh)?;
+            DispMap { width: gw, height: gh, disp: up.u, valid: vec![true; gw * gh] }
+        };
+        if let Some(g) = &s.disp_occ_0 {
+            any_disp = true;
+            disp_acc
+                .add(&crate::eval::disparity::DispView::dense(gw, gh, &dm.disp), &crate::eval::disparity::DispView { width: gw, height: gh, disp: &g.disp, valid: Some(&g.valid) }, obj.as_deref())
+                .map_err(|e| io(&e))?;
+        }
+        if let Some(o) = out {
+            write_flow_png(o.join("flow").join(format!("{index:06}_10.png")), &total).map_err(|e| io(&e))?;
+            write_disp_png(o.join("disp_0").join(format!("{index:06}_10.png")), &dm).map_err(|e| io(&e))?;
+        }
+        let motion_path = root_split(root).join("motion").join(format!("{index:06}.json"));
+        if let Ok(text) = std::fs::read_to_string(&motion_path)
+            && let Ok(m) = serde_json::from_str::<MotionFile>(&text)
+        {
+            let p: Vec<f64> = pred.pose.data().iter().map(|&v| v as f64).collect();
+            let gt = crate::geometry::pose_vec_to_isometry(&m.pose_vec_t_to_t1);
+            let est = crate::geometry::pose_vec_to_isometry(&[p[0], p[1], p[2], p[3], p[4], p[5]]);
+            let d = gt.inverse() * est;
+            terr += d.translation.vector.norm();
+            rerr += d.rotation.angle().to_degrees();
+            npose += 1;
+        }
+        if kept.len() < keep {
+            let img = if (s.images.left_t.width, s.images.left_t.height) == (w, h) { s.images.left_t.clone() } else { s.images.left_t.resize_area(w, h) };
+            kept.push(PairOutput { index, prediction: pred, image: img, calib });
+        }
+    }
+    let report = EvalReport {
+        pairs: ds.indices.len(),
+        flow_noc: noc.metrics(),
+        flow_occ: occ.metrics(),
+        rigid_occ: rig.metrics(),
+        disparity: any_disp.then(|| disp_acc.metrics()),
+        pose_translation_error_m: (npose > 0).then(|| terr / npose as f64),
+        pose_rotation_error_deg: (npose > 0).then(|| rerr / npose as f64),
+    };
+    Ok((report, kept))
+}
+
+/// `root/training` if it exists, else `root`.
+pub fn root_split(root: &Path) -> PathBuf {
+    let t = root.join("training");
+    if t.is_dir() { t } else { root.to_path_buf() }
+}
+
+/// A ground-truth disparity map at the evaluation size as depth `(1,1,h,w)` (nearest resize,
+/// invalid pixels at the maximum depth).
+fn depth_of(d: &DispMap, calib: &Calib, w: usize, h: usize) -> Tensor<f32> {
+    let sx = w as f32 / d.width as f32;
+    let fb = calib.fx * calib.baseline;
+    let mut v = vec![0.0f32; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let sxp = (((x as f32 + 0.5) * d.width as f32 / w as f32) as usize).min(d.width - 1);
+            let syp = (((y as f32 + 0.5) * d.height as f32 / h as f32) as usize).min(d.height - 1);
+            let i = syp * d.width + sxp;
+            let disp = if d.valid[i] { d.disp[i] * sx } else { 0.0 };
+            v[y * w + x] = disp;
+        }
+    }
+    let t = Tensor::from_vec(v, &[1, 1, h, w]);
+    crate::geometry::disparity_to_depth(&t, &[fb], crate::geometry::DEFAULT_MAX_DEPTH)
+}

@@ -1,0 +1,458 @@
+//! The three training phases of the paper (SPEC §7) and stereo pre-training, with validation,
+//! checkpoints, resume, logging and guards.
+//!
+//! | phase | trains | Λ = {λ_rig, λ_tot, λ_das} | L_tot masked by |
+//! |---|---|---|---|
+//! | 1 | PoseNet | {0.2, 0, 0} | — |
+//! | 2 | ResFlowNet (PoseNet frozen) | {0, 1.0, 0.2} | M^rig |
+//! | 3 | PoseNet + ResFlowNet | {0.1, 1.0, 0.2} | M^tot |
+//!
+//! The stereo network is frozen in all three. A step is addressed by `(epoch, batch)`; the
+//! loader's batches are a pure function of `(seed, epoch, batch)`, and a checkpoint holds the
+//! weights, BatchNorm statistics, Adam's state and the step counter, so `--resume` continues
+//! bit for bit.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use super::config::TrainConfig;
+use super::guard::{self, RunError};
+use super::log::{MetricsLog, PhaseProgress};
+use crate::data::loader::{Batch, Loader};
+use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowView};
+use crate::geometry::{disparity_to_depth, MaskConfig, DEFAULT_MAX_DEPTH};
+use crate::losses::{
+    multi_scale_loss, resflownet_input, DepthAwareSmoothness, FramePair, Lambda, LossConfig, Photometric,
+    TotalMask,
+};
+use crate::models::system::ResidualFlowSystem;
+use crate::models::psmnet_loss;
+use crate::nn::{load_checkpoint, save_checkpoint, Adam, AdamConfig, Module, Optimizer, StepLr};
+use crate::tensor::{no_grad, Tensor};
+
+/// The training phases: 0 is stereo pre-training.
+pub type Phase = u8;
+
+/// Options of one run of a phase that are not part of the configuration.
+#[derive(Clone, Debug, Default)]
+pub struct RunOptions {
+    /// Continue from the phase's last checkpoint.
+    pub resume: bool,
+    /// Hide the progress bar.
+    pub quiet: bool,
+    /// Stop (with a checkpoint) when this instant passes.
+    pub deadline: Option<Instant>,
+    /// Override of the phase's step cap (0 = use the configuration's).
+    pub max_steps: usize,
+    /// Skip validation (tests).
+    pub no_validation: bool,
+    /// Fault injection for testing the guards: the step (0-based) whose input image gets a
+    /// NaN.
+    pub inject_nan_at_step: Option<usize>,
+}
+
+/// How a phase ended.
+#[derive(Clone, Debug, Serialize)]
+pub struct PhaseReport {
+    /// Which phase.
+    pub phase: Phase,
+    /// Optimiser steps done in total (including before a resume).
+    pub steps: usize,
+    /// Mean loss over the first and the last tenth of the steps run now.
+    pub first_loss: f64,
+    /// See `first_loss`.
+    pub last_loss: f64,
+    /// Loss per step run now.
+    pub losses: Vec<f64>,
+    /// Validation metrics after the last epoch, if validated.
+    pub validation: Option<Validation>,
+    /// Wall time of this run, seconds.
+    pub seconds: f64,
+    /// Stopped by Ctrl-C or the deadline before the planned end.
+    pub interrupted: bool,
+    /// The phase's latest checkpoint.
+    pub checkpoint: PathBuf,
+}
+
+/// Validation numbers (flow against the ground truth the loader provides; pose against the
+/// generator's camera motion when it is known).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Validation {
+    /// End-point error of the total flow (rigid flow in phase 1), KITTI-pooled, px.
+    pub epe: f64,
+    /// Fl (EPE > 3 px and > 5%), KITTI-pooled, percent.
+    pub fl: f64,
+    /// EPE of the rigid flow alone, px.
+    pub epe_rigid: f64,
+    /// Validation loss (the phase's objective).
+    pub loss: f64,
+    /// Disparity EPE of the stereo network against ground truth, px (phase 0).
+    pub disp_epe: f64,
+}
+
+/// One JSONL record per step.
+#[derive(Serialize)]
+struct StepRecord<'a> {
+    phase: Phase,
+    epoch: usize,
+    step: usize,
+    lr: f64,
+    loss: f64,
+    terms: &'a [(String, f64)],
+    seconds: f64,
+}
+
+/// Where a phase keeps its files inside the run folder.
+pub fn phase_dir(run: &Path, phase: Phase) -> PathBuf {
+    if phase == 0 { run.join("stereo") } else { run.join(format!("phase{phase}")) }
+}
+
+/// The latest checkpoint of a phase.
+pub fn latest_checkpoint(run: &Path, phase: Phase) -> PathBuf {
+    phase_dir(run, phase).join("latest.safetensors")
+}
+
+/// The best-by-validation checkpoint of a phase.
+pub fn best_checkpoint(run: &Path, phase: Phase) -> PathBuf {
+    phase_dir(run, phase).join("best.safetensors")
+}
+
+/// The loss settings of a phase from the configuration.
+pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
+    let p = cfg.phase(phase);
+    LossConfig {
+        lambda: Lambda { rig: p.lambda.rig, tot: p.lambda.tot, das: p.lambda.das },
+        total_mask: if phase == 3 { TotalMask::Total } else { TotalMask::Rigid },
+        num_scales: cfg.num_scales,
+        mask: MaskConfig { gamma1: cfg.gamma1, gamma2: cfg.gamma2, out_of_image: cfg.mask_out_of_image },
+        ..LossConfig::phase3()
+    }
+}
+
+/// The photometric error of the configuration (Eq. 3 with α).
+pub fn photometric(cfg: &TrainConfig) -> Photometric {
+    Photometric { alpha: cfg.alpha, ..Photometric::default() }
+}
+
+/// A batch as tensors.
+pub struct BatchTensors {
+    /// `I^L_t`, `(N,3,H,W)`.
+    pub left_t: Tensor<f32>,
+    /// `I^R_t`.
+    pub right_t: Tensor<f32>,
+    /// `I^L_{t+1}`.
+    pub left_t1: Tensor<f32>,
+    /// `I^R_{t+1}`.
+    pub right_t1: Tensor<f32>,
+    /// `K`, `(N,3,3)`.
+    pub k: Tensor<f32>,
+    /// `B·fx` per sample.
+    pub focal_baseline: Vec<f64>,
+}
+
+impl BatchTensors {
+    /// Wraps a loader batch.
+    pub fn from_batch(b: &Batch) -> Self {
+        let s = b.image_shape();
+        let fb = (0..b.batch_size).map(|i| b.baseline[i] as f64 * b.k[9 * i] as f64).collect();
+        BatchTensors {
+            left_t: Tensor::from_vec(b.left_t.clone(), &s),
+            right_t: Tensor::from_vec(b.right_t.clone(), &s),
+            left_t1: Tensor::from_vec(b.left_t1.clone(), &s),
+            right_t1: Tensor::from_vec(b.right_t1.clone(), &s),
+            k: Tensor::from_vec(b.k.clone(), &b.k_shape()),
+            focal_baseline: fb,
+        }
+    }
+}
+
+/// Depths `(D_t, D_{t+1})` for a batch: from the frozen stereo network, or from ground-truth
+/// disparity when the configuration says so.
+pub fn batch_depths(sys: &mut ResidualFlowSystem, b: &Batch, t: &BatchTensors, cfg: &TrainConfig) -> (Tensor<f32>, Tensor<f32>) {
+    if cfg.use_gt_depth {
+        let shape = [b.batch_size, 1, b.height, b.width];
+        let (d0, d1) = match (&b.disp, &b.disp_t1) {
+            (Some(d0), Some(d1)) => (d0.clone(), d1.clone()),
+            _ => panic!("use_gt_depth: the loader gave no ground-truth disparity for t and t+1"),
+        };
+        let d0 = Tensor::from_vec(d0, &shape);
+        let d1 = Tensor::from_vec(d1, &shape);
+        (
+            disparity_to_depth(&d0, &t.focal_baseline, DEFAULT_MAX_DEPTH),
+            disparity_to_depth(&d1, &t.focal_baseline, DEFAULT_MAX_DEPTH),
+        )
+    } else {
+        let (_, z0) = sys.stereo_depth(&t.left_t, &t.right_t, &t.focal_baseline);
+        let (_, z1) = sys.stereo_depth(&t.left_t1, &t.right_t1, &t.focal_baseline);
+        (z0, z1)
+    }
+}
+
+/// Freezes and unfreezes the networks for `phase` and sets train/eval modes.
+pub fn set_trainable(sys: &mut ResidualFlowSystem, phase: Phase) {
+    sys.stereo.set_requires_grad(phase == 0);
+    sys.posenet.set_requires_grad(phase == 1 || phase == 3);
+    sys.resflownet.set_requires_grad(phase == 2 || phase == 3);
+    sys.stereo.set_training(phase == 0);
+    sys.posenet.set_training(phase == 1 || phase == 3);
+    sys.resflownet.set_training(phase == 2 || phase == 3);
+}
+
+/// The objective of one step of phase 1–3 on a batch, with the graph recorded (the loss and
+/// its named terms per scale).
+pub fn phase_objective(
+    sys: &mut ResidualFlowSystem,
+    phase: Phase,
+    t: &BatchTensors,
+    depth: (&Tensor<f32>, &Tensor<f32>),
+    cfg: &TrainConfig,
+) -> (Tensor<f32>, Vec<(String, f64)>) {
+    let lc = loss_config(cfg, phase);
+    let photo = photometric(cfg);
+    let pose = sys.posenet.forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1));
+    let pair = FramePair { tgt: &t.left_t, src: &t.left_t1, depth_t: depth.0, depth_s: depth.1, pose: &pose, k: &t.k };
+    let out = if phase == 1 {
+        multi_scale_loss(&pair, None, None, &lc, &photo, &DepthAwareSmoothness)
+    } else {
+        let stage = resflownet_input(&pair, &photo, &lc, cfg.detach_input || phase == 2);
+        let res = sys.resflownet.forward(&stage.input);
+        multi_scale_loss(&pair, Some(&res), Some(&stage), &lc, &photo, &DepthAwareSmoothness)
+    };
+    let terms = out.values();
+    (out.loss, terms)
+}
+
+fn first_non_finite_grad(module: &mut dyn Module<f32>) -> Option<(String, f64)> {
+    let mut bad = None;
+    module.visit_params(&mut |name, p| {
+        if bad.is_none()
+            && let Some(g) = p.grad()
+            && let Some(v) = g.data().iter().find(|v| !v.is_finite())
+        {
+            bad = Some((name.to_string(), *v as f64));
+        }
+    });
+    bad
+}
+
+fn meta(cfg: &TrainConfig, phase: Phase, step: usize, epoch: usize, batch: usize, best: f64) -> BTreeMap<String, String> {
+    let mut m = BTreeMap::new();
+    m.insert("phase".into(), phase.to_string());
+    m.insert("step".into(), step.to_string());
+    m.insert("epoch".into(), epoch.to_string());
+    m.insert("batch".into(), batch.to_string());
+    m.insert("seed".into(), cfg.seed.to_string());
+    m.insert("best_val_epe".into(), best.to_string());
+    m.insert("config".into(), cfg.to_toml());
+    m
+}
+
+/// Validation of phase `phase` over a loader's epoch 0 (no augmentation is applied by a
+/// validation loader).
+pub fn validate(sys: &mut ResidualFlowSystem, phase: Phase, val: &Loader, cfg: &TrainConfig) -> Result<Validation, RunError> {
+    let mut acc = FlowAccumulator::new("val flow", FlowEvalConfig::default());
+    let mut acc_rig = FlowAccumulator::new("val rigid flow", FlowEvalConfig::default());
+    let (mut loss_sum, mut n_batches, mut disp_err, mut disp_n) = (0.0, 0usize, 0.0, 0usize);
+    let lc = loss_config(cfg, phase.max(1));
+    let photo = photometric(cfg);
+    for bi in 0..val.batches_per_epoch() {
+        let b = val.batch(0, bi).map_err(|e| RunError::Io(e.to_string()))?;
+        let t = BatchTensors::from_batch(&b);
+        let (h, w) = (b.height, b.width);
+        if phase == 0 {
+            let (disp, _) = sys.stereo_depth(&t.left_t, &t.right_t, &t.focal_baseline);
+            if let (Some(gt), Some(valid)) = (&b.disp, &b.disp_valid) {
+                for ((p, g), v) in disp.data().iter().zip(gt).zip(valid) {
+                    if *v > 0.5 {
+                        disp_err += (p - g).abs() as f64;
+                        disp_n += 1;
+                    }
+                }
+            }
+            continue;
+        }
+        let (z0, z1) = batch_depths(sys, &b, &t, cfg);
+        let pred = sys.predict(&t.left_t, &t.right_t, &t.left_t1, &t.right_t1, &t.k, &t.focal_baseline, Some((&z0, &z1)), &lc, &photo);
+        let l = no_grad(|| {
+            sys.posenet.eval();
+            sys.resflownet.eval();
+            phase_objective(sys, phase, &t, (&z0, &z1), cfg).0.item() as f64
+        });
+        loss_sum += l;
+        n_batches += 1;
+        if let (Some(gt), Some(valid)) = (&b.flow, &b.flow_valid) {
+            let n = h * w;
+            for i in 0..b.batch_size {
+                let flow = if phase == 1 { &pred.rigid_flow } else { &pred.total_flow };
+                let f = &flow.data()[i * 2 * n..(i + 1) * 2 * n];
+                let r = &pred.rigid_flow.data()[i * 2 * n..(i + 1) * 2 * n];
+                let g = &gt[i * 2 * n..(i + 1) * 2 * n];
+                let vm: Vec<bool> = valid[i * n..(i + 1) * n].iter().map(|v| *v > 0.5).collect();
+                let gv = FlowView { width: w, height: h, u: &g[..n], v: &g[n..], valid: Some(&vm) };
+                acc.add(&FlowView::dense(w, h, &f[..n], &f[n..]), &gv, None).map_err(|e| RunError::Io(e.to_string()))?;
+                acc_rig.add(&FlowView::dense(w, h, &r[..n], &r[n..]), &gv, None).map_err(|e| RunError::Io(e.to_string()))?;
+            }
+        }
+    }
+    set_trainable(sys, phase);
+    let m = acc.metrics();
+    let mr = acc_rig.metrics();
+    let pooled = |m: &crate::eval::flow::FlowMetrics| m.all.as_ref().map(|r| (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent));
+    let (epe, fl) = pooled(&m).unwrap_or((f64::NAN, f64::NAN));
+    let (epe_rigid, _) = pooled(&mr).unwrap_or((f64::NAN, f64::NAN));
+    Ok(Validation {
+        epe,
+        fl,
+        epe_rigid,
+        loss: if n_batches > 0 { loss_sum / n_batches as f64 } else { 0.0 },
+        disp_epe: if disp_n > 0 { disp_err / disp_n as f64 } else { 0.0 },
+    })
+}
+
+/// Trains phase `phase` (0 = stereo pre-training, 1–3 the paper's phases) of `sys` on `train`,
+/// validating on `val` after every epoch. Phase `p > 1` starts from the best checkpoint of
+/// phase `p − 1` if the run folder has one (the caller loads it; see [`run_all`]).
+pub fn run_phase(
+    sys: &mut ResidualFlowSystem,
+    phase: Phase,
+    cfg: &TrainConfig,
+    train: &Loader,
+    val: Option<&Loader>,
+    run: &Path,
+    opts: &RunOptions,
+) -> Result<PhaseReport, RunError> {
+    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+    let dir = phase_dir(run, phase);
+    std::fs::create_dir_all(&dir).map_err(|e| io(&format!("{}: {e}", dir.display())))?;
+    let latest = latest_checkpoint(run, phase);
+    let (lr0, epochs, cap) = if phase == 0 {
+        (cfg.stereo_lr, cfg.stereo_epochs, cfg.stereo_max_steps)
+    } else {
+        let p = cfg.phase(phase);
+        (p.lr, p.epochs, p.max_steps)
+    };
+    let cap = if opts.max_steps > 0 { opts.max_steps } else { cap };
+    let schedule = StepLr::halving(lr0, cfg.lr_halve_every.max(1));
+    let mut adam = Adam::<f32>::new(AdamConfig { beta1: cfg.beta1, beta2: cfg.beta2, ..AdamConfig::new(lr0) });
+    let (mut step, mut start_epoch, mut start_batch, mut best) = (0usize, 0usize, 0usize, f64::INFINITY);
+    if opts.resume && latest.exists() {
+        let m = load_checkpoint(&latest, sys, Some(&mut adam)).map_err(|e| io(&e))?;
+        let get = |k: &str| m.get(k).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+        step = get("step") as usize;
+        start_epoch = get("epoch") as usize;
+        start_batch = get("batch") as usize;
+        best = m.get("best_val_epe").and_then(|v| v.parse().ok()).unwrap_or(f64::INFINITY);
+    }
+    set_trainable(sys, phase);
+    let per_epoch = train.batches_per_epoch();
+    let total_steps = {
+        let planned = epochs * per_epoch;
+        if cap > 0 { planned.min(cap) } else { planned }
+    };
+    let mut log = MetricsLog::open(run).map_err(|e| io(&e))?;
+    let label = if phase == 0 { "stereo".to_string() } else { format!("phase {phase}") };
+    let mut bar = PhaseProgress::new(&label, total_steps, opts.quiet);
+    bar.step_to(step);
+    let start = Instant::now();
+    let mut losses = Vec::new();
+    let mut interrupted = false;
+    let mut validation = None;
+    let save = |sys: &mut ResidualFlowSystem, adam: &Adam<f32>, path: &Path, step, epoch, batch, best| {
+        save_checkpoint(path, sys, Some(adam), &meta(cfg, phase, step, epoch, batch, best)).map_err(|e| io(&e))
+    };
+    'epochs: for epoch in start_epoch..epochs {
+        adam.set_lr(schedule.lr_at(epoch));
+        let first = if epoch == start_epoch { start_batch } else { 0 };
+        for bi in first..per_epoch {
+            if step >= total_steps {
+                break 'epochs;
+            }
+            let mut b = train.batch(epoch as u64, bi).map_err(|e| io(&e))?;
+            if opts.inject_nan_at_step == Some(step) {
+                b.left_t[0] = f32::NAN;
+            }
+            let t = BatchTensors::from_batch(&b);
+            let (loss, terms) = if phase == 0 {
+                let gt = b.disp.as_ref().ok_or_else(|| io(&"stereo pre-training needs ground-truth disparity"))?;
+                let valid = b.disp_valid.as_ref().expect("disparity validity comes with disparity");
+                let shape = [b.batch_size, 1, b.height, b.width];
+                let gt = Tensor::from_vec(gt.clone(), &shape);
+                let valid = Tensor::from_vec(valid.clone(), &shape);
+                let preds = sys.stereo.forward(&t.left_t, &t.right_t);
+                let (l, parts) = psmnet_loss(&preds, &gt, &sys.stereo.config, Some(&valid));
+                let terms = parts.iter().enumerate().map(|(i, p)| (format!("disp{i}"), p.item() as f64)).collect();
+                (l, terms)
+            } else {
+                let (z0, z1) = batch_depths(sys, &b, &t, cfg);
+                phase_objective(sys, phase, &t, (&z0, &z1), cfg)
+            };
+            let lv = loss.item() as f64;
+            if !lv.is_finite() {
+                let bad = terms.iter().find(|(_, v)| !v.is_finite()).map(|(n, _)| n.clone()).unwrap_or_else(|| "loss".into());
+                return Err(RunError::NonFinite { phase, step, what: format!("loss term {bad}"), value: lv, checkpoint: latest.display().to_string() });
+            }
+            adam.zero_grad(sys);
+            loss.backward();
+            if let Some((name, v)) = first_non_finite_grad(sys) {
+                return Err(RunError::NonFinite { phase, step, what: format!("gradient of {name}"), value: v, checkpoint: latest.display().to_string() });
+            }
+            adam.step(sys);
+            step += 1;
+            losses.push(lv);
+            let short: String = format!("loss {lv:.4}");
+            bar.step(b.batch_size, &short);
+            log.write(&StepRecord { phase, epoch, step, lr: adam.lr(), loss: lv, terms: &terms, seconds: start.elapsed().as_secs_f64() })
+                .map_err(|e| io(&e))?;
+            let (next_epoch, next_batch) = if bi + 1 == per_epoch { (epoch + 1, 0) } else { (epoch, bi + 1) };
+            let out_of_time = opts.deadline.is_some_and(|d| Instant::now() >= d);
+            if guard::interrupted() || out_of_time {
+                save(sys, &adam, &latest, step, next_epoch, next_batch, best)?;
+                interrupted = true;
+                break 'epochs;
+            }
+            if step >= total_steps || bi + 1 == per_epoch {
+                // end of an epoch (or of the capped run): validate, keep the best, checkpoint
+                if let (Some(val), false) = (val, opts.no_validation) {
+                    let v = validate(sys, phase, val, cfg)?;
+                    let score = if phase == 0 { v.disp_epe } else { v.epe };
+                    bar.println(&format!(
+                        "{label} epoch {epoch}: val EPE {:.3} px (rigid {:.3}), Fl {:.2}%, loss {:.4}{}",
+                        v.epe, v.epe_rigid, v.fl, v.loss,
+                        if phase == 0 { format!(", disparity EPE {:.3} px", v.disp_epe) } else { String::new() }
+                    ));
+                    #[derive(Serialize)]
+                    struct ValRecord<'a> { phase: Phase, epoch: usize, step: usize, validation: &'a Validation }
+                    log.write(&ValRecord { phase, epoch, step, validation: &v }).map_err(|e| io(&e))?;
+                    if score < best {
+                        best = score;
+                        save(sys, &adam, &best_checkpoint(run, phase), step, next_epoch, next_batch, best)?;
+                    }
+                    validation = Some(v);
+                }
+                save(sys, &adam, &latest, step, next_epoch, next_batch, best)?;
+            }
+        }
+    }
+    bar.finish();
+    if !best_checkpoint(run, phase).exists() && latest.exists() {
+        std::fs::copy(&latest, best_checkpoint(run, phase)).map_err(|e| io(&e))?;
+    }
+    let tenth = (losses.len() / 10).max(1);
+    let mean = |s: &[f64]| if s.is_empty() { f64::NAN } else { s.iter().sum::<f64>() / s.len() as f64 };
+    let curve: Vec<(f64, f64)> = losses.iter().enumerate().map(|(i, l)| (i as f64, *l)).collect();
+    let _ = crate::vis::plot::line_plot(&[(label.clone(), curve)], &dir.join("loss_curve.png"));
+    Ok(PhaseReport {
+        phase,
+        steps: step,
+        first_loss: mean(&losses[..tenth.min(losses.len())]),
+        last_loss: mean(&losses[losses.len().saturating_sub(tenth)..]),
+        losses,
+        validation,
+        seconds: start.elapsed().as_secs_f64(),
+        interrupted,
+        checkpoint: latest,
+    })
+}

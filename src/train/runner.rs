@@ -1,0 +1,147 @@
+//! Builds a run from a configuration: the data split and loaders, the networks, and the
+//! sequence of phases (`train-stereo`, `train --phase 1|2|3|all`).
+
+use std::path::{Path, PathBuf};
+
+use super::config::TrainConfig;
+use super::guard::RunError;
+use super::phases::{best_checkpoint, latest_checkpoint, run_phase, Phase, PhaseReport, RunOptions};
+use crate::data::loader::{Dataset, Loader, LoaderConfig, Source};
+use crate::data::synth::SynthConfig;
+use crate::models::system::{ResidualFlowSystem, SystemConfig};
+use crate::nn::load_module;
+
+/// Where the training pairs come from.
+#[derive(Clone, Debug)]
+pub enum DataSource {
+    /// Synthetic sequences rendered on the fly from the configuration's seed.
+    Synthetic,
+    /// A folder: KITTI raw (`DATE/…_sync`), KITTI odometry (`sequences/`), or a
+    /// KITTI-2015-layout folder (`training/`), detected by what it holds.
+    Folder(PathBuf),
+}
+
+/// The synthetic generator settings a configuration implies (its resolution, its seed).
+pub fn synth_config(cfg: &TrainConfig) -> SynthConfig {
+    SynthConfig {
+        width: cfg.width,
+        height: cfg.height,
+        pairs: cfg.synth_sequences * cfg.synth_frames.max(2),
+        seed: cfg.seed,
+        ..SynthConfig::default()
+    }
+}
+
+fn detect_source(root: &Path) -> Result<Source, RunError> {
+    if root.join("sequences").is_dir() {
+        Ok(Source::Odometry { root: root.to_path_buf(), sequences: vec![] })
+    } else if root.join("training").is_dir() || root.join("image_2").is_dir() {
+        Ok(Source::SceneFlow { root: root.to_path_buf() })
+    } else if root.is_dir() {
+        Ok(Source::RawDrives { root: root.to_path_buf() })
+    } else {
+        Err(RunError::Io(format!("{}: not a folder", root.display())))
+    }
+}
+
+/// Training and validation loaders: groups (sequences, drives, pairs) are split by
+/// `val_fraction` so no scene is in both; validation has no augmentation and carries ground
+/// truth when the source has it.
+pub fn loaders(cfg: &TrainConfig, source: &DataSource, with_gt: bool) -> Result<(Loader, Loader), RunError> {
+    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+    let src = match source {
+        DataSource::Synthetic => Source::Synthetic { config: synth_config(cfg), pairs: synth_config(cfg).pairs },
+        DataSource::Folder(p) => detect_source(p)?,
+    };
+    let ds = Dataset::open(&[src]).map_err(|e| io(&e))?;
+    let (train, val) = ds.split(cfg.val_fraction, cfg.seed).map_err(|e| io(&e))?;
+    let base = LoaderConfig {
+        width: cfg.width,
+        height: cfg.height,
+        batch_size: cfg.batch_size,
+        seed: cfg.seed,
+        with_gt,
+        ..LoaderConfig::default()
+    };
+    let train_cfg = LoaderConfig {
+        flip_prob: if cfg.flip { 0.5 } else { 0.0 },
+        reverse_prob: if cfg.time_reversal { 0.5 } else { 0.0 },
+        ..base.clone()
+    };
+    let val_cfg = LoaderConfig { shuffle: false, drop_last: false, flip_prob: 0.0, reverse_prob: 0.0, with_gt: true, ..base };
+    let train = Loader::new(train, train_cfg).map_err(|e| io(&e))?;
+    let val = Loader::new(val, val_cfg).map_err(|e| io(&e))?;
+    Ok((train, val))
+}
+
+/// The networks of a configuration, initialised from its seed.
+pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
+    let sc = SystemConfig::from_presets(&cfg.posenet_preset, &cfg.resflownet_preset, &cfg.stereo_preset)
+        .ok_or_else(|| RunError::Io("unknown network preset".into()))?;
+    Ok(ResidualFlowSystem::new(&sc, cfg.seed))
+}
+
+/// Loads the weights of the checkpoint a phase starts from: for phase `p`, the best
+/// checkpoint of the latest earlier phase that has one (the stereo pre-training for phase 1).
+pub fn load_previous(sys: &mut ResidualFlowSystem, run: &Path, phase: Phase) -> Result<Option<PathBuf>, RunError> {
+    for prev in (0..phase).rev() {
+        let p = best_checkpoint(run, prev);
+        if p.exists() {
+            load_module(sys, &p).map_err(|e| RunError::Io(e.to_string()))?;
+            return Ok(Some(p));
+        }
+    }
+    Ok(None)
+}
+
+/// Runs `phases` in order, each starting from the previous phase's best checkpoint (or, with
+/// `opts.resume`, from its own latest checkpoint). Writes `config.toml` into the run folder.
+pub fn run_phases(
+    cfg: &TrainConfig,
+    source: &DataSource,
+    run: &Path,
+    phases: &[Phase],
+    opts: &RunOptions,
+) -> Result<Vec<PhaseReport>, RunError> {
+    std::fs::create_dir_all(run).map_err(|e| RunError::Io(format!("{}: {e}", run.display())))?;
+    super::atomic::atomic_write(&run.join("config.toml"), cfg.to_toml().as_bytes())
+        .map_err(|e| RunError::Io(format!("{}: {e}", run.display())))?;
+    let needs_gt = cfg.use_gt_depth || phases.contains(&0);
+    let (train, val) = loaders(cfg, source, needs_gt)?;
+    let mut sys = build_system(cfg)?;
+    let _ = &mut sys;
+    let mut reports = Vec::new();
+    for &phase in phases {
+        let resume_here = opts.resume && latest_checkpoint(run, phase).exists();
+        if !resume_here {
+            load_previous(&mut sys, run, phase)?;
+            if phase > 0 && !cfg.use_gt_depth && !best_checkpoint(run, 0).exists() {
+                return Err(RunError::Io(format!(
+                    "{}: no stereo checkpoint (run `resflow train-stereo --run {}` first, or set use_gt_depth = true)",
+                    run.display(),
+                    run.display()
+                )));
+            }
+        }
+        let r = run_phase(&mut sys, phase, cfg, &train, Some(&val), run, opts)?;
+        let stop = r.interrupted;
+        reports.push(r);
+        if stop {
+            break;
+        }
+    }
+    Ok(reports)
+}
+
+/// The configuration and trained networks of a run folder: `RUN/config.toml` and the best
+/// checkpoint of the latest phase that has one (phase 3, else 2, 1, then the stereo
+/// pre-training).
+pub fn load_trained(run: &Path) -> Result<(TrainConfig, ResidualFlowSystem, PathBuf), RunError> {
+    let cfg_path = run.join("config.toml");
+    let cfg = TrainConfig::load(&cfg_path).map_err(|e| RunError::Io(e.to_string()))?;
+    let mut sys = build_system(&cfg)?;
+    match load_previous(&mut sys, run, 4)? {
+        Some(p) => Ok((cfg, sys, p)),
+        None => Err(RunError::Io(format!("{}: no checkpoint (train it with `resflow train --run {}`)", run.display(), run.display()))),
+    }
+}

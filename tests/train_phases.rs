@@ -1,0 +1,163 @@
+//! The training phases on a tiny synthetic set: what each phase trains, that losses fall,
+//! exact resume, crash-safe checkpoints, the non-finite guard.
+
+use std::path::Path;
+
+use resflow::models::system::ResidualFlowSystem;
+use resflow::nn::{load_module, Module};
+use resflow::tensor::Tensor;
+use resflow::train::phases::{latest_checkpoint, phase_objective, run_phase, set_trainable, BatchTensors, RunOptions};
+use resflow::train::runner::{build_system, loaders, DataSource};
+use resflow::train::{RunError, TrainConfig};
+
+/// 64×32, batch 2, tiny networks, ground-truth depth (no stereo pre-training), few pairs.
+fn tiny_config() -> TrainConfig {
+    let mut c = TrainConfig::demo();
+    c.width = 64;
+    c.height = 32;
+    c.batch_size = 2;
+    c.posenet_preset = "tiny".into();
+    c.resflownet_preset = "tiny".into();
+    c.stereo_preset = "tiny".into();
+    c.use_gt_depth = true;
+    c.synth_sequences = 2;
+    c.synth_frames = 3;
+    c.val_fraction = 0.2;
+    c.num_scales = 3;
+    for p in [&mut c.phase1, &mut c.phase2, &mut c.phase3] {
+        p.epochs = 100;
+        p.max_steps = 0;
+    }
+    c
+}
+
+fn params(m: &mut dyn Module<f32>) -> Vec<(String, Vec<f32>)> {
+    m.named_parameters().into_iter().map(|(n, t)| (n, t.to_vec())).collect()
+}
+
+fn quiet(max_steps: usize) -> RunOptions {
+    RunOptions { quiet: true, max_steps, no_validation: true, ..RunOptions::default() }
+}
+
+#[test]
+fn phase2_trains_only_resflownet_and_phase3_sends_total_loss_gradient_into_posenet() {
+    let cfg = tiny_config();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let pose_before = params(&mut sys.posenet);
+    let stereo_before = params(&mut sys.stereo);
+    let res_before = params(&mut sys.resflownet);
+    run_phase(&mut sys, 2, &cfg, &train, None, dir.path(), &quiet(2)).unwrap();
+    assert_eq!(params(&mut sys.posenet), pose_before, "phase 2 must not change PoseNet");
+    assert_eq!(params(&mut sys.stereo), stereo_before, "the stereo network is frozen");
+    assert_ne!(params(&mut sys.resflownet), res_before, "phase 2 trains ResFlowNet");
+
+    // Gradient reaching PoseNet from L_tot alone: none in phase 2, some in phase 3.
+    let b = train.batch(0, 0).unwrap();
+    let t = BatchTensors::from_batch(&b);
+    let (z0, z1) = resflow::train::phases::batch_depths(&mut sys, &b, &t, &cfg);
+    let mut only_tot = cfg.clone();
+    for p in [&mut only_tot.phase2, &mut only_tot.phase3] {
+        p.lambda.rig = 0.0;
+        p.lambda.das = 0.0;
+    }
+    only_tot.detach_input = true; // only the loss path, not ResFlowNet's input
+    for (phase, expect) in [(2u8, false), (3u8, true)] {
+        set_trainable(&mut sys, phase);
+        sys.posenet.zero_grad();
+        let (loss, _) = phase_objective(&mut sys, phase, &t, (&z0, &z1), &only_tot);
+        loss.backward();
+        let g: f64 = sys
+            .posenet
+            .named_parameters()
+            .iter()
+            .filter_map(|(_, p)| p.grad())
+            .map(|g| g.data().iter().map(|v| (*v as f64).abs()).sum::<f64>())
+            .sum();
+        assert_eq!(g > 0.0, expect, "phase {phase}: |∂L_tot/∂PoseNet| = {g}");
+    }
+}
+
+#[test]
+fn each_phase_loss_falls_on_a_tiny_set() {
+    let mut cfg = tiny_config();
+    cfg.flip = false;
+    cfg.time_reversal = false;
+    cfg.synth_sequences = 1;
+    cfg.synth_frames = 3; // one training batch, seen again and again
+    cfg.val_fraction = 0.0;
+    cfg.phase1.lr = 2e-3;
+    cfg.phase2.lr = 2e-3;
+    cfg.phase3.lr = 1e-3;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    for phase in [1u8, 2, 3] {
+        let r = run_phase(&mut sys, phase, &cfg, &train, None, dir.path(), &quiet(30)).unwrap();
+        assert!(r.last_loss < r.first_loss, "phase {phase}: loss {:.5} → {:.5}", r.first_loss, r.last_loss);
+    }
+}
+
+#[test]
+fn resume_continues_bit_for_bit() {
+    let cfg = tiny_config();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let n = 4;
+    let mut straight = build_system(&cfg).unwrap();
+    run_phase(&mut straight, 1, &cfg, &train, None, a.path(), &quiet(n)).unwrap();
+
+    let mut first = build_system(&cfg).unwrap();
+    run_phase(&mut first, 1, &cfg, &train, None, b.path(), &quiet(n / 2)).unwrap();
+    drop(first);
+    let mut resumed = build_system(&cfg).unwrap();
+    let opts = RunOptions { resume: true, ..quiet(n) };
+    let r = run_phase(&mut resumed, 1, &cfg, &train, None, b.path(), &opts).unwrap();
+    assert_eq!(r.steps, n);
+    assert_eq!(params(&mut resumed), params(&mut straight), "resumed weights differ from an uninterrupted run");
+}
+
+#[test]
+fn an_interrupted_checkpoint_write_leaves_the_previous_checkpoint_loadable() {
+    let cfg = tiny_config();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(1)).unwrap();
+    let latest = latest_checkpoint(dir.path(), 1);
+    let good = std::fs::read(&latest).unwrap();
+    // A crash in the middle of the next write: the writer only ever writes the temporary
+    // sibling, so a torn file can only be there.
+    let tmp = resflow::train::atomic::tmp_path(&latest);
+    std::fs::write(&tmp, &good[..good.len() / 3]).unwrap();
+    let mut other = build_system(&cfg).unwrap();
+    load_module(&mut other, &latest).expect("the previous checkpoint still loads");
+    assert_eq!(params(&mut other), params(&mut sys));
+    // and the next save replaces the torn temporary file
+    run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &RunOptions { resume: true, ..quiet(2) }).unwrap();
+    load_module(&mut other, &latest).unwrap();
+}
+
+#[test]
+fn a_nan_in_the_input_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint() {
+    let cfg = tiny_config();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(2)).unwrap();
+    let before = std::fs::read(latest_checkpoint(dir.path(), 1)).unwrap();
+    let opts = RunOptions { resume: true, inject_nan_at_step: Some(3), ..quiet(5) };
+    let err = run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &opts).unwrap_err();
+    match &err {
+        RunError::NonFinite { phase, step, .. } => assert_eq!((*phase, *step), (1, 3)),
+        other => panic!("expected a non-finite error, got {other}"),
+    }
+    let msg = err.to_string();
+    assert!(msg.contains("step 3") && msg.contains("not finite") && msg.contains("latest.safetensors"), "{msg}");
+    assert_eq!(std::fs::read(latest_checkpoint(dir.path(), 1)).unwrap(), before, "the last good checkpoint is kept");
+}
+
+#[allow(dead_code)]
+fn _uses(_: &Path, _: &ResidualFlowSystem, _: &Tensor<f32>) {}
