@@ -6,7 +6,12 @@ use resflow::data::synth::{SynthConfig, generate, verify};
 use resflow::data::{CxRule, DataError, ImageF32};
 
 fn synth_source(pairs: usize) -> Source {
+    synth_source_cached(pairs, false)
+}
+
+fn synth_source_cached(pairs: usize, cache: bool) -> Source {
     Source::Synthetic {
+        cache,
         config: SynthConfig {
             width: 96,
             height: 32,
@@ -57,12 +62,32 @@ fn flipped_and_swapped_pair_keeps_positive_matching_disparity() {
             "{w}x{h}: flipped stereo MAE gt {:.4} zero {:.4}; unflipped {:.4} {:.4}",
             c.mae_gt, c.mae_zero, c0.mae_gt, c0.mae_zero
         );
-        // As good as the unflipped pair, and far better than zero disparity.
+        // Far better than zero disparity, flipped or not.
         assert!(c.mae_gt < 0.5 * c.mae_zero, "{c:?}");
-        assert!(
-            (c.mae_gt - c0.mae_gt).abs() < 0.3 * c0.mae_gt,
-            "{c:?} vs {c0:?}"
-        );
+        assert!(c0.mae_gt < 0.5 * c0.mae_zero, "{c0:?}");
+        // Left-right consistency across the flip: new-left pixel x' is old-right pixel
+        // x_R = W−1−x'; its point is at x_L = x_R + d in the old left image, whose own
+        // disparity there must be d again (except where the point is hidden from the left).
+        let d0 = plain.disp.as_ref().unwrap();
+        let (mut agree, mut total) = (0, 0);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if !d.valid[i] {
+                    continue;
+                }
+                let xl = ((w - 1 - x) as f32 + d.disp[i]).round() as usize;
+                if xl >= w || !d0.valid[y * w + xl] {
+                    continue;
+                }
+                total += 1;
+                if (d0.disp[y * w + xl] - d.disp[i]).abs() < 0.5 {
+                    agree += 1;
+                }
+            }
+        }
+        println!("{w}x{h}: left-right consistent {agree}/{total}");
+        assert!(agree as f64 > 0.8 * total as f64 && total > w * h / 2);
         // The flipped sample's flow (the right camera's, mirrored; occluded pixels included)
         // also warps its images.
         let f = verify::flow_warp_check(&s.left_t, &s.left_t1, s.flow.as_ref().unwrap());
@@ -133,8 +158,23 @@ fn same_seed_same_batches() {
         a.iter().map(|b| b.meta.clone()).collect::<Vec<_>>(),
         e1.iter().map(|b| b.meta.clone()).collect::<Vec<_>>()
     );
-    // Background batches equal the ones built on the calling thread.
+    // Background batches equal the ones built on the calling thread, and a cached source
+    // gives the same batches in every epoch as rendering afresh.
     assert_eq!(a[1], loader(48, 16, 7).batch(0, 1).unwrap());
+    let ds = Dataset::open(&[synth_source_cached(6, true)]).unwrap();
+    let cfg = LoaderConfig {
+        width: 48,
+        height: 16,
+        batch_size: 2,
+        seed: 7,
+        with_gt: true,
+        ..LoaderConfig::default()
+    };
+    let cached = Loader::new(ds, cfg).unwrap();
+    for epoch in [0, 1, 0] {
+        let b: Vec<Batch> = cached.epoch(epoch).collect::<Result<_, _>>().unwrap();
+        assert_eq!(b, collect(7, epoch));
+    }
 }
 
 #[test]
@@ -146,6 +186,13 @@ fn batch_layout_and_intrinsics_scaling() {
     assert_eq!(b.k.len(), 18);
     assert_eq!(b.disp.as_ref().unwrap().len(), 2 * 16 * 48);
     assert_eq!(b.flow.as_ref().unwrap().len(), 2 * 2 * 16 * 48);
+    let t = b.to_tensors();
+    assert_eq!(t.left_t.shape(), &[2, 3, 16, 48]);
+    assert_eq!(t.right_t1.to_vec(), b.right_t1);
+    assert_eq!(t.k.shape(), &[2, 3, 3]);
+    assert_eq!(t.baseline.shape(), &[2]);
+    assert_eq!(t.flow.as_ref().unwrap().shape(), &[2, 2, 16, 48]);
+    assert_eq!(t.disp_valid.as_ref().unwrap().shape(), &[2, 1, 16, 48]);
     let src = SynthConfig {
         width: 96,
         height: 32,

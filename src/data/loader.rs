@@ -16,10 +16,12 @@
 //!   through a bounded channel (`prefetch` batches ahead).
 //! - [`Dataset::split`] assigns whole groups (a raw drive, an odometry sequence, a scene-flow
 //!   pair, a synthetic pair) to either train or validation, never both.
+//! - [`Batch`] holds plain `Vec<f32>` arrays with their shapes; [`Batch::to_tensors`] gives
+//!   the same as [`Tensor`]s.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::mpsc::{Receiver, sync_channel};
+use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 
 use rand::seq::SliceRandom;
@@ -34,6 +36,7 @@ use super::kitti::{
     check_size, list_raw_drives, list_sequences,
 };
 use super::synth::{SynthConfig, render_pair};
+use crate::tensor::Tensor;
 
 /// Where training pairs come from.
 #[derive(Clone, Debug, PartialEq)]
@@ -65,6 +68,9 @@ pub enum Source {
         config: SynthConfig,
         /// Number of pairs.
         pairs: usize,
+        /// Keep each rendered pair in memory after its first use (about 1 MB per pair at
+        /// 208×64) instead of rendering it again every epoch.
+        cache: bool,
     },
 }
 
@@ -82,6 +88,7 @@ enum ItemKind {
     Synth {
         config: Arc<SynthConfig>,
         index: u64,
+        cache: Option<Arc<OnceLock<RawSample>>>,
     },
 }
 
@@ -162,7 +169,11 @@ impl Dataset {
                         });
                     }
                 }
-                Source::Synthetic { config, pairs } => {
+                Source::Synthetic {
+                    config,
+                    pairs,
+                    cache,
+                } => {
                     config.validate()?;
                     let config = Arc::new(config.clone());
                     for index in 0..*pairs as u64 {
@@ -171,6 +182,7 @@ impl Dataset {
                             kind: ItemKind::Synth {
                                 config: Arc::clone(&config),
                                 index,
+                                cache: cache.then(|| Arc::new(OnceLock::new())),
                             },
                         });
                     }
@@ -270,25 +282,41 @@ impl Dataset {
                 }
                 Ok(s)
             }
-            ItemKind::Synth { config, index } => {
-                let p = render_pair(config, *index)?;
-                let [l0, l1] = p.left;
-                let [r0, r1] = p.right;
-                Ok(RawSample {
-                    images: [[l0.image, l1.image], [r0.image, r1.image]],
-                    calib: p.calib,
-                    disp: [
-                        [Some(l0.disp_occ), Some(l1.disp_occ)],
-                        [Some(r0.disp_occ), Some(r1.disp_occ)],
-                    ],
-                    flow: [
-                        [Some(l0.flow_occ), Some(l1.flow_occ)],
-                        [Some(r0.flow_occ), Some(r1.flow_occ)],
-                    ],
-                })
-            }
+            ItemKind::Synth {
+                config,
+                index,
+                cache,
+            } => match cache {
+                Some(cell) => {
+                    if let Some(s) = cell.get() {
+                        return Ok(s.clone());
+                    }
+                    let s = synth_raw(config, *index)?;
+                    Ok(cell.get_or_init(|| s).clone())
+                }
+                None => synth_raw(config, *index),
+            },
         }
     }
+}
+
+/// Renders synthetic pair `index` with the ground truth of both eyes and both directions.
+fn synth_raw(config: &SynthConfig, index: u64) -> Result<RawSample> {
+    let p = render_pair(config, index)?;
+    let [l0, l1] = p.left;
+    let [r0, r1] = p.right;
+    Ok(RawSample {
+        images: [[l0.image, l1.image], [r0.image, r1.image]],
+        calib: p.calib,
+        disp: [
+            [Some(l0.disp_occ), Some(l1.disp_occ)],
+            [Some(r0.disp_occ), Some(r1.disp_occ)],
+        ],
+        flow: [
+            [Some(l0.flow_occ), Some(l1.flow_occ)],
+            [Some(r0.flow_occ), Some(r1.flow_occ)],
+        ],
+    })
 }
 
 /// A pair at its source resolution, indexed `[eye][time]` (eye 0 = left, 1 = right; time 0 =
@@ -632,8 +660,17 @@ impl Batch {
     }
 
     /// Stacks samples of equal size; `with_gt` adds the ground-truth arrays (a sample without
-    /// ground truth contributes zeros with validity 0).
+    /// ground truth contributes zeros with validity 0). Panics on an empty slice or samples of
+    /// different sizes (the loader never builds those).
     pub fn from_samples(samples: &[Sample], with_gt: bool) -> Batch {
+        assert!(!samples.is_empty(), "Batch::from_samples: no samples");
+        let size = (samples[0].left_t.width, samples[0].left_t.height);
+        assert!(
+            samples
+                .iter()
+                .all(|s| (s.left_t.width, s.left_t.height) == size),
+            "Batch::from_samples: samples of different sizes"
+        );
         let (w, h) = (samples[0].left_t.width, samples[0].left_t.height);
         let cat = |f: &dyn Fn(&Sample) -> &ImageF32| -> Vec<f32> {
             samples
@@ -687,6 +724,55 @@ impl Batch {
             flow,
             flow_valid,
             meta: samples.iter().map(|s| s.meta.clone()).collect(),
+        }
+    }
+}
+
+/// A [`Batch`] as constant tensors (no gradient), shapes as in the field docs.
+#[derive(Clone, Debug)]
+pub struct BatchTensors {
+    /// `I^L_t`, `[B, 3, H, W]`.
+    pub left_t: Tensor<f32>,
+    /// `I^R_t`, `[B, 3, H, W]`.
+    pub right_t: Tensor<f32>,
+    /// `I^L_{t+1}`, `[B, 3, H, W]`.
+    pub left_t1: Tensor<f32>,
+    /// `I^R_{t+1}`, `[B, 3, H, W]`.
+    pub right_t1: Tensor<f32>,
+    /// Intrinsics, `[B, 3, 3]`.
+    pub k: Tensor<f32>,
+    /// Baselines in metres, `[B]`.
+    pub baseline: Tensor<f32>,
+    /// Ground-truth disparity of `left_t`, `[B, 1, H, W]`, when the batch has it.
+    pub disp: Option<Tensor<f32>>,
+    /// Its 0/1 validity, `[B, 1, H, W]`.
+    pub disp_valid: Option<Tensor<f32>>,
+    /// Ground-truth flow `left_t → left_t1`, `[B, 2, H, W]`, when the batch has it.
+    pub flow: Option<Tensor<f32>>,
+    /// Its 0/1 validity, `[B, 1, H, W]`.
+    pub flow_valid: Option<Tensor<f32>>,
+}
+
+impl Batch {
+    /// The arrays as constant [`Tensor`]s (copies; the batch stays usable).
+    pub fn to_tensors(&self) -> BatchTensors {
+        let (b, h, w) = (self.batch_size, self.height, self.width);
+        let img = |v: &Vec<f32>| Tensor::from_vec(v.clone(), &[b, 3, h, w]);
+        let map = |v: &Option<Vec<f32>>, c: usize| {
+            v.as_ref()
+                .map(|v| Tensor::from_vec(v.clone(), &[b, c, h, w]))
+        };
+        BatchTensors {
+            left_t: img(&self.left_t),
+            right_t: img(&self.right_t),
+            left_t1: img(&self.left_t1),
+            right_t1: img(&self.right_t1),
+            k: Tensor::from_vec(self.k.clone(), &[b, 3, 3]),
+            baseline: Tensor::from_vec(self.baseline.clone(), &[b]),
+            disp: map(&self.disp, 1),
+            disp_valid: map(&self.disp_valid, 1),
+            flow: map(&self.flow, 2),
+            flow_valid: map(&self.flow_valid, 1),
         }
     }
 }
@@ -788,7 +874,11 @@ impl Loader {
 
     /// Loads `item` with an explicit augmentation, at the training resolution.
     pub fn load_with(&self, item: usize, a: &Augment) -> Result<Sample> {
-        let raw = self.dataset.load_raw(item, self.cfg.with_gt)?;
+        let mut raw = self.dataset.load_raw(item, self.cfg.with_gt)?;
+        if !self.cfg.with_gt {
+            raw.disp = Default::default();
+            raw.flow = Default::default();
+        }
         let mut s = augment_and_resize(&raw, a, self.cfg.width, self.cfg.height, self.cfg.cx_rule);
         s.meta.item = item;
         s.meta.group = self.dataset.items[item].group.clone();

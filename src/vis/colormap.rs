@@ -169,12 +169,12 @@ mod tests {
         assert!((top[0] - 0.987053).abs() < 1e-6 && (top[2] - 0.749504).abs() < 1e-6);
         let mid = Colormap::Magma.map(128.0 / 255.0);
         assert!((mid[0] - 0.716387).abs() < 1e-5);
-        // Turbo: dark blue at 0, dark red at 1, brighter green in the middle.
+        // Turbo: bluish at 0, dark red at 1, bright green in the middle.
         let (a, b, m) = (
             Colormap::Turbo.map(0.0),
             Colormap::Turbo.map(1.0),
             Colormap::Turbo.map(0.5),
         );
-        assert!(a[2] > a[0] && b[0] > b[2] && m[1] > 0.8);
+        assert!(a[2] > a[1] && b[0] > b[1] && b[0] > b[2] && m[1] > 0.8);
     }
 }

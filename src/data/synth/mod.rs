@@ -27,7 +27,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::data::error::{DataError, Result};
 use crate::data::image::ImageF32;
-use crate::data::kitti::pose::{pose_to_vec, relative_pose};
+use crate::data::kitti::pose::relative_pose;
 use crate::data::kitti::{Calib, DispMap, FlowMap, ObjMap, Pose};
 pub use raycast::{Eye, RenderOptions, Rig};
 pub use scene::{MotionKind, Scene};
@@ -569,9 +569,4 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: bool) -> Result<SynthSu
         s.files += writer::write_sequence(cfg, out, q, progress)?;
     }
     Ok(s)
-}
-
-/// Pose vector `[tx, ty, tz, rx, ry, rz]` of `[R|T]_{t,t+1}` (SfMLearner Euler order).
-pub fn pose_vec(p: &Pose) -> [f64; 6] {
-    pose_to_vec(p)
 }

@@ -349,10 +349,15 @@ pub fn render_view(snap: &Snapshot, eye: Eye, rig: &Rig, opts: RenderOptions) ->
                             for i in 0..n_ss {
                                 let ox = (i as f64 + 0.5) / n_ss as f64 - 0.5;
                                 let oy = (j as f64 + 0.5) / n_ss as f64 - 0.5;
-                                let (sx, sy) = norm(x as f64 + ox, y as f64 + oy);
-                                let sd = culled.dir(sx, sy);
-                                let sh = culled.cast(sx, sy);
-                                let col = colour_of(scene, sh.as_ref(), &sd, c.fx, aa);
+                                // An odd grid's middle ray is the centre ray: reuse it.
+                                let col = if ox == 0.0 && oy == 0.0 {
+                                    colour_of(scene, hit.as_ref(), &d, c.fx, aa)
+                                } else {
+                                    let (sx, sy) = norm(x as f64 + ox, y as f64 + oy);
+                                    let sd = culled.dir(sx, sy);
+                                    let sh = culled.cast(sx, sy);
+                                    colour_of(scene, sh.as_ref(), &sd, c.fx, aa)
+                                };
                                 for k in 0..3 {
                                     acc[k] += col[k];
                                 }

@@ -509,12 +509,11 @@ impl Scene {
             alt: [0.75, 0.75, 0.72],
             seed: rng.r#gen(),
         };
-        for (side, x) in [(1.0, xr + 0.4), (-1.0, xl - 0.4)] {
+        for x in [xr + 0.4, xl - 0.4] {
             let mut z = z_min + rng.gen_range(0.0..20.0);
             while z < z_max {
                 if !in_street(&streets, z - 1.0, z + 1.0, 0.0) {
                     let h = rng.gen_range(3.5..6.5);
-                    let _ = side;
                     boxes.push(static_box(
                         (x - 0.07, x + 0.07),
                         (g - 0.15 - h, g - 0.14),

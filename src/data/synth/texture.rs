@@ -321,7 +321,8 @@ mod tests {
 
     #[test]
     fn coverage_is_exact_box_filter() {
-        assert_eq!(box_cov(0.5, 0.0, 1.0, 0.1), 1.0);
+        assert!((box_cov(0.5, 0.0, 1.0, 0.1) - 1.0).abs() < 1e-12);
+        assert_eq!(box_cov(2.0, 0.0, 1.0, 0.1), 0.0);
         assert!((box_cov(1.0, 0.0, 1.0, 0.1) - 0.5).abs() < 1e-12);
         assert!((periodic_cov(0.0, 1.0, 0.0, 0.5, 0.1) - 0.5).abs() < 1e-12);
         // Huge filter: the duty cycle.
