@@ -4,7 +4,7 @@
 //! - Scene flow 2015 `calib_cam_to_cam/NNNNNN.txt` and raw `DATE/calib_cam_to_cam.txt`:
 //!   `P_rect_02`, `P_rect_03` (and, in raw, `S_rect_02` = image size).
 //!
-//! In every case K = P2[:, :3] and the colour baseline B = (P2[0,3] − P3[0,3]) / P2[0,0].
+//! In every case `K = P2[:, :3]` and the colour baseline `B = (P2[0,3] − P3[0,3]) / P2[0,0]`.
 
 use std::collections::HashMap;
 use std::fmt::Write as _;

@@ -61,7 +61,7 @@ pub struct SynthConfig {
     /// Largest amplitude of the rig's yaw oscillation in radians (pitch gets half, roll 30 %);
     /// default 0.02.
     pub max_rotation: f64,
-    /// Fade texture detail finer than about two pixels with the pixel footprint (default true).
+    /// Fade texture detail of 2–4 pixels and finer with the pixel footprint (default true).
     /// Off: colours are exactly view-independent but far textures alias.
     pub antialias_textures: bool,
     /// Colour each pixel as the mean of an `n × n` grid of rays inside it (default 3; 1 =

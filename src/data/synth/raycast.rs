@@ -305,7 +305,7 @@ fn shade_hit(scene: &Scene, hit: &Hit, d: &Vector3<f64>, fx: f64, antialias: boo
 /// How images are rendered (ground truth is always that of the pixel-centre ray).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct RenderOptions {
-    /// Fade texture detail below about three pixels with the pixel footprint.
+    /// Fade texture detail of 2–4 pixels and finer with the pixel footprint ([`texture::lod`]).
     pub antialias_textures: bool,
     /// Colour = box-filtered mean of an `n × n` grid of rays inside the pixel (1 = the centre
     /// ray only). Anti-aliases silhouettes; depth, flow and masks stay those of the centre.
