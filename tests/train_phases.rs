@@ -4,10 +4,12 @@
 use std::path::Path;
 
 use resflow::models::system::ResidualFlowSystem;
-use resflow::nn::{load_module, Module};
+use resflow::nn::{Module, load_module};
 use resflow::tensor::Tensor;
-use resflow::train::phases::{latest_checkpoint, phase_objective, run_phase, set_trainable, BatchTensors, RunOptions};
-use resflow::train::runner::{build_system, loaders, DataSource};
+use resflow::train::phases::{
+    RunOptions, latest_checkpoint, phase_objective, run_phase, set_trainable,
+};
+use resflow::train::runner::{DataSource, build_system, loaders};
 use resflow::train::{RunError, TrainConfig};
 
 /// 64×32, batch 2, tiny networks, ground-truth depth (no stereo pre-training), few pairs.
@@ -32,11 +34,19 @@ fn tiny_config() -> TrainConfig {
 }
 
 fn params(m: &mut dyn Module<f32>) -> Vec<(String, Vec<f32>)> {
-    m.named_parameters().into_iter().map(|(n, t)| (n, t.to_vec())).collect()
+    m.named_parameters()
+        .into_iter()
+        .map(|(n, t)| (n, t.to_vec()))
+        .collect()
 }
 
 fn quiet(max_steps: usize) -> RunOptions {
-    RunOptions { quiet: true, max_steps, no_validation: true, ..RunOptions::default() }
+    RunOptions {
+        quiet: true,
+        max_steps,
+        no_validation: true,
+        ..RunOptions::default()
+    }
 }
 
 #[test]
@@ -49,13 +59,25 @@ fn phase2_trains_only_resflownet_and_phase3_sends_total_loss_gradient_into_posen
     let stereo_before = params(&mut sys.stereo);
     let res_before = params(&mut sys.resflownet);
     run_phase(&mut sys, 2, &cfg, &train, None, dir.path(), &quiet(2)).unwrap();
-    assert_eq!(params(&mut sys.posenet), pose_before, "phase 2 must not change PoseNet");
-    assert_eq!(params(&mut sys.stereo), stereo_before, "the stereo network is frozen");
-    assert_ne!(params(&mut sys.resflownet), res_before, "phase 2 trains ResFlowNet");
+    assert_eq!(
+        params(&mut sys.posenet),
+        pose_before,
+        "phase 2 must not change PoseNet"
+    );
+    assert_eq!(
+        params(&mut sys.stereo),
+        stereo_before,
+        "the stereo network is frozen"
+    );
+    assert_ne!(
+        params(&mut sys.resflownet),
+        res_before,
+        "phase 2 trains ResFlowNet"
+    );
 
     // Gradient reaching PoseNet from L_tot alone: none in phase 2, some in phase 3.
     let b = train.batch(0, 0).unwrap();
-    let t = BatchTensors::from_batch(&b);
+    let t = b.to_tensors();
     let (z0, z1) = resflow::train::phases::batch_depths(&mut sys, &b, &t, &cfg);
     let mut only_tot = cfg.clone();
     for p in [&mut only_tot.phase2, &mut only_tot.phase3] {
@@ -95,7 +117,12 @@ fn each_phase_loss_falls_on_a_tiny_set() {
     let dir = tempfile::tempdir().unwrap();
     for phase in [1u8, 2, 3] {
         let r = run_phase(&mut sys, phase, &cfg, &train, None, dir.path(), &quiet(30)).unwrap();
-        assert!(r.last_loss < r.first_loss, "phase {phase}: loss {:.5} → {:.5}", r.first_loss, r.last_loss);
+        assert!(
+            r.last_loss < r.first_loss,
+            "phase {phase}: loss {:.5} → {:.5}",
+            r.first_loss,
+            r.last_loss
+        );
     }
 }
 
@@ -113,10 +140,17 @@ fn resume_continues_bit_for_bit() {
     run_phase(&mut first, 1, &cfg, &train, None, b.path(), &quiet(n / 2)).unwrap();
     drop(first);
     let mut resumed = build_system(&cfg).unwrap();
-    let opts = RunOptions { resume: true, ..quiet(n) };
+    let opts = RunOptions {
+        resume: true,
+        ..quiet(n)
+    };
     let r = run_phase(&mut resumed, 1, &cfg, &train, None, b.path(), &opts).unwrap();
     assert_eq!(r.steps, n);
-    assert_eq!(params(&mut resumed), params(&mut straight), "resumed weights differ from an uninterrupted run");
+    assert_eq!(
+        params(&mut resumed),
+        params(&mut straight),
+        "resumed weights differ from an uninterrupted run"
+    );
 }
 
 #[test]
@@ -136,7 +170,19 @@ fn an_interrupted_checkpoint_write_leaves_the_previous_checkpoint_loadable() {
     load_module(&mut other, &latest).expect("the previous checkpoint still loads");
     assert_eq!(params(&mut other), params(&mut sys));
     // and the next save replaces the torn temporary file
-    run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &RunOptions { resume: true, ..quiet(2) }).unwrap();
+    run_phase(
+        &mut sys,
+        1,
+        &cfg,
+        &train,
+        None,
+        dir.path(),
+        &RunOptions {
+            resume: true,
+            ..quiet(2)
+        },
+    )
+    .unwrap();
     load_module(&mut other, &latest).unwrap();
 }
 
@@ -148,15 +194,26 @@ fn a_nan_in_the_input_stops_the_run_naming_the_step_and_keeps_the_last_checkpoin
     let mut sys = build_system(&cfg).unwrap();
     run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(2)).unwrap();
     let before = std::fs::read(latest_checkpoint(dir.path(), 1)).unwrap();
-    let opts = RunOptions { resume: true, inject_nan_at_step: Some(3), ..quiet(5) };
+    let opts = RunOptions {
+        resume: true,
+        inject_nan_at_step: Some(3),
+        ..quiet(5)
+    };
     let err = run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &opts).unwrap_err();
     match &err {
         RunError::NonFinite { phase, step, .. } => assert_eq!((*phase, *step), (1, 3)),
         other => panic!("expected a non-finite error, got {other}"),
     }
     let msg = err.to_string();
-    assert!(msg.contains("step 3") && msg.contains("not finite") && msg.contains("latest.safetensors"), "{msg}");
-    assert_eq!(std::fs::read(latest_checkpoint(dir.path(), 1)).unwrap(), before, "the last good checkpoint is kept");
+    assert!(
+        msg.contains("step 3") && msg.contains("not finite") && msg.contains("latest.safetensors"),
+        "{msg}"
+    );
+    assert_eq!(
+        std::fs::read(latest_checkpoint(dir.path(), 1)).unwrap(),
+        before,
+        "the last good checkpoint is kept"
+    );
 }
 
 #[allow(dead_code)]

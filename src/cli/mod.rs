@@ -4,13 +4,13 @@ pub mod args;
 
 use std::path::Path;
 
-pub use args::{Cli, Command};
 use args::*;
+pub use args::{Cli, Command};
 
-use crate::train::demo::{run_demo, DemoOptions};
+use crate::train::demo::{DemoOptions, run_demo};
 use crate::train::phases::RunOptions;
-use crate::train::runner::{run_phases, DataSource};
-use crate::train::{guard, TrainConfig};
+use crate::train::runner::{DataSource, run_phases};
+use crate::train::{TrainConfig, guard};
 
 /// Any failure of a command, with a message for the user.
 #[derive(Debug, thiserror::Error)]
@@ -55,7 +55,9 @@ fn phases(arg: &str) -> Result<Vec<u8>, CliError> {
         "2" => Ok(vec![2]),
         "3" => Ok(vec![3]),
         "all" => Ok(vec![1, 2, 3]),
-        other => Err(CliError::Usage(format!("--phase {other:?}: expected 1, 2, 3 or all"))),
+        other => Err(CliError::Usage(format!(
+            "--phase {other:?}: expected 1, 2, 3 or all"
+        ))),
     }
 }
 
@@ -72,25 +74,45 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                 seed: a.seed,
                 ..Default::default()
             };
-            let s = crate::data::synth::generate(&cfg, &a.out, true).map_err(|e| CliError::Failed(e.to_string()))?;
-            println!("{}", serde_json::to_string_pretty(&s).map_err(|e| CliError::Failed(e.to_string()))?);
+            let s = crate::data::synth::generate(&cfg, &a.out, true)
+                .map_err(|e| CliError::Failed(e.to_string()))?;
+            println!(
+                "{}",
+                serde_json::to_string_pretty(&s).map_err(|e| CliError::Failed(e.to_string()))?
+            );
             Ok(())
         }
         Command::TrainStereo(a) => {
             guard::install_ctrlc_handler();
             let cfg = config(&a.preset, a.config.as_deref())?;
-            let opts = RunOptions { resume: a.resume, ..Default::default() };
+            let opts = RunOptions {
+                resume: a.resume,
+                ..Default::default()
+            };
             for r in run_phases(&cfg, &source(&a.data), &a.run, &[0], &opts)? {
-                println!("stereo: {} steps, loss {:.4} → {:.4}, checkpoint {}", r.steps, r.first_loss, r.last_loss, r.checkpoint.display());
+                println!(
+                    "stereo: {} steps, loss {:.4} → {:.4}, checkpoint {}",
+                    r.steps,
+                    r.first_loss,
+                    r.last_loss,
+                    r.checkpoint.display()
+                );
             }
             Ok(())
         }
         Command::Train(a) => {
             guard::install_ctrlc_handler();
             let cfg = config(&a.preset, a.config.as_deref())?;
-            let opts = RunOptions { resume: a.resume, ..Default::default() };
+            let opts = RunOptions {
+                resume: a.resume,
+                ..Default::default()
+            };
             for r in run_phases(&cfg, &source(&a.data), &a.run, &phases(&a.phase)?, &opts)? {
-                let v = r.validation.as_ref().map(|v| format!(", val EPE {:.3} px, Fl {:.2}%", v.epe, v.fl)).unwrap_or_default();
+                let v = r
+                    .validation
+                    .as_ref()
+                    .map(|v| format!(", val EPE {:.3} px, Fl {:.2}%", v.epe, v.fl))
+                    .unwrap_or_default();
                 println!(
                     "phase {}: {} steps in {:.0} s, loss {:.4} → {:.4}{v}{}",
                     r.phase,
@@ -98,7 +120,11 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     r.seconds,
                     r.first_loss,
                     r.last_loss,
-                    if r.interrupted { " (interrupted; --resume continues)" } else { "" }
+                    if r.interrupted {
+                        " (interrupted; --resume continues)"
+                    } else {
+                        ""
+                    }
                 );
             }
             Ok(())
@@ -106,9 +132,17 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Demo(a) => {
             guard::install_ctrlc_handler();
             if !(a.minutes > 0.0) {
-                return Err(CliError::Usage(format!("--minutes {}: must be positive", a.minutes)));
+                return Err(CliError::Usage(format!(
+                    "--minutes {}: must be positive",
+                    a.minutes
+                )));
             }
-            run_demo(&DemoOptions { out: a.out, minutes: a.minutes, seed: a.seed, quiet: false })?;
+            run_demo(&DemoOptions {
+                out: a.out,
+                minutes: a.minutes,
+                seed: a.seed,
+                quiet: false,
+            })?;
             Ok(())
         }
         Command::Eval(EvalCommand::Flow(a)) => eval_kitti(&a, false),
@@ -122,21 +156,38 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
 fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
     let (cfg, mut sys, ckpt) = crate::train::runner::load_trained(&a.run)?;
     eprintln!("evaluating {} on {}", ckpt.display(), a.data.display());
-    let (report, _) = crate::train::evaluate::evaluate_kitti2015(&mut sys, &a.data, &cfg, a.out.as_deref(), 0)?;
+    let (report, _) =
+        crate::train::evaluate::evaluate_kitti2015(&mut sys, &a.data, &cfg, a.out.as_deref(), 0)?;
     if stereo {
         match &report.disparity {
             Some(d) => println!("{d}"),
-            None => return Err(CliError::Failed(format!("{}: no disp_occ_0 ground truth", a.data.display()))),
+            None => {
+                return Err(CliError::Failed(format!(
+                    "{}: no disp_occ_0 ground truth",
+                    a.data.display()
+                )));
+            }
         }
     } else {
-        println!("{}\n{}\n{}", report.flow_noc, report.flow_occ, report.rigid_occ);
-        if let (Some(t), Some(r)) = (report.pose_translation_error_m, report.pose_rotation_error_deg) {
-            println!("camera motion error: {t:.4} m/frame, {r:.3} deg/frame (mean over {} pairs)", report.pairs);
+        println!(
+            "{}\n{}\n{}",
+            report.flow_noc, report.flow_occ, report.rigid_occ
+        );
+        if let (Some(t), Some(r)) = (
+            report.pose_translation_error_m,
+            report.pose_rotation_error_deg,
+        ) {
+            println!(
+                "camera motion error: {t:.4} m/frame, {r:.3} deg/frame (mean over {} pairs)",
+                report.pairs
+            );
         }
     }
     if let Some(j) = &a.json {
-        let text = serde_json::to_string_pretty(&report).map_err(|e| CliError::Failed(e.to_string()))?;
-        crate::train::atomic::atomic_write(j, text.as_bytes()).map_err(|e| CliError::Failed(format!("{}: {e}", j.display())))?;
+        let text =
+            serde_json::to_string_pretty(&report).map_err(|e| CliError::Failed(e.to_string()))?;
+        crate::train::atomic::atomic_write(j, text.as_bytes())
+            .map_err(|e| CliError::Failed(format!("{}: {e}", j.display())))?;
     }
     Ok(())
 }

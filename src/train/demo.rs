@@ -16,11 +16,11 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use super::config::TrainConfig;
-use super::evaluate::{evaluate_kitti2015, flow_map, EvalReport, PairOutput};
+use super::evaluate::{EvalReport, PairOutput, evaluate_kitti2015, flow_map};
 use super::guard::RunError;
-use super::phases::{best_checkpoint, run_phase, Phase, RunOptions};
-use super::runner::{build_system, load_previous, loaders, DataSource};
-use crate::data::synth::{generate, SynthConfig};
+use super::phases::{Phase, RunOptions, best_checkpoint, run_phase};
+use super::runner::{DataSource, build_system, load_previous, loaders};
+use crate::data::synth::{SynthConfig, generate};
 use crate::geometry::validity_mask;
 use crate::nn::load_module;
 use crate::vis;
@@ -71,8 +71,13 @@ pub struct DemoReport {
 }
 
 fn pooled(m: &crate::eval::flow::FlowMetrics, fg: bool) -> (f64, f64) {
-    let r = if fg { m.foreground.as_ref() } else { m.all.as_ref() };
-    r.map(|r| (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent)).unwrap_or((f64::NAN, f64::NAN))
+    let r = if fg {
+        m.foreground.as_ref()
+    } else {
+        m.all.as_ref()
+    };
+    r.map(|r| (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent))
+        .unwrap_or((f64::NAN, f64::NAN))
 }
 
 /// The markdown table of the report.
@@ -91,7 +96,10 @@ pub fn report_table(rows: &[DemoRow]) -> String {
                     (Some(t), Some(rr)) => format!("{t:.4}, {rr:.3}"),
                     _ => "—".into(),
                 };
-                (format!("{noc:.3} | {all:.3} | {fl:.2} | {flfg:.2} | {rig:.3}"), pose)
+                (
+                    format!("{noc:.3} | {all:.3} | {fl:.2} | {flfg:.2} | {rig:.3}"),
+                    pose,
+                )
             }
             None => ("— | — | — | — | —".into(), "—".into()),
         };
@@ -112,17 +120,38 @@ fn pictures(dir: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError
         let rigid = vis::flow_color::flow_to_image(&flow_map(&p.rigid_flow, 0), None);
         let residual = vis::flow_color::flow_to_image(&flow_map(&p.residual_flow, 0), None);
         let [_, _, h, w] = p.depth_t.dims::<4>("pictures");
-        let depth = vis::colormap::colorize(p.depth_t.data(), &vec![true; w * h], w, h, vis::colormap::Colormap::Magma, None);
+        let depth = vis::colormap::colorize(
+            p.depth_t.data(),
+            &vec![true; w * h],
+            w,
+            h,
+            vis::colormap::Colormap::Magma,
+            None,
+        );
         let mask = validity_mask(&p.total_flow, &p.total_flow_bwd, &Default::default());
         let m: Vec<bool> = mask.data().iter().map(|v| *v < 0.5).collect();
         let masked = vis::panel::overlay_mask(&o.image, &m, [1.0, 0.0, 0.0], 0.5);
-        let panel = vis::panel::grid(&[&o.image, &depth, &rigid, &residual, &total, &masked], 2, 2);
+        let panel = vis::panel::grid(
+            &[&o.image, &depth, &rigid, &residual, &total, &masked],
+            2,
+            2,
+        );
         let name = format!("{stage}_{:06}", o.index);
-        panel.save_png(dir.join(format!("{name}_panel.png"))).map_err(|e| io(&e))?;
-        total.save_png(dir.join(format!("{name}_total_flow.png"))).map_err(|e| io(&e))?;
-        residual.save_png(dir.join(format!("{name}_residual_flow.png"))).map_err(|e| io(&e))?;
-        depth.save_png(dir.join(format!("{name}_depth.png"))).map_err(|e| io(&e))?;
-        masked.save_png(dir.join(format!("{name}_mask_tot.png"))).map_err(|e| io(&e))?;
+        panel
+            .save_png(dir.join(format!("{name}_panel.png")))
+            .map_err(|e| io(&e))?;
+        total
+            .save_png(dir.join(format!("{name}_total_flow.png")))
+            .map_err(|e| io(&e))?;
+        residual
+            .save_png(dir.join(format!("{name}_residual_flow.png")))
+            .map_err(|e| io(&e))?;
+        depth
+            .save_png(dir.join(format!("{name}_depth.png")))
+            .map_err(|e| io(&e))?;
+        masked
+            .save_png(dir.join(format!("{name}_mask_tot.png")))
+            .map_err(|e| io(&e))?;
     }
     Ok(())
 }
@@ -144,9 +173,22 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
     std::fs::create_dir_all(&opts.out).map_err(|e| io(&format!("{}: {e}", opts.out.display())))?;
     let run = opts.out.join("run");
     let eval_root = opts.out.join("data");
-    say(&format!("resflow demo: {}×{}, budget {:.1} min, report in {}", cfg.width, cfg.height, opts.minutes, opts.out.display()));
+    say(&format!(
+        "resflow demo: {}×{}, budget {:.1} min, report in {}",
+        cfg.width,
+        cfg.height,
+        opts.minutes,
+        opts.out.display()
+    ));
     say("generating the held-out evaluation set (KITTI-2015 layout, exact ground truth)…");
-    let scfg = SynthConfig { width: cfg.width, height: cfg.height, pairs: 8, sequences: 0, seed: opts.seed.wrapping_add(1_000_003), ..SynthConfig::default() };
+    let scfg = SynthConfig {
+        width: cfg.width,
+        height: cfg.height,
+        pairs: 8,
+        sequences: 0,
+        seed: opts.seed.wrapping_add(1_000_003),
+        ..SynthConfig::default()
+    };
     generate(&scfg, &eval_root, false).map_err(|e| io(&e))?;
     if gt_depth {
         say("NOTE: the time budget does not allow stereo pre-training: using ground-truth depth.");
@@ -163,10 +205,21 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
     for (phase, share) in stages {
         let deadline = Instant::now() + budget.mul_f64(share);
         load_previous(&mut sys, &run, phase)?;
-        let ro = RunOptions { quiet: opts.quiet, deadline: Some(deadline), ..RunOptions::default() };
+        let ro = RunOptions {
+            quiet: opts.quiet,
+            deadline: Some(deadline),
+            ..RunOptions::default()
+        };
         let r = run_phase(&mut sys, phase, &cfg, &train, Some(&val), &run, &ro)?;
-        let name = if phase == 0 { "stereo".to_string() } else { format!("phase {phase}") };
-        say(&format!("{name}: {} steps in {:.0} s, loss {:.4} → {:.4}", r.steps, r.seconds, r.first_loss, r.last_loss));
+        let name = if phase == 0 {
+            "stereo".to_string()
+        } else {
+            format!("phase {phase}")
+        };
+        say(&format!(
+            "{name}: {} steps in {:.0} s, loss {:.4} → {:.4}",
+            r.steps, r.seconds, r.first_loss, r.last_loss
+        ));
         let eval = if phase > 0 {
             load_module(&mut sys, best_checkpoint(&run, phase)).map_err(|e| io(&e))?;
             let (e, outs) = evaluate_kitti2015(&mut sys, &eval_root, &cfg, None, 2)?;
@@ -176,10 +229,23 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
         } else {
             None
         };
-        if let Ok(bytes) = std::fs::read(super::phases::phase_dir(&run, phase).join("loss_curve.png")) {
-            let _ = std::fs::write(opts.out.join(format!("loss_curve_{}.png", name.replace(' ', ""))), bytes);
+        if let Ok(bytes) =
+            std::fs::read(super::phases::phase_dir(&run, phase).join("loss_curve.png"))
+        {
+            let _ = std::fs::write(
+                opts.out
+                    .join(format!("loss_curve_{}.png", name.replace(' ', ""))),
+                bytes,
+            );
         }
-        rows.push(DemoRow { stage: name, steps: r.steps, train_seconds: r.seconds, loss_first: r.first_loss, loss_last: r.last_loss, eval });
+        rows.push(DemoRow {
+            stage: name,
+            steps: r.steps,
+            train_seconds: r.seconds,
+            loss_first: r.first_loss,
+            loss_last: r.last_loss,
+            eval,
+        });
     }
     let _ = last_outs;
     let table = report_table(&rows);
@@ -189,15 +255,29 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
          KITTI-pooled EPE in pixels, Fl = EPE > 3 px and > 5 %.\n\n",
         cfg.width,
         cfg.height,
-        if gt_depth { "**ground truth** (the budget did not allow stereo pre-training)" } else { "the pre-trained stereo network" },
-        rows.iter().rev().find_map(|r| r.eval.as_ref().map(|e| e.pairs)).unwrap_or(0)
+        if gt_depth {
+            "**ground truth** (the budget did not allow stereo pre-training)"
+        } else {
+            "the pre-trained stereo network"
+        },
+        rows.iter()
+            .rev()
+            .find_map(|r| r.eval.as_ref().map(|e| e.pairs))
+            .unwrap_or(0)
     );
     md += &table;
     md += "\nPictures: `pictures/` (image, depth, rigid, residual and total flow, and M^tot over the image in red where it rejects). Loss curves: `loss_curve_*.png`.\n";
     super::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes()).map_err(|e| io(&e))?;
-    let report = DemoReport { gt_depth, rows, config: cfg.to_toml(), seconds: start.elapsed().as_secs_f64(), report: opts.out.join("report.md") };
+    let report = DemoReport {
+        gt_depth,
+        rows,
+        config: cfg.to_toml(),
+        seconds: start.elapsed().as_secs_f64(),
+        report: opts.out.join("report.md"),
+    };
     let json = serde_json::to_string_pretty(&report).map_err(|e| io(&e))?;
-    super::atomic::atomic_write(&opts.out.join("report.json"), json.as_bytes()).map_err(|e| io(&e))?;
+    super::atomic::atomic_write(&opts.out.join("report.json"), json.as_bytes())
+        .map_err(|e| io(&e))?;
     if !opts.quiet {
         println!("{table}");
         println!("report: {}", opts.out.join("report.md").display());

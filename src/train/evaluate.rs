@@ -12,7 +12,7 @@ use super::guard::RunError;
 use super::phases::{loss_config, photometric};
 use crate::data::image::ImageF32;
 use crate::data::kitti::scene_flow::SceneFlowDataset;
-use crate::data::kitti::{write_disp_png, write_flow_png, Calib, CxRule, DispMap, FlowMap};
+use crate::data::kitti::{Calib, CxRule, DispMap, FlowMap, write_disp_png, write_flow_png};
 use crate::data::synth::MotionFile;
 use crate::eval::disparity::DispAccumulator;
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowMetrics, FlowView};
@@ -61,7 +61,13 @@ pub fn flow_map(flow: &Tensor<f32>, i: usize) -> FlowMap {
     let [_, _, h, w] = flow.dims::<4>("flow_map");
     let n = h * w;
     let d = &flow.data()[i * 2 * n..(i + 1) * 2 * n];
-    FlowMap { width: w, height: h, u: d[..n].to_vec(), v: d[n..].to_vec(), valid: vec![true; n] }
+    FlowMap {
+        width: w,
+        height: h,
+        u: d[..n].to_vec(),
+        v: d[n..].to_vec(),
+        valid: vec![true; n],
+    }
 }
 
 /// Resizes a flow map's field to `w × h` (bilinear through the metric code's resize) —
@@ -71,8 +77,15 @@ fn upscale_flow(f: &FlowMap, w: usize, h: usize) -> Result<FlowMap, RunError> {
         return Ok(f.clone());
     }
     let view = FlowView::dense(f.width, f.height, &f.u, &f.v);
-    let r = crate::eval::flow::resize_flow(&view, w, h, Default::default()).map_err(|e| RunError::Io(e.to_string()))?;
-    Ok(FlowMap { width: w, height: h, u: r.u, v: r.v, valid: vec![true; w * h] })
+    let r = crate::eval::flow::resize_flow(&view, w, h, Default::default())
+        .map_err(|e| RunError::Io(e.to_string()))?;
+    Ok(FlowMap {
+        width: w,
+        height: h,
+        u: r.u,
+        v: r.v,
+        valid: vec![true; w * h],
+    })
 }
 
 /// Runs `sys` on every pair of a KITTI-2015-layout folder at the configuration's resolution
@@ -89,15 +102,19 @@ pub fn evaluate_kitti2015(
     let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
     let ds = SceneFlowDataset::open(root).map_err(|e| io(&e))?;
     let fcfg = FlowEvalConfig::default();
-    let (mut noc, mut occ, mut rig) =
-        (FlowAccumulator::new("flow noc", fcfg), FlowAccumulator::new("flow occ (all)", fcfg), FlowAccumulator::new("rigid flow occ", fcfg));
+    let (mut noc, mut occ, mut rig) = (
+        FlowAccumulator::new("flow noc", fcfg),
+        FlowAccumulator::new("flow occ (all)", fcfg),
+        FlowAccumulator::new("rigid flow occ", fcfg),
+    );
     let mut disp_acc = DispAccumulator::new("disparity occ", Default::default());
     let mut any_disp = false;
     let (mut terr, mut rerr, mut npose) = (0.0, 0.0, 0usize);
     let mut kept = Vec::new();
     if let Some(o) = out {
         for sub in ["flow", "disp_0"] {
-            std::fs::create_dir_all(o.join(sub)).map_err(|e| io(&format!("{}: {e}", o.join(sub).display())))?;
+            std::fs::create_dir_all(o.join(sub))
+                .map_err(|e| io(&format!("{}: {e}", o.join(sub).display())))?;
         }
     }
     let lc = loss_config(cfg, 3);
@@ -106,54 +123,119 @@ pub fn evaluate_kitti2015(
     for &index in &ds.indices {
         let s = ds.load_sample(index).map_err(|e| io(&e))?;
         let (gw, gh) = s.images.size();
-        let calib = s.calib.scaled(w as f64 / gw as f64, h as f64 / gh as f64, CxRule::Exact);
-        let prep = |img: &ImageF32| image_tensor(&if (img.width, img.height) == (w, h) { img.clone() } else { img.resize_area(w, h) });
-        let (lt, rt, lt1, rt1) = (prep(&s.images.left_t), prep(&s.images.right_t), prep(&s.images.left_t1), prep(&s.images.right_t1));
+        let calib = s
+            .calib
+            .scaled(w as f64 / gw as f64, h as f64 / gh as f64, CxRule::Exact);
+        let prep = |img: &ImageF32| {
+            image_tensor(&if (img.width, img.height) == (w, h) {
+                img.clone()
+            } else {
+                img.resize_area(w, h)
+            })
+        };
+        let (lt, rt, lt1, rt1) = (
+            prep(&s.images.left_t),
+            prep(&s.images.right_t),
+            prep(&s.images.left_t1),
+            prep(&s.images.right_t1),
+        );
         let k = Tensor::from_vec(calib.k_row_major_f32().to_vec(), &[1, 3, 3]);
         let fb = [calib.fx * calib.baseline];
         let gt_depth = if cfg.use_gt_depth {
-            let d0 = s.disp_occ_0.as_ref().ok_or_else(|| io(&format!("pair {index}: use_gt_depth needs disp_occ_0")))?;
-            let d1 = s.disp_occ_1.as_ref().ok_or_else(|| io(&format!("pair {index}: use_gt_depth needs disp_occ_1")))?;
+            let d0 = s
+                .disp_occ_0
+                .as_ref()
+                .ok_or_else(|| io(&format!("pair {index}: use_gt_depth needs disp_occ_0")))?;
+            let d1 = s
+                .disp_occ_1
+                .as_ref()
+                .ok_or_else(|| io(&format!("pair {index}: use_gt_depth needs disp_occ_1")))?;
             Some((depth_of(d0, &calib, w, h), depth_of(d1, &calib, w, h)))
         } else {
             None
         };
-        let pred = sys.predict(&lt, &rt, &lt1, &rt1, &k, &fb, gt_depth.as_ref().map(|(a, b)| (a, b)), &lc, &photo);
-        let obj = s.obj_map.as_ref().map(|m| m.ids.iter().map(|&v| v as u32).collect::<Vec<u32>>());
+        let pred = sys.predict(
+            &lt,
+            &rt,
+            &lt1,
+            &rt1,
+            &k,
+            &fb,
+            gt_depth.as_ref().map(|(a, b)| (a, b)),
+            &lc,
+            &photo,
+        );
+        let obj = s
+            .obj_map
+            .as_ref()
+            .map(|m| m.ids.iter().map(|&v| v as u32).collect::<Vec<u32>>());
         let total = upscale_flow(&flow_map(&pred.total_flow, 0), gw, gh)?;
         let rigid = upscale_flow(&flow_map(&pred.rigid_flow, 0), gw, gh)?;
         fn view(f: &FlowMap) -> FlowView<'_> {
             FlowView::dense(f.width, f.height, &f.u, &f.v)
         }
         fn gtv(f: &FlowMap) -> FlowView<'_> {
-            FlowView { width: f.width, height: f.height, u: &f.u, v: &f.v, valid: Some(&f.valid) }
+            FlowView {
+                width: f.width,
+                height: f.height,
+                u: &f.u,
+                v: &f.v,
+                valid: Some(&f.valid),
+            }
         }
         if let Some(g) = &s.flow_noc {
-            noc.add(&view(&total), &gtv(g), obj.as_deref()).map_err(|e| io(&e))?;
+            noc.add(&view(&total), &gtv(g), obj.as_deref())
+                .map_err(|e| io(&e))?;
         }
         if let Some(g) = &s.flow_occ {
-            occ.add(&view(&total), &gtv(g), obj.as_deref()).map_err(|e| io(&e))?;
-            rig.add(&view(&rigid), &gtv(g), obj.as_deref()).map_err(|e| io(&e))?;
+            occ.add(&view(&total), &gtv(g), obj.as_deref())
+                .map_err(|e| io(&e))?;
+            rig.add(&view(&rigid), &gtv(g), obj.as_deref())
+                .map_err(|e| io(&e))?;
         }
         // disparity at the ground truth's size, values rescaled to its pixels
         let dm = {
             let d = &pred.disp_t;
             let n = w * h;
-            let m = FlowMap { width: w, height: h, u: d.data()[..n].to_vec(), v: vec![0.0; n], valid: vec![true; n] };
+            let m = FlowMap {
+                width: w,
+                height: h,
+                u: d.data()[..n].to_vec(),
+                v: vec![0.0; n],
+                valid: vec![true; n],
+            };
             let up = upscale_flow(&m, gw, gh)?;
-            DispMap { width: gw, height: gh, disp: up.u, valid: vec![true; gw * gh] }
+            DispMap {
+                width: gw,
+                height: gh,
+                disp: up.u,
+                valid: vec![true; gw * gh],
+            }
         };
         if let Some(g) = &s.disp_occ_0 {
             any_disp = true;
             disp_acc
-                .add(&crate::eval::disparity::DispView::dense(gw, gh, &dm.disp), &crate::eval::disparity::DispView { width: gw, height: gh, disp: &g.disp, valid: Some(&g.valid) }, obj.as_deref())
+                .add(
+                    &crate::eval::disparity::DispView::dense(gw, gh, &dm.disp),
+                    &crate::eval::disparity::DispView {
+                        width: gw,
+                        height: gh,
+                        disp: &g.disp,
+                        valid: Some(&g.valid),
+                    },
+                    obj.as_deref(),
+                )
                 .map_err(|e| io(&e))?;
         }
         if let Some(o) = out {
-            write_flow_png(o.join("flow").join(format!("{index:06}_10.png")), &total).map_err(|e| io(&e))?;
-            write_disp_png(o.join("disp_0").join(format!("{index:06}_10.png")), &dm).map_err(|e| io(&e))?;
+            write_flow_png(o.join("flow").join(format!("{index:06}_10.png")), &total)
+                .map_err(|e| io(&e))?;
+            write_disp_png(o.join("disp_0").join(format!("{index:06}_10.png")), &dm)
+                .map_err(|e| io(&e))?;
         }
-        let motion_path = root_split(root).join("motion").join(format!("{index:06}.json"));
+        let motion_path = root_split(root)
+            .join("motion")
+            .join(format!("{index:06}.json"));
         if let Ok(text) = std::fs::read_to_string(&motion_path)
             && let Ok(m) = serde_json::from_str::<MotionFile>(&text)
         {
@@ -166,8 +248,17 @@ pub fn evaluate_kitti2015(
             npose += 1;
         }
         if kept.len() < keep {
-            let img = if (s.images.left_t.width, s.images.left_t.height) == (w, h) { s.images.left_t.clone() } else { s.images.left_t.resize_area(w, h) };
-            kept.push(PairOutput { index, prediction: pred, image: img, calib });
+            let img = if (s.images.left_t.width, s.images.left_t.height) == (w, h) {
+                s.images.left_t.clone()
+            } else {
+                s.images.left_t.resize_area(w, h)
+            };
+            kept.push(PairOutput {
+                index,
+                prediction: pred,
+                image: img,
+                calib,
+            });
         }
     }
     let report = EvalReport {

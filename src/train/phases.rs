@@ -21,17 +21,17 @@ use serde::Serialize;
 use super::config::TrainConfig;
 use super::guard::{self, RunError};
 use super::log::{MetricsLog, PhaseProgress};
-use crate::data::loader::{Batch, Loader};
+use crate::data::loader::{Batch, BatchTensors, Loader};
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowView};
-use crate::geometry::{disparity_to_depth, MaskConfig, DEFAULT_MAX_DEPTH};
+use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth};
 use crate::losses::{
-    multi_scale_loss, resflownet_input, DepthAwareSmoothness, FramePair, Lambda, LossConfig, Photometric,
-    TotalMask,
+    DepthAwareSmoothness, FramePair, Lambda, LossConfig, Photometric, TotalMask, multi_scale_loss,
+    resflownet_input,
 };
-use crate::models::system::ResidualFlowSystem;
 use crate::models::psmnet_loss;
-use crate::nn::{load_checkpoint, save_checkpoint, Adam, AdamConfig, Module, Optimizer, StepLr};
-use crate::tensor::{no_grad, Tensor};
+use crate::models::system::ResidualFlowSystem;
+use crate::nn::{Adam, AdamConfig, Module, Optimizer, StepLr, load_checkpoint, save_checkpoint};
+use crate::tensor::{Tensor, no_grad};
 
 /// The training phases: 0 is stereo pre-training.
 pub type Phase = u8;
@@ -107,7 +107,11 @@ struct StepRecord<'a> {
 
 /// Where a phase keeps its files inside the run folder.
 pub fn phase_dir(run: &Path, phase: Phase) -> PathBuf {
-    if phase == 0 { run.join("stereo") } else { run.join(format!("phase{phase}")) }
+    if phase == 0 {
+        run.join("stereo")
+    } else {
+        run.join(format!("phase{phase}"))
+    }
 }
 
 /// The latest checkpoint of a phase.
@@ -124,54 +128,49 @@ pub fn best_checkpoint(run: &Path, phase: Phase) -> PathBuf {
 pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
     let p = cfg.phase(phase);
     LossConfig {
-        lambda: Lambda { rig: p.lambda.rig, tot: p.lambda.tot, das: p.lambda.das },
-        total_mask: if phase == 3 { TotalMask::Total } else { TotalMask::Rigid },
+        lambda: Lambda {
+            rig: p.lambda.rig,
+            tot: p.lambda.tot,
+            das: p.lambda.das,
+        },
+        total_mask: if phase == 3 {
+            TotalMask::Total
+        } else {
+            TotalMask::Rigid
+        },
         num_scales: cfg.num_scales,
-        mask: MaskConfig { gamma1: cfg.gamma1, gamma2: cfg.gamma2, out_of_image: cfg.mask_out_of_image },
+        mask: MaskConfig {
+            gamma1: cfg.gamma1,
+            gamma2: cfg.gamma2,
+            out_of_image: cfg.mask_out_of_image,
+        },
         ..LossConfig::phase3()
     }
 }
 
 /// The photometric error of the configuration (Eq. 3 with α).
 pub fn photometric(cfg: &TrainConfig) -> Photometric {
-    Photometric { alpha: cfg.alpha, ..Photometric::default() }
-}
-
-/// A batch as tensors.
-pub struct BatchTensors {
-    /// `I^L_t`, `(N,3,H,W)`.
-    pub left_t: Tensor<f32>,
-    /// `I^R_t`.
-    pub right_t: Tensor<f32>,
-    /// `I^L_{t+1}`.
-    pub left_t1: Tensor<f32>,
-    /// `I^R_{t+1}`.
-    pub right_t1: Tensor<f32>,
-    /// `K`, `(N,3,3)`.
-    pub k: Tensor<f32>,
-    /// `B·fx` per sample.
-    pub focal_baseline: Vec<f64>,
-}
-
-impl BatchTensors {
-    /// Wraps a loader batch.
-    pub fn from_batch(b: &Batch) -> Self {
-        let s = b.image_shape();
-        let fb = (0..b.batch_size).map(|i| b.baseline[i] as f64 * b.k[9 * i] as f64).collect();
-        BatchTensors {
-            left_t: Tensor::from_vec(b.left_t.clone(), &s),
-            right_t: Tensor::from_vec(b.right_t.clone(), &s),
-            left_t1: Tensor::from_vec(b.left_t1.clone(), &s),
-            right_t1: Tensor::from_vec(b.right_t1.clone(), &s),
-            k: Tensor::from_vec(b.k.clone(), &b.k_shape()),
-            focal_baseline: fb,
-        }
+    Photometric {
+        alpha: cfg.alpha,
+        ..Photometric::default()
     }
+}
+
+/// `B·fx` per sample of a batch (pixels·metres), for depth ↔ disparity.
+pub fn focal_baseline(b: &Batch) -> Vec<f64> {
+    (0..b.batch_size)
+        .map(|i| b.baseline[i] as f64 * b.k[9 * i] as f64)
+        .collect()
 }
 
 /// Depths `(D_t, D_{t+1})` for a batch: from the frozen stereo network, or from ground-truth
 /// disparity when the configuration says so.
-pub fn batch_depths(sys: &mut ResidualFlowSystem, b: &Batch, t: &BatchTensors, cfg: &TrainConfig) -> (Tensor<f32>, Tensor<f32>) {
+pub fn batch_depths(
+    sys: &mut ResidualFlowSystem,
+    b: &Batch,
+    t: &BatchTensors,
+    cfg: &TrainConfig,
+) -> (Tensor<f32>, Tensor<f32>) {
     if cfg.use_gt_depth {
         let shape = [b.batch_size, 1, b.height, b.width];
         let (d0, d1) = match (&b.disp, &b.disp_t1) {
@@ -181,12 +180,13 @@ pub fn batch_depths(sys: &mut ResidualFlowSystem, b: &Batch, t: &BatchTensors, c
         let d0 = Tensor::from_vec(d0, &shape);
         let d1 = Tensor::from_vec(d1, &shape);
         (
-            disparity_to_depth(&d0, &t.focal_baseline, DEFAULT_MAX_DEPTH),
-            disparity_to_depth(&d1, &t.focal_baseline, DEFAULT_MAX_DEPTH),
+            disparity_to_depth(&d0, &focal_baseline(b), DEFAULT_MAX_DEPTH),
+            disparity_to_depth(&d1, &focal_baseline(b), DEFAULT_MAX_DEPTH),
         )
     } else {
-        let (_, z0) = sys.stereo_depth(&t.left_t, &t.right_t, &t.focal_baseline);
-        let (_, z1) = sys.stereo_depth(&t.left_t1, &t.right_t1, &t.focal_baseline);
+        let fb = focal_baseline(b);
+        let (_, z0) = sys.stereo_depth(&t.left_t, &t.right_t, &fb);
+        let (_, z1) = sys.stereo_depth(&t.left_t1, &t.right_t1, &fb);
         (z0, z1)
     }
 }
@@ -212,14 +212,30 @@ pub fn phase_objective(
 ) -> (Tensor<f32>, Vec<(String, f64)>) {
     let lc = loss_config(cfg, phase);
     let photo = photometric(cfg);
-    let pose = sys.posenet.forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1));
-    let pair = FramePair { tgt: &t.left_t, src: &t.left_t1, depth_t: depth.0, depth_s: depth.1, pose: &pose, k: &t.k };
+    let pose = sys
+        .posenet
+        .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1));
+    let pair = FramePair {
+        tgt: &t.left_t,
+        src: &t.left_t1,
+        depth_t: depth.0,
+        depth_s: depth.1,
+        pose: &pose,
+        k: &t.k,
+    };
     let out = if phase == 1 {
         multi_scale_loss(&pair, None, None, &lc, &photo, &DepthAwareSmoothness)
     } else {
         let stage = resflownet_input(&pair, &photo, &lc, cfg.detach_input || phase == 2);
         let res = sys.resflownet.forward(&stage.input);
-        multi_scale_loss(&pair, Some(&res), Some(&stage), &lc, &photo, &DepthAwareSmoothness)
+        multi_scale_loss(
+            &pair,
+            Some(&res),
+            Some(&stage),
+            &lc,
+            &photo,
+            &DepthAwareSmoothness,
+        )
     };
     let terms = out.values();
     (out.loss, terms)
@@ -238,7 +254,14 @@ fn first_non_finite_grad(module: &mut dyn Module<f32>) -> Option<(String, f64)> 
     bad
 }
 
-fn meta(cfg: &TrainConfig, phase: Phase, step: usize, epoch: usize, batch: usize, best: f64) -> BTreeMap<String, String> {
+fn meta(
+    cfg: &TrainConfig,
+    phase: Phase,
+    step: usize,
+    epoch: usize,
+    batch: usize,
+    best: f64,
+) -> BTreeMap<String, String> {
     let mut m = BTreeMap::new();
     m.insert("phase".into(), phase.to_string());
     m.insert("step".into(), step.to_string());
@@ -252,7 +275,12 @@ fn meta(cfg: &TrainConfig, phase: Phase, step: usize, epoch: usize, batch: usize
 
 /// Validation of phase `phase` over a loader's epoch 0 (no augmentation is applied by a
 /// validation loader).
-pub fn validate(sys: &mut ResidualFlowSystem, phase: Phase, val: &Loader, cfg: &TrainConfig) -> Result<Validation, RunError> {
+pub fn validate(
+    sys: &mut ResidualFlowSystem,
+    phase: Phase,
+    val: &Loader,
+    cfg: &TrainConfig,
+) -> Result<Validation, RunError> {
     let mut acc = FlowAccumulator::new("val flow", FlowEvalConfig::default());
     let mut acc_rig = FlowAccumulator::new("val rigid flow", FlowEvalConfig::default());
     let (mut loss_sum, mut n_batches, mut disp_err, mut disp_n) = (0.0, 0usize, 0.0, 0usize);
@@ -260,10 +288,10 @@ pub fn validate(sys: &mut ResidualFlowSystem, phase: Phase, val: &Loader, cfg: &
     let photo = photometric(cfg);
     for bi in 0..val.batches_per_epoch() {
         let b = val.batch(0, bi).map_err(|e| RunError::Io(e.to_string()))?;
-        let t = BatchTensors::from_batch(&b);
+        let t = b.to_tensors();
         let (h, w) = (b.height, b.width);
         if phase == 0 {
-            let (disp, _) = sys.stereo_depth(&t.left_t, &t.right_t, &t.focal_baseline);
+            let (disp, _) = sys.stereo_depth(&t.left_t, &t.right_t, &focal_baseline(&b));
             if let (Some(gt), Some(valid)) = (&b.disp, &b.disp_valid) {
                 for ((p, g), v) in disp.data().iter().zip(gt).zip(valid) {
                     if *v > 0.5 {
@@ -275,7 +303,17 @@ pub fn validate(sys: &mut ResidualFlowSystem, phase: Phase, val: &Loader, cfg: &
             continue;
         }
         let (z0, z1) = batch_depths(sys, &b, &t, cfg);
-        let pred = sys.predict(&t.left_t, &t.right_t, &t.left_t1, &t.right_t1, &t.k, &t.focal_baseline, Some((&z0, &z1)), &lc, &photo);
+        let pred = sys.predict(
+            &t.left_t,
+            &t.right_t,
+            &t.left_t1,
+            &t.right_t1,
+            &t.k,
+            &focal_baseline(&b),
+            Some((&z0, &z1)),
+            &lc,
+            &photo,
+        );
         let l = no_grad(|| {
             sys.posenet.eval();
             sys.resflownet.eval();
@@ -286,29 +324,54 @@ pub fn validate(sys: &mut ResidualFlowSystem, phase: Phase, val: &Loader, cfg: &
         if let (Some(gt), Some(valid)) = (&b.flow, &b.flow_valid) {
             let n = h * w;
             for i in 0..b.batch_size {
-                let flow = if phase == 1 { &pred.rigid_flow } else { &pred.total_flow };
+                let flow = if phase == 1 {
+                    &pred.rigid_flow
+                } else {
+                    &pred.total_flow
+                };
                 let f = &flow.data()[i * 2 * n..(i + 1) * 2 * n];
                 let r = &pred.rigid_flow.data()[i * 2 * n..(i + 1) * 2 * n];
                 let g = &gt[i * 2 * n..(i + 1) * 2 * n];
                 let vm: Vec<bool> = valid[i * n..(i + 1) * n].iter().map(|v| *v > 0.5).collect();
-                let gv = FlowView { width: w, height: h, u: &g[..n], v: &g[n..], valid: Some(&vm) };
-                acc.add(&FlowView::dense(w, h, &f[..n], &f[n..]), &gv, None).map_err(|e| RunError::Io(e.to_string()))?;
-                acc_rig.add(&FlowView::dense(w, h, &r[..n], &r[n..]), &gv, None).map_err(|e| RunError::Io(e.to_string()))?;
+                let gv = FlowView {
+                    width: w,
+                    height: h,
+                    u: &g[..n],
+                    v: &g[n..],
+                    valid: Some(&vm),
+                };
+                acc.add(&FlowView::dense(w, h, &f[..n], &f[n..]), &gv, None)
+                    .map_err(|e| RunError::Io(e.to_string()))?;
+                acc_rig
+                    .add(&FlowView::dense(w, h, &r[..n], &r[n..]), &gv, None)
+                    .map_err(|e| RunError::Io(e.to_string()))?;
             }
         }
     }
     set_trainable(sys, phase);
     let m = acc.metrics();
     let mr = acc_rig.metrics();
-    let pooled = |m: &crate::eval::flow::FlowMetrics| m.all.as_ref().map(|r| (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent));
+    let pooled = |m: &crate::eval::flow::FlowMetrics| {
+        m.all
+            .as_ref()
+            .map(|r| (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent))
+    };
     let (epe, fl) = pooled(&m).unwrap_or((f64::NAN, f64::NAN));
     let (epe_rigid, _) = pooled(&mr).unwrap_or((f64::NAN, f64::NAN));
     Ok(Validation {
         epe,
         fl,
         epe_rigid,
-        loss: if n_batches > 0 { loss_sum / n_batches as f64 } else { 0.0 },
-        disp_epe: if disp_n > 0 { disp_err / disp_n as f64 } else { 0.0 },
+        loss: if n_batches > 0 {
+            loss_sum / n_batches as f64
+        } else {
+            0.0
+        },
+        disp_epe: if disp_n > 0 {
+            disp_err / disp_n as f64
+        } else {
+            0.0
+        },
     })
 }
 
@@ -334,17 +397,29 @@ pub fn run_phase(
         let p = cfg.phase(phase);
         (p.lr, p.epochs, p.max_steps)
     };
-    let cap = if opts.max_steps > 0 { opts.max_steps } else { cap };
+    let cap = if opts.max_steps > 0 {
+        opts.max_steps
+    } else {
+        cap
+    };
     let schedule = StepLr::halving(lr0, cfg.lr_halve_every.max(1));
-    let mut adam = Adam::<f32>::new(AdamConfig { beta1: cfg.beta1, beta2: cfg.beta2, ..AdamConfig::new(lr0) });
-    let (mut step, mut start_epoch, mut start_batch, mut best) = (0usize, 0usize, 0usize, f64::INFINITY);
+    let mut adam = Adam::<f32>::new(AdamConfig {
+        beta1: cfg.beta1,
+        beta2: cfg.beta2,
+        ..AdamConfig::new(lr0)
+    });
+    let (mut step, mut start_epoch, mut start_batch, mut best) =
+        (0usize, 0usize, 0usize, f64::INFINITY);
     if opts.resume && latest.exists() {
         let m = load_checkpoint(&latest, sys, Some(&mut adam)).map_err(|e| io(&e))?;
         let get = |k: &str| m.get(k).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
         step = get("step") as usize;
         start_epoch = get("epoch") as usize;
         start_batch = get("batch") as usize;
-        best = m.get("best_val_epe").and_then(|v| v.parse().ok()).unwrap_or(f64::INFINITY);
+        best = m
+            .get("best_val_epe")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(f64::INFINITY);
     }
     set_trainable(sys, phase);
     let per_epoch = train.batches_per_epoch();
@@ -353,16 +428,27 @@ pub fn run_phase(
         if cap > 0 { planned.min(cap) } else { planned }
     };
     let mut log = MetricsLog::open(run).map_err(|e| io(&e))?;
-    let label = if phase == 0 { "stereo".to_string() } else { format!("phase {phase}") };
+    let label = if phase == 0 {
+        "stereo".to_string()
+    } else {
+        format!("phase {phase}")
+    };
     let mut bar = PhaseProgress::new(&label, total_steps, opts.quiet);
     bar.step_to(step);
     let start = Instant::now();
     let mut losses = Vec::new();
     let mut interrupted = false;
     let mut validation = None;
-    let save = |sys: &mut ResidualFlowSystem, adam: &Adam<f32>, path: &Path, step, epoch, batch, best| {
-        save_checkpoint(path, sys, Some(adam), &meta(cfg, phase, step, epoch, batch, best)).map_err(|e| io(&e))
-    };
+    let save =
+        |sys: &mut ResidualFlowSystem, adam: &Adam<f32>, path: &Path, step, epoch, batch, best| {
+            save_checkpoint(
+                path,
+                sys,
+                Some(adam),
+                &meta(cfg, phase, step, epoch, batch, best),
+            )
+            .map_err(|e| io(&e))
+        };
     'epochs: for epoch in start_epoch..epochs {
         adam.set_lr(schedule.lr_at(epoch));
         let first = if epoch == start_epoch { start_batch } else { 0 };
@@ -374,16 +460,26 @@ pub fn run_phase(
             if opts.inject_nan_at_step == Some(step) {
                 b.left_t[0] = f32::NAN;
             }
-            let t = BatchTensors::from_batch(&b);
+            let t = b.to_tensors();
             let (loss, terms) = if phase == 0 {
-                let gt = b.disp.as_ref().ok_or_else(|| io(&"stereo pre-training needs ground-truth disparity"))?;
-                let valid = b.disp_valid.as_ref().expect("disparity validity comes with disparity");
+                let gt = b
+                    .disp
+                    .as_ref()
+                    .ok_or_else(|| io(&"stereo pre-training needs ground-truth disparity"))?;
+                let valid = b
+                    .disp_valid
+                    .as_ref()
+                    .expect("disparity validity comes with disparity");
                 let shape = [b.batch_size, 1, b.height, b.width];
                 let gt = Tensor::from_vec(gt.clone(), &shape);
                 let valid = Tensor::from_vec(valid.clone(), &shape);
                 let preds = sys.stereo.forward(&t.left_t, &t.right_t);
                 let (l, parts) = psmnet_loss(&preds, &gt, &sys.stereo.config, Some(&valid));
-                let terms = parts.iter().enumerate().map(|(i, p)| (format!("disp{i}"), p.item() as f64)).collect();
+                let terms = parts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| (format!("disp{i}"), p.item() as f64))
+                    .collect();
                 (l, terms)
             } else {
                 let (z0, z1) = batch_depths(sys, &b, &t, cfg);
@@ -391,22 +487,50 @@ pub fn run_phase(
             };
             let lv = loss.item() as f64;
             if !lv.is_finite() {
-                let bad = terms.iter().find(|(_, v)| !v.is_finite()).map(|(n, _)| n.clone()).unwrap_or_else(|| "loss".into());
-                return Err(RunError::NonFinite { phase, step, what: format!("loss term {bad}"), value: lv, checkpoint: latest.display().to_string() });
+                let bad = terms
+                    .iter()
+                    .find(|(_, v)| !v.is_finite())
+                    .map(|(n, _)| n.clone())
+                    .unwrap_or_else(|| "loss".into());
+                return Err(RunError::NonFinite {
+                    phase,
+                    step,
+                    what: format!("loss term {bad}"),
+                    value: lv,
+                    checkpoint: latest.display().to_string(),
+                });
             }
             adam.zero_grad(sys);
             loss.backward();
             if let Some((name, v)) = first_non_finite_grad(sys) {
-                return Err(RunError::NonFinite { phase, step, what: format!("gradient of {name}"), value: v, checkpoint: latest.display().to_string() });
+                return Err(RunError::NonFinite {
+                    phase,
+                    step,
+                    what: format!("gradient of {name}"),
+                    value: v,
+                    checkpoint: latest.display().to_string(),
+                });
             }
             adam.step(sys);
             step += 1;
             losses.push(lv);
             let short: String = format!("loss {lv:.4}");
             bar.step(b.batch_size, &short);
-            log.write(&StepRecord { phase, epoch, step, lr: adam.lr(), loss: lv, terms: &terms, seconds: start.elapsed().as_secs_f64() })
-                .map_err(|e| io(&e))?;
-            let (next_epoch, next_batch) = if bi + 1 == per_epoch { (epoch + 1, 0) } else { (epoch, bi + 1) };
+            log.write(&StepRecord {
+                phase,
+                epoch,
+                step,
+                lr: adam.lr(),
+                loss: lv,
+                terms: &terms,
+                seconds: start.elapsed().as_secs_f64(),
+            })
+            .map_err(|e| io(&e))?;
+            let (next_epoch, next_batch) = if bi + 1 == per_epoch {
+                (epoch + 1, 0)
+            } else {
+                (epoch, bi + 1)
+            };
             let out_of_time = opts.deadline.is_some_and(|d| Instant::now() >= d);
             if guard::interrupted() || out_of_time {
                 save(sys, &adam, &latest, step, next_epoch, next_batch, best)?;
@@ -424,11 +548,30 @@ pub fn run_phase(
                         if phase == 0 { format!(", disparity EPE {:.3} px", v.disp_epe) } else { String::new() }
                     ));
                     #[derive(Serialize)]
-                    struct ValRecord<'a> { phase: Phase, epoch: usize, step: usize, validation: &'a Validation }
-                    log.write(&ValRecord { phase, epoch, step, validation: &v }).map_err(|e| io(&e))?;
+                    struct ValRecord<'a> {
+                        phase: Phase,
+                        epoch: usize,
+                        step: usize,
+                        validation: &'a Validation,
+                    }
+                    log.write(&ValRecord {
+                        phase,
+                        epoch,
+                        step,
+                        validation: &v,
+                    })
+                    .map_err(|e| io(&e))?;
                     if score < best {
                         best = score;
-                        save(sys, &adam, &best_checkpoint(run, phase), step, next_epoch, next_batch, best)?;
+                        save(
+                            sys,
+                            &adam,
+                            &best_checkpoint(run, phase),
+                            step,
+                            next_epoch,
+                            next_batch,
+                            best,
+                        )?;
                     }
                     validation = Some(v);
                 }
@@ -441,8 +584,18 @@ pub fn run_phase(
         std::fs::copy(&latest, best_checkpoint(run, phase)).map_err(|e| io(&e))?;
     }
     let tenth = (losses.len() / 10).max(1);
-    let mean = |s: &[f64]| if s.is_empty() { f64::NAN } else { s.iter().sum::<f64>() / s.len() as f64 };
-    let curve: Vec<(f64, f64)> = losses.iter().enumerate().map(|(i, l)| (i as f64, *l)).collect();
+    let mean = |s: &[f64]| {
+        if s.is_empty() {
+            f64::NAN
+        } else {
+            s.iter().sum::<f64>() / s.len() as f64
+        }
+    };
+    let curve: Vec<(f64, f64)> = losses
+        .iter()
+        .enumerate()
+        .map(|(i, l)| (i as f64, *l))
+        .collect();
     let _ = crate::vis::plot::line_plot(&[(label.clone(), curve)], &dir.join("loss_curve.png"));
     Ok(PhaseReport {
         phase,

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 
 use super::config::TrainConfig;
 use super::guard::RunError;
-use super::phases::{best_checkpoint, latest_checkpoint, run_phase, Phase, PhaseReport, RunOptions};
+use super::phases::{
+    Phase, PhaseReport, RunOptions, best_checkpoint, latest_checkpoint, run_phase,
+};
 use crate::data::loader::{Dataset, Loader, LoaderConfig, Source};
 use crate::data::synth::SynthConfig;
 use crate::models::system::{ResidualFlowSystem, SystemConfig};
@@ -34,11 +36,18 @@ pub fn synth_config(cfg: &TrainConfig) -> SynthConfig {
 
 fn detect_source(root: &Path) -> Result<Source, RunError> {
     if root.join("sequences").is_dir() {
-        Ok(Source::Odometry { root: root.to_path_buf(), sequences: vec![] })
+        Ok(Source::Odometry {
+            root: root.to_path_buf(),
+            sequences: vec![],
+        })
     } else if root.join("training").is_dir() || root.join("image_2").is_dir() {
-        Ok(Source::SceneFlow { root: root.to_path_buf() })
+        Ok(Source::SceneFlow {
+            root: root.to_path_buf(),
+        })
     } else if root.is_dir() {
-        Ok(Source::RawDrives { root: root.to_path_buf() })
+        Ok(Source::RawDrives {
+            root: root.to_path_buf(),
+        })
     } else {
         Err(RunError::Io(format!("{}: not a folder", root.display())))
     }
@@ -47,14 +56,27 @@ fn detect_source(root: &Path) -> Result<Source, RunError> {
 /// Training and validation loaders: groups (sequences, drives, pairs) are split by
 /// `val_fraction` so no scene is in both; validation has no augmentation and carries ground
 /// truth when the source has it.
-pub fn loaders(cfg: &TrainConfig, source: &DataSource, with_gt: bool) -> Result<(Loader, Loader), RunError> {
+pub fn loaders(
+    cfg: &TrainConfig,
+    source: &DataSource,
+    with_gt: bool,
+) -> Result<(Loader, Loader), RunError> {
     let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
     let src = match source {
-        DataSource::Synthetic => Source::Synthetic { config: synth_config(cfg), pairs: synth_config(cfg).pairs },
+        DataSource::Synthetic => Source::Synthetic {
+            config: synth_config(cfg),
+            pairs: synth_config(cfg).pairs,
+            cache: true,
+        },
         DataSource::Folder(p) => detect_source(p)?,
     };
     let ds = Dataset::open(&[src]).map_err(|e| io(&e))?;
-    let (train, val) = ds.split(cfg.val_fraction, cfg.seed).map_err(|e| io(&e))?;
+    // val_fraction = 0: no held-back split; validation then reports on the training pairs.
+    let (train, val) = if cfg.val_fraction > 0.0 {
+        ds.split(cfg.val_fraction, cfg.seed).map_err(|e| io(&e))?
+    } else {
+        (ds.clone(), ds)
+    };
     let base = LoaderConfig {
         width: cfg.width,
         height: cfg.height,
@@ -68,7 +90,14 @@ pub fn loaders(cfg: &TrainConfig, source: &DataSource, with_gt: bool) -> Result<
         reverse_prob: if cfg.time_reversal { 0.5 } else { 0.0 },
         ..base.clone()
     };
-    let val_cfg = LoaderConfig { shuffle: false, drop_last: false, flip_prob: 0.0, reverse_prob: 0.0, with_gt: true, ..base };
+    let val_cfg = LoaderConfig {
+        shuffle: false,
+        drop_last: false,
+        flip_prob: 0.0,
+        reverse_prob: 0.0,
+        with_gt: true,
+        ..base
+    };
     let train = Loader::new(train, train_cfg).map_err(|e| io(&e))?;
     let val = Loader::new(val, val_cfg).map_err(|e| io(&e))?;
     Ok((train, val))
@@ -76,14 +105,22 @@ pub fn loaders(cfg: &TrainConfig, source: &DataSource, with_gt: bool) -> Result<
 
 /// The networks of a configuration, initialised from its seed.
 pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
-    let sc = SystemConfig::from_presets(&cfg.posenet_preset, &cfg.resflownet_preset, &cfg.stereo_preset)
-        .ok_or_else(|| RunError::Io("unknown network preset".into()))?;
+    let sc = SystemConfig::from_presets(
+        &cfg.posenet_preset,
+        &cfg.resflownet_preset,
+        &cfg.stereo_preset,
+    )
+    .ok_or_else(|| RunError::Io("unknown network preset".into()))?;
     Ok(ResidualFlowSystem::new(&sc, cfg.seed))
 }
 
 /// Loads the weights of the checkpoint a phase starts from: for phase `p`, the best
 /// checkpoint of the latest earlier phase that has one (the stereo pre-training for phase 1).
-pub fn load_previous(sys: &mut ResidualFlowSystem, run: &Path, phase: Phase) -> Result<Option<PathBuf>, RunError> {
+pub fn load_previous(
+    sys: &mut ResidualFlowSystem,
+    run: &Path,
+    phase: Phase,
+) -> Result<Option<PathBuf>, RunError> {
     for prev in (0..phase).rev() {
         let p = best_checkpoint(run, prev);
         if p.exists() {
@@ -142,6 +179,10 @@ pub fn load_trained(run: &Path) -> Result<(TrainConfig, ResidualFlowSystem, Path
     let mut sys = build_system(&cfg)?;
     match load_previous(&mut sys, run, 4)? {
         Some(p) => Ok((cfg, sys, p)),
-        None => Err(RunError::Io(format!("{}: no checkpoint (train it with `resflow train --run {}`)", run.display(), run.display()))),
+        None => Err(RunError::Io(format!(
+            "{}: no checkpoint (train it with `resflow train --run {}`)",
+            run.display(),
+            run.display()
+        ))),
     }
 }
