@@ -136,8 +136,11 @@ fn f64_matches_pytorchs_f64_run() {
     let fx = read_json("psmnet_tiny_fixture.json");
     let f = &fx["f64"];
     let mut net = load::<f64>();
-    let left: Tensor<f64> = tensor(&fx["inputs"]["left"]);
-    let right: Tensor<f64> = tensor(&fx["inputs"]["right"]);
+    // the JSON holds f32 values with 9 digits: round to f32 first, then widen exactly (as
+    // the reference's `left.double()`)
+    let f32_to_f64 = |v: &serde_json::Value| tensor::<f32>(v).cast::<f64>();
+    let left = f32_to_f64(&fx["inputs"]["left"]);
+    let right = f32_to_f64(&fx["inputs"]["right"]);
     net.eval();
     let d = resflow::tensor::no_grad(|| net.forward(&left, &right));
     let r = max_rel_diff(&d[0], &tensor(&f["eval_disparity"]), 1e-12);
@@ -148,7 +151,12 @@ fn f64_matches_pytorchs_f64_run() {
         let r = max_rel_diff(p, &tensor(&f["train_disparities"][k]), 1e-12);
         assert!(r <= 1e-9, "f64 train disparity {k} rel {r}");
     }
-    let (loss, _) = psmnet_loss(&preds, &tensor(&fx["inputs"]["target"]), &net.config, None);
+    let (loss, _) = psmnet_loss(
+        &preds,
+        &f32_to_f64(&fx["inputs"]["target"]),
+        &net.config,
+        None,
+    );
     let w = f["loss"]["total"].as_f64().unwrap();
     assert!(
         (loss.item() - w).abs() <= 1e-9 * w,

@@ -15,8 +15,8 @@
 //!
 //! Sizes that are not multiples of 64: every stride-2 layer gives ⌈n/2⌉, and the decoder
 //! resizes with PyTorch's nearest rule (src = ⌊dst·in/out⌋) to the size of the skip it is
-//! joined with — `upN` resizes directly to the skip size; a flow is first upsampled ×2 and
-//! then, only if that differs from the skip size, resized to it. So any H, W ≥ 1 work and the
+//! joined with — `upN` resizes directly to the skip size; a flow is upsampled ×2 and then,
+//! if that differs from the skip size, resized to it (one nearest resize, the same map). So any H, W ≥ 1 work and the
 //! outputs are exactly H×W, ⌈H/2⌉×⌈W/2⌉, ⌈H/4⌉×⌈W/4⌉, ⌈H/8⌉×⌈W/8⌉ (as `models.py`; GeoNet
 //! instead convolves first and crops).
 
@@ -204,12 +204,11 @@ fn resize_nearest_to<T: Element>(x: &Tensor<T>, size: [usize; 2]) -> Tensor<T> {
     }
 }
 
-/// ×2 nearest upsampling, then a nearest resize to `size` if that differs
-/// (`models.py`: `resize_nearest_like(up2(p), skip)`).
+/// `models.py`'s `resize_nearest_like(up2(p), skip)`: ×2 nearest upsampling, then a nearest
+/// resize to `size` if that differs. Done as one nearest resize to `size`, which is the same
+/// map: with src = ⌊dst·in/out⌋, ⌊⌊d·2n/m⌋/2⌋ = ⌊d·n/m⌋.
 fn up2_like<T: Element>(x: &Tensor<T>, size: [usize; 2]) -> Tensor<T> {
-    let s = x.shape();
-    let up = x.resize_nearest([2 * s[2], 2 * s[3]]);
-    resize_nearest_to(&up, size)
+    resize_nearest_to(x, size)
 }
 
 fn hw<T: Element>(x: &Tensor<T>) -> [usize; 2] {
