@@ -147,6 +147,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         }
         Command::Eval(EvalCommand::Flow(a)) => eval_kitti(&a, false),
         Command::Eval(EvalCommand::Stereo(a)) => eval_kitti(&a, true),
+        Command::Bench(a) => bench(&a),
         other => Err(CliError::Failed(format!("{other:?}: not wired yet"))),
     }
 }
@@ -186,6 +187,69 @@ fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
     if let Some(j) = &a.json {
         let text =
             serde_json::to_string_pretty(&report).map_err(|e| CliError::Failed(e.to_string()))?;
+        crate::train::atomic::atomic_write(j, text.as_bytes())
+            .map_err(|e| CliError::Failed(format!("{}: {e}", j.display())))?;
+    }
+    Ok(())
+}
+
+/// `resflow bench`: the standard workloads of `../shared/reference/torch/bench.py`, same
+/// names, batch 4, 416×128 and 208×64; a table and optionally JSON.
+fn bench(a: &BenchArgs) -> Result<(), CliError> {
+    use crate::models::bench::{BenchOptions, run_benchmarks};
+    const NAMES: [&str; 6] = [
+        "posenet_fwd",
+        "posenet_fwd_bwd",
+        "resflownet_fwd",
+        "resflownet_fwd_bwd",
+        "stereo_fwd",
+        "phase3_step",
+    ];
+    let only: Option<Vec<String>> = a
+        .only
+        .as_ref()
+        .map(|s| s.split(',').map(|x| x.trim().to_string()).collect());
+    if let Some(o) = &only {
+        for n in o {
+            if !NAMES.contains(&n.as_str()) {
+                return Err(CliError::Usage(format!(
+                    "--only {n:?}: unknown workload (expected one of {})",
+                    NAMES.join(", ")
+                )));
+            }
+        }
+    }
+    if a.iters == 0 {
+        return Err(CliError::Usage("--iters must be at least 1".into()));
+    }
+    let mut opts = BenchOptions {
+        iters: a.iters,
+        only: only.clone(),
+        ..BenchOptions::default()
+    };
+    if a.quick {
+        opts.resolutions = vec![(208, 64)];
+    }
+    let mut rows = run_benchmarks(&opts);
+    if only
+        .as_ref()
+        .is_none_or(|o| o.iter().any(|x| x == "phase3_step"))
+    {
+        rows.extend(crate::train::bench::phase3_step_rows(&opts));
+    }
+    println!(
+        "{:<20} {:>9} {:>11} {:>9} {:>13}",
+        "workload", "size", "median ms", "min ms", "peak RSS MB"
+    );
+    for r in &rows {
+        println!(
+            "{:<20} {:>9} {:>11.1} {:>9.1} {:>13.0}",
+            r.name, r.resolution, r.median_ms, r.min_ms, r.peak_rss_mb
+        );
+    }
+    if let Some(j) = &a.json {
+        let text =
+            serde_json::to_string_pretty(&rows).map_err(|e| CliError::Failed(e.to_string()))?;
         crate::train::atomic::atomic_write(j, text.as_bytes())
             .map_err(|e| CliError::Failed(format!("{}: {e}", j.display())))?;
     }

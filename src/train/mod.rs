@@ -1,6 +1,7 @@
 //! Training: stereo pre-training, the three phases, checkpoints, logging, evaluation, the demo.
 
 pub mod atomic;
+pub mod bench;
 pub mod config;
 pub mod demo;
 pub mod evaluate;
