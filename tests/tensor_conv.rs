@@ -114,12 +114,10 @@ struct TGeom {
 
 impl TGeom {
     fn out(&self) -> [usize; 3] {
-        let mut out = [0; 3];
-        for a in 0..3 {
-            out[a] = (self.inp[a] - 1) * self.s[a] + self.d[a] * (self.k[a] - 1) + self.op[a] + 1
-                - 2 * self.p[a];
-        }
-        out
+        std::array::from_fn(|a| {
+            (self.inp[a] - 1) * self.s[a] + self.d[a] * (self.k[a] - 1) + self.op[a] + 1
+                - 2 * self.p[a]
+        })
     }
     fn for_each_term(&self, mut f: impl FnMut(usize, usize, usize)) {
         let t = *self;

@@ -6,6 +6,7 @@
 //! - outputs `y`: ≤ 1e-5,
 //! - `grad_x`: ≤ 1e-4,
 //! - `grad_w`, `grad_b` (sums over the batch and every output position): ≤ 2e-4.
+//!
 //! The same vectors are also run in f64 (inputs widened exactly), where the match must be
 //! ≤ 1e-10 on everything.
 
@@ -90,12 +91,11 @@ fn check<T: Element>(case: &Value, got: &Tensor<T>, name: &str, section: &str, t
     err
 }
 
+/// A convolution with its parameters bound: `(x, w, bias) ↦ y`.
+type ConvFn<T> = dyn Fn(&Tensor<T>, &Tensor<T>, Option<&Tensor<T>>) -> Tensor<T>;
+
 /// Runs one case: forward, then backward with the cotangent, comparing y and the gradients.
-fn run_case<T: Element>(
-    case: &Value,
-    op: &dyn Fn(&Tensor<T>, &Tensor<T>, Option<&Tensor<T>>) -> Tensor<T>,
-    tols: [f64; 3],
-) {
+fn run_case<T: Element>(case: &Value, op: &ConvFn<T>, tols: [f64; 3]) {
     let inp = &case["inputs"];
     let x = tensor::<T>(&inp["x"]).requires_grad();
     let w = tensor::<T>(&inp["w"]).requires_grad();
@@ -118,41 +118,40 @@ fn run_file<T: Element>(file: &str, tols: [f64; 3]) -> usize {
         let p = &case["params"];
         let transposed = file == "conv_transpose2d.json" || p["transposed"].as_bool() == Some(true);
         let three_d = file == "conv3d.json";
-        let op: Box<dyn Fn(&Tensor<T>, &Tensor<T>, Option<&Tensor<T>>) -> Tensor<T>> =
-            match (three_d, transposed) {
-                (false, false) => {
-                    let (s, pd, d) = (
-                        param::<2>(p, "stride", 1),
-                        param::<2>(p, "padding", 0),
-                        param::<2>(p, "dilation", 1),
-                    );
-                    Box::new(move |x, w, b| x.conv2d(w, b, s, pd, d))
-                }
-                (false, true) => {
-                    let (s, pd, op) = (
-                        param::<2>(p, "stride", 1),
-                        param::<2>(p, "padding", 0),
-                        param::<2>(p, "output_padding", 0),
-                    );
-                    Box::new(move |x, w, b| x.conv_transpose2d(w, b, s, pd, op))
-                }
-                (true, false) => {
-                    let (s, pd, d) = (
-                        param::<3>(p, "stride", 1),
-                        param::<3>(p, "padding", 0),
-                        param::<3>(p, "dilation", 1),
-                    );
-                    Box::new(move |x, w, b| x.conv3d(w, b, s, pd, d))
-                }
-                (true, true) => {
-                    let (s, pd, op) = (
-                        param::<3>(p, "stride", 1),
-                        param::<3>(p, "padding", 0),
-                        param::<3>(p, "output_padding", 0),
-                    );
-                    Box::new(move |x, w, b| x.conv_transpose3d(w, b, s, pd, op))
-                }
-            };
+        let op: Box<ConvFn<T>> = match (three_d, transposed) {
+            (false, false) => {
+                let (s, pd, d) = (
+                    param::<2>(p, "stride", 1),
+                    param::<2>(p, "padding", 0),
+                    param::<2>(p, "dilation", 1),
+                );
+                Box::new(move |x, w, b| x.conv2d(w, b, s, pd, d))
+            }
+            (false, true) => {
+                let (s, pd, op) = (
+                    param::<2>(p, "stride", 1),
+                    param::<2>(p, "padding", 0),
+                    param::<2>(p, "output_padding", 0),
+                );
+                Box::new(move |x, w, b| x.conv_transpose2d(w, b, s, pd, op))
+            }
+            (true, false) => {
+                let (s, pd, d) = (
+                    param::<3>(p, "stride", 1),
+                    param::<3>(p, "padding", 0),
+                    param::<3>(p, "dilation", 1),
+                );
+                Box::new(move |x, w, b| x.conv3d(w, b, s, pd, d))
+            }
+            (true, true) => {
+                let (s, pd, op) = (
+                    param::<3>(p, "stride", 1),
+                    param::<3>(p, "padding", 0),
+                    param::<3>(p, "output_padding", 0),
+                );
+                Box::new(move |x, w, b| x.conv_transpose3d(w, b, s, pd, op))
+            }
+        };
         run_case::<T>(case, &*op, tols);
     }
     cases.len()

@@ -59,6 +59,7 @@ fn lcg(seed: &mut u64) -> f64 {
     ((*seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
 }
 
+#[allow(clippy::too_many_arguments)]
 fn naive(
     a: &[f64],
     ars: usize,
@@ -288,7 +289,7 @@ fn gemm_out_of_bounds_view_panics() {
 #[test]
 #[should_panic(expected = "would alias itself")]
 fn gemm_self_aliasing_output_panics() {
-    let mut c = vec![0.0f64; 4];
+    let mut c = [0.0f64; 4];
     let cv = MatMut {
         data: &mut c[..],
         rows: 2,

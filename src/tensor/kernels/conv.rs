@@ -488,6 +488,52 @@ fn for_each_piece(
     }
 }
 
+/// `dst[j] = src[j·s]`, `src.len() = (dst.len() − 1)·s + 1`; strides 1 and 2 (ResNet's
+/// downsampling) get loops the compiler vectorises.
+#[inline]
+fn gather<T: Element>(dst: &mut [T], src: &[T], s: usize) {
+    match s {
+        1 => dst.copy_from_slice(src),
+        2 => {
+            let (last, head) = dst.split_last_mut().expect("non-empty run");
+            for (d, pair) in head.iter_mut().zip(src.chunks_exact(2)) {
+                *d = pair[0];
+            }
+            *last = src[src.len() - 1];
+        }
+        _ => {
+            for (d, v) in dst.iter_mut().zip(src.iter().step_by(s)) {
+                *d = *v;
+            }
+        }
+    }
+}
+
+/// `dst[j·s] += src[j]`, the adjoint of [`gather`].
+#[inline]
+fn scatter_add<T: Element>(dst: &mut [T], src: &[T], s: usize) {
+    match s {
+        1 => {
+            for (d, v) in dst.iter_mut().zip(src) {
+                *d += *v;
+            }
+        }
+        2 => {
+            let (last, head) = src.split_last().expect("non-empty run");
+            for (pair, v) in dst.chunks_exact_mut(2).zip(head) {
+                pair[0] += *v;
+            }
+            let n = dst.len();
+            dst[n - 1] += *last;
+        }
+        _ => {
+            for (d, v) in dst.iter_mut().step_by(s).zip(src) {
+                *d += *v;
+            }
+        }
+    }
+}
+
 /// Fills `col` (`channels·kD·kH·kW × (p1 − p0)`, row-major) with the columns of output
 /// positions `p0..p1` of one image `x_n` (`channels × D·H·W`):
 /// `col[(c,a,b,e), p] = x_n[c, od·sd − pd + a·dd, oh·sh − ph + b·dh, ow·sw − pw + e·dw]`
@@ -515,13 +561,7 @@ fn im2col_tile<T: Element>(
             return;
         }
         let row = &x_n[src..];
-        if sw == 1 {
-            dst[lo..hi].copy_from_slice(&row[i0..i0 + n]);
-        } else {
-            for (d, v) in dst[lo..hi].iter_mut().zip(row[i0..].iter().step_by(sw)) {
-                *d = *v;
-            }
-        }
+        gather(&mut dst[lo..hi], &row[i0..i0 + (n - 1) * sw + 1], sw);
     });
 }
 
@@ -545,15 +585,7 @@ fn col2im_tile<T: Element>(
         let src = &col[r * len + s.off..][lo..hi];
         let i0 = (((s.ow0 + lo) * sw) as isize + off_w) as usize;
         let row = &mut dx_n[dst..];
-        if sw == 1 {
-            for (d, v) in row[i0..i0 + n].iter_mut().zip(src) {
-                *d += *v;
-            }
-        } else {
-            for (d, v) in row[i0..].iter_mut().step_by(sw).zip(src) {
-                *d += *v;
-            }
-        }
+        scatter_add(&mut row[i0..i0 + (n - 1) * sw + 1], src, sw);
     });
 }
 

@@ -216,6 +216,7 @@ fn conv_nd<T: Element, const R: usize>(
     })
 }
 
+#[allow(clippy::too_many_arguments)]
 fn conv_transpose_nd<T: Element, const R: usize>(
     op: &str,
     x: &Tensor<T>,

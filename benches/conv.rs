@@ -1,0 +1,276 @@
+//! Convolution and GEMM throughput on the ResNet-50 encoder shapes at 416×128, batch 4, f32.
+//!
+//! `cargo bench --bench conv` runs criterion (small samples; throughput in FLOP as
+//! "elements", so criterion's `Gelem/s` reads as GFLOP/s) and then prints a table of median
+//! times. FLOPs: `2·N·Cout·Cin·k²·Ho·Wo` per forward, 3× that for forward + backward
+//! (input and weight gradients). Extra sections (slow; off by default):
+//! - `CONV_BENCH_SWEEP=1`: forward time per shape for several column-buffer budgets;
+//! - `CONV_BENCH_BREAKDOWN=1`: im2col alone vs the GEMMs alone, per shape.
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use criterion::{Criterion, Throughput};
+use resflow::tensor::gemm::{MatMut, MatRef, gemm};
+use resflow::tensor::kernels::conv::{
+    ConvGeom, ConvOptions, conv_backward_input, conv_backward_weight, conv_forward, im2col,
+};
+
+struct Shape {
+    name: &'static str,
+    geom: ConvGeom,
+}
+
+fn shapes() -> Vec<Shape> {
+    let g = |n, ci, co, h, w, k, s, p| {
+        ConvGeom::new(
+            n,
+            ci,
+            co,
+            [1, h, w],
+            [1, k, k],
+            [1, s, s],
+            [0, p, p],
+            [1, 1, 1],
+        )
+        .unwrap()
+    };
+    vec![
+        Shape {
+            name: "conv1 12→64 k7 s2 p3 @128×416",
+            geom: g(4, 12, 64, 128, 416, 7, 2, 3),
+        },
+        Shape {
+            name: "3×3 64→64 p1 @32×104",
+            geom: g(4, 64, 64, 32, 104, 3, 1, 1),
+        },
+        Shape {
+            name: "1×1 256→64 @32×104",
+            geom: g(4, 256, 64, 32, 104, 1, 1, 0),
+        },
+        Shape {
+            name: "3×3 256→256 p1 @8×26",
+            geom: g(4, 256, 256, 8, 26, 3, 1, 1),
+        },
+    ]
+}
+
+struct Bufs {
+    x: Vec<f32>,
+    w: Vec<f32>,
+    y: Vec<f32>,
+    dx: Vec<f32>,
+    dw: Vec<f32>,
+}
+
+fn bufs(g: &ConvGeom) -> Bufs {
+    let f = |n: usize, s: u32| {
+        (0..n)
+            .map(|i| {
+                ((i as u32).wrapping_mul(2654435761).wrapping_add(s) >> 8) as f32 / 16777216.0 - 0.5
+            })
+            .collect::<Vec<_>>()
+    };
+    Bufs {
+        x: f(g.x_len(), 1),
+        w: f(g.w_len(), 2),
+        y: f(g.y_len(), 3),
+        dx: vec![0.0; g.x_len()],
+        dw: vec![0.0; g.w_len()],
+    }
+}
+
+fn fwd(b: &mut Bufs, g: &ConvGeom, o: &ConvOptions) {
+    conv_forward(&b.x, &b.w, None, &mut b.y, g, o);
+}
+
+fn fwd_bwd(b: &mut Bufs, g: &ConvGeom, o: &ConvOptions) {
+    conv_forward(&b.x, &b.w, None, &mut b.y, g, o);
+    // the cotangent: reuse y (same shape); the values do not change the cost
+    conv_backward_input(&b.y, &b.w, &mut b.dx, g, false, o);
+    conv_backward_weight(&b.x, &b.y, &mut b.dw, g, false, o);
+}
+
+/// Process CPU time (user + system, all threads) in seconds, from `/proc/self/stat`
+/// (clock ticks of 10 ms; the runs measured with it last ≥ 0.2 s).
+fn cpu_secs() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after = stat.rsplit(')').next().unwrap_or("");
+    let f: Vec<&str> = after.split_whitespace().collect();
+    // fields after "(comm)": state is [0], utime [11], stime [12]
+    let ticks: f64 = f.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0)
+        + f.get(12).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    ticks / 100.0
+}
+
+/// CPU seconds per run of `f`, over runs totalling at least `min_wall`.
+fn cpu_per_run(min_wall: Duration, mut f: impl FnMut()) -> f64 {
+    f();
+    let (t0, c0) = (Instant::now(), cpu_secs());
+    let mut runs = 0;
+    while runs == 0 || t0.elapsed() < min_wall {
+        f();
+        runs += 1;
+    }
+    (cpu_secs() - c0) / runs as f64
+}
+
+/// Median wall time of `reps` runs after one warm-up.
+fn median(reps: usize, mut f: impl FnMut()) -> Duration {
+    f();
+    let mut t: Vec<Duration> = (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed()
+        })
+        .collect();
+    t.sort();
+    t[reps / 2]
+}
+
+fn gemm_1024(a: &[f32], b: &[f32], c: &mut [f32]) {
+    let n = 1024;
+    gemm(
+        MatMut::row_major(c, n, n),
+        MatRef::row_major(a, n, n),
+        MatRef::row_major(b, n, n),
+        1.0,
+        false,
+        true,
+    );
+}
+
+fn main() {
+    let mut c = Criterion::default()
+        .sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(2))
+        .configure_from_args();
+    let o = ConvOptions::default();
+    let shapes = shapes();
+    {
+        let mut grp = c.benchmark_group("conv");
+        for s in &shapes {
+            let flops = 2 * s.geom.macs() as u64;
+            let mut b = bufs(&s.geom);
+            grp.throughput(Throughput::Elements(flops));
+            grp.bench_function(format!("fwd {}", s.name), |bn| {
+                bn.iter(|| fwd(black_box(&mut b), &s.geom, &o))
+            });
+            grp.throughput(Throughput::Elements(3 * flops));
+            grp.bench_function(format!("fwd+bwd {}", s.name), |bn| {
+                bn.iter(|| fwd_bwd(black_box(&mut b), &s.geom, &o))
+            });
+        }
+        let n = 1024;
+        let (a, bm) = (vec![0.5f32; n * n], vec![0.25f32; n * n]);
+        let mut cm = vec![0.0f32; n * n];
+        grp.throughput(Throughput::Elements(2 * (n * n * n) as u64));
+        grp.bench_function("gemm 1024³ (2 threads)", |bn| {
+            bn.iter(|| gemm_1024(&a, &bm, &mut cm))
+        });
+        grp.finish();
+    }
+
+    // ---- summary table (median of 7) ----
+    let n = 1024;
+    let (a, bm) = (vec![0.5f32; n * n], vec![0.25f32; n * n]);
+    let mut cm = vec![0.0f32; n * n];
+    let tg = median(7, || gemm_1024(&a, &bm, &mut cm));
+    let gemm_rate = 2.0 * (n * n * n) as f64 / tg.as_secs_f64() / 1e9;
+    let th = rayon::current_num_threads() as f64;
+    let cg = cpu_per_run(Duration::from_millis(500), || gemm_1024(&a, &bm, &mut cm));
+    let gemm_cpu_rate = 2.0 * (n * n * n) as f64 / (cg / th) / 1e9;
+    println!(
+        "\nthreads: {th} (rayon); 'CPU-est.' = FLOPs / (process CPU seconds / threads), an estimate for an idle machine"
+    );
+    println!(
+        "gemm 1024³ f32: {:.2} ms, {gemm_rate:.1} GFLOP/s wall, {gemm_cpu_rate:.1} GFLOP/s CPU-est.",
+        tg.as_secs_f64() * 1e3
+    );
+    println!(
+        "| shape | fwd ms | fwd GFLOP/s | fwd CPU-est. | fwd+bwd ms | fwd+bwd GFLOP/s | fwd+bwd CPU-est. |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for s in &shapes {
+        let flops = 2.0 * s.geom.macs() as f64;
+        let mut b = bufs(&s.geom);
+        let tf = median(7, || fwd(&mut b, &s.geom, &o)).as_secs_f64();
+        let tb = median(5, || fwd_bwd(&mut b, &s.geom, &o)).as_secs_f64();
+        let cf = cpu_per_run(Duration::from_millis(300), || fwd(&mut b, &s.geom, &o)) / th;
+        let cb = cpu_per_run(Duration::from_millis(300), || fwd_bwd(&mut b, &s.geom, &o)) / th;
+        println!(
+            "| {} | {:.2} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
+            s.name,
+            tf * 1e3,
+            flops / tf / 1e9,
+            flops / cf / 1e9,
+            tb * 1e3,
+            3.0 * flops / tb / 1e9,
+            3.0 * flops / cb / 1e9
+        );
+    }
+
+    if std::env::var_os("CONV_BENCH_SWEEP").is_some() {
+        println!("\nforward GFLOP/s by column-buffer budget (KiB):");
+        let budgets = [64usize, 128, 256, 512, 1024, 2048, 4096, 8192];
+        println!("| shape | {} |", budgets.map(|k| k.to_string()).join(" | "));
+        for s in &shapes {
+            let flops = 2.0 * s.geom.macs() as f64;
+            let mut b = bufs(&s.geom);
+            let row: Vec<String> = budgets
+                .iter()
+                .map(|&kib| {
+                    let o = ConvOptions {
+                        scratch_bytes: kib << 10,
+                        ..ConvOptions::default()
+                    };
+                    let t = median(5, || fwd(&mut b, &s.geom, &o)).as_secs_f64();
+                    format!("{:.1}", flops / t / 1e9)
+                })
+                .collect();
+            println!("| {} | {} |", s.name, row.join(" | "));
+        }
+    }
+
+    if std::env::var_os("CONV_BENCH_BREAKDOWN").is_some() {
+        println!(
+            "\nbreakdown (whole-image im2col on 1 thread, and one whole-image GEMM per image, parallel):"
+        );
+        for s in &shapes {
+            let g = s.geom;
+            let b = bufs(&g);
+            let (k, p) = (g.col_rows(), g.out_spatial());
+            let mut col = vec![0.0f32; k * p];
+            let xs = g.c_in * g.in_spatial();
+            let t_col = median(3, || {
+                for n in 0..g.batch {
+                    im2col(&b.x[n * xs..(n + 1) * xs], &g, &mut col);
+                }
+            });
+            let mut y = vec![0.0f32; g.c_out * p];
+            let t_gemm = median(3, || {
+                for _ in 0..g.batch {
+                    gemm(
+                        MatMut::row_major(&mut y, g.c_out, p),
+                        MatRef::row_major(&b.w, g.c_out, k),
+                        MatRef::row_major(&col, k, p),
+                        1.0,
+                        false,
+                        true,
+                    );
+                }
+            });
+            println!(
+                "{}: im2col {:.2} ms ({:.1} GB/s written), GEMM {:.2} ms ({:.1} GFLOP/s)",
+                s.name,
+                t_col.as_secs_f64() * 1e3,
+                (g.batch * k * p * 4) as f64 / t_col.as_secs_f64() / 1e9,
+                t_gemm.as_secs_f64() * 1e3,
+                2.0 * g.macs() as f64 / t_gemm.as_secs_f64() / 1e9
+            );
+        }
+    }
+    c.final_summary();
+}
