@@ -1,11 +1,13 @@
 //! Convolution and GEMM throughput on the ResNet-50 encoder shapes at 416×128, batch 4, f32.
 //!
 //! `cargo bench --bench conv` runs criterion (small samples; throughput in FLOP as
-//! "elements", so criterion's `Gelem/s` reads as GFLOP/s) and then prints a table of median
+//! "elements", so criterion's `Gelem/s` reads as GFLOP/s) and then prints a table of best
 //! times. FLOPs: `2·N·Cout·Cin·k²·Ho·Wo` per forward, 3× that for forward + backward
 //! (input and weight gradients). Extra sections (slow; off by default):
 //! - `CONV_BENCH_SWEEP=1`: forward time per shape for several column-buffer budgets;
+//! - `CONV_BENCH_PASSES=1`: forward, input gradient and weight gradient separately;
 //! - `CONV_BENCH_BREAKDOWN=1`: im2col alone vs the GEMMs alone, per shape.
+//! `CONV_BENCH_REPS=n` sets the number of timed runs of the table (default 9).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -91,42 +93,34 @@ fn fwd_bwd(b: &mut Bufs, g: &ConvGeom, o: &ConvOptions) {
     conv_backward_weight(&b.x, &b.y, &mut b.dw, g, false, o);
 }
 
-/// Process CPU time (user + system, all threads) in seconds, from `/proc/self/stat`
-/// (clock ticks of 10 ms; the runs measured with it last ≥ 0.2 s).
-fn cpu_secs() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let after = stat.rsplit(')').next().unwrap_or("");
-    let f: Vec<&str> = after.split_whitespace().collect();
-    // fields after "(comm)": state is [0], utime [11], stime [12]
-    let ticks: f64 = f.get(11).and_then(|v| v.parse().ok()).unwrap_or(0.0)
-        + f.get(12).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-    ticks / 100.0
-}
-
-/// CPU seconds per run of `f`, over runs totalling at least `min_wall`.
-fn cpu_per_run(min_wall: Duration, mut f: impl FnMut()) -> f64 {
+/// Best (minimum) wall time in seconds of `reps` runs of `f` and of `g`, alternating
+/// `g, f, g, f, …` after one warm-up of each.
+fn best_interleaved(reps: usize, mut f: impl FnMut(), mut g: impl FnMut()) -> (f64, f64) {
+    let time = |h: &mut dyn FnMut()| {
+        let s = Instant::now();
+        h();
+        s.elapsed().as_secs_f64()
+    };
+    g();
     f();
-    let (t0, c0) = (Instant::now(), cpu_secs());
-    let mut runs = 0;
-    while runs == 0 || t0.elapsed() < min_wall {
-        f();
-        runs += 1;
+    let (mut bf, mut bg) = (f64::INFINITY, f64::INFINITY);
+    for _ in 0..reps {
+        bg = bg.min(time(&mut g));
+        bf = bf.min(time(&mut f));
     }
-    (cpu_secs() - c0) / runs as f64
+    (bf, bg)
 }
 
-/// Median wall time of `reps` runs after one warm-up.
-fn median(reps: usize, mut f: impl FnMut()) -> Duration {
+/// Best wall time in seconds of `reps` runs after one warm-up.
+fn best(reps: usize, mut f: impl FnMut()) -> f64 {
     f();
-    let mut t: Vec<Duration> = (0..reps)
+    (0..reps)
         .map(|_| {
             let s = Instant::now();
             f();
-            s.elapsed()
+            s.elapsed().as_secs_f64()
         })
-        .collect();
-    t.sort();
-    t[reps / 2]
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn gemm_1024(a: &[f32], b: &[f32], c: &mut [f32]) {
@@ -173,44 +167,61 @@ fn main() {
         grp.finish();
     }
 
-    // ---- summary table (median of 7) ----
+    // ---- summary table: best of interleaved runs ----
+    // The machine is shared: each conv run is paired with a 1024³ GEMM run right before it,
+    // and the best (minimum) time of each is kept, so the conv / GEMM ratio compares runs
+    // that saw about the same load.
     let n = 1024;
     let (a, bm) = (vec![0.5f32; n * n], vec![0.25f32; n * n]);
     let mut cm = vec![0.0f32; n * n];
-    let tg = median(7, || gemm_1024(&a, &bm, &mut cm));
-    let gemm_rate = 2.0 * (n * n * n) as f64 / tg.as_secs_f64() / 1e9;
-    let th = rayon::current_num_threads() as f64;
-    let cg = cpu_per_run(Duration::from_millis(500), || gemm_1024(&a, &bm, &mut cm));
-    let gemm_cpu_rate = 2.0 * (n * n * n) as f64 / (cg / th) / 1e9;
+    let gemm_flops = 2.0 * (n * n * n) as f64;
+    let reps: usize = std::env::var("CONV_BENCH_REPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(9);
     println!(
-        "\nthreads: {th} (rayon); 'CPU-est.' = FLOPs / (process CPU seconds / threads), an estimate for an idle machine"
+        "\nthreads: {} (rayon), best of {reps} interleaved runs",
+        rayon::current_num_threads()
     );
     println!(
-        "gemm 1024³ f32: {:.2} ms, {gemm_rate:.1} GFLOP/s wall, {gemm_cpu_rate:.1} GFLOP/s CPU-est.",
-        tg.as_secs_f64() * 1e3
+        "| shape | fwd ms | fwd GFLOP/s | fwd / GEMM | fwd+bwd ms | fwd+bwd GFLOP/s | fwd+bwd / GEMM | GEMM 1024³ GFLOP/s (same runs) |"
     );
-    println!(
-        "| shape | fwd ms | fwd GFLOP/s | fwd CPU-est. | fwd+bwd ms | fwd+bwd GFLOP/s | fwd+bwd CPU-est. |"
-    );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
+    let mut best_gemm = f64::INFINITY;
     for s in &shapes {
         let flops = 2.0 * s.geom.macs() as f64;
         let mut b = bufs(&s.geom);
-        let tf = median(7, || fwd(&mut b, &s.geom, &o)).as_secs_f64();
-        let tb = median(5, || fwd_bwd(&mut b, &s.geom, &o)).as_secs_f64();
-        let cf = cpu_per_run(Duration::from_millis(300), || fwd(&mut b, &s.geom, &o)) / th;
-        let cb = cpu_per_run(Duration::from_millis(300), || fwd_bwd(&mut b, &s.geom, &o)) / th;
+        let (tf, tgf) = best_interleaved(
+            reps,
+            || fwd(&mut b, &s.geom, &o),
+            || gemm_1024(&a, &bm, &mut cm),
+        );
+        let (tb, tgb) = best_interleaved(
+            reps,
+            || fwd_bwd(&mut b, &s.geom, &o),
+            || gemm_1024(&a, &bm, &mut cm),
+        );
+        let tg = tgf.min(tgb);
+        best_gemm = best_gemm.min(tg);
+        let (rf, rb, rg) = (
+            flops / tf / 1e9,
+            3.0 * flops / tb / 1e9,
+            gemm_flops / tg / 1e9,
+        );
         println!(
-            "| {} | {:.2} | {:.1} | {:.1} | {:.2} | {:.1} | {:.1} |",
+            "| {} | {:.2} | {rf:.1} | {:.0}% | {:.2} | {rb:.1} | {:.0}% | {rg:.1} |",
             s.name,
             tf * 1e3,
-            flops / tf / 1e9,
-            flops / cf / 1e9,
+            100.0 * rf / rg,
             tb * 1e3,
-            3.0 * flops / tb / 1e9,
-            3.0 * flops / cb / 1e9
+            100.0 * rb / rg
         );
     }
+    println!(
+        "gemm 1024³ f32 (parallel): best {:.2} ms, {:.1} GFLOP/s",
+        best_gemm * 1e3,
+        gemm_flops / best_gemm / 1e9
+    );
 
     if std::env::var_os("CONV_BENCH_SWEEP").is_some() {
         println!("\nforward GFLOP/s by column-buffer budget (KiB):");
@@ -226,11 +237,49 @@ fn main() {
                         scratch_bytes: kib << 10,
                         ..ConvOptions::default()
                     };
-                    let t = median(5, || fwd(&mut b, &s.geom, &o)).as_secs_f64();
+                    let t = best(5, || fwd(&mut b, &s.geom, &o));
                     format!("{:.1}", flops / t / 1e9)
                 })
                 .collect();
             println!("| {} | {} |", s.name, row.join(" | "));
+        }
+    }
+
+    if std::env::var_os("CONV_BENCH_PASSES").is_some() {
+        println!(
+            "\nper pass (best of {reps}, each interleaved with a 1024³ GEMM), GFLOP/s and % of that GEMM:"
+        );
+        for s in &shapes {
+            let g = s.geom;
+            let flops = 2.0 * g.macs() as f64;
+            let mut b = bufs(&g);
+            let (tf, g1) =
+                best_interleaved(reps, || fwd(&mut b, &g, &o), || gemm_1024(&a, &bm, &mut cm));
+            let Bufs { x, w, y, dx, dw } = &mut b;
+            let (ti, g2) = best_interleaved(
+                reps,
+                || conv_backward_input(y, w, dx, &g, false, &o),
+                || gemm_1024(&a, &bm, &mut cm),
+            );
+            let (tw, g3) = best_interleaved(
+                reps,
+                || conv_backward_weight(x, y, dw, &g, false, &o),
+                || gemm_1024(&a, &bm, &mut cm),
+            );
+            let r = |t: f64, tg: f64| {
+                format!(
+                    "{:.1} ({:.0}%)",
+                    flops / t / 1e9,
+                    100.0 * (flops / t) / (gemm_flops / tg)
+                )
+            };
+            println!(
+                "{}: forward {}, input grad {}, weight grad {}",
+                s.name,
+                r(tf, g1),
+                r(ti, g2),
+                r(tw, g3)
+            );
         }
     }
 
@@ -244,13 +293,13 @@ fn main() {
             let (k, p) = (g.col_rows(), g.out_spatial());
             let mut col = vec![0.0f32; k * p];
             let xs = g.c_in * g.in_spatial();
-            let t_col = median(3, || {
+            let t_col = best(3, || {
                 for n in 0..g.batch {
                     im2col(&b.x[n * xs..(n + 1) * xs], &g, &mut col);
                 }
             });
             let mut y = vec![0.0f32; g.c_out * p];
-            let t_gemm = median(3, || {
+            let t_gemm = best(3, || {
                 for _ in 0..g.batch {
                     gemm(
                         MatMut::row_major(&mut y, g.c_out, p),
@@ -265,10 +314,10 @@ fn main() {
             println!(
                 "{}: im2col {:.2} ms ({:.1} GB/s written), GEMM {:.2} ms ({:.1} GFLOP/s)",
                 s.name,
-                t_col.as_secs_f64() * 1e3,
-                (g.batch * k * p * 4) as f64 / t_col.as_secs_f64() / 1e9,
-                t_gemm.as_secs_f64() * 1e3,
-                2.0 * g.macs() as f64 / t_gemm.as_secs_f64() / 1e9
+                t_col * 1e3,
+                (g.batch * k * p * 4) as f64 / t_col / 1e9,
+                t_gemm * 1e3,
+                2.0 * g.macs() as f64 / t_gemm / 1e9
             );
         }
     }
