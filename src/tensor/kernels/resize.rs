@@ -31,17 +31,32 @@ pub fn linear_source(dst: usize, n_in: usize, n_out: usize, align_corners: bool)
 }
 
 /// The taps of a linear (bilinear/trilinear) resize along one axis, `n_in → n_out`:
-/// `i0 = ⌊src⌋`, `i1 = min(i0 + 1, n_in − 1)`, `w1 = src − i0`, `w0 = 1 − w1`
-/// ([`linear_source`]).
+/// `i0 = min(⌊src⌋, n_in − 1)`, `i1 = min(i0 + 1, n_in − 1)`, `w1 = clamp(src − i0, 0, 1)`,
+/// `w0 = 1 − w1` ([`linear_source`]). Computed in `T` with PyTorch's operation order
+/// (`upsample_*` CPU kernels: the scale in `T`, the `+ ½` shift in double), so f32 weights
+/// are those PyTorch uses.
 pub fn linear_taps<T: Element>(n_in: usize, n_out: usize, align_corners: bool) -> Vec<Tap<T>> {
     assert!(n_in > 0, "linear_taps: empty input axis");
+    let scale: T = if align_corners {
+        if n_out > 1 {
+            T::of((n_in - 1) as f64) / T::of((n_out - 1) as f64)
+        } else {
+            T::zero()
+        }
+    } else {
+        T::of(n_in as f64) / T::of(n_out as f64)
+    };
     (0..n_out)
         .map(|o| {
-            let src = linear_source(o, n_in, n_out, align_corners);
-            let i0 = (src.floor() as usize).min(n_in - 1);
+            let src: T = if align_corners {
+                scale * T::of(o as f64)
+            } else {
+                T::of(scale.as_f64() * (o as f64 + 0.5) - 0.5).max(T::zero())
+            };
+            let i0 = (src.floor().to_usize().unwrap_or(0)).min(n_in - 1);
             let i1 = (i0 + 1).min(n_in - 1);
-            let l1 = src - i0 as f64;
-            if i1 == i0 || l1 == 0.0 {
+            let l1 = (src - T::of(i0 as f64)).max(T::zero()).min(T::one());
+            if i1 == i0 || l1 == T::zero() {
                 Tap {
                     i0,
                     i1: i0,
@@ -52,18 +67,28 @@ pub fn linear_taps<T: Element>(n_in: usize, n_out: usize, align_corners: bool) -
                 Tap {
                     i0,
                     i1,
-                    w0: T::of(1.0 - l1),
-                    w1: T::of(l1),
+                    w0: T::one() - l1,
+                    w1: l1,
                 }
             }
         })
         .collect()
 }
 
-/// PyTorch `'nearest'` source index: `src = min(⌊dst·in/out⌋, in − 1)` (exact integer
-/// arithmetic; for `out = 2·in` it is `dst/2`).
+/// PyTorch `'nearest'` source index (`nearest_idx` in `UpSample.h`): `dst` when `out = in`,
+/// `dst/2` when `out = 2·in`, else `min(⌊dst·s⌋, in − 1)` with `s = in/out`, evaluated in
+/// **f32** as PyTorch does (whatever the tensor type). This is `⌊dst·in/out⌋` except for rare
+/// size pairs where the f32 product falls just below an integer (e.g. 2 → 82 maps
+/// `dst = 41` to 0, not 1; no such pair has `in < 1600` with `out ∈ {2in ± 1, 4in, 4in − 1}`).
 pub fn nearest_source(dst: usize, n_in: usize, n_out: usize) -> usize {
-    ((dst * n_in) / n_out).min(n_in - 1)
+    if n_out == n_in {
+        dst
+    } else if n_out == 2 * n_in {
+        dst >> 1
+    } else {
+        let scale = n_in as f32 / n_out as f32;
+        (((dst as f32) * scale).floor() as usize).min(n_in - 1)
+    }
 }
 
 /// The nearest-resize taps along one axis (weight 1 on one element).
@@ -255,6 +280,14 @@ mod tests {
         // downsampling 7 -> 3: floor(o*7/3) = 0 2 4
         let idx: Vec<usize> = (0..3).map(|o| nearest_source(o, 7, 3)).collect();
         assert_eq!(idx, vec![0, 2, 4]);
+        // PyTorch's f32 arithmetic (checked against torch 2.15): 2 → 82 maps 41 to 0 and
+        // 3 → 123 maps 41 and 82 to 0 and 1
+        assert_eq!(nearest_source(41, 2, 82), 0);
+        assert_eq!(
+            (nearest_source(41, 3, 123), nearest_source(82, 3, 123)),
+            (0, 1)
+        );
+        assert_eq!(nearest_source(42, 2, 82), 1);
     }
 
     #[test]

@@ -3,13 +3,13 @@
 //!
 //! A tensor is viewed as `outer × len × inner` around the reduced axis. Kernels run in two
 //! phases so that every memory access is contiguous whatever the axis: phase A computes
-//! per-`(outer, inner)` statistics (max, log-sum-exp, …) walking `len` rows of `inner`
+//! per-`(outer, inner)` statistics (max, sum of exponentials, …) walking `len` rows of `inner`
 //! contiguous values; phase B maps every element with its statistic, in parallel over rows.
 //! All are numerically stable (`x − max` before `exp`).
 //!
 //! Saved for backward: softmax and log-softmax keep their output only; the fused
-//! disparity regression keeps its input (storage shared with the caller), its output and one
-//! log-sum-exp per output element, and recomputes the probabilities in backward.
+//! disparity regression keeps its input (storage shared with the caller), its output and the
+//! max and exp-sum per output element, and recomputes the probabilities in backward.
 //!
 //! Why a fused disparity regression: composed as `softmax → mul(d) → sum`, one PSMNet head
 //! allocates two extra `B·D·H·W` volumes in forward (the probabilities and `d·p`) and three in
@@ -109,13 +109,15 @@ fn row<T>(x: &[T], v: AxisView, o: usize, d: usize) -> &[T] {
     &x[b..b + v.inner]
 }
 
-/// Per-`(o, i)` log-sum-exp `lse = m + ln Σ_d exp(x_d − m)`, `m = max_d x_d`; with
-/// `with_mean`, also `Σ_d d·exp(x_d − lse)` (the soft-argmax).
-fn lse_stats<T: Element>(x: &[T], v: AxisView, with_mean: bool) -> Vec<[T; 2]> {
-    phase_a::<T, 2>(v, |o, i0, out| {
+/// Per-`(o, i)` statistics `[m, s, r]`: `m = max_d x_d`, `s = Σ_d exp(x_d − m)` and, with
+/// `with_mean`, `r = Σ_d d·exp(x_d − m) / s` (the soft-argmax). `m` and `s` are kept apart
+/// (not folded into a log-sum-exp) so that `x − m` is formed before anything is rounded to
+/// the magnitude of `x`: with f32 logits near 1000 a folded `x − lse` would lose ~5 digits.
+fn exp_stats<T: Element>(x: &[T], v: AxisView, with_mean: bool) -> Vec<[T; 3]> {
+    phase_a::<T, 3>(v, |o, i0, out| {
         let n = out.len();
         for s in out.iter_mut() {
-            *s = [T::neg_infinity(), T::zero()];
+            *s = [T::neg_infinity(), T::zero(), T::zero()];
         }
         for d in 0..v.len {
             for (s, &e) in out.iter_mut().zip(&row(x, v, o, d)[i0..i0 + n]) {
@@ -125,44 +127,39 @@ fn lse_stats<T: Element>(x: &[T], v: AxisView, with_mean: bool) -> Vec<[T; 2]> {
             }
         }
         // sum of exp (and of d·exp) relative to the max
-        let mut acc = vec![(T::zero(), T::zero()); n];
         for d in 0..v.len {
             let dd = T::of(d as f64);
-            for ((a, s), &e) in acc
-                .iter_mut()
-                .zip(out.iter())
-                .zip(&row(x, v, o, d)[i0..i0 + n])
-            {
+            for (s, &e) in out.iter_mut().zip(&row(x, v, o, d)[i0..i0 + n]) {
                 let p = (e - s[0]).exp();
-                a.0 += p;
+                s[1] += p;
                 if with_mean {
-                    a.1 += dd * p;
+                    s[2] += dd * p;
                 }
             }
         }
-        for (s, a) in out.iter_mut().zip(acc) {
-            let m = s[0];
-            s[0] = m + a.0.ln();
-            s[1] = a.1 / a.0;
+        if with_mean {
+            for s in out.iter_mut() {
+                s[2] = s[2] / s[1];
+            }
         }
     })
 }
 
 /// `y = softmax(x)` (or `log_softmax` when `log`) along the middle axis of `v`:
-/// `y_d = exp(x_d − lse)`, `log y_d = x_d − lse`, `lse = log Σ_d exp x_d`.
+/// `y_d = exp(x_d − m) / s`, `log y_d = (x_d − m) − ln s` ([`exp_stats`]).
 pub(crate) fn softmax_forward<T: Element>(x: &[T], v: AxisView, log: bool) -> Vec<T> {
     assert_eq!(x.len(), v.numel(), "softmax_forward: buffer length");
-    let st = lse_stats(x, v, false);
+    let st = exp_stats(x, v, false);
     phase_b(v, |o, d, out| {
         let xs = row(x, v, o, d);
         let ss = &st[o * v.inner..(o + 1) * v.inner];
         if log {
             for ((y, &e), s) in out.iter_mut().zip(xs).zip(ss) {
-                *y = e - s[0];
+                *y = (e - s[0]) - s[1].ln();
             }
         } else {
             for ((y, &e), s) in out.iter_mut().zip(xs).zip(ss) {
-                *y = (e - s[0]).exp();
+                *y = (e - s[0]).exp() / s[1];
             }
         }
     })
@@ -206,45 +203,45 @@ pub(crate) fn softmax_backward<T: Element>(y: &[T], g: &[T], v: AxisView, log: b
     })
 }
 
-/// Fused soft-argmax forward: `r = Σ_d d·softmax(x)_d` per `(o, i)`; returns
-/// `(r, lse)` (`outer·inner` each) where `lse` is saved for the backward pass.
-pub(crate) fn soft_argmax_forward<T: Element>(x: &[T], v: AxisView) -> (Vec<T>, Vec<T>) {
+/// Fused soft-argmax forward: `r = Σ_d d·softmax(x)_d` per `(o, i)`; returns `r` and the
+/// `[m, s]` pair of [`exp_stats`] per output (`outer·inner` each), kept for the backward.
+pub(crate) fn soft_argmax_forward<T: Element>(x: &[T], v: AxisView) -> (Vec<T>, Vec<[T; 2]>) {
     assert_eq!(x.len(), v.numel(), "soft_argmax_forward: buffer length");
-    let st = lse_stats(x, v, true);
+    let st = exp_stats(x, v, true);
     (
-        st.iter().map(|s| s[1]).collect(),
-        st.iter().map(|s| s[0]).collect(),
+        st.iter().map(|s| s[2]).collect(),
+        st.iter().map(|s| [s[0], s[1]]).collect(),
     )
 }
 
-/// Fused soft-argmax backward: `∂x_d = g·p_d·(d − r)`, `p_d = exp(x_d − lse)`, recomputed
-/// from the saved input, `lse` and output `r` (no probability volume is kept).
+/// Fused soft-argmax backward: `∂x_d = g·p_d·(d − r)`, `p_d = exp(x_d − m)/s`, recomputed
+/// from the saved input, `[m, s]` and output `r` (no probability volume is kept).
 pub(crate) fn soft_argmax_backward<T: Element>(
     x: &[T],
-    lse: &[T],
+    ms: &[[T; 2]],
     r: &[T],
     g: &[T],
     v: AxisView,
 ) -> Vec<T> {
     assert!(
         x.len() == v.numel()
-            && lse.len() == v.outer * v.inner
-            && r.len() == lse.len()
-            && g.len() == lse.len(),
+            && ms.len() == v.outer * v.inner
+            && r.len() == ms.len()
+            && g.len() == ms.len(),
         "soft_argmax_backward: buffer lengths"
     );
     phase_b(v, |o, d, out| {
         let xs = row(x, v, o, d);
         let k = o * v.inner..(o + 1) * v.inner;
         let dd = T::of(d as f64);
-        for ((((dx, &xv), &l), &rv), &gv) in out
+        for ((((dx, &xv), st), &rv), &gv) in out
             .iter_mut()
             .zip(xs)
-            .zip(&lse[k.clone()])
+            .zip(&ms[k.clone()])
             .zip(&r[k.clone()])
             .zip(&g[k])
         {
-            *dx = gv * (xv - l).exp() * (dd - rv);
+            *dx = gv * ((xv - st[0]).exp() / st[1]) * (dd - rv);
         }
     })
 }
@@ -255,11 +252,11 @@ pub(crate) enum SoftmaxOp<T: Element> {
     Softmax { y: Tensor<T>, view: AxisView },
     /// `y = log_softmax(x)`; keeps `y`.
     LogSoftmax { y: Tensor<T>, view: AxisView },
-    /// `r = Σ_d d·softmax(x)_d`; keeps `x`, `r` and the log-sum-exp per output.
+    /// `r = Σ_d d·softmax(x)_d`; keeps `x`, `r` and the `[max, Σ exp]` pair per output.
     SoftArgmax {
         x: Tensor<T>,
         r: Tensor<T>,
-        lse: Vec<T>,
+        ms: Vec<[T; 2]>,
         view: AxisView,
     },
 }
@@ -275,8 +272,8 @@ impl<T: Element> SoftmaxOp<T> {
                 let gx = softmax_backward(y.data(), grad.data(), view, true);
                 vec![Some(Tensor::from_vec(gx, y.shape()))]
             }
-            SoftmaxOp::SoftArgmax { x, r, lse, view } => {
-                let gx = soft_argmax_backward(x.data(), &lse, r.data(), grad.data(), view);
+            SoftmaxOp::SoftArgmax { x, r, ms, view } => {
+                let gx = soft_argmax_backward(x.data(), &ms, r.data(), grad.data(), view);
                 vec![Some(Tensor::from_vec(gx, x.shape()))]
             }
         }
@@ -330,14 +327,14 @@ impl<T: Element> Tensor<T> {
             self.shape()
         );
         let view = AxisView::of(self.shape(), axis);
-        let (r, lse) = soft_argmax_forward(self.data(), view);
+        let (r, ms) = soft_argmax_forward(self.data(), view);
         let mut shape = self.shape().to_vec();
         shape[axis] = 1;
         Tensor::from_op_with_output(r, shape, &[self], |r| {
             Op::Softmax(SoftmaxOp::SoftArgmax {
                 x: self.detach(),
                 r,
-                lse,
+                ms,
                 view,
             })
         })

@@ -1,0 +1,313 @@
+//! Resizing ops: f64 gradient checks and adjointness (proptest) for nearest, bilinear and
+//! trilinear in both `align_corners` conventions, hand-computed PyTorch values, the PyTorch
+//! reference vectors in f32 (`misc.json`), and misuse panics.
+#![allow(dead_code)]
+
+use proptest::prelude::*;
+
+// ---- shared test helpers (each test file is its own crate, so they are repeated) ----------
+
+use resflow::tensor::{Element, GradcheckOptions, Tensor, gradcheck};
+use serde_json::Value;
+
+/// A PyTorch reference file from `tests/fixtures/torch/` (see its README for conventions).
+fn fixture(file: &str) -> Value {
+    let path = format!("{}/tests/fixtures/torch/{file}", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+/// The case called `name` of a fixture.
+fn case<'a>(fx: &'a Value, name: &str) -> &'a Value {
+    fx["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == name)
+        .unwrap_or_else(|| panic!("no case {name}"))
+}
+
+/// A `{"shape", "data"}` entry as a tensor (inputs are exact f32 values written as decimals).
+fn tensor<T: Element>(v: &Value) -> Tensor<T> {
+    let shape: Vec<usize> = v["shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_u64().unwrap() as usize)
+        .collect();
+    let data: Vec<f64> = v["data"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    Tensor::from_f64s(&data, &shape)
+}
+
+/// `allclose` with a scale-relative absolute floor: every `|got − want| ≤ rtol·(|want| + max|want|·1e-1)`.
+/// Returns the largest `|got − want| / (|want| + max|want|·1e-1)` for the report.
+fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64) -> f64 {
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{what}: {} values vs {} expected",
+        got.len(),
+        want.len()
+    );
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())) * 1e-1;
+    let mut worst = 0.0f64;
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let e = (g - w).abs() / (w.abs() + scale).max(f64::MIN_POSITIVE);
+        assert!(
+            e <= rtol,
+            "{what}[{i}]: got {g}, want {w} (relative error {e:.3e} > {rtol:.0e})"
+        );
+        worst = worst.max(e);
+    }
+    worst
+}
+
+/// f32 forward and vector-Jacobian product of `f` at the fixture's inputs: returns
+/// `(output, grads)` where `grads[i]` is `d/d input_i Σ cot · f(inputs)`.
+fn f32_vjp(
+    inputs: &[Tensor<f32>],
+    cot: &Tensor<f32>,
+    f: impl Fn(&[Tensor<f32>]) -> Tensor<f32>,
+) -> (Vec<f64>, Vec<Vec<f64>>) {
+    let leaves: Vec<Tensor<f32>> = inputs.iter().map(|t| t.detach().requires_grad()).collect();
+    let y = f(&leaves);
+    let out = y.to_f64_vec();
+    y.backward_with(cot.clone());
+    (
+        out,
+        leaves
+            .iter()
+            .map(|l| l.grad().expect("no gradient reached an input").to_f64_vec())
+            .collect(),
+    )
+}
+
+/// Gradient check in f64 (relative error ≤ 1e-6) of `f` at `inputs`.
+fn check_grad(what: &str, inputs: &[Tensor<f64>], f: impl Fn(&[Tensor<f64>]) -> Tensor<f64>) {
+    let opts = GradcheckOptions::default();
+    if let Err(e) = gradcheck(f, inputs, &opts) {
+        panic!("{what}: {e}");
+    }
+}
+
+/// `⟨A x, y⟩ = ⟨x, Aᵀ y⟩` in f64 for a linear `a`, with `Aᵀ y` from the tape.
+fn check_adjoint(
+    what: &str,
+    x: &Tensor<f64>,
+    y: &Tensor<f64>,
+    a: impl Fn(&Tensor<f64>) -> Tensor<f64>,
+) {
+    let xl = x.detach().requires_grad();
+    let ax = a(&xl);
+    assert_eq!(
+        ax.shape(),
+        y.shape(),
+        "{what}: A x and y have different shapes"
+    );
+    ax.backward_with(y.clone());
+    let aty = xl.grad().expect("no gradient");
+    let lhs: f64 = ax.data().iter().zip(y.data()).map(|(p, q)| p * q).sum();
+    let rhs: f64 = x.data().iter().zip(aty.data()).map(|(p, q)| p * q).sum();
+    let scale = ax
+        .data()
+        .iter()
+        .zip(y.data())
+        .map(|(p, q)| (p * q).abs())
+        .sum::<f64>()
+        .max(1e-300);
+    assert!(
+        (lhs - rhs).abs() <= 1e-12 * scale,
+        "{what}: <Ax, y> = {lhs} but <x, A^T y> = {rhs}"
+    );
+}
+
+/// Deterministic values in [-1, 1) (a splitmix walk), for tests outside proptest.
+fn values(n: usize, seed: u64) -> Vec<f64> {
+    let mut s = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+        })
+        .collect()
+}
+
+fn smooth(n: usize) -> impl Strategy<Value = Vec<f64>> {
+    prop::collection::vec(-1.0f64..1.0, n)
+}
+
+/// `(shape (N,C,H,W), out [H', W'], x)`: up- and downsampling, including sizes 1.
+fn case2d() -> impl Strategy<Value = (Vec<usize>, [usize; 2], Vec<f64>)> {
+    (
+        1usize..3,
+        1usize..3,
+        1usize..6,
+        1usize..6,
+        1usize..9,
+        1usize..9,
+    )
+        .prop_flat_map(|(n, c, h, w, oh, ow)| {
+            let shape = vec![n, c, h, w];
+            (
+                Just(shape.clone()),
+                Just([oh, ow]),
+                smooth(shape.iter().product()),
+            )
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, failure_persistence: None, ..ProptestConfig::default() })]
+
+    // Every resize is linear in x (no kinks), so any values do.
+    #[test]
+    fn nearest_gradcheck_and_adjoint((shape, size, x) in case2d()) {
+        let x = Tensor::<f64>::from_vec(x, &shape);
+        check_grad("resize_nearest", &[x.clone()], |t| t[0].resize_nearest(size));
+        let y = Tensor::from_vec(values(shape[0] * shape[1] * size[0] * size[1], 1), &[shape[0], shape[1], size[0], size[1]]);
+        check_adjoint("resize_nearest", &x, &y, |t| t.resize_nearest(size));
+    }
+
+    #[test]
+    fn bilinear_gradcheck_and_adjoint((shape, size, x) in case2d(), ac in any::<bool>()) {
+        let x = Tensor::<f64>::from_vec(x, &shape);
+        check_grad("resize_bilinear", &[x.clone()], |t| t[0].resize_bilinear(size, ac));
+        let y = Tensor::from_vec(values(shape[0] * shape[1] * size[0] * size[1], 2), &[shape[0], shape[1], size[0], size[1]]);
+        check_adjoint("resize_bilinear", &x, &y, |t| t.resize_bilinear(size, ac));
+    }
+
+    #[test]
+    fn trilinear_gradcheck_and_adjoint(
+        (shape, size, x) in (1usize..3, 1usize..3, 1usize..4, 1usize..4, 1usize..4, 1usize..7, 1usize..6, 1usize..6)
+            .prop_flat_map(|(n, c, d, h, w, od, oh, ow)| {
+                let shape = vec![n, c, d, h, w];
+                (Just(shape.clone()), Just([od, oh, ow]), smooth(shape.iter().product()))
+            }),
+        ac in any::<bool>(),
+    ) {
+        let x = Tensor::<f64>::from_vec(x, &shape);
+        check_grad("resize_trilinear", &[x.clone()], |t| t[0].resize_trilinear(size, ac));
+        let ys = [shape[0], shape[1], size[0], size[1], size[2]];
+        let y = Tensor::from_vec(values(ys.iter().product(), 3), &ys);
+        check_adjoint("resize_trilinear", &x, &y, |t| t.resize_trilinear(size, ac));
+    }
+}
+
+// ---- exact values -------------------------------------------------------------------------
+
+#[test]
+fn bilinear_matches_pytorch_by_hand() {
+    // F.interpolate([[0, 1]], size=4, mode='linear'):
+    //   align_corners=False → src = max((j + ½)/2 − ½, 0) = 0, .25, .75, 1.25→clamped: [0, .25, .75, 1]
+    //   align_corners=True  → src = j/3:                                             [0, ⅓, ⅔, 1]
+    let x = Tensor::<f64>::from_vec(vec![0.0, 1.0], &[1, 1, 1, 2]);
+    let f = x.resize_bilinear([1, 4], false).to_vec();
+    let t = x.resize_bilinear([1, 4], true).to_vec();
+    for (a, b) in f.iter().zip([0.0, 0.25, 0.75, 1.0]) {
+        assert!((a - b).abs() < 1e-15, "{f:?}");
+    }
+    for (a, b) in t.iter().zip([0.0, 1.0 / 3.0, 2.0 / 3.0, 1.0]) {
+        assert!((a - b).abs() < 1e-15, "{t:?}");
+    }
+    // downsampling 4 → 2 without align_corners averages pairs: src = 0.5, 2.5
+    let x = Tensor::<f64>::from_vec(vec![0.0, 1.0, 2.0, 3.0], &[1, 1, 1, 4]);
+    assert_eq!(x.resize_bilinear([1, 2], false).to_vec(), vec![0.5, 2.5]);
+    // a same-size resize is the identity in both conventions
+    let x = Tensor::<f64>::from_vec(values(2 * 3 * 5 * 7, 4), &[2, 3, 5, 7]);
+    assert_eq!(x.resize_bilinear([5, 7], true).to_vec(), x.to_vec());
+    assert_eq!(x.resize_bilinear([5, 7], false).to_vec(), x.to_vec());
+    assert_eq!(x.resize_nearest([5, 7]).to_vec(), x.to_vec());
+}
+
+#[test]
+fn nearest_doubling_repeats_and_odd_sizes_crop() {
+    let x = Tensor::<f64>::from_vec(vec![1.0, 2.0, 3.0, 4.0], &[1, 1, 2, 2]);
+    assert_eq!(
+        x.resize_nearest([4, 4]).to_vec(),
+        vec![
+            1., 1., 2., 2., 1., 1., 2., 2., 3., 3., 4., 4., 3., 3., 4., 4.
+        ]
+    );
+    assert_eq!(
+        x.resize_nearest([3, 3]).to_vec(),
+        vec![1., 1., 2., 1., 1., 2., 3., 3., 4.]
+    );
+}
+
+#[test]
+fn large_inputs_take_the_parallel_path_correctly() {
+    let opts = GradcheckOptions::directional(3);
+    let x = Tensor::<f64>::from_vec(values(2 * 6 * 20 * 24, 5), &[2, 6, 20, 24]);
+    gradcheck(
+        |t| t[0].resize_bilinear([41, 47], true),
+        &[x.clone()],
+        &opts,
+    )
+    .unwrap();
+    gradcheck(|t| t[0].resize_nearest([40, 48]), &[x], &opts).unwrap();
+    let v = Tensor::<f64>::from_vec(values(2 * 4 * 6 * 8, 6), &[1, 2, 4, 6, 8]);
+    gradcheck(|t| t[0].resize_trilinear([16, 24, 32], true), &[v], &opts).unwrap();
+}
+
+// ---- PyTorch reference vectors (f32) ------------------------------------------------------
+
+#[test]
+fn misc_json_resizes_match_pytorch_in_f32() {
+    let fx = fixture("misc.json");
+    for name in [
+        "nearest_to_8x14",
+        "nearest_to_8x13",
+        "nearest_to_7x13",
+        "trilinear_align_corners",
+    ] {
+        let c = case(&fx, name);
+        let size: Vec<usize> = c["params"]["size"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as usize)
+            .collect();
+        let x: Tensor<f32> = tensor(&c["inputs"]["x"]);
+        let cot: Tensor<f32> = tensor(&c["inputs"]["cot_y"]);
+        let (y, g) = f32_vjp(&[x], &cot, |t| match size.len() {
+            2 => t[0].resize_nearest([size[0], size[1]]),
+            _ => t[0].resize_trilinear([size[0], size[1], size[2]], true),
+        });
+        let ey = assert_close(
+            &format!("{name} y"),
+            &y,
+            &tensor::<f64>(&c["outputs"]["y"]).to_vec(),
+            1e-5,
+        );
+        let eg = assert_close(
+            &format!("{name} grad_x"),
+            &g[0],
+            &tensor::<f64>(&c["grads"]["grad_x"]).to_vec(),
+            1e-4,
+        );
+        eprintln!("{name}: max rel err y {ey:.2e}, grad {eg:.2e}");
+    }
+}
+
+// ---- misuse ---------------------------------------------------------------------------------
+
+#[test]
+#[should_panic(expected = "resize_trilinear: expected a 5-d tensor, got shape [1, 2, 3, 4]")]
+fn trilinear_rejects_rank_4() {
+    Tensor::<f32>::zeros(&[1, 2, 3, 4]).resize_trilinear([2, 6, 8], true);
+}
+
+#[test]
+#[should_panic(expected = "resize_bilinear: cannot resize input shape [1, 2, 3, 4] to size [0, 8]")]
+fn bilinear_rejects_an_empty_size() {
+    Tensor::<f32>::zeros(&[1, 2, 3, 4]).resize_bilinear([0, 8], false);
+}

@@ -1,0 +1,290 @@
+//! Softmax family: f64 gradient checks (proptest) of softmax, log-softmax and the fused
+//! disparity regression on every axis; agreement of the fused op with its composition;
+//! numerical stability; the PyTorch reference vector in f32 (`misc.json`
+//! `disparity_regression`); misuse panics.
+#![allow(dead_code)]
+
+use proptest::prelude::*;
+
+// ---- shared test helpers (each test file is its own crate, so they are repeated) ----------
+
+use resflow::tensor::{Element, GradcheckOptions, Tensor, gradcheck};
+use serde_json::Value;
+
+/// A PyTorch reference file from `tests/fixtures/torch/` (see its README for conventions).
+fn fixture(file: &str) -> Value {
+    let path = format!("{}/tests/fixtures/torch/{file}", env!("CARGO_MANIFEST_DIR"));
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path}: {e}"));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{path}: {e}"))
+}
+
+/// The case called `name` of a fixture.
+fn case<'a>(fx: &'a Value, name: &str) -> &'a Value {
+    fx["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == name)
+        .unwrap_or_else(|| panic!("no case {name}"))
+}
+
+/// A `{"shape", "data"}` entry as a tensor (inputs are exact f32 values written as decimals).
+fn tensor<T: Element>(v: &Value) -> Tensor<T> {
+    let shape: Vec<usize> = v["shape"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_u64().unwrap() as usize)
+        .collect();
+    let data: Vec<f64> = v["data"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    Tensor::from_f64s(&data, &shape)
+}
+
+/// `allclose` with a scale-relative absolute floor: every `|got − want| ≤ rtol·(|want| + max|want|·1e-1)`.
+/// Returns the largest `|got − want| / (|want| + max|want|·1e-1)` for the report.
+fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64) -> f64 {
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{what}: {} values vs {} expected",
+        got.len(),
+        want.len()
+    );
+    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())) * 1e-1;
+    let mut worst = 0.0f64;
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let e = (g - w).abs() / (w.abs() + scale).max(f64::MIN_POSITIVE);
+        assert!(
+            e <= rtol,
+            "{what}[{i}]: got {g}, want {w} (relative error {e:.3e} > {rtol:.0e})"
+        );
+        worst = worst.max(e);
+    }
+    worst
+}
+
+/// f32 forward and vector-Jacobian product of `f` at the fixture's inputs: returns
+/// `(output, grads)` where `grads[i]` is `d/d input_i Σ cot · f(inputs)`.
+fn f32_vjp(
+    inputs: &[Tensor<f32>],
+    cot: &Tensor<f32>,
+    f: impl Fn(&[Tensor<f32>]) -> Tensor<f32>,
+) -> (Vec<f64>, Vec<Vec<f64>>) {
+    let leaves: Vec<Tensor<f32>> = inputs.iter().map(|t| t.detach().requires_grad()).collect();
+    let y = f(&leaves);
+    let out = y.to_f64_vec();
+    y.backward_with(cot.clone());
+    (
+        out,
+        leaves
+            .iter()
+            .map(|l| l.grad().expect("no gradient reached an input").to_f64_vec())
+            .collect(),
+    )
+}
+
+/// Gradient check in f64 (relative error ≤ 1e-6) of `f` at `inputs`.
+fn check_grad(what: &str, inputs: &[Tensor<f64>], f: impl Fn(&[Tensor<f64>]) -> Tensor<f64>) {
+    let opts = GradcheckOptions::default();
+    if let Err(e) = gradcheck(f, inputs, &opts) {
+        panic!("{what}: {e}");
+    }
+}
+
+/// `⟨A x, y⟩ = ⟨x, Aᵀ y⟩` in f64 for a linear `a`, with `Aᵀ y` from the tape.
+fn check_adjoint(
+    what: &str,
+    x: &Tensor<f64>,
+    y: &Tensor<f64>,
+    a: impl Fn(&Tensor<f64>) -> Tensor<f64>,
+) {
+    let xl = x.detach().requires_grad();
+    let ax = a(&xl);
+    assert_eq!(
+        ax.shape(),
+        y.shape(),
+        "{what}: A x and y have different shapes"
+    );
+    ax.backward_with(y.clone());
+    let aty = xl.grad().expect("no gradient");
+    let lhs: f64 = ax.data().iter().zip(y.data()).map(|(p, q)| p * q).sum();
+    let rhs: f64 = x.data().iter().zip(aty.data()).map(|(p, q)| p * q).sum();
+    let scale = ax
+        .data()
+        .iter()
+        .zip(y.data())
+        .map(|(p, q)| (p * q).abs())
+        .sum::<f64>()
+        .max(1e-300);
+    assert!(
+        (lhs - rhs).abs() <= 1e-12 * scale,
+        "{what}: <Ax, y> = {lhs} but <x, A^T y> = {rhs}"
+    );
+}
+
+/// Deterministic values in [-1, 1) (a splitmix walk), for tests outside proptest.
+fn values(n: usize, seed: u64) -> Vec<f64> {
+    let mut s = seed.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            (z >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+        })
+        .collect()
+}
+
+/// `(shape, axis, x)` for ranks 1..=4; softmax is smooth, any values do (scaled to ±4 so the
+/// probabilities are far from uniform).
+fn sm_case() -> impl Strategy<Value = (Vec<usize>, usize, Vec<f64>)> {
+    prop::collection::vec(1usize..5, 1..5).prop_flat_map(|shape| {
+        let r = shape.len();
+        let n: usize = shape.iter().product();
+        (Just(shape), 0..r, prop::collection::vec(-4.0f64..4.0, n))
+    })
+}
+
+/// `Σ_d d·softmax(x)_d` composed from the primitive ops (softmax, mul, sum).
+fn composed_regression(x: &Tensor<f64>, axis: usize) -> Tensor<f64> {
+    let d = x.shape()[axis];
+    let mut ishape = vec![1; x.rank()];
+    ishape[axis] = d;
+    let idx = Tensor::from_vec((0..d).map(|v| v as f64).collect(), &ishape);
+    x.softmax(axis).mul(&idx).sum_axes(&[axis], true)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 32, failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn softmax_gradcheck((shape, axis, x) in sm_case()) {
+        let x = Tensor::<f64>::from_vec(x, &shape);
+        check_grad("softmax", &[x.clone()], |t| t[0].softmax(axis));
+        // log-probabilities reach −10 here, so Σ cot·y is large and the round-off of the
+        // central differences (∝ |Σ cot·y|/ε) needs the larger step ε = 1e-5 (the truncation
+        // error, ε² times the third derivative over 6, about 1e-11, stays negligible); the
+        // tolerance is still 1e-6
+        let opts = GradcheckOptions { eps: 1e-5, ..GradcheckOptions::default() };
+        if let Err(e) = gradcheck(|t| t[0].log_softmax(axis), &[x], &opts) {
+            panic!("log_softmax: {e}");
+        }
+    }
+
+    // The finite differences' round-off is about |Σ cot·r|·1e-16/ε, and r ranges over
+    // [0, D − 1]: the check centres r on (D − 1)/2 (a constant shift, same gradient) and keeps
+    // at most 16 outputs, so that round-off stays well under the 1e-9 that the 1e-6 tolerance
+    // allows on entries below the 1e-3 floor.
+    #[test]
+    fn disparity_regression_gradcheck_and_composition(
+        (shape, axis, x) in sm_case().prop_filter("≤ 16 outputs", |(s, a, _)| s.iter().product::<usize>() / s[*a] <= 16)
+    ) {
+        let x = Tensor::<f64>::from_vec(x, &shape);
+        let half = (shape[axis] as f64 - 1.0) / 2.0;
+        check_grad("disparity_regression", &[x.clone()], |t| t[0].disparity_regression(axis).add_scalar(-half));
+        let fused = x.disparity_regression(axis);
+        let comp = composed_regression(&x, axis);
+        prop_assert_eq!(fused.shape(), comp.shape());
+        for (a, b) in fused.data().iter().zip(comp.data()) {
+            prop_assert!((a - b).abs() < 1e-12);
+        }
+        // the fused backward equals the composed one
+        let cot = Tensor::from_vec(values(fused.numel(), 9), fused.shape());
+        let grad_of = |f: &dyn Fn(&Tensor<f64>) -> Tensor<f64>| {
+            let xl = x.detach().requires_grad();
+            f(&xl).backward_with(cot.clone());
+            xl.grad().unwrap().to_vec()
+        };
+        let gf = grad_of(&|t| t.disparity_regression(axis));
+        let gc = grad_of(&|t| composed_regression(t, axis));
+        for (a, b) in gf.iter().zip(&gc) {
+            prop_assert!((a - b).abs() < 1e-13, "fused {} vs composed {}", a, b);
+        }
+        // rows sum to one
+        let s = x.softmax(axis).sum_axes(&[axis], false);
+        prop_assert!(s.data().iter().all(|v| (v - 1.0).abs() < 1e-12));
+    }
+}
+
+#[test]
+fn softmax_is_stable_for_huge_logits() {
+    let x = Tensor::<f32>::from_vec(vec![1000.0, 1001.0, -1000.0, 88.0, 89.0, 90.0], &[2, 3]);
+    let p = x.softmax(1).to_vec();
+    let lp = x.log_softmax(1).to_vec();
+    assert!(p.iter().chain(&lp).all(|v| v.is_finite()), "{p:?} {lp:?}");
+    let e = 1.0 / (1.0 + (-1.0f32).exp());
+    assert!((p[1] - e).abs() < 1e-6 && (lp[1] - e.ln()).abs() < 1e-6);
+    let r = x.disparity_regression(1).to_vec();
+    assert!(r.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn large_inputs_take_the_parallel_path_correctly() {
+    // PSMNet-like: (B, D, H, W) regressed over D; also a softmax over the last axis
+    let x = Tensor::<f64>::from_vec(
+        values(2 * 12 * 24 * 40, 1)
+            .iter()
+            .map(|v| 3.0 * v)
+            .collect(),
+        &[2, 12, 24, 40],
+    );
+    let opts = GradcheckOptions::directional(3);
+    gradcheck(|t| t[0].disparity_regression(1), &[x.clone()], &opts).unwrap();
+    gradcheck(|t| t[0].softmax(1), &[x.clone()], &opts).unwrap();
+    gradcheck(|t| t[0].log_softmax(3), &[x.clone()], &opts).unwrap();
+    let fused = x.disparity_regression(1);
+    let comp = composed_regression(&x, 1);
+    for (a, b) in fused.data().iter().zip(comp.data()) {
+        assert!((a - b).abs() < 1e-12);
+    }
+}
+
+// ---- PyTorch reference vectors (f32) ------------------------------------------------------
+
+#[test]
+fn misc_json_disparity_regression_matches_pytorch_in_f32() {
+    let fx = fixture("misc.json");
+    let c = case(&fx, "disparity_regression");
+    let x: Tensor<f32> = tensor(&c["inputs"]["cost"]);
+    let cot: Tensor<f32> = tensor(&c["inputs"]["cot_disp"]);
+    let [b, _, h, w] = x.dims::<4>("fixture");
+    // the reference returns (B, H, W); the fused op keeps the axis: (B, 1, H, W)
+    let cot = cot.reshape(&[b, 1, h, w]);
+    let want_y = tensor::<f64>(&c["outputs"]["disp"]).to_vec();
+    let want_g = tensor::<f64>(&c["grads"]["grad_cost"]).to_vec();
+    let (y, g) = f32_vjp(&[x.clone()], &cot, |t| t[0].disparity_regression(1));
+    let ey = assert_close("disparity_regression y", &y, &want_y, 1e-5);
+    let eg = assert_close("disparity_regression grad", &g[0], &want_g, 1e-4);
+    // the composed form (softmax, mul, sum) agrees too
+    let idx = Tensor::<f32>::from_vec(
+        (0..x.shape()[1]).map(|v| v as f32).collect(),
+        &[1, x.shape()[1], 1, 1],
+    );
+    let (y2, g2) = f32_vjp(&[x], &cot, |t| {
+        t[0].softmax(1).mul(&idx).sum_axes(&[1], true)
+    });
+    assert_close("composed y", &y2, &want_y, 1e-5);
+    assert_close("composed grad", &g2[0], &want_g, 1e-4);
+    eprintln!("disparity_regression: max rel err y {ey:.2e}, grad {eg:.2e}");
+}
+
+// ---- misuse ---------------------------------------------------------------------------------
+
+#[test]
+#[should_panic(expected = "softmax: axis 3 out of range for shape [2, 3, 4]")]
+fn softmax_rejects_a_bad_axis() {
+    Tensor::<f32>::zeros(&[2, 3, 4]).softmax(3);
+}
+
+#[test]
+#[should_panic(expected = "disparity_regression: axis 2 out of range for shape [2, 3]")]
+fn disparity_regression_rejects_a_bad_axis() {
+    Tensor::<f32>::zeros(&[2, 3]).disparity_regression(2);
+}
