@@ -58,8 +58,14 @@ fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
 
 // ----- gradients -------------------------------------------------------------------------
 
+/// f64 central differences, tolerance 1e-6. ε = 1e-5 rather than the default 1e-6: these maps
+/// are smooth where they are checked (truncation error ε²·f'''/6 ≲ 1e-9), and the larger step
+/// keeps the rounding error of the sums (|s|·1e-16/ε) well below tol·floor = 1e-9.
 fn opts() -> GradcheckOptions {
-    GradcheckOptions::default() // eps 1e-6, tol 1e-6, f64
+    GradcheckOptions {
+        eps: 1e-5,
+        ..GradcheckOptions::default()
+    }
 }
 
 fn pose_strategy(n: usize) -> impl Strategy<Value = Vec<f64>> {

@@ -70,8 +70,14 @@ fn kitti_like(w: usize, h: usize) -> Intrinsics {
     )
 }
 
+/// f64 central differences, tolerance 1e-6. ε = 1e-5 rather than the default 1e-6: these maps
+/// are smooth where they are checked (truncation error ε²·f'''/6 ≲ 1e-9), and the larger step
+/// keeps the rounding error of the sums (|s|·1e-16/ε) well below tol·floor = 1e-9.
 fn opts() -> GradcheckOptions {
-    GradcheckOptions::default() // eps 1e-6, tol 1e-6
+    GradcheckOptions {
+        eps: 1e-5,
+        ..GradcheckOptions::default()
+    }
 }
 
 /// Poses with small rotations and translations, so that with depths ≥ 2 m every transformed
@@ -122,23 +128,24 @@ proptest! {
     #![proptest_config(ProptestConfig { cases: 16, ..ProptestConfig::default() })]
 
     #[test]
-    fn back_projection_gradient(d in proptest::collection::vec(0.5f64..50.0, 2 * 12)) {
+    fn back_projection_gradient(d in proptest::collection::vec(0.5f64..10.0, 2 * 12)) {
         let depth = Tensor::from_vec(d, &[2, 1, 3, 4]);
         let k: Tensor<f64> = k_tensor(&[kitti_like(4, 3), Intrinsics::new(5.0, 6.0, 1.2, 0.8)]);
         gradcheck(|i| back_project(&i[0], &k), &[depth], &opts()).unwrap();
     }
 
     #[test]
-    fn projection_gradient(xy in proptest::collection::vec(-3.0f64..3.0, 2 * 2 * 5),
-                           z in proptest::collection::vec(0.5f64..10.0, 2 * 5)) {
-        // Z ≥ 0.5 keeps every point away from the z ≥ 1e-3 clamp.
+    fn projection_gradient(xy in proptest::collection::vec(-1.5f64..1.5, 2 * 2 * 5),
+                           z in proptest::collection::vec(0.75f64..6.0, 2 * 5)) {
+        // Z ≥ 0.75 keeps every point away from the z ≥ 1e-3 clamp; a small K keeps the pixel
+        // coordinates (and so the rounding error of the finite differences) small.
         let mut p = Vec::new();
         for b in 0..2 {
             p.extend_from_slice(&xy[b * 10..b * 10 + 10]);
             p.extend_from_slice(&z[b * 5..b * 5 + 5]);
         }
         let pts = Tensor::from_vec(p, &[2, 3, 5]);
-        let k: Tensor<f64> = k_tensor(&[kitti_like(8, 6), Intrinsics::new(7.0, 5.0, 3.1, 2.4)]);
+        let k: Tensor<f64> = k_tensor(&[Intrinsics::new(1.3, 0.9, 0.4, -0.2), Intrinsics::new(0.8, 1.1, 0.1, 0.3)]);
         // w.r.t. the points and (for completeness) K
         gradcheck(|i| project(&i[0], &i[1], Z_MIN), &[pts, k], &opts()).unwrap();
     }

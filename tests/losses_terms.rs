@@ -61,8 +61,16 @@ fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
     eprintln!("{what}: worst error {worst:.3} of tolerance (rtol {rtol}, atol {atol})");
 }
 
+/// f64 central differences, tolerance 1e-6 (relative, floor 1e-3). ε = 3e-6 rather than the
+/// default 1e-6: SSIM-based terms have gradient entries below the floor, where the check is
+/// absolute at 1e-9, and their error is rounding `≈ 2e-15/ε` plus truncation `≈ 14·ε²`
+/// (measured over 300 random cases at ε = 1e-6 and 1e-5); ε = 3e-6 minimises the sum. Every
+/// kink margin below is chosen for steps up to 1e-5.
 fn opts() -> GradcheckOptions {
-    GradcheckOptions::default() // eps 1e-6, tol 1e-6
+    GradcheckOptions {
+        eps: 3e-6,
+        ..GradcheckOptions::default()
+    }
 }
 
 fn rand(shape: &[usize], lo: f64, hi: f64, seed: u64) -> Tensor<f64> {
@@ -177,11 +185,11 @@ proptest! {
     #[test]
     fn depth_aware_smoothness_gradient(seed in 0u64..10_000) {
         // |∇²F| is not differentiable where a second difference is 0: assume every one is
-        // at least 1e-4 away from 0 (ε = 1e-6 perturbs it by at most 4e-6).
+        // at least 1e-3 away from 0 (ε perturbs it by at most 4ε).
         let flow = rand(&[2, 2, 5, 6], -2.0, 2.0, seed);
         let depth = rand(&[2, 1, 5, 6], 2.0, 40.0, seed + 1);
         for axis in [2, 3] {
-            prop_assume!(second_difference(&flow, axis).data().iter().all(|v| v.abs() > 1e-4));
+            prop_assume!(second_difference(&flow, axis).data().iter().all(|v| v.abs() > 1e-3));
         }
         // the depth is a constant of the term: only the flow is checked
         gradcheck(|i| depth_aware_smoothness(&i[0], &depth), &[flow], &opts()).unwrap();
@@ -203,7 +211,8 @@ proptest! {
         let img = rand(&[1, 3, 4, 5], 0.0, 1.0, seed + 1);
         for axis in [2, 3] {
             let d = flow.narrow(axis, 1, flow.shape()[axis] - 1).sub(&flow.narrow(axis, 0, flow.shape()[axis] - 1));
-            prop_assume!(d.data().iter().all(|v| v.abs() > 1e-4));
+            // |∇F| kinks at 0: every first difference ≥ 1e-3 from 0 (ε moves it ≤ 2ε)
+            prop_assume!(d.data().iter().all(|v| v.abs() > 1e-3));
         }
         gradcheck(|i| first_order_smoothness(&i[0], &img), &[flow], &opts()).unwrap();
     }
