@@ -6,8 +6,8 @@ use std::f64::consts::PI;
 use nalgebra::{Isometry3, Vector3};
 use proptest::prelude::*;
 use resflow::geometry::{
-    RigidTransform, cos, euler_to_rotation, isometry_to_pose_vec, matrix4_to_isometry,
-    pose_vec_to_isometry, pose_vec_to_mat, pose_vecs_to_isometries, sin,
+    RigidTransform, euler_to_rotation, isometry_to_pose_vec, matrix4_to_isometry,
+    pose_vec_to_isometry, pose_vec_to_mat, pose_vecs_to_isometries,
 };
 use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
 use serde_json::Value;
@@ -86,8 +86,8 @@ proptest! {
     #[test]
     fn sin_cos_gradients(x in proptest::collection::vec(-4.0f64..4.0, 7)) {
         let x = Tensor::from_vec(x, &[7]);
-        gradcheck(|i| sin(&i[0]), std::slice::from_ref(&x), &opts()).unwrap();
-        gradcheck(|i| cos(&i[0]), &[x], &opts()).unwrap();
+        gradcheck(|i| i[0].sin(), std::slice::from_ref(&x), &opts()).unwrap();
+        gradcheck(|i| i[0].cos(), &[x], &opts()).unwrap();
     }
 
     #[test]

@@ -9,7 +9,6 @@
 //! - [`warp`](mod@warp): backward warping (the engine's fused bilinear `flow_warp`).
 //! - [`mask`]: the forward–backward validity mask of Eq. 4.
 //! - [`pyramid`](mod@pyramid): area-averaged image/depth pyramids and per-level intrinsics.
-//! - [`trig`]: differentiable `sin`/`cos` (custom ops; the engine has none).
 //!
 //! Conventions are SPEC §0: NCHW, integer pixel coordinates at pixel centres, x right, y down,
 //! z forward; flows `(N,2,H,W)` with channel 0 = dx, in pixels of their resolution.
@@ -19,7 +18,6 @@ pub mod mask;
 pub mod pose;
 pub mod projection;
 pub mod pyramid;
-pub mod trig;
 pub mod warp;
 
 pub use camera::{
@@ -36,5 +34,4 @@ pub use projection::{
     rigid_flow_from_transform,
 };
 pub use pyramid::{intrinsics_pyramid, pyramid};
-pub use trig::{cos, sin};
 pub use warp::{Padding, WARP_PADDING, flow_warp, warp};

@@ -18,7 +18,6 @@
 
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 
-use super::trig::{cos, sin};
 use crate::tensor::{Element, Tensor};
 
 /// Rotation matrices from Euler angles: `angles (N,3) = [rx, ry, rz]` (radians) →
@@ -31,7 +30,7 @@ pub fn euler_to_rotation<T: Element>(angles: &Tensor<T>) -> Tensor<T> {
         "euler_to_rotation: angles must be (N,3), got {:?}",
         angles.shape()
     );
-    let (c, s) = (cos(angles), sin(angles));
+    let (c, s) = (angles.cos(), angles.sin());
     let o = Tensor::<T>::ones(&[n, 1]);
     let z = Tensor::<T>::zeros(&[n, 1]);
     let col = |t: &Tensor<T>, i: usize| t.narrow(1, i, 1);
