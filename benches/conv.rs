@@ -6,6 +6,7 @@
 //! (input and weight gradients). Extra sections (slow; off by default):
 //! - `CONV_BENCH_SWEEP=1`: forward time per shape for several column-buffer budgets;
 //! - `CONV_BENCH_PASSES=1`: forward, input gradient and weight gradient separately;
+//! - `CONV_BENCH_TILES=1`: one tile's im2col and GEMM on one thread, by budget (the tuning);
 //! - `CONV_BENCH_BREAKDOWN=1`: im2col alone vs the GEMMs alone, per shape.
 //! `CONV_BENCH_REPS=n` sets the number of timed runs of the table (default 9).
 
@@ -16,6 +17,7 @@ use criterion::{Criterion, Throughput};
 use resflow::tensor::gemm::{MatMut, MatRef, gemm};
 use resflow::tensor::kernels::conv::{
     ConvGeom, ConvOptions, conv_backward_input, conv_backward_weight, conv_forward, im2col,
+    im2col_cols,
 };
 
 struct Shape {
@@ -281,6 +283,64 @@ fn main() {
                 r(tw, g3)
             );
         }
+    }
+
+    if std::env::var_os("CONV_BENCH_TILES").is_some() {
+        // One forward tile on one thread, im2col and GEMM timed apart, best of many short
+        // runs (short runs are rarely preempted, so the best is close to an idle core).
+        println!(
+            "\none forward tile on one thread (best of 200): im2col µs + GEMM µs → GFLOP/s per core, by budget"
+        );
+        for s in &shapes {
+            let g = s.geom;
+            let b = bufs(&g);
+            let (k, p) = (g.col_rows(), g.out_spatial());
+            let xs = g.c_in * g.in_spatial();
+            let mut line = format!("{}:", s.name);
+            for kib in [64usize, 128, 256, 512, 1024, 2048, 4096] {
+                let t = ((kib << 10) / (k * 4)).clamp(64, p);
+                let p0 = (p / 2).min(p - t); // a tile from the middle of the image
+                let mut col = vec![0.0f32; k * t];
+                let mut y = vec![0.0f32; g.c_out * t];
+                let t_col = if g.is_pointwise() {
+                    0.0
+                } else {
+                    best(200, || im2col_cols(&b.x[..xs], &g, p0, p0 + t, &mut col))
+                };
+                let t_gemm = best(200, || {
+                    gemm(
+                        MatMut::row_major(&mut y, g.c_out, t),
+                        MatRef::row_major(&b.w, g.c_out, k),
+                        MatRef::row_major(&col, k, t),
+                        1.0,
+                        false,
+                        false,
+                    )
+                });
+                let rate = 2.0 * (g.c_out * k * t) as f64 / (t_col + t_gemm) / 1e9;
+                line += &format!(
+                    " {kib}K(T={t}): {:.0}+{:.0} µs {rate:.1};",
+                    t_col * 1e6,
+                    t_gemm * 1e6
+                );
+            }
+            println!("{line}");
+        }
+        let n = 1024;
+        let tg = best(10, || {
+            gemm(
+                MatMut::row_major(&mut cm, n, n),
+                MatRef::row_major(&a, n, n),
+                MatRef::row_major(&bm, n, n),
+                1.0,
+                false,
+                false,
+            )
+        });
+        println!(
+            "gemm 1024³ on one thread: {:.1} GFLOP/s",
+            gemm_flops / tg / 1e9
+        );
     }
 
     if std::env::var_os("CONV_BENCH_BREAKDOWN").is_some() {

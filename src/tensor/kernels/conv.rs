@@ -609,6 +609,30 @@ pub fn im2col<T: Element>(x_n: &[T], g: &ConvGeom, col: &mut [T]) {
     im2col_tile(x_n, g, g.c_in, &segments(g, 0, p), p, col);
 }
 
+/// Columns `p0..p1` of [`im2col`] only (`col: K × (p1 − p0)`, row-major): the tile the
+/// kernels build per task (public for benchmarks that time one tile).
+pub fn im2col_cols<T: Element>(x_n: &[T], g: &ConvGeom, p0: usize, p1: usize, col: &mut [T]) {
+    let (k, p) = (g.col_rows(), g.out_spatial());
+    assert!(
+        p0 <= p1 && p1 <= p,
+        "im2col_cols: columns {p0}..{p1} of {p}"
+    );
+    assert_eq!(
+        x_n.len(),
+        g.c_in * g.in_spatial(),
+        "im2col_cols: x_n has {} elements, geometry {g:?}",
+        x_n.len()
+    );
+    assert_eq!(
+        col.len(),
+        k * (p1 - p0),
+        "im2col_cols: col has {} elements, expected {k}×{}",
+        col.len(),
+        p1 - p0
+    );
+    im2col_tile(x_n, g, g.c_in, &segments(g, p0, p1), p1 - p0, col);
+}
+
 /// `x_n += col2im(col)`, the adjoint of [`im2col`]: every entry of the `K × P` column matrix
 /// is added to the input element it was read from (padding entries are dropped).
 pub fn col2im<T: Element>(col: &[T], g: &ConvGeom, x_n: &mut [T]) {
