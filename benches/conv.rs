@@ -8,6 +8,7 @@
 //! - `CONV_BENCH_PASSES=1`: forward, input gradient and weight gradient separately;
 //! - `CONV_BENCH_TILES=1`: one tile's im2col and GEMM on one thread, by budget (the tuning);
 //! - `CONV_BENCH_BREAKDOWN=1`: im2col alone vs the GEMMs alone, per shape.
+//!
 //! `CONV_BENCH_REPS=n` sets the number of timed runs of the table (default 9).
 
 use std::hint::black_box;
