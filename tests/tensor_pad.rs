@@ -164,7 +164,7 @@ proptest! {
     fn pad2d_gradcheck_and_adjoint((shape, pads, x) in pad_case(), reflect in any::<bool>()) {
         let mode = if reflect { PadMode::Reflect } else { PadMode::Zeros };
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("pad2d", &[x.clone()], |t| t[0].pad2d(pads, mode));
+        check_grad("pad2d", std::slice::from_ref(&x), |t| t[0].pad2d(pads, mode));
         let ys = x.pad2d(pads, mode).shape().to_vec();
         prop_assert_eq!(&ys, &vec![shape[0], shape[1], shape[2] + pads[0] + pads[1], shape[3] + pads[2] + pads[3]]);
         let y = Tensor::from_vec(values(ys.iter().product(), 1), &ys);
@@ -180,7 +180,7 @@ proptest! {
         })
     ) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("pad_zeros", &[x.clone()], |t| t[0].pad_zeros(&pads));
+        check_grad("pad_zeros", std::slice::from_ref(&x), |t| t[0].pad_zeros(&pads));
         let y0 = x.pad_zeros(&pads);
         let y = Tensor::from_vec(values(y0.numel(), 2), y0.shape());
         check_adjoint("pad_zeros", &x, &y, |t| t.pad_zeros(&pads));
@@ -233,7 +233,7 @@ fn large_inputs_take_the_parallel_path_correctly() {
     let opts = GradcheckOptions::directional(3);
     gradcheck(
         |t| t[0].pad2d([1, 1, 1, 1], PadMode::Reflect),
-        &[x.clone()],
+        std::slice::from_ref(&x),
         &opts,
     )
     .unwrap();

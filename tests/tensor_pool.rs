@@ -195,7 +195,7 @@ proptest! {
             })
     ) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("avg_pool2d", &[x.clone()], |t| t[0].avg_pool2d(k, s));
+        check_grad("avg_pool2d", std::slice::from_ref(&x), |t| t[0].avg_pool2d(k, s));
         let yshape = x.avg_pool2d(k, s).shape().to_vec();
         check_adjoint("avg_pool2d", &x, &Tensor::from_vec(y, &yshape), |t| t.avg_pool2d(k, s));
     }
@@ -209,7 +209,7 @@ proptest! {
             })
     ) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("avg_pool3d", &[x.clone()], |t| t[0].avg_pool3d(k, s));
+        check_grad("avg_pool3d", std::slice::from_ref(&x), |t| t[0].avg_pool3d(k, s));
         let ys = x.avg_pool3d(k, s).shape().to_vec();
         let y = Tensor::from_vec(values(ys.iter().product(), 7), &ys);
         check_adjoint("avg_pool3d", &x, &y, |t| t.avg_pool3d(k, s));
@@ -224,7 +224,7 @@ proptest! {
             })
     ) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("adaptive_avg_pool2d", &[x.clone()], |t| t[0].adaptive_avg_pool2d(oh, ow));
+        check_grad("adaptive_avg_pool2d", std::slice::from_ref(&x), |t| t[0].adaptive_avg_pool2d(oh, ow));
         let y = Tensor::from_vec(values(shape[0] * shape[1] * oh * ow, 3), &[shape[0], shape[1], oh, ow]);
         check_adjoint("adaptive_avg_pool2d", &x, &y, |t| t.adaptive_avg_pool2d(oh, ow));
     }
@@ -238,7 +238,7 @@ proptest! {
             })
     ) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("avg_pool2d_clamped", &[x.clone()], |t| t[0].avg_pool2d_clamped(k));
+        check_grad("avg_pool2d_clamped", std::slice::from_ref(&x), |t| t[0].avg_pool2d_clamped(k));
         let ys = x.avg_pool2d_clamped(k).shape().to_vec();
         let y = Tensor::from_vec(values(ys.iter().product(), 5), &ys);
         check_adjoint("avg_pool2d_clamped", &x, &y, |t| t.avg_pool2d_clamped(k));
@@ -309,8 +309,13 @@ fn large_inputs_take_the_parallel_path_correctly() {
     // big enough for the rayon branches of every kernel; checked along random directions
     let x = Tensor::<f64>::from_vec(values(2 * 8 * 40 * 48, 9), &[2, 8, 40, 48]);
     let opts = GradcheckOptions::directional(3);
-    gradcheck(|t| t[0].avg_pool2d(3, 1), &[x.clone()], &opts).unwrap();
-    gradcheck(|t| t[0].adaptive_avg_pool2d(7, 5), &[x.clone()], &opts).unwrap();
+    gradcheck(|t| t[0].avg_pool2d(3, 1), std::slice::from_ref(&x), &opts).unwrap();
+    gradcheck(
+        |t| t[0].adaptive_avg_pool2d(7, 5),
+        std::slice::from_ref(&x),
+        &opts,
+    )
+    .unwrap();
     // max pool on distinct values (the ranks of `x`, gaps 6.5e-5 ≫ the step), so no window
     // has a near-tie that a central difference could flip
     let v = x.data();

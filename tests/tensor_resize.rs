@@ -172,7 +172,7 @@ proptest! {
     #[test]
     fn nearest_gradcheck_and_adjoint((shape, size, x) in case2d()) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("resize_nearest", &[x.clone()], |t| t[0].resize_nearest(size));
+        check_grad("resize_nearest", std::slice::from_ref(&x), |t| t[0].resize_nearest(size));
         let y = Tensor::from_vec(values(shape[0] * shape[1] * size[0] * size[1], 1), &[shape[0], shape[1], size[0], size[1]]);
         check_adjoint("resize_nearest", &x, &y, |t| t.resize_nearest(size));
     }
@@ -180,7 +180,7 @@ proptest! {
     #[test]
     fn bilinear_gradcheck_and_adjoint((shape, size, x) in case2d(), ac in any::<bool>()) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("resize_bilinear", &[x.clone()], |t| t[0].resize_bilinear(size, ac));
+        check_grad("resize_bilinear", std::slice::from_ref(&x), |t| t[0].resize_bilinear(size, ac));
         let y = Tensor::from_vec(values(shape[0] * shape[1] * size[0] * size[1], 2), &[shape[0], shape[1], size[0], size[1]]);
         check_adjoint("resize_bilinear", &x, &y, |t| t.resize_bilinear(size, ac));
     }
@@ -195,7 +195,7 @@ proptest! {
         ac in any::<bool>(),
     ) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("resize_trilinear", &[x.clone()], |t| t[0].resize_trilinear(size, ac));
+        check_grad("resize_trilinear", std::slice::from_ref(&x), |t| t[0].resize_trilinear(size, ac));
         let ys = [shape[0], shape[1], size[0], size[1], size[2]];
         let y = Tensor::from_vec(values(ys.iter().product(), 3), &ys);
         check_adjoint("resize_trilinear", &x, &y, |t| t.resize_trilinear(size, ac));
@@ -249,7 +249,7 @@ fn large_inputs_take_the_parallel_path_correctly() {
     let x = Tensor::<f64>::from_vec(values(2 * 6 * 20 * 24, 5), &[2, 6, 20, 24]);
     gradcheck(
         |t| t[0].resize_bilinear([41, 47], true),
-        &[x.clone()],
+        std::slice::from_ref(&x),
         &opts,
     )
     .unwrap();

@@ -272,7 +272,7 @@ fn zero_flow_is_the_identity_and_integer_flow_shifts() {
 #[test]
 fn border_gradient_is_zero_at_and_beyond_the_border() {
     // PyTorch clip_coordinates_set_grad: d(clamp)/dx = 0 at x ≤ 0 and x ≥ W − 1
-    let img = Tensor::<f64>::from_vec(values(1 * 1 * 3 * 4, 4), &[1, 1, 3, 4]);
+    let img = Tensor::<f64>::from_vec(values(12, 4), &[1, 1, 3, 4]);
     // pixel (0,0) sampled at x = 0 exactly (dx = 0, on the border), pixel (0,3) at x = 5 (beyond)
     let mut f = vec![0.0; 2 * 12];
     f[3] = 2.0;

@@ -167,7 +167,7 @@ proptest! {
     #[test]
     fn softmax_gradcheck((shape, axis, x) in sm_case()) {
         let x = Tensor::<f64>::from_vec(x, &shape);
-        check_grad("softmax", &[x.clone()], |t| t[0].softmax(axis));
+        check_grad("softmax", std::slice::from_ref(&x), |t| t[0].softmax(axis));
         // log-probabilities reach −10 here, so Σ cot·y is large and the round-off of the
         // central differences (∝ |Σ cot·y|/ε) needs the larger step ε = 1e-5 (the truncation
         // error, ε² times the third derivative over 6, about 1e-11, stays negligible); the
@@ -188,7 +188,7 @@ proptest! {
     ) {
         let x = Tensor::<f64>::from_vec(x, &shape);
         let half = (shape[axis] as f64 - 1.0) / 2.0;
-        check_grad("disparity_regression", &[x.clone()], |t| t[0].disparity_regression(axis).add_scalar(-half));
+        check_grad("disparity_regression", std::slice::from_ref(&x), |t| t[0].disparity_regression(axis).add_scalar(-half));
         let fused = x.disparity_regression(axis);
         let comp = composed_regression(&x, axis);
         prop_assert_eq!(fused.shape(), comp.shape());
@@ -236,9 +236,14 @@ fn large_inputs_take_the_parallel_path_correctly() {
         &[2, 12, 24, 40],
     );
     let opts = GradcheckOptions::directional(3);
-    gradcheck(|t| t[0].disparity_regression(1), &[x.clone()], &opts).unwrap();
-    gradcheck(|t| t[0].softmax(1), &[x.clone()], &opts).unwrap();
-    gradcheck(|t| t[0].log_softmax(3), &[x.clone()], &opts).unwrap();
+    gradcheck(
+        |t| t[0].disparity_regression(1),
+        std::slice::from_ref(&x),
+        &opts,
+    )
+    .unwrap();
+    gradcheck(|t| t[0].softmax(1), std::slice::from_ref(&x), &opts).unwrap();
+    gradcheck(|t| t[0].log_softmax(3), std::slice::from_ref(&x), &opts).unwrap();
     let fused = x.disparity_regression(1);
     let comp = composed_regression(&x, 1);
     for (a, b) in fused.data().iter().zip(comp.data()) {
@@ -259,7 +264,9 @@ fn misc_json_disparity_regression_matches_pytorch_in_f32() {
     let cot = cot.reshape(&[b, 1, h, w]);
     let want_y = tensor::<f64>(&c["outputs"]["disp"]).to_vec();
     let want_g = tensor::<f64>(&c["grads"]["grad_cost"]).to_vec();
-    let (y, g) = f32_vjp(&[x.clone()], &cot, |t| t[0].disparity_regression(1));
+    let (y, g) = f32_vjp(std::slice::from_ref(&x), &cot, |t| {
+        t[0].disparity_regression(1)
+    });
     let ey = assert_close("disparity_regression y", &y, &want_y, 1e-5);
     let eg = assert_close("disparity_regression grad", &g[0], &want_g, 1e-4);
     // the composed form (softmax, mul, sum) agrees too

@@ -136,11 +136,7 @@ pub fn max_pool2d_backward<T: Element>(
         argmax.len(),
         "max_pool2d_backward: grad/argmax lengths"
     );
-    let plane_out = if planes == 0 {
-        0
-    } else {
-        grad_out.len() / planes
-    };
+    let plane_out = grad_out.len().checked_div(planes).unwrap_or(0);
     let mut gx = vec![T::zero(); planes * plane_in];
     for_each_plane(&mut gx, plane_in, grad_out.len(), |p, gp| {
         let go = &grad_out[p * plane_out..(p + 1) * plane_out];

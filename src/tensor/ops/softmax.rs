@@ -139,7 +139,7 @@ fn exp_stats<T: Element>(x: &[T], v: AxisView, with_mean: bool) -> Vec<[T; 3]> {
         }
         if with_mean {
             for s in out.iter_mut() {
-                s[2] = s[2] / s[1];
+                s[2] /= s[1];
             }
         }
     })
