@@ -1,0 +1,46 @@
+//! `resflow demo` end to end with the smallest budget: synthetic data, phases 1–3 (on
+//! ground-truth depth, as the demo does when the budget is under 4 minutes), held-out
+//! evaluation, pictures and the report.
+
+use resflow::train::demo::{DemoOptions, run_demo};
+
+#[test]
+fn demo_writes_a_report_with_every_phase_evaluated() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("report");
+    let r = run_demo(&DemoOptions {
+        out: out.clone(),
+        minutes: 0.5,
+        seed: 3,
+        quiet: true,
+    })
+    .unwrap();
+    assert!(r.gt_depth, "a 30 s budget uses ground-truth depth");
+    let stages: Vec<&str> = r.rows.iter().map(|r| r.stage.as_str()).collect();
+    assert_eq!(stages, ["phase 1", "phase 2", "phase 3"]);
+    for row in &r.rows {
+        assert!(row.steps >= 1, "{}: no step", row.stage);
+        let e = row.eval.as_ref().expect("each phase is evaluated");
+        assert_eq!(e.pairs, 8);
+        let epe = e.flow_occ.all.as_ref().unwrap().kitti_pooled.epe;
+        assert!(epe.is_finite() && epe >= 0.0, "{}: EPE {epe}", row.stage);
+        assert!(
+            e.pose_translation_error_m.is_some(),
+            "the generator's motion files give a pose error"
+        );
+    }
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("| phase 3 |") && md.contains("ground truth"),
+        "{md}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(json["rows"].as_array().unwrap().len(), 3);
+    let pictures: Vec<_> = std::fs::read_dir(out.join("pictures")).unwrap().collect();
+    assert!(
+        pictures.len() >= 5,
+        "flow, residual, depth, mask and panel pictures"
+    );
+    assert!(out.join("loss_curve_phase3.png").exists());
+}
