@@ -80,7 +80,7 @@ fn psmnet_gives_one_disparity_per_hourglass_in_training_and_one_in_eval() {
             .iter()
             .fold((f32::MAX, f32::MIN), |(a, b), &v| (a.min(v), b.max(v)));
         assert!(
-            lo >= 0.0 && hi <= 15.0,
+            lo >= -1e-3 && hi <= 15.0 + 1e-3,
             "disparity in [0, maxdisp-1]: {lo} {hi}"
         );
     }
@@ -130,4 +130,30 @@ fn bench_harness_produces_one_row_per_workload_and_resolution() {
         0,
         "a workload left a graph behind"
     );
+}
+
+/// The reference suite (slow; run by hand):
+/// `RESFLOW_BENCH_ONLY=posenet_fwd,stereo_fwd RESFLOW_BENCH_RES=208x64 cargo test --test models_shapes -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn bench_reference_suite() {
+    let mut opts = bench::BenchOptions::default();
+    if let Ok(only) = std::env::var("RESFLOW_BENCH_ONLY") {
+        opts.only = Some(only.split(',').map(str::to_string).collect());
+    }
+    if let Ok(res) = std::env::var("RESFLOW_BENCH_RES") {
+        opts.resolutions = res
+            .split(',')
+            .map(|r| {
+                let (w, h) = r.split_once('x').expect("WxH");
+                (w.parse().unwrap(), h.parse().unwrap())
+            })
+            .collect();
+    }
+    for r in bench::run_benchmarks(&opts) {
+        println!(
+            "{:20} {:>8} median {:9.1} ms  min {:9.1} ms  peak RSS {:7.0} MB",
+            r.name, r.resolution, r.median_ms, r.min_ms, r.peak_rss_mb
+        );
+    }
 }

@@ -704,7 +704,7 @@ impl<T: Element> PsmNet<T> {
         &mut self,
         left: &Tensor<T>,
         right: &Tensor<T>,
-        mut trace: Option<&mut PsmTrace<T>>,
+        trace: Option<&mut PsmTrace<T>>,
     ) -> Vec<Tensor<T>> {
         let [_, _, h, w] = left.dims::<4>("PsmNet::forward");
         assert!(
@@ -721,11 +721,9 @@ impl<T: Element> PsmNet<T> {
 
         let mut outs = Vec::new();
         let mut x = cost0.clone();
-        let (mut pre_first, mut pre_prev, mut post_prev): (
-            Option<Tensor<T>>,
-            Option<Tensor<T>>,
-            Option<Tensor<T>>,
-        ) = (None, None, None);
+        let mut pre_first: Option<Tensor<T>> = None;
+        let mut pre_prev: Option<Tensor<T>> = None;
+        let mut post_prev: Option<Tensor<T>> = None;
         for (k, hg) in self.hourglasses.iter_mut().enumerate() {
             let presqu = if k == 0 {
                 None
@@ -755,7 +753,7 @@ impl<T: Element> PsmNet<T> {
             };
             costs.push(c);
         }
-        if let Some(t) = trace.as_deref_mut() {
+        if let Some(t) = trace {
             t.feat_left = Some(fl.clone());
             t.feat_right = Some(fr.clone());
             t.cost_volume = Some(cost.clone());

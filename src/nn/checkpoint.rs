@@ -316,8 +316,11 @@ pub fn read_safetensors<T: Element>(
     Ok((out, m))
 }
 
+/// An entry as safetensors stores it: dtype, shape, little-endian bytes.
+type RawEntry = (Dtype, Vec<usize>, Vec<u8>);
+
 /// Raw little-endian bytes of one entry.
-fn entry_bytes<T: Element>(e: &StateEntry<T>) -> (Dtype, Vec<usize>, Vec<u8>) {
+fn entry_bytes<T: Element>(e: &StateEntry<T>) -> RawEntry {
     match e {
         StateEntry::Int(v) => (Dtype::I64, vec![], v.to_le_bytes().to_vec()),
         StateEntry::Float(t) => {
@@ -349,7 +352,7 @@ pub fn write_safetensors<T: Element>(
     metadata: &BTreeMap<String, String>,
 ) -> Result<(), CheckpointError> {
     let path = path.as_ref();
-    let raw: Vec<(String, (Dtype, Vec<usize>, Vec<u8>))> = state
+    let raw: Vec<(String, RawEntry)> = state
         .iter()
         .map(|(n, e)| (n.clone(), entry_bytes(e)))
         .collect();
@@ -452,17 +455,20 @@ pub fn load_checkpoint<T: Element>(
     Ok(meta)
 }
 
+/// A tensor that [`load_matching`] did not load: `(name, module's shape, file's shape)`.
+pub type ShapeMismatch = (String, Vec<usize>, Vec<usize>);
+
 /// Copies into `module` every entry of `state` whose name it has and whose shape matches,
 /// leaving everything else as it is (a lenient load, for partial initialisation). Returns the
 /// names that were loaded and the `(name, expected, found)` shape mismatches that were not.
 pub fn load_matching<T: Element>(
     module: &mut dyn Module<T>,
     state: &StateDict<T>,
-) -> (Vec<String>, Vec<(String, Vec<usize>, Vec<usize>)>) {
+) -> (Vec<String>, Vec<ShapeMismatch>) {
     struct M<'a, T: Element> {
         state: &'a StateDict<T>,
         loaded: Vec<String>,
-        mismatched: Vec<(String, Vec<usize>, Vec<usize>)>,
+        mismatched: Vec<ShapeMismatch>,
     }
     impl<T: Element> M<'_, T> {
         fn float(&mut self, name: &str, t: &mut Tensor<T>) {
