@@ -53,6 +53,12 @@
 //!   `ImageF32::resize_area` and the intrinsics scaled with `Calib::scaled(.., CxRule::Exact)`.
 //!   `eval motion` evaluates at that resolution (obj_map resized by nearest neighbour); `infer`
 //!   writes its KITTI PNGs and pictures at the input resolution (bilinear, values rescaled).
+//!   ResFlowNet's input is built with phase 3's loss settings and the run's α, γ1, γ2,
+//!   out-of-image rule and number of scales (as in training).
+//! - **Depth.** From the run's stereo network. A run trained with ground-truth depth
+//!   (`use_gt_depth`) gets, in `eval motion`, `disp_occ_0` as D_t and `disp_occ_1` as D_{t+1}
+//!   (nearest-neighbour resized); `infer` has no ground truth, so it uses the (untrained) stereo
+//!   network, warns, and says so in `motion.json` (`depth_source`).
 //! - **Ground-truth motion.** KITTI 2015 has no depth map at t+1 on the t+1 grid, but it has
 //!   `disp_occ_1`: the disparity at t+1 of each t pixel's point. The ground-truth upper bound
 //!   therefore evaluates Eq. 10 with it directly, M(p) = [R|T]⁻¹·Ω(D¹(p), p + F(p)) − Ω(D_t, p),
@@ -90,7 +96,7 @@ use crate::eval::{
     precision_recall, ransac_motion, relative_pose_errors, relative_poses, resize_disparity,
     resize_flow, segment_residual_flow, snippet_ate, trajectory_ate,
 };
-use crate::geometry::pose_vec_to_isometry;
+use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth, pose_vec_to_isometry};
 use crate::losses::{LossConfig, Photometric};
 use crate::models::system::{Prediction, ResidualFlowSystem};
 use crate::nn::Module;
@@ -959,17 +965,64 @@ impl PairOutputs {
     }
 }
 
+/// The loss settings the inference pass needs (ResFlowNet's input uses the photometric error
+/// and the forward-backward mask): phase 3's, with the run's α, γ1, γ2, out-of-image rule and
+/// number of scales — what training fed ResFlowNet.
+fn inference_settings(cfg: &TrainConfig) -> (LossConfig, Photometric) {
+    let mut loss = LossConfig::phase3();
+    loss.num_scales = cfg.num_scales;
+    loss.mask = MaskConfig {
+        gamma1: cfg.gamma1,
+        gamma2: cfg.gamma2,
+        out_of_image: cfg.mask_out_of_image,
+    };
+    let photometric = Photometric {
+        alpha: cfg.alpha,
+        ..Photometric::default()
+    };
+    (loss, photometric)
+}
+
+/// Ground-truth depth `(1,1,h,w)` for the network from a KITTI disparity map of the data's
+/// size: nearest-neighbour resized, disparity rescaled by `w / W`, converted with the scaled
+/// `B·fx`; invalid pixels get the largest depth (as `disparity_to_depth` clamps 0).
+fn gt_depth_tensor(d: &DispMap, calib: &Calib, w: usize, h: usize) -> Tensor<f32> {
+    let sx = w as f32 / d.width as f32;
+    let ids = |dst: usize, n_dst: usize, n_src: usize| -> usize {
+        let x = ((dst as f64 + 0.5) * n_src as f64 / n_dst as f64 - 0.5).round();
+        (x.max(0.0) as usize).min(n_src - 1)
+    };
+    let mut v = vec![0.0f32; w * h];
+    for y in 0..h {
+        let sy = ids(y, h, d.height);
+        for x in 0..w {
+            let i = sy * d.width + ids(x, w, d.width);
+            v[y * w + x] = if d.valid[i] { d.disp[i] * sx } else { 0.0 };
+        }
+    }
+    let t = Tensor::from_vec(v, &[1, 1, h, w]);
+    disparity_to_depth(&t, &[calib.fx * calib.baseline], DEFAULT_MAX_DEPTH)
+}
+
 /// Runs the whole system on one quad of images with calibration `calib` (of the images' size),
-/// at the network size `w × h`.
+/// at the network size `w × h`. `gt_disp` = `(disp_t, disp_t1)` replaces the stereo network
+/// (runs trained with ground-truth depth).
 fn run_pair(
     sys: &mut ResidualFlowSystem,
     quad: &StereoQuad,
     calib: &Calib,
-    w: usize,
-    h: usize,
+    (w, h): (usize, usize),
+    settings: &(LossConfig, Photometric),
+    gt_disp: Option<(&DispMap, &DispMap)>,
 ) -> Result<PairOutputs, CliError> {
     let (w0, h0) = quad.size();
     let calib = calib.scaled(w as f64 / w0 as f64, h as f64 / h0 as f64, CxRule::Exact);
+    let depth = gt_disp.map(|(d0, d1)| {
+        (
+            gt_depth_tensor(d0, &calib, w, h),
+            gt_depth_tensor(d1, &calib, w, h),
+        )
+    });
     let t = |img: &ImageF32| images_tensor(&[&to_network_size(img, w, h)]);
     let k = Tensor::from_vec(calib.k_row_major_f32().to_vec(), &[1, 3, 3]);
     let p: Prediction = sys.predict(
@@ -979,9 +1032,9 @@ fn run_pair(
         &t(&quad.right_t1),
         &k,
         &[calib.fx * calib.baseline],
-        None,
-        &LossConfig::phase3(),
-        &Photometric::default(),
+        depth.as_ref().map(|(a, b)| (a, b)),
+        &settings.0,
+        &settings.1,
     );
     let n = w * h;
     let plane = |x: &Tensor<f32>, c: usize| x.data()[c * n..(c + 1) * n].to_vec();
@@ -1005,6 +1058,7 @@ fn run_pair(
     })
 }
 
+/// Where `infer` takes depth from, with a warning when that is an untrained stereo network.
 fn depth_source_note(cfg: &TrainConfig) -> String {
     if cfg.use_gt_depth {
         eprintln!(
@@ -1536,7 +1590,12 @@ pub fn eval_motion(a: &EvalArgs) -> Result<MotionEval, CliError> {
         )));
     }
     let (cfg, mut sys, checkpoint) = load_trained(&a.run).map_err(run_err)?;
-    let depth_source = depth_source_note(&cfg);
+    let depth_source = if cfg.use_gt_depth {
+        "ground truth (disp_occ_0, and disp_occ_1 as D_t+1), as the run was trained".to_string()
+    } else {
+        "stereo network".to_string()
+    };
+    let settings = inference_settings(&cfg);
     let (w, h) = (cfg.width, cfg.height);
     let mut per_image = Vec::with_capacity(ds.indices.len());
     let mut segmentation = SegmentationSummary::default();
@@ -1554,7 +1613,21 @@ pub fn eval_motion(a: &EvalArgs) -> Result<MotionEval, CliError> {
             frame_interval_s: motion.frame_interval_s,
             ..MotionConfig::default()
         };
-        let out = run_pair(&mut sys, &sample.images, &sample.calib, w, h)?;
+        let gt_disp = if cfg.use_gt_depth {
+            let need = |what: &str| {
+                failed(format!(
+                    "{}: missing (the run uses ground-truth depth)",
+                    ds.gt_path(what, index).display()
+                ))
+            };
+            Some((
+                sample.disp_occ_0.as_ref().ok_or_else(|| need("disp_occ_0"))?,
+                sample.disp_occ_1.as_ref().ok_or_else(|| need("disp_occ_1"))?,
+            ))
+        } else {
+            None
+        };
+        let out = run_pair(&mut sys, &sample.images, &sample.calib, (w, h), &settings, gt_disp)?;
         let ids = resize_ids_nearest(obj, w, h);
         let image_path = ds.image_path(index, 2, 10);
         let predicted =
@@ -1683,6 +1756,8 @@ pub struct InferMotionJson {
     pub frame_interval_s: f64,
     /// Network size `[width, height]` at which the regions were segmented.
     pub network_size: [usize; 2],
+    /// Where the depth came from.
+    pub depth_source: String,
     /// The segmentation rule's settings.
     pub segmentation: SegmentConfig,
     /// The moving regions.
@@ -1877,10 +1952,10 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
         .map_err(data_err)?;
     let calib = read_calib_any(&a.calib)?;
     let (cfg, mut sys, _checkpoint) = load_trained(&a.run).map_err(run_err)?;
-    depth_source_note(&cfg);
+    let depth_source = depth_source_note(&cfg);
     let (w, h) = (cfg.width, cfg.height);
     let (w0, h0) = quad.size();
-    let out = run_pair(&mut sys, &quad, &calib, w, h)?;
+    let out = run_pair(&mut sys, &quad, &calib, (w, h), &inference_settings(&cfg), None)?;
     std::fs::create_dir_all(&a.out).map_err(|e| failed(format!("{}: {e}", a.out.display())))?;
     let mut files = Vec::new();
     let file = |name: &str| a.out.join(name);
@@ -2006,6 +2081,7 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
             .into(),
         frame_interval_s: a.dt,
         network_size: [w, h],
+        depth_source,
         segmentation: seg_config,
         instances,
     };
