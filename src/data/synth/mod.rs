@@ -27,7 +27,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::data::error::{DataError, Result};
 use crate::data::image::ImageF32;
-use crate::data::kitti::pose::{pose_to_vec, relative_pose};
+use crate::data::kitti::pose::relative_pose;
 use crate::data::kitti::{Calib, DispMap, FlowMap, ObjMap, Pose};
 pub use raycast::{Eye, RenderOptions, Rig};
 pub use scene::{MotionKind, Scene};
@@ -61,7 +61,7 @@ pub struct SynthConfig {
     /// Largest amplitude of the rig's yaw oscillation in radians (pitch gets half, roll 30 %);
     /// default 0.02.
     pub max_rotation: f64,
-    /// Fade texture detail finer than about two pixels with the pixel footprint (default true).
+    /// Fade texture detail of 2–4 pixels and finer with the pixel footprint (default true).
     /// Off: colours are exactly view-independent but far textures alias.
     pub antialias_textures: bool,
     /// Colour each pixel as the mean of an `n × n` grid of rays inside it (default 3; 1 =
@@ -569,9 +569,4 @@ pub fn generate(cfg: &SynthConfig, out: &Path, progress: bool) -> Result<SynthSu
         s.files += writer::write_sequence(cfg, out, q, progress)?;
     }
     Ok(s)
-}
-
-/// Pose vector `[tx, ty, tz, rx, ry, rz]` of `[R|T]_{t,t+1}` (SfMLearner Euler order).
-pub fn pose_vec(p: &Pose) -> [f64; 6] {
-    pose_to_vec(p)
 }
