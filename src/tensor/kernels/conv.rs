@@ -265,7 +265,11 @@ pub struct ConvOptions {
     pub parallel: bool,
 }
 
-/// Default column-buffer budget per task (bytes); see `benches/conv.rs` for the tuning.
+/// Default column-buffer budget per task (bytes). Measured with `CONV_BENCH_TILES=1` (one
+/// forward tile, im2col + GEMM, one thread, best of 200, on a shared 2-core AVX-512 machine):
+/// 512 KiB – 1 MiB is at or near the best for conv1 (k7, K = 588: ≈ 110 GFLOP/s per core),
+/// 3×3 64→64 (≈ 115) and 1×1 256→64 (≈ 146); 3×3 256→256 (K = 2304) is flat within the
+/// noise. Past 2 MiB (the per-core L2) every shape slows down.
 pub const DEFAULT_SCRATCH_BYTES: usize = 1 << 20;
 
 impl Default for ConvOptions {
