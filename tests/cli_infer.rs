@@ -45,7 +45,14 @@ fn make_run(dir: &Path, w: usize, h: usize) -> PathBuf {
     run
 }
 
-fn synth(dir: &Path, w: usize, h: usize, pairs: usize, sequences: usize, frames: usize) -> SynthConfig {
+fn synth(
+    dir: &Path,
+    w: usize,
+    h: usize,
+    pairs: usize,
+    sequences: usize,
+    frames: usize,
+) -> SynthConfig {
     let cfg = SynthConfig {
         width: w,
         height: h,
@@ -121,9 +128,7 @@ fn infer_writes_every_promised_file() {
         .map(|v| v.as_f64().unwrap())
         .collect();
     assert_eq!(pose.len(), 6);
-    let m = |key: &str| {
-        Matrix4::from_fn(|r, c| cam[key][r][c].as_f64().unwrap())
-    };
+    let m = |key: &str| Matrix4::from_fn(|r, c| cam[key][r][c].as_f64().unwrap());
     let (a, b) = (m("matrix_t_to_t1"), m("camera_t1_in_t"));
     assert!((a * b - Matrix4::identity()).abs().max() < 1e-9);
     for k in 0..3 {
@@ -241,7 +246,10 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
     let written = read_poses(pred.join("00.txt")).unwrap();
     let gt = read_poses(data.join("poses/00.txt")).unwrap();
     assert_eq!(written.len(), 6);
-    assert!((written[0] - gt[0]).abs().max() < 1e-12, "anchored at the first GT pose");
+    assert!(
+        (written[0] - gt[0]).abs().max() < 1e-12,
+        "anchored at the first GT pose"
+    );
     assert_eq!(o.score.frames, 6);
     assert!(o.score.snippet_ate.is_some());
     assert!(o.score.ate_se3.rmse.is_finite());

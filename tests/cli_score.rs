@@ -99,7 +99,10 @@ fn constant_flow_error_gives_known_epe_and_fl() {
     let fg = s.occ.foreground.unwrap();
     assert_eq!(fg.pixels, 2 * 16);
     assert!((fg.kitti_pooled.epe - 5.0).abs() < 1e-9);
-    assert_eq!(s.occ.background.unwrap().pixels, 2 * (W * H - 1 - 16) as u64);
+    assert_eq!(
+        s.occ.background.unwrap().pixels,
+        2 * (W * H - 1 - 16) as u64
+    );
 
     // (0.6, 0.8) → EPE 1 (on the 1/64 grid: 0.59375, 0.796875 → ≈ 0.99), no outliers.
     let pred1 = tmp.path().join("pred1");
@@ -107,7 +110,11 @@ fn constant_flow_error_gives_known_epe_and_fl() {
     let s = score_flow_dirs(&pred1, &gt).unwrap();
     let all = s.occ.all.unwrap();
     let q = (38.0f64 / 64.0).hypot(51.0 / 64.0);
-    assert!((all.kitti_pooled.epe - q).abs() < 1e-6, "{}", all.kitti_pooled.epe);
+    assert!(
+        (all.kitti_pooled.epe - q).abs() < 1e-6,
+        "{}",
+        all.kitti_pooled.epe
+    );
     assert_eq!(all.kitti_pooled.outlier_percent, 0.0);
     // The text table names both ground truths and the regions.
     let text = s.to_string();
@@ -127,7 +134,8 @@ fn json_is_written_and_parses() {
         json: Some(json.clone()),
     }))
     .unwrap();
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let epe = v["noc"]["all"]["kitti_pooled"]["epe"].as_f64().unwrap();
     assert!((epe - 5.0).abs() < 1e-9);
     assert_eq!(v["per_image"].as_array().unwrap().len(), 1);
@@ -175,7 +183,10 @@ fn missing_extra_and_mis_sized_predictions_are_errors() {
     small.valid.fill(true);
     write_flow_png(pred.join("000001_10.png"), &small).unwrap();
     let m = message(score_flow_dirs(&pred, &gt).unwrap_err());
-    assert!(m.contains("000001_10.png") && m.contains("8x8") && m.contains("16x8"), "{m}");
+    assert!(
+        m.contains("000001_10.png") && m.contains("8x8") && m.contains("16x8"),
+        "{m}"
+    );
 }
 
 #[test]
@@ -209,7 +220,10 @@ fn holes_in_a_prediction_are_filled_like_the_devkit() {
     // All-invalid is an error.
     write_flow_png(pred.join("000000_10.png"), &FlowMap::new(W, H)).unwrap();
     let m = message(score_flow_dirs(&pred, &gt).unwrap_err());
-    assert!(m.contains("000000_10.png") && m.contains("no valid pixel"), "{m}");
+    assert!(
+        m.contains("000000_10.png") && m.contains("no valid pixel"),
+        "{m}"
+    );
 }
 
 fn gt_disp(k: usize) -> DispMap {
@@ -336,7 +350,11 @@ fn odometry_bad_files_name_the_file_and_line() {
     assert!(m.contains("pred.txt:1") && m.contains("12"), "{m}");
 
     // Not a rotation.
-    std::fs::write(&pred, straight_line(10, 1.0).replacen("1 0 0 0", "2 0 0 0", 1)).unwrap();
+    std::fs::write(
+        &pred,
+        straight_line(10, 1.0).replacen("1 0 0 0", "2 0 0 0", 1),
+    )
+    .unwrap();
     let m = message(score_odom_files(&pred, &gt).unwrap_err());
     assert!(m.contains("pred.txt:1") && m.contains("rotation"), "{m}");
 }

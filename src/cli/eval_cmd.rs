@@ -237,12 +237,7 @@ fn split_dir(gt: &Path, folder: &str) -> Result<PathBuf, CliError> {
 }
 
 fn list_up_to(names: &[String], n: usize) -> String {
-    let mut s = names
-        .iter()
-        .take(n)
-        .cloned()
-        .collect::<Vec<_>>()
-        .join(", ");
+    let mut s = names.iter().take(n).cloned().collect::<Vec<_>>().join(", ");
     if names.len() > n {
         s.push_str(&format!(" and {} more", names.len() - n));
     }
@@ -301,7 +296,10 @@ fn match_predictions(
             list_up_to(&extra, 5)
         )));
     }
-    Ok(gt.into_iter().map(|s| (s.clone(), pred.join(format!("{s}.png")))).collect())
+    Ok(gt
+        .into_iter()
+        .map(|s| (s.clone(), pred.join(format!("{s}.png"))))
+        .collect())
 }
 
 fn check_same_size(
@@ -540,7 +538,12 @@ pub fn score_flow_dirs(pred: &Path, gt: &Path) -> Result<FlowScore, CliError> {
         }
         let filled = {
             let FlowMap { u, v, valid, .. } = &mut p;
-            fill_invalid_like_devkit(size.0, size.1, &mut [u.as_mut_slice(), v.as_mut_slice()], valid)
+            fill_invalid_like_devkit(
+                size.0,
+                size.1,
+                &mut [u.as_mut_slice(), v.as_mut_slice()],
+                valid,
+            )
         };
         let view = FlowView::dense(p.width, p.height, &p.u, &p.v);
         let e_noc = noc
@@ -782,7 +785,8 @@ impl fmt::Display for OdomScore {
 /// block that is not a rotation.
 pub fn read_trajectory(path: &Path) -> Result<(Vec<Isometry3<f64>>, Vec<usize>), CliError> {
     let poses = read_poses(path).map_err(data_err)?;
-    let text = std::fs::read_to_string(path).map_err(|e| failed(format!("{}: {e}", path.display())))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| failed(format!("{}: {e}", path.display())))?;
     let lines: Vec<usize> = text
         .lines()
         .enumerate()
@@ -793,8 +797,7 @@ pub fn read_trajectory(path: &Path) -> Result<(Vec<Isometry3<f64>>, Vec<usize>),
         .iter()
         .zip(&lines)
         .map(|(m, &line)| {
-            isometry_from_matrix(m)
-                .map_err(|e| failed(format!("{}:{line}: {e}", path.display())))
+            isometry_from_matrix(m).map_err(|e| failed(format!("{}:{line}: {e}", path.display())))
         })
         .collect::<Result<Vec<_>, _>>()?;
     Ok((isos, lines))
@@ -1490,9 +1493,20 @@ pub fn ground_truth_instance_motions(
     pose: &Isometry3<f64>,
     config: &MotionConfig,
 ) -> Result<Vec<InstanceMotion>, CliError> {
-    let need = |what: &str| failed(format!("pair {:06}: no `{what}/` ground truth", sample.index));
-    let d0 = sample.disp_occ_0.as_ref().ok_or_else(|| need("disp_occ_0"))?;
-    let d1 = sample.disp_occ_1.as_ref().ok_or_else(|| need("disp_occ_1"))?;
+    let need = |what: &str| {
+        failed(format!(
+            "pair {:06}: no `{what}/` ground truth",
+            sample.index
+        ))
+    };
+    let d0 = sample
+        .disp_occ_0
+        .as_ref()
+        .ok_or_else(|| need("disp_occ_0"))?;
+    let d1 = sample
+        .disp_occ_1
+        .as_ref()
+        .ok_or_else(|| need("disp_occ_1"))?;
     let flow = sample.flow_occ.as_ref().ok_or_else(|| need("flow_occ"))?;
     let obj = sample.obj_map.as_ref().ok_or_else(|| need("obj_map"))?;
     let k_inv = sample
@@ -1507,7 +1521,8 @@ pub fn ground_truth_instance_motions(
     for (i, &id) in obj.ids.iter().enumerate().filter(|(_, id)| **id > 0) {
         let entry = groups.entry(u32::from(id)).or_default();
         entry.0 += 1;
-        let ok = d0.valid[i] && d1.valid[i] && flow.valid[i] && d0.disp[i] > 0.0 && d1.disp[i] > 0.0;
+        let ok =
+            d0.valid[i] && d1.valid[i] && flow.valid[i] && d0.disp[i] > 0.0 && d1.disp[i] > 0.0;
         if !ok {
             continue;
         }
@@ -1542,9 +1557,7 @@ fn score_objects(
     from_gt: &[InstanceMotion],
 ) -> Vec<ObjectMotionScore> {
     let find = |list: &[InstanceMotion], id: u32| {
-        list.iter()
-            .find(|m| m.id == id)
-            .and_then(|m| m.estimate)
+        list.iter().find(|m| m.id == id).and_then(|m| m.estimate)
     };
     motion
         .objects
@@ -1553,9 +1566,8 @@ fn score_objects(
             let id = u32::from(o.id);
             let truth = Vector3::from(o.centre_motion);
             let err = |e: &Option<MotionEstimate>| {
-                e.as_ref().and_then(|e| {
-                    motion_error(&Vector3::from(e.motion_m_per_frame), &truth).ok()
-                })
+                e.as_ref()
+                    .and_then(|e| motion_error(&Vector3::from(e.motion_m_per_frame), &truth).ok())
             };
             let predicted = find(predicted, id);
             let ground_truth_inputs = find(from_gt, id);
@@ -1621,13 +1633,26 @@ pub fn eval_motion(a: &EvalArgs) -> Result<MotionEval, CliError> {
                 ))
             };
             Some((
-                sample.disp_occ_0.as_ref().ok_or_else(|| need("disp_occ_0"))?,
-                sample.disp_occ_1.as_ref().ok_or_else(|| need("disp_occ_1"))?,
+                sample
+                    .disp_occ_0
+                    .as_ref()
+                    .ok_or_else(|| need("disp_occ_0"))?,
+                sample
+                    .disp_occ_1
+                    .as_ref()
+                    .ok_or_else(|| need("disp_occ_1"))?,
             ))
         } else {
             None
         };
-        let out = run_pair(&mut sys, &sample.images, &sample.calib, (w, h), &settings, gt_disp)?;
+        let out = run_pair(
+            &mut sys,
+            &sample.images,
+            &sample.calib,
+            (w, h),
+            &settings,
+            gt_disp,
+        )?;
         let ids = resize_ids_nearest(obj, w, h);
         let image_path = ds.image_path(index, 2, 10);
         let predicted =
@@ -1684,7 +1709,10 @@ fn write_labels_png(path: &Path, labels: &[u32], w: usize, h: usize) -> Result<(
     let map = ObjMap {
         width: w,
         height: h,
-        ids: labels.iter().map(|&l| l.min(u32::from(u16::MAX)) as u16).collect(),
+        ids: labels
+            .iter()
+            .map(|&l| l.min(u32::from(u16::MAX)) as u16)
+            .collect(),
     };
     write_obj_map_png(path, &map).map_err(data_err)
 }
@@ -1920,7 +1948,10 @@ fn resize_labels(labels: &[u32], w: usize, h: usize, nw: usize, nh: usize) -> Ve
     let map = ObjMap {
         width: w,
         height: h,
-        ids: labels.iter().map(|&l| l.min(u32::from(u16::MAX)) as u16).collect(),
+        ids: labels
+            .iter()
+            .map(|&l| l.min(u32::from(u16::MAX)) as u16)
+            .collect(),
     };
     resize_ids_nearest(&map, nw, nh)
 }
@@ -1949,13 +1980,20 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
         a.left_t1.as_path(),
         a.right_t1.as_path(),
     ])
-        .map_err(data_err)?;
+    .map_err(data_err)?;
     let calib = read_calib_any(&a.calib)?;
     let (cfg, mut sys, _checkpoint) = load_trained(&a.run).map_err(run_err)?;
     let depth_source = depth_source_note(&cfg);
     let (w, h) = (cfg.width, cfg.height);
     let (w0, h0) = quad.size();
-    let out = run_pair(&mut sys, &quad, &calib, (w, h), &inference_settings(&cfg), None)?;
+    let out = run_pair(
+        &mut sys,
+        &quad,
+        &calib,
+        (w, h),
+        &inference_settings(&cfg),
+        None,
+    )?;
     std::fs::create_dir_all(&a.out).map_err(|e| failed(format!("{}: {e}", a.out.display())))?;
     let mut files = Vec::new();
     let file = |name: &str| a.out.join(name);
@@ -2043,8 +2081,8 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
         frame_interval_s: a.dt,
         ..MotionConfig::default()
     };
-    let motions = instance_motions(&out.scene(), &seg.labels, &config)
-        .map_err(|e| eval_err(&a.left_t, e))?;
+    let motions =
+        instance_motions(&out.scene(), &seg.labels, &config).map_err(|e| eval_err(&a.left_t, e))?;
     let labels_in = resize_labels(&seg.labels, w, h, w0, h0);
     write_labels_png(&file("segmentation.png"), &labels_in, w0, h0)?;
     files.push(file("segmentation.png"));
@@ -2147,7 +2185,8 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
 // `RUN/config.toml`, the networks of its presets, and the best checkpoint of the latest phase
 // that has one (phase 3, 2, 1, then the stereo pre-training); no checkpoint is an error.
 fn load_trained(run: &Path) -> Result<(TrainConfig, ResidualFlowSystem, PathBuf), RunError> {
-    let cfg = TrainConfig::load(&run.join("config.toml")).map_err(|e| RunError::Io(e.to_string()))?;
+    let cfg =
+        TrainConfig::load(&run.join("config.toml")).map_err(|e| RunError::Io(e.to_string()))?;
     let sc = crate::models::system::SystemConfig::from_presets(
         &cfg.posenet_preset,
         &cfg.resflownet_preset,

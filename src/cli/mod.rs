@@ -1,6 +1,7 @@
 //! The `resflow` command line: argument parsing and one handler per subcommand.
 
 pub mod args;
+pub mod eval_cmd;
 
 use std::path::Path;
 
@@ -148,7 +149,9 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Eval(EvalCommand::Flow(a)) => eval_kitti(&a, false),
         Command::Eval(EvalCommand::Stereo(a)) => eval_kitti(&a, true),
         Command::Bench(a) => bench(&a),
-        other => Err(CliError::Failed(format!("{other:?}: not wired yet"))),
+        Command::Eval(c) => eval_cmd::eval(c),
+        Command::Score(c) => eval_cmd::score(c),
+        Command::Infer(a) => eval_cmd::infer(&a),
     }
 }
 
