@@ -9,9 +9,11 @@
 //! | `stereo_fwd` | StereoNet (PSMNet `small()`) forward, eval, no grad |
 //!
 //! at 416×128 and 208×64 (width × height), as the reference. Each row reports the median and
-//! minimum of `iters` timed runs after `warmup` untimed ones, and the process's peak resident
-//! memory so far (`VmHWM` of `/proc/self/status`: process-wide and monotone, so it is the
-//! high-water mark of everything run before, not of that workload alone).
+//! minimum of `iters` timed runs after `warmup` untimed ones, and the peak resident memory of
+//! that workload: the kernel's high-water mark (`VmHWM` of `/proc/self/status`) is reset
+//! before each workload (writing `5` to `/proc/self/clear_refs`), so the figure is the peak
+//! while that workload ran, networks and inputs included. Where the reset is refused the
+//! figure falls back to the process-wide peak so far, and the row says so.
 
 use std::time::Instant;
 
@@ -47,7 +49,8 @@ pub struct BenchRow {
     pub min_ms: f64,
     /// Timed runs.
     pub iters: usize,
-    /// Peak resident memory of the process so far, MB (`VmHWM`; 0 if unavailable).
+    /// Peak resident memory while this workload ran (built and timed), MB (`VmHWM` after a
+    /// [`reset_peak_rss`]; the process-wide peak if the reset was refused; 0 if unavailable).
     pub peak_rss_mb: f64,
 }
 
@@ -124,6 +127,15 @@ pub fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// Resets the kernel's peak-RSS counter of this process (`VmHWM`) to the current RSS, after
+/// returning the heap's free memory to the system.
+/// Returns `false` where `/proc/self/clear_refs` is missing or refuses the write.
+pub fn reset_peak_rss() -> bool {
+    // first hand the heap's free memory back, or the retained heap counts as resident
+    crate::tensor::memory::release_freed_memory();
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
 /// Runs `f` `warmup` times untimed, then `iters` times timed; returns (median, min) in ms.
 pub fn time_ms(warmup: usize, iters: usize, mut f: impl FnMut()) -> (f64, f64) {
     assert!(iters >= 1, "time_ms: need at least one timed run");
@@ -173,6 +185,7 @@ pub fn run_benchmarks(opts: &BenchOptions) -> Vec<BenchRow> {
     let wanted = |n: &str| opts.only.as_ref().is_none_or(|o| o.iter().any(|x| x == n));
     let mut rows = Vec::new();
     for &(w, h) in &opts.resolutions {
+        reset_peak_rss();
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
         let x = inputs(opts.batch, w, h, &mut rng);
         let res = format!("{w}x{h}");
@@ -185,6 +198,8 @@ pub fn run_benchmarks(opts: &BenchOptions) -> Vec<BenchRow> {
                 iters: opts.iters,
                 peak_rss_mb: peak_rss_mb().unwrap_or(0.0),
             });
+            // the next workload's peak starts from here
+            reset_peak_rss();
         };
         let (wu, it) = (opts.warmup, opts.iters);
         if wanted("posenet_fwd") || wanted("posenet_fwd_bwd") {

@@ -13,6 +13,7 @@ pub mod element;
 pub mod gemm;
 pub mod gradcheck;
 pub mod kernels;
+pub mod memory;
 pub mod ops;
 pub mod shape;
 #[allow(clippy::module_inception)]

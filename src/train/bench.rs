@@ -11,7 +11,7 @@ use super::phases::photometric;
 use crate::losses::{
     DepthAwareSmoothness, FramePair, LossConfig, multi_scale_loss, resflownet_input,
 };
-use crate::models::bench::{BenchOptions, BenchRow, peak_rss_mb, time_ms};
+use crate::models::bench::{BenchOptions, BenchRow, peak_rss_mb, reset_peak_rss, time_ms};
 use crate::models::{PoseNet, ResFlowNet};
 use crate::nn::{Adam, AdamConfig, Join, Optimizer};
 use crate::tensor::Tensor;
@@ -57,6 +57,7 @@ pub fn phase3_step_rows(opts: &BenchOptions) -> Vec<BenchRow> {
     let lc = LossConfig::phase3();
     let photo = photometric(&cfg);
     for &(w, h) in &opts.resolutions {
+        reset_peak_rss();
         let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
         let b = opts.batch;
         let tgt = Tensor::<f32>::rand_uniform(&[b, 3, h, w], 0.0, 1.0, &mut rng);
