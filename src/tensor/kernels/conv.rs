@@ -679,6 +679,20 @@ pub fn conv_forward<T: Element>(
     g: &ConvGeom,
     opts: &ConvOptions,
 ) {
+    conv_forward_into(x, w, bias, y, g, false, opts);
+}
+
+/// [`conv_forward`], adding into `y` instead when `accumulate` (then without bias).
+fn conv_forward_into<T: Element>(
+    x: &[T],
+    w: &[T],
+    bias: Option<&[T]>,
+    y: &mut [T],
+    g: &ConvGeom,
+    accumulate: bool,
+    opts: &ConvOptions,
+) {
+    debug_assert!(!(accumulate && bias.is_some()));
     check_lens(
         "conv_forward",
         g,
@@ -738,7 +752,14 @@ pub fn conv_forward<T: Element>(
                 row_stride: p as isize,
                 col_stride: 1,
             };
-            T::gemm_raw(out, wm, cols, T::one(), bias.is_some(), par_gemm);
+            T::gemm_raw(
+                out,
+                wm,
+                cols,
+                T::one(),
+                accumulate || bias.is_some(),
+                par_gemm,
+            );
         }
     });
 }
@@ -780,6 +801,14 @@ pub fn conv_backward_input<T: Element>(
         g.kernel_spatial(),
     );
     if g.batch == 0 || s_in == 0 {
+        return;
+    }
+    if let Some(flipped) = flipped_geometry(g) {
+        // Stride 1: the adjoint is itself a convolution, of dy with the flipped, transposed
+        // kernel and padding d(k−1)−p. Its GEMMs are Cout·k³ deep (the forward's shape)
+        // instead of Cout deep followed by a col2im scatter.
+        let wt = flip_transpose_kernel(w, g);
+        conv_forward_into(dy, &wt, None, dx, &flipped, accumulate, opts);
         return;
     }
     if !accumulate {
@@ -851,6 +880,54 @@ pub fn conv_backward_input<T: Element>(
             }
         }
     }
+}
+
+/// For a stride-1 convolution (not pointwise) whose output is its full formula size, the
+/// geometry of its adjoint as a convolution: `dy (N, Cout, out..) → dx (N, Cin, in..)` with
+/// the same kernel and dilation and padding `d(k−1) − p` (which must be ≥ 0).
+fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
+    if g.stride != [1, 1, 1] || g.is_pointwise() {
+        return None;
+    }
+    let mut pad = [0; 3];
+    for a in 0..3 {
+        let reach = g.dilation[a] * (g.kernel[a] - 1);
+        if g.padding[a] > reach
+            || conv_out_size(g.input[a], g.kernel[a], 1, g.padding[a], g.dilation[a])
+                != Some(g.output[a])
+        {
+            return None;
+        }
+        pad[a] = reach - g.padding[a];
+    }
+    let f = ConvGeom::new(
+        g.batch,
+        g.c_out,
+        g.c_in,
+        g.output,
+        g.kernel,
+        [1, 1, 1],
+        pad,
+        g.dilation,
+    )
+    .ok()?;
+    (f.output == g.input).then_some(f)
+}
+
+/// `wt[c, o, a, b, e] = w[o, c, kD−1−a, kH−1−b, kW−1−e]`: `(Cout, Cin, k..)` → `(Cin, Cout, k..)`.
+fn flip_transpose_kernel<T: Element>(w: &[T], g: &ConvGeom) -> Vec<T> {
+    let ks = g.kernel_spatial();
+    let mut wt = vec![T::zero(); w.len()];
+    for o in 0..g.c_out {
+        for c in 0..g.c_in {
+            let src = &w[(o * g.c_in + c) * ks..][..ks];
+            let dst = &mut wt[(c * g.c_out + o) * ks..][..ks];
+            for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
+                *d = *s;
+            }
+        }
+    }
+    wt
 }
 
 /// Weight gradient of the convolution, `dw = (accumulate ? dw : 0) + Σ_n dy[n] · colᵀ(x[n])`:
