@@ -61,6 +61,10 @@ pub struct ResidualFlowSystem {
     pub posenet: PoseNet<f32>,
     /// Residual flow at 4 scales from the 12-channel input.
     pub resflownet: ResFlowNet<f32>,
+    /// Whether [`predict`](Self::predict) adds ResFlowNet's residual flow. `false` for weights
+    /// trained only up to phase 1, whose ResFlowNet is still untrained: the system's flow is
+    /// then the rigid flow (F^res = 0). Not a parameter; set by whoever loads the weights.
+    pub use_residual: bool,
 }
 
 impl Module<f32> for ResidualFlowSystem {
@@ -106,6 +110,7 @@ impl ResidualFlowSystem {
             stereo,
             posenet,
             resflownet,
+            use_residual: true,
         }
     }
 
@@ -173,10 +178,14 @@ impl ResidualFlowSystem {
                 k,
             };
             let stage = resflownet_input(&pair, photometric, loss, true);
-            let res = self.resflownet.forward(&stage.input);
             let n = left_t.shape()[0];
-            let res_f = res[0].narrow(0, 0, n);
-            let res_b = res[0].narrow(0, n, n);
+            let (res_f, res_b) = if self.use_residual {
+                let res = self.resflownet.forward(&stage.input);
+                (res[0].narrow(0, 0, n), res[0].narrow(0, n, n))
+            } else {
+                let zero = Tensor::zeros(stage.fwd_flow.shape());
+                (zero.clone(), zero)
+            };
             let total_flow = stage.fwd_flow.add(&res_f);
             let total_flow_bwd = stage.bwd_flow.add(&res_b);
             Prediction {

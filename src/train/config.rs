@@ -64,6 +64,10 @@ pub struct PhaseConfig {
     pub max_steps: usize,
 }
 
+fn default_posenet_output_scale() -> f64 {
+    0.01
+}
+
 /// Everything about a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -101,6 +105,13 @@ pub struct TrainConfig {
     pub use_gt_depth: bool,
     /// PoseNet preset: `full` (the paper's 1.59 M parameters), `small` or `tiny`.
     pub posenet_preset: String,
+    /// Factor on PoseNet's averaged prediction (SPEC §3: 0.01, as SfMLearner). **(choice)**
+    /// With metric stereo depth the camera moves ~1 m per frame, so at ×0.01 the raw output
+    /// must reach ~100: Adam (≈ lr per step per weight) gets there only after tens of
+    /// thousands of steps — the paper's schedule, not a CPU run of a few thousand steps. The
+    /// `demo` and `cpu-small` presets therefore use ×1. Omitted in a file: 0.01.
+    #[serde(default = "default_posenet_output_scale")]
+    pub posenet_output_scale: f64,
     /// ResFlowNet preset: `full` (58.5 M, GeoNet-style ResNet-50), `small` (widths / 4) or `tiny`.
     pub resflownet_preset: String,
     /// Whether every ResFlowNet block has a 1×1 projection shortcut (GeoNet; the reference).
@@ -151,6 +162,7 @@ impl TrainConfig {
             detach_input: false,
             use_gt_depth: false,
             posenet_preset: "full".into(),
+            posenet_output_scale: 0.01,
             resflownet_preset: "full".into(),
             always_project: true,
             stereo_preset: "full".into(),
@@ -199,6 +211,7 @@ impl TrainConfig {
     pub fn cpu_small() -> Self {
         let mut c = Self::paper();
         c.preset = "cpu-small".into();
+        c.posenet_output_scale = 1.0;
         c.width = 208;
         c.height = 64;
         c.resflownet_preset = "small".into();
@@ -208,16 +221,23 @@ impl TrainConfig {
         c.synth_sequences = 8;
         c.synth_frames = 24;
         c.lr_halve_every = 10;
+        // (choices, as the demo's and for the same reasons) the 1/8 scale would be 26×8
+        // pixels; time-reversed pairs would keep PoseNet at zero motion for this many steps
+        c.num_scales = 3;
+        c.time_reversal = false;
+        c.phase1.lr = 5e-4;
         c.phase1.epochs = 15;
         c.phase2.epochs = 10;
         c.phase3.epochs = 10;
         c
     }
 
-    /// Minutes on 2 cores: 128×64, small PoseNet, tiny ResFlowNet and StereoNet, few steps.
+    /// Minutes on 2 cores: 128×64, small PoseNet, tiny ResFlowNet and StereoNet, few steps
+    /// (`resflow demo` trains each stage until its share of the time budget instead).
     pub fn demo() -> Self {
         let mut c = Self::paper();
         c.preset = "demo".into();
+        c.posenet_output_scale = 1.0;
         c.width = 128;
         c.height = 64;
         c.batch_size = 2;
@@ -226,9 +246,16 @@ impl TrainConfig {
         c.stereo_preset = "tiny".into();
         c.stereo_epochs = 4;
         c.stereo_max_steps = 150;
-        c.synth_sequences = 4;
-        c.synth_frames = 12;
+        c.synth_sequences = 8;
+        c.synth_frames = 16;
         c.val_fraction = 0.25;
+        // (choice) At 128×64 the fourth scale is 16×8 pixels, too coarse to warp: its loss
+        // pulls the camera motion ~10% short (tests/train_pose_fit.rs measures the bias).
+        c.num_scales = 3;
+        // (choice) With time reversal half the pairs move backwards, and PoseNet must first
+        // learn to tell the two apart from the images; in a few hundred steps it does not,
+        // and predicts the average, zero motion. The demo trains on forward pairs only.
+        c.time_reversal = false;
         c.lr_halve_every = 1000;
         c.phase1.epochs = 8;
         c.phase1.max_steps = 150;
@@ -302,6 +329,9 @@ impl TrainConfig {
         }
         if !(1..=6).contains(&self.num_scales) {
             return bad("num_scales", "must be between 1 and 6");
+        }
+        if !(self.posenet_output_scale > 0.0 && self.posenet_output_scale.is_finite()) {
+            return bad("posenet_output_scale", "must be positive");
         }
         if !(0.0..=1.0).contains(&self.alpha) {
             return bad("alpha", "must be in [0, 1]");

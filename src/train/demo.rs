@@ -208,6 +208,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
         let ro = RunOptions {
             quiet: opts.quiet,
             deadline: Some(deadline),
+            until_deadline: true,
             ..RunOptions::default()
         };
         let r = run_phase(&mut sys, phase, &cfg, &train, Some(&val), &run, &ro)?;
@@ -222,6 +223,8 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
         ));
         let eval = if phase > 0 {
             load_module(&mut sys, best_checkpoint(&run, phase)).map_err(|e| io(&e))?;
+            // after phase 1 the flow is the rigid flow: ResFlowNet is not trained yet
+            sys.use_residual = phase >= 2;
             let (e, outs) = evaluate_kitti2015(&mut sys, &eval_root, &cfg, None, 2)?;
             pictures(&opts.out.join("pictures"), &outs, &format!("phase{phase}"))?;
             last_outs = outs;

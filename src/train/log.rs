@@ -43,6 +43,10 @@ pub struct PhaseProgress {
     bar: ProgressBar,
     start: Instant,
     images: usize,
+    steps: usize,
+    /// `Some(seconds)`: the bar measures time towards a deadline, not steps.
+    timed: Option<f64>,
+    quiet: bool,
 }
 
 impl PhaseProgress {
@@ -63,16 +67,53 @@ impl PhaseProgress {
             bar,
             start: Instant::now(),
             images: 0,
+            steps: 0,
+            timed: None,
+            quiet,
+        }
+    }
+
+    /// A bar for a phase that runs until a deadline `seconds` from now (the demo's budget):
+    /// it fills with elapsed time, and shows the step count, losses and images/s.
+    pub fn until(label: &str, seconds: f64, quiet: bool) -> Self {
+        let bar = if quiet {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new((seconds.max(0.0) * 10.0).ceil() as u64)
+        };
+        bar.set_style(
+            ProgressStyle::with_template("{prefix:>8} [{bar:30}] {elapsed}/{duration} {msg}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(label.to_string());
+        PhaseProgress {
+            bar,
+            start: Instant::now(),
+            images: 0,
+            steps: 0,
+            timed: Some(seconds),
+            quiet,
         }
     }
 
     /// Advances one step that processed `images` images, showing `losses`.
     pub fn step(&mut self, images: usize, losses: &str) {
         self.images += images;
+        self.steps += 1;
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
-        self.bar
-            .set_message(format!("{losses} {:.1} img/s", self.images as f64 / secs));
-        self.bar.inc(1);
+        let rate = self.images as f64 / secs;
+        match self.timed {
+            None => {
+                self.bar.set_message(format!("{losses} {rate:.1} img/s"));
+                self.bar.inc(1);
+            }
+            Some(total) => {
+                self.bar
+                    .set_message(format!("step {} {losses} {rate:.1} img/s", self.steps));
+                self.bar.set_position((secs.min(total) * 10.0) as u64);
+            }
+        }
     }
 
     /// Moves the bar to `pos` steps (after a resume).
@@ -80,9 +121,17 @@ impl PhaseProgress {
         self.bar.set_position(pos as u64);
     }
 
-    /// Prints a line above the bar.
+    /// Prints a line above the bar — or, where the bar is not drawn (stderr is not a
+    /// terminal: a log file, CI), as a plain line on stderr. Nothing when `quiet`.
     pub fn println(&self, line: &str) {
-        self.bar.println(line);
+        if self.quiet {
+            return;
+        }
+        if self.bar.is_hidden() {
+            eprintln!("{line}");
+        } else {
+            self.bar.println(line);
+        }
     }
 
     /// Seconds since the bar was created.

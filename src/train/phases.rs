@@ -45,6 +45,9 @@ pub struct RunOptions {
     pub quiet: bool,
     /// Stop (with a checkpoint) when this instant passes.
     pub deadline: Option<Instant>,
+    /// With a `deadline`: train until it, whatever the configuration's epochs and step cap
+    /// (the demo's budget); the progress bar then measures time.
+    pub until_deadline: bool,
     /// Override of the phase's step cap (0 = use the configuration's).
     pub max_steps: usize,
     /// Skip validation (tests).
@@ -402,6 +405,12 @@ pub fn run_phase(
     } else {
         cap
     };
+    // until the deadline: as many epochs as it allows (the step cap of the options still holds)
+    let (epochs, cap) = if opts.until_deadline && opts.deadline.is_some() {
+        (usize::MAX / 2, opts.max_steps)
+    } else {
+        (epochs, cap)
+    };
     let schedule = StepLr::halving(lr0, cfg.lr_halve_every.max(1));
     let mut adam = Adam::<f32>::new(AdamConfig {
         beta1: cfg.beta1,
@@ -424,7 +433,7 @@ pub fn run_phase(
     set_trainable(sys, phase);
     let per_epoch = train.batches_per_epoch();
     let total_steps = {
-        let planned = epochs * per_epoch;
+        let planned = epochs.saturating_mul(per_epoch);
         if cap > 0 { planned.min(cap) } else { planned }
     };
     let mut log = MetricsLog::open(run).map_err(|e| io(&e))?;
@@ -433,7 +442,15 @@ pub fn run_phase(
     } else {
         format!("phase {phase}")
     };
-    let mut bar = PhaseProgress::new(&label, total_steps, opts.quiet);
+    let mut bar = match opts.deadline {
+        // the demo: the phase runs until its share of the budget is spent
+        Some(d) if opts.until_deadline => PhaseProgress::until(
+            &label,
+            d.saturating_duration_since(Instant::now()).as_secs_f64(),
+            opts.quiet,
+        ),
+        _ => PhaseProgress::new(&label, total_steps, opts.quiet),
+    };
     bar.step_to(step);
     let start = Instant::now();
     let mut losses = Vec::new();
