@@ -84,6 +84,7 @@ fn infer_writes_every_promised_file() {
         run,
         out: out.clone(),
         dt: 0.1,
+        phase: None,
     };
     let report = infer_files(&args).unwrap();
     let names = [
@@ -222,6 +223,7 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         run: run.clone(),
         out: Some(out.clone()),
         json: Some(json.clone()),
+        phase: None,
     })
     .unwrap();
     assert_eq!(report.images, 2);
@@ -241,6 +243,7 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         run,
         out: Some(pred.clone()),
         json: None,
+        phase: None,
     })
     .unwrap();
     let written = read_poses(pred.join("00.txt")).unwrap();
@@ -293,4 +296,149 @@ fn lines_and_arrows_are_rasterised_and_clipped() {
     assert!(px.iter().any(|&(x, y)| x < 15 && x >= 11 && y < 5));
     assert!(px.iter().any(|&(x, y)| x < 15 && x >= 11 && y > 5));
     assert!(px.iter().all(|&(x, _)| x <= 15));
+}
+
+/// The region rows of two metric tables, compared to `tol` (labels may differ).
+fn assert_same_metrics(
+    a: &resflow::eval::flow::FlowMetrics,
+    b: &resflow::eval::flow::FlowMetrics,
+    tol: f64,
+    what: &str,
+) {
+    for (ra, rb, region) in [
+        (&a.all, &b.all, "all"),
+        (&a.background, &b.background, "bg"),
+        (&a.foreground, &b.foreground, "fg"),
+    ] {
+        let (ra, rb) = match (ra, rb) {
+            (Some(x), Some(y)) => (x, y),
+            (None, None) => continue,
+            _ => panic!("{what} {region}: present in one table only"),
+        };
+        assert_eq!(ra.pixels, rb.pixels, "{what} {region}: pixel counts");
+        for (x, y, m) in [
+            (ra.kitti_pooled.epe, rb.kitti_pooled.epe, "pooled EPE"),
+            (
+                ra.kitti_pooled.outlier_percent,
+                rb.kitti_pooled.outlier_percent,
+                "pooled Fl",
+            ),
+            (
+                ra.per_image_mean.epe,
+                rb.per_image_mean.epe,
+                "per-image EPE",
+            ),
+            (
+                ra.per_image_mean.outlier_percent,
+                rb.per_image_mean.outlier_percent,
+                "per-image Fl",
+            ),
+        ] {
+            assert!((x - y).abs() <= tol, "{what} {region} {m}: {x} vs {y}");
+        }
+    }
+}
+
+#[test]
+fn infer_then_score_gives_the_numbers_of_eval() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    // inputs at 96×48, networks at 64×32: both paths resize in and out
+    synth(&data, 96, 48, 3, 0, 2);
+    let run = make_run(tmp.path(), 64, 32);
+
+    // 1. eval flow: metrics, and the predictions it writes
+    let (cfg, mut sys, _) = resflow::train::runner::load_trained(&run).unwrap();
+    let eval_pred = tmp.path().join("eval_pred");
+    let (report, _) =
+        resflow::train::evaluate::evaluate_kitti2015(&mut sys, &data, &cfg, Some(&eval_pred), 0)
+            .unwrap();
+    assert_eq!(report.pairs, 3);
+
+    // 2. infer, pair by pair, gathered into a KITTI prediction folder
+    let t = data.join("training");
+    let infer_pred = tmp.path().join("infer_pred");
+    std::fs::create_dir_all(infer_pred.join("flow")).unwrap();
+    std::fs::create_dir_all(infer_pred.join("disp_0")).unwrap();
+    for i in 0..3 {
+        let out = tmp.path().join(format!("infer_{i}"));
+        let img = |cam: u8, f: u8| t.join(format!("image_{cam}/{i:06}_{f}.png"));
+        infer_files(&InferArgs {
+            left_t: img(2, 10),
+            right_t: img(3, 10),
+            left_t1: img(2, 11),
+            right_t1: img(3, 11),
+            calib: t.join(format!("calib_cam_to_cam/{i:06}.txt")),
+            run: run.clone(),
+            out: out.clone(),
+            dt: 0.1,
+            phase: None,
+        })
+        .unwrap();
+        std::fs::copy(
+            out.join("flow_total.png"),
+            infer_pred.join(format!("flow/{i:06}_10.png")),
+        )
+        .unwrap();
+        std::fs::copy(
+            out.join("disparity.png"),
+            infer_pred.join(format!("disp_0/{i:06}_10.png")),
+        )
+        .unwrap();
+    }
+
+    // 3. score both folders like the devkit
+    let scored_eval =
+        resflow::cli::eval_cmd::score_flow_dirs(&eval_pred.join("flow"), &data).unwrap();
+    let scored_infer =
+        resflow::cli::eval_cmd::score_flow_dirs(&infer_pred.join("flow"), &data).unwrap();
+    assert_eq!(scored_infer.images, 3);
+    assert_eq!(scored_infer.filled_pixels, 0, "dense predictions");
+    // eval scores exactly what it writes (flow quantised to 1/64 px as the PNG stores it)
+    assert_same_metrics(
+        &report.flow_occ,
+        &scored_eval.occ,
+        1e-9,
+        "eval vs score(eval's PNGs), occ",
+    );
+    assert_same_metrics(
+        &report.flow_noc,
+        &scored_eval.noc,
+        1e-9,
+        "eval vs score(eval's PNGs), noc",
+    );
+    // infer computes the same flow as eval
+    assert_same_metrics(
+        &report.flow_occ,
+        &scored_infer.occ,
+        1e-6,
+        "eval vs score(infer's PNGs), occ",
+    );
+    assert_same_metrics(
+        &report.flow_noc,
+        &scored_infer.noc,
+        1e-6,
+        "eval vs score(infer's PNGs), noc",
+    );
+    // and the same disparity (eval's table is against disp_occ_0)
+    let disp = report
+        .disparity
+        .as_ref()
+        .expect("the generator writes disp_occ_0");
+    let stereo_eval =
+        resflow::cli::eval_cmd::score_stereo_dirs(&eval_pred.join("disp_0"), &data).unwrap();
+    let stereo_infer =
+        resflow::cli::eval_cmd::score_stereo_dirs(&infer_pred.join("disp_0"), &data).unwrap();
+    assert_same_metrics(
+        disp,
+        &stereo_eval.occ,
+        1e-9,
+        "eval vs score(eval's PNGs), disparity",
+    );
+    assert_same_metrics(
+        disp,
+        &stereo_infer.occ,
+        1e-6,
+        "eval vs score(infer's PNGs), disparity",
+    );
 }

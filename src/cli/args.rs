@@ -143,6 +143,10 @@ pub struct EvalArgs {
     /// Also write the metric table as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Use this phase's best checkpoint (0 = stereo, 1, 2 or 3); default: the latest phase
+    /// the run has.
+    #[arg(long)]
+    pub phase: Option<u8>,
 }
 
 /// `resflow eval odom`.
@@ -163,6 +167,10 @@ pub struct EvalOdomArgs {
     /// Also write the metric table as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Use this phase's best checkpoint (0 = stereo, 1, 2 or 3); default: the latest phase
+    /// the run has.
+    #[arg(long)]
+    pub phase: Option<u8>,
 }
 
 /// `resflow score …`.
@@ -231,6 +239,10 @@ pub struct InferArgs {
     /// Frame interval in seconds (KITTI: 0.1) for speeds in m/s.
     #[arg(long, default_value_t = 0.1)]
     pub dt: f64,
+    /// Use this phase's best checkpoint (0 = stereo, 1, 2 or 3); default: the latest phase
+    /// the run has.
+    #[arg(long)]
+    pub phase: Option<u8>,
 }
 
 /// `resflow bench`.

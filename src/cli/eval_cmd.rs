@@ -101,6 +101,7 @@ use crate::losses::{LossConfig, Photometric};
 use crate::models::system::{Prediction, ResidualFlowSystem};
 use crate::nn::Module;
 use crate::tensor::{Tensor, no_grad};
+use crate::train::runner::load_trained_phase;
 use crate::train::{RunError, TrainConfig};
 
 // ---------------------------------------------------------------------------------------------
@@ -1175,7 +1176,7 @@ pub fn eval_odom(a: &EvalOdomArgs) -> Result<OdomEval, CliError> {
             gt.len()
         )));
     }
-    let (cfg, mut sys, checkpoint) = load_trained(&a.run).map_err(run_err)?;
+    let (cfg, mut sys, checkpoint) = load_trained_phase(&a.run, a.phase).map_err(run_err)?;
     let rel = predict_sequence_motion(&mut sys, &seq, cfg.width, cfg.height, cfg.batch_size)?;
     let g0 = gt[0];
     let pred: Vec<Isometry3<f64>> = chain_relative_poses(&rel).iter().map(|g| g0 * g).collect();
@@ -1601,7 +1602,7 @@ pub fn eval_motion(a: &EvalArgs) -> Result<MotionEval, CliError> {
             motion_dir.display()
         )));
     }
-    let (cfg, mut sys, checkpoint) = load_trained(&a.run).map_err(run_err)?;
+    let (cfg, mut sys, checkpoint) = load_trained_phase(&a.run, a.phase).map_err(run_err)?;
     let depth_source = if cfg.use_gt_depth {
         "ground truth (disp_occ_0, and disp_occ_1 as D_t+1), as the run was trained".to_string()
     } else {
@@ -1982,7 +1983,7 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
     ])
     .map_err(data_err)?;
     let calib = read_calib_any(&a.calib)?;
-    let (cfg, mut sys, _checkpoint) = load_trained(&a.run).map_err(run_err)?;
+    let (cfg, mut sys, _checkpoint) = load_trained_phase(&a.run, a.phase).map_err(run_err)?;
     let depth_source = depth_source_note(&cfg);
     let (w, h) = (cfg.width, cfg.height);
     let (w0, h0) = quad.size();
@@ -2175,36 +2176,4 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
         camera,
         motion,
     })
-}
-
-// ---------------------------------------------------------------------------------------------
-// TEMP until train::runner lands
-// ---------------------------------------------------------------------------------------------
-
-// TEMP until train::runner lands: the same contract as `train::runner::load_trained` —
-// `RUN/config.toml`, the networks of its presets, and the best checkpoint of the latest phase
-// that has one (phase 3, 2, 1, then the stereo pre-training); no checkpoint is an error.
-fn load_trained(run: &Path) -> Result<(TrainConfig, ResidualFlowSystem, PathBuf), RunError> {
-    let cfg =
-        TrainConfig::load(&run.join("config.toml")).map_err(|e| RunError::Io(e.to_string()))?;
-    let sc = crate::models::system::SystemConfig::from_presets(
-        &cfg.posenet_preset,
-        &cfg.resflownet_preset,
-        &cfg.stereo_preset,
-    )
-    .ok_or_else(|| RunError::Io("unknown network preset".into()))?;
-    let mut sys = ResidualFlowSystem::new(&sc, cfg.seed);
-    for dir in ["phase3", "phase2", "phase1", "stereo"] {
-        let p = run.join(dir).join("best.safetensors");
-        if p.exists() {
-            crate::nn::checkpoint::load_module(&mut sys, &p)
-                .map_err(|e| RunError::Io(e.to_string()))?;
-            return Ok((cfg, sys, p));
-        }
-    }
-    Err(RunError::Io(format!(
-        "{}: no checkpoint (train it with `resflow train --run {}`)",
-        run.display(),
-        run.display()
-    )))
 }

@@ -158,7 +158,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
 /// `resflow eval flow|stereo`: runs the trained system on a KITTI-2015-layout folder, writes
 /// KITTI-format predictions if asked, prints the tables (and writes them as JSON).
 fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
-    let (cfg, mut sys, ckpt) = crate::train::runner::load_trained(&a.run)?;
+    let (cfg, mut sys, ckpt) = crate::train::runner::load_trained_phase(&a.run, a.phase)?;
     eprintln!("evaluating {} on {}", ckpt.display(), a.data.display());
     let (report, _) =
         crate::train::evaluate::evaluate_kitti2015(&mut sys, &a.data, &cfg, a.out.as_deref(), 0)?;

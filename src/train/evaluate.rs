@@ -169,8 +169,9 @@ pub fn evaluate_kitti2015(
             .obj_map
             .as_ref()
             .map(|m| m.ids.iter().map(|&v| v as u32).collect::<Vec<u32>>());
-        let total = upscale_flow(&flow_map(&pred.total_flow, 0), gw, gh)?;
-        let rigid = upscale_flow(&flow_map(&pred.rigid_flow, 0), gw, gh)?;
+        // scored as written: quantised as the KITTI PNG stores it (what the devkit reads)
+        let total = upscale_flow(&flow_map(&pred.total_flow, 0), gw, gh)?.quantized();
+        let rigid = upscale_flow(&flow_map(&pred.rigid_flow, 0), gw, gh)?.quantized();
         fn view(f: &FlowMap) -> FlowView<'_> {
             FlowView::dense(f.width, f.height, &f.u, &f.v)
         }
@@ -208,9 +209,10 @@ pub fn evaluate_kitti2015(
             DispMap {
                 width: gw,
                 height: gh,
-                disp: up.u,
+                disp: up.u.iter().map(|&d| d.max(0.0)).collect(),
                 valid: vec![true; gw * gh],
             }
+            .quantized()
         };
         if let Some(g) = &s.disp_occ_0 {
             any_disp = true;

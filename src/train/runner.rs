@@ -105,12 +105,18 @@ pub fn loaders(
 
 /// The networks of a configuration, initialised from its seed.
 pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
-    let sc = SystemConfig::from_presets(
+    let mut sc = SystemConfig::from_presets(
         &cfg.posenet_preset,
         &cfg.resflownet_preset,
         &cfg.stereo_preset,
     )
-    .ok_or_else(|| RunError::Io("unknown network preset".into()))?;
+    .ok_or_else(|| {
+        RunError::Io(format!(
+            "unknown network preset (posenet {:?}, resflownet {:?}, stereo {:?}; expected full, small or tiny)",
+            cfg.posenet_preset, cfg.resflownet_preset, cfg.stereo_preset
+        ))
+    })?;
+    sc.posenet.output_scale = cfg.posenet_output_scale;
     Ok(ResidualFlowSystem::new(&sc, cfg.seed))
 }
 
@@ -174,11 +180,41 @@ pub fn run_phases(
 /// checkpoint of the latest phase that has one (phase 3, else 2, 1, then the stereo
 /// pre-training).
 pub fn load_trained(run: &Path) -> Result<(TrainConfig, ResidualFlowSystem, PathBuf), RunError> {
+    load_trained_phase(run, None)
+}
+
+/// As [`load_trained`], with `Some(p)` the best checkpoint of phase `p` itself (0 = the
+/// stereo pre-training), an error naming the file if that phase has none.
+pub fn load_trained_phase(
+    run: &Path,
+    phase: Option<Phase>,
+) -> Result<(TrainConfig, ResidualFlowSystem, PathBuf), RunError> {
     let cfg_path = run.join("config.toml");
     let cfg = TrainConfig::load(&cfg_path).map_err(|e| RunError::Io(e.to_string()))?;
     let mut sys = build_system(&cfg)?;
+    if let Some(p) = phase {
+        if p > 3 {
+            return Err(RunError::Io(format!(
+                "phase {p}: expected 0 (stereo), 1, 2 or 3"
+            )));
+        }
+        let path = best_checkpoint(run, p);
+        if !path.exists() {
+            return Err(RunError::Io(format!(
+                "{}: no checkpoint of phase {p} (train it with `resflow train --phase {p} --run {}`)",
+                path.display(),
+                run.display()
+            )));
+        }
+        load_module(&mut sys, &path).map_err(|e| RunError::Io(e.to_string()))?;
+        sys.use_residual = p >= 2;
+        return Ok((cfg, sys, path));
+    }
     match load_previous(&mut sys, run, 4)? {
-        Some(p) => Ok((cfg, sys, p)),
+        Some(p) => {
+            sys.use_residual = [2, 3].iter().any(|&q| p == best_checkpoint(run, q));
+            Ok((cfg, sys, p))
+        }
         None => Err(RunError::Io(format!(
             "{}: no checkpoint (train it with `resflow train --run {}`)",
             run.display(),
