@@ -293,8 +293,8 @@ fn lines_and_arrows_are_rasterised_and_clipped() {
     draw_arrow(&mut img, (2.0, 5.0), (15.0, 5.0), 4.0, red);
     let px = lit(&img);
     assert!(px.contains(&(2, 5)) && px.contains(&(15, 5)));
-    assert!(px.iter().any(|&(x, y)| x < 15 && x >= 11 && y < 5));
-    assert!(px.iter().any(|&(x, y)| x < 15 && x >= 11 && y > 5));
+    assert!(px.iter().any(|&(x, y)| (11..15).contains(&x) && y < 5));
+    assert!(px.iter().any(|&(x, y)| (11..15).contains(&x) && y > 5));
     assert!(px.iter().all(|&(x, _)| x <= 15));
 }
 

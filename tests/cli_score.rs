@@ -30,7 +30,7 @@ fn gt_flow(seed: usize, noc: bool) -> FlowMap {
             let i = y * W + x;
             f.u[i] = ((x * 7 + y * 3 + seed) % 40) as f32 / 8.0 - 2.0;
             f.v[i] = ((x + 5 * y + seed) % 24) as f32 / 16.0 - 0.5;
-            f.valid[i] = !(noc && x >= 3 * W / 4) && !(x == 0 && y == 0);
+            f.valid[i] = !((noc && x >= 3 * W / 4) || (x == 0 && y == 0));
         }
     }
     f
@@ -271,7 +271,7 @@ fn stereo_scores_known_offsets_and_rejects_bad_files() {
     let m = message(score_stereo_dirs(&pred, &t).unwrap_err());
     assert!(m.contains("000000_10.png") && m.contains("missing"), "{m}");
     // An 8-bit disparity PNG.
-    write_png_u8(&pred.join("000000_10.png"), W, H, 1, &vec![3u8; W * H]).unwrap();
+    write_png_u8(&pred.join("000000_10.png"), W, H, 1, &[3u8; W * H]).unwrap();
     let m = message(score_stereo_dirs(&pred, &t).unwrap_err());
     assert!(m.contains("000000_10.png") && m.contains("8-bit"), "{m}");
 }

@@ -132,7 +132,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         }
         Command::Demo(a) => {
             guard::install_ctrlc_handler();
-            if !(a.minutes > 0.0) {
+            if a.minutes.is_nan() || a.minutes <= 0.0 {
                 return Err(CliError::Usage(format!(
                     "--minutes {}: must be positive",
                     a.minutes

@@ -559,11 +559,14 @@ pub fn run_phase(
                 if let (Some(val), false) = (val, opts.no_validation) {
                     let v = validate(sys, phase, val, cfg)?;
                     let score = if phase == 0 { v.disp_epe } else { v.epe };
-                    bar.println(&format!(
-                        "{label} epoch {epoch}: val EPE {:.3} px (rigid {:.3}), Fl {:.2}%, loss {:.4}{}",
-                        v.epe, v.epe_rigid, v.fl, v.loss,
-                        if phase == 0 { format!(", disparity EPE {:.3} px", v.disp_epe) } else { String::new() }
-                    ));
+                    bar.println(&if phase == 0 {
+                        format!("{label} epoch {epoch}: val disparity EPE {:.3} px", v.disp_epe)
+                    } else {
+                        format!(
+                            "{label} epoch {epoch}: val EPE {:.3} px (rigid {:.3}), Fl {:.2}%, loss {:.4}",
+                            v.epe, v.epe_rigid, v.fl, v.loss
+                        )
+                    });
                     #[derive(Serialize)]
                     struct ValRecord<'a> {
                         phase: Phase,
@@ -613,7 +616,7 @@ pub fn run_phase(
         .enumerate()
         .map(|(i, l)| (i as f64, *l))
         .collect();
-    let _ = crate::vis::plot::line_plot(&[(label.clone(), curve)], &dir.join("loss_curve.png"));
+    let _ = crate::vis::plot::line_plot(&[(label.clone(), curve)], dir.join("loss_curve.png"));
     Ok(PhaseReport {
         phase,
         steps: step,

@@ -890,7 +890,7 @@ fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
         return None;
     }
     let mut pad = [0; 3];
-    for a in 0..3 {
+    for (a, pad_a) in pad.iter_mut().enumerate() {
         let reach = g.dilation[a] * (g.kernel[a] - 1);
         if g.padding[a] > reach
             || conv_out_size(g.input[a], g.kernel[a], 1, g.padding[a], g.dilation[a])
@@ -898,7 +898,7 @@ fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
         {
             return None;
         }
-        pad[a] = reach - g.padding[a];
+        *pad_a = reach - g.padding[a];
     }
     let f = ConvGeom::new(
         g.batch,

@@ -179,6 +179,7 @@ mod tests {
         let c0: Vec<f64> = (0..2).map(|c| -cg[c] * sg[c] / m).collect();
         let cx: Vec<f64> = (0..2).map(|c| -cg[c] * inv[c] * sgx[c] / m).collect();
         let dx = batch_norm_input_grad(&g, &x, dims, &mean, &cg, &c0, &cx);
+        #[allow(clippy::needless_range_loop)] // ch indexes dx's layout, not just mean
         for ch in 0..2 {
             let mut s0 = 0.0;
             let mut s1 = 0.0;
