@@ -9,7 +9,7 @@ use resflow::cli::CliError;
 use resflow::cli::args::{EvalArgs, EvalOdomArgs, InferArgs};
 use resflow::cli::eval_cmd::{
     draw_arrow, draw_line, eval_motion, eval_odom, ground_truth_instance_motions, infer_files,
-    read_calib_any,
+    infer_folder, read_calib_any,
 };
 use resflow::data::image::ImageF32;
 use resflow::data::kitti::{
@@ -76,11 +76,12 @@ fn infer_writes_every_promised_file() {
     let t = tmp.path().join("training");
     let out = tmp.path().join("infer");
     let args = InferArgs {
-        left_t: t.join("image_2/000000_10.png"),
-        right_t: t.join("image_3/000000_10.png"),
-        left_t1: t.join("image_2/000000_11.png"),
-        right_t1: t.join("image_3/000000_11.png"),
-        calib: t.join("calib_cam_to_cam/000000.txt"),
+        left_t: Some(t.join("image_2/000000_10.png")),
+        right_t: Some(t.join("image_3/000000_10.png")),
+        left_t1: Some(t.join("image_2/000000_11.png")),
+        right_t1: Some(t.join("image_3/000000_11.png")),
+        calib: Some(t.join("calib_cam_to_cam/000000.txt")),
+        pairs: None,
         run,
         out: out.clone(),
         dt: 0.1,
@@ -145,16 +146,16 @@ fn infer_writes_every_promised_file() {
 
     // The same with an odometry calib.txt: detected by content, same camera.
     let odo = tmp.path().join("calib.txt");
-    let c = read_cam_to_cam(&args.calib).unwrap();
+    let c = read_cam_to_cam(args.calib.as_ref().unwrap()).unwrap();
     write_odometry_calib(&odo, &c).unwrap();
     assert_eq!(read_calib_any(&odo).unwrap(), c);
-    assert_eq!(read_calib_any(&args.calib).unwrap(), c);
+    assert_eq!(read_calib_any(args.calib.as_ref().unwrap()).unwrap(), c);
     let bad = tmp.path().join("bad.txt");
     std::fs::write(&bad, "K: 1 0 0 0 1 0 0 0 1\n").unwrap();
     let m = message(read_calib_any(&bad).unwrap_err());
     assert!(m.contains("bad.txt") && m.contains("P_rect_02"), "{m}");
     let e = infer_files(&InferArgs {
-        calib: bad,
+        calib: Some(bad),
         ..args.clone()
     })
     .unwrap_err();
@@ -355,37 +356,27 @@ fn infer_then_score_gives_the_numbers_of_eval() {
             .unwrap();
     assert_eq!(report.pairs, 3);
 
-    // 2. infer, pair by pair, gathered into a KITTI prediction folder
-    let t = data.join("training");
-    let infer_pred = tmp.path().join("infer_pred");
-    std::fs::create_dir_all(infer_pred.join("flow")).unwrap();
-    std::fs::create_dir_all(infer_pred.join("disp_0")).unwrap();
-    for i in 0..3 {
-        let out = tmp.path().join(format!("infer_{i}"));
-        let img = |cam: u8, f: u8| t.join(format!("image_{cam}/{i:06}_{f}.png"));
-        infer_files(&InferArgs {
-            left_t: img(2, 10),
-            right_t: img(3, 10),
-            left_t1: img(2, 11),
-            right_t1: img(3, 11),
-            calib: t.join(format!("calib_cam_to_cam/{i:06}.txt")),
+    // 2. infer on the folder: every pair, gathered into KITTI prediction folders
+    let infer_out = tmp.path().join("infer");
+    let reports = infer_folder(
+        &InferArgs {
+            left_t: None,
+            right_t: None,
+            left_t1: None,
+            right_t1: None,
+            calib: None,
+            pairs: Some(data.clone()),
             run: run.clone(),
-            out: out.clone(),
+            out: infer_out.clone(),
             dt: 0.1,
             phase: None,
-        })
-        .unwrap();
-        std::fs::copy(
-            out.join("flow_total.png"),
-            infer_pred.join(format!("flow/{i:06}_10.png")),
-        )
-        .unwrap();
-        std::fs::copy(
-            out.join("disparity.png"),
-            infer_pred.join(format!("disp_0/{i:06}_10.png")),
-        )
-        .unwrap();
-    }
+        },
+        &data,
+    )
+    .unwrap();
+    assert_eq!(reports.len(), 3);
+    assert!(infer_out.join("000002/motion.json").is_file());
+    let infer_pred = infer_out;
 
     // 3. score both folders like the devkit
     let scored_eval =

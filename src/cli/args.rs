@@ -28,7 +28,7 @@ pub enum Command {
     /// Score KITTI-format predictions made by anything (like the KITTI devkit).
     #[command(subcommand)]
     Score(ScoreCommand),
-    /// Run a trained system on one stereo pair sequence (t, t+1).
+    /// Run a trained system on a pair of stereo frames (t, t+1), or on every pair of a folder.
     Infer(InferArgs),
     /// Time the standard workloads (same names as the PyTorch reference's bench.py).
     Bench(BenchArgs),
@@ -39,7 +39,8 @@ pub enum Command {
 /// `resflow synth`.
 #[derive(Args, Debug, Clone)]
 pub struct SynthArgs {
-    /// Output folder (created); gets `kitti2015/` (pairs) and `odometry/` (sequences).
+    /// Output folder (created); gets `training/` (KITTI-2015 layout: the pairs) and
+    /// `sequences/` + `poses/` (KITTI odometry layout: the sequences).
     #[arg(long)]
     pub out: PathBuf,
     /// Number of KITTI-2015-layout pairs.
@@ -216,20 +217,26 @@ pub struct ScoreOdomArgs {
 #[derive(Args, Debug, Clone)]
 pub struct InferArgs {
     /// Left image at t.
-    #[arg(long)]
-    pub left_t: PathBuf,
+    #[arg(long, required_unless_present = "pairs")]
+    pub left_t: Option<PathBuf>,
     /// Right image at t.
-    #[arg(long)]
-    pub right_t: PathBuf,
+    #[arg(long, required_unless_present = "pairs")]
+    pub right_t: Option<PathBuf>,
     /// Left image at t+1.
-    #[arg(long)]
-    pub left_t1: PathBuf,
+    #[arg(long, required_unless_present = "pairs")]
+    pub left_t1: Option<PathBuf>,
     /// Right image at t+1.
-    #[arg(long)]
-    pub right_t1: PathBuf,
+    #[arg(long, required_unless_present = "pairs")]
+    pub right_t1: Option<PathBuf>,
     /// Calibration file (KITTI calib_cam_to_cam or odometry calib.txt).
-    #[arg(long)]
-    pub calib: PathBuf,
+    #[arg(long, required_unless_present = "pairs")]
+    pub calib: Option<PathBuf>,
+    /// Instead of one pair: every pair of a KITTI-2015-layout folder (the folder holding
+    /// `training/`, or that folder). Each pair's outputs go to `OUT/NNNNNN/`, and the total
+    /// flows and disparities are also gathered as `OUT/flow/NNNNNN_10.png` and
+    /// `OUT/disp_0/NNNNNN_10.png`, ready for `resflow score`.
+    #[arg(long, conflicts_with_all = ["left_t", "right_t", "left_t1", "right_t1", "calib"])]
+    pub pairs: Option<PathBuf>,
     /// Trained run folder.
     #[arg(long)]
     pub run: PathBuf,

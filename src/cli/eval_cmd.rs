@@ -165,9 +165,58 @@ pub fn score(c: ScoreCommand) -> Result<(), CliError> {
 /// `resflow infer`: runs the trained system on one pair of stereo frames and writes every
 /// output into `--out` (see [`infer_files`]); prints the camera and object motions.
 pub fn infer(a: &InferArgs) -> Result<(), CliError> {
-    let report = infer_files(a)?;
-    println!("{report}");
+    match &a.pairs {
+        Some(dir) => {
+            let reports = infer_folder(a, dir)?;
+            eprintln!(
+                "{} pairs: outputs in {}/NNNNNN/, KITTI flow and disparity in {}/flow and {}/disp_0",
+                reports.len(),
+                a.out.display(),
+                a.out.display(),
+                a.out.display()
+            );
+        }
+        None => println!("{}", infer_files(a)?),
+    }
     Ok(())
+}
+
+/// `resflow infer --pairs DIR`: [`infer_files`] on every pair of a KITTI-2015-layout folder,
+/// each into `OUT/NNNNNN/`, with `flow_total.png` and `disparity.png` also copied to
+/// `OUT/flow/NNNNNN_10.png` and `OUT/disp_0/NNNNNN_10.png` (the layout `resflow score` reads).
+pub fn infer_folder(a: &InferArgs, dir: &Path) -> Result<Vec<InferReport>, CliError> {
+    let ds = SceneFlowDataset::open(dir).map_err(data_err)?;
+    if ds.indices.is_empty() {
+        return Err(failed(format!(
+            "{}: no pairs (image_2/NNNNNN_10.png)",
+            dir.display()
+        )));
+    }
+    let (flow_dir, disp_dir) = (a.out.join("flow"), a.out.join("disp_0"));
+    for d in [&flow_dir, &disp_dir] {
+        std::fs::create_dir_all(d).map_err(|e| failed(format!("{}: {e}", d.display())))?;
+    }
+    let mut reports = Vec::with_capacity(ds.indices.len());
+    for &i in &ds.indices {
+        let one = InferArgs {
+            left_t: Some(ds.image_path(i, 2, 10)),
+            right_t: Some(ds.image_path(i, 3, 10)),
+            left_t1: Some(ds.image_path(i, 2, 11)),
+            right_t1: Some(ds.image_path(i, 3, 11)),
+            calib: Some(ds.calib_path(i)),
+            pairs: None,
+            out: a.out.join(format!("{i:06}")),
+            ..a.clone()
+        };
+        let report = infer_files(&one)?;
+        for (file, to) in [("flow_total.png", &flow_dir), ("disparity.png", &disp_dir)] {
+            let (src, dst) = (one.out.join(file), to.join(format!("{i:06}_10.png")));
+            std::fs::copy(&src, &dst)
+                .map_err(|e| failed(format!("{} → {}: {e}", src.display(), dst.display())))?;
+        }
+        reports.push(report);
+    }
+    Ok(reports)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1975,14 +2024,19 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
             a.dt
         )));
     }
+    let need = |p: &Option<PathBuf>, flag: &str| {
+        p.clone()
+            .ok_or_else(|| CliError::Usage(format!("infer: --{flag} is required (or --pairs DIR)")))
+    };
+    let left_t = need(&a.left_t, "left-t")?;
     let quad = StereoQuad::load([
-        a.left_t.as_path(),
-        a.right_t.as_path(),
-        a.left_t1.as_path(),
-        a.right_t1.as_path(),
+        left_t.as_path(),
+        need(&a.right_t, "right-t")?.as_path(),
+        need(&a.left_t1, "left-t1")?.as_path(),
+        need(&a.right_t1, "right-t1")?.as_path(),
     ])
     .map_err(data_err)?;
-    let calib = read_calib_any(&a.calib)?;
+    let calib = read_calib_any(&need(&a.calib, "calib")?)?;
     let (cfg, mut sys, _checkpoint) = load_trained_phase(&a.run, a.phase).map_err(run_err)?;
     let depth_source = depth_source_note(&cfg);
     let (w, h) = (cfg.width, cfg.height);
@@ -2006,7 +2060,7 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
         h0,
         ResizeMode::default(),
     )
-    .map_err(|e| eval_err(&a.left_t, e))?;
+    .map_err(|e| eval_err(&left_t, e))?;
     let disp_map = DispMap {
         width: w0,
         height: h0,
@@ -2027,7 +2081,7 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
             h0,
             ResizeMode::default(),
         )
-        .map_err(|e| eval_err(&a.left_t, e))?;
+        .map_err(|e| eval_err(&left_t, e))?;
         Ok(FlowMap {
             width: w0,
             height: h0,
@@ -2077,13 +2131,13 @@ pub fn infer_files(a: &InferArgs) -> Result<InferReport, CliError> {
     let seg_config = SegmentConfig::default();
     let residual = FlowView::dense(w, h, &out.residual[0], &out.residual[1]);
     let seg = segment_residual_flow(&residual, &out.depth_t, &out.calib.k(), &seg_config)
-        .map_err(|e| eval_err(&a.left_t, e))?;
+        .map_err(|e| eval_err(&left_t, e))?;
     let config = MotionConfig {
         frame_interval_s: a.dt,
         ..MotionConfig::default()
     };
     let motions =
-        instance_motions(&out.scene(), &seg.labels, &config).map_err(|e| eval_err(&a.left_t, e))?;
+        instance_motions(&out.scene(), &seg.labels, &config).map_err(|e| eval_err(&left_t, e))?;
     let labels_in = resize_labels(&seg.labels, w, h, w0, h0);
     write_labels_png(&file("segmentation.png"), &labels_in, w0, h0)?;
     files.push(file("segmentation.png"));
