@@ -43,4 +43,8 @@ fn demo_writes_a_report_with_every_phase_evaluated() {
         "flow, residual, depth, mask and panel pictures"
     );
     assert!(out.join("loss_curve_phase3.png").exists());
+    // the run folder can be evaluated and used for inference like any other
+    let (cfg, _, ckpt) = resflow::train::runner::load_trained(&out.join("run")).unwrap();
+    assert!(cfg.use_gt_depth);
+    assert!(ckpt.ends_with("phase3/best.safetensors"), "{}", ckpt.display());
 }

@@ -193,6 +193,10 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
     if gt_depth {
         say("NOTE: the time budget does not allow stereo pre-training: using ground-truth depth.");
     }
+    // the run folder is a normal one: `resflow eval|infer --run DIR/run` work on it
+    std::fs::create_dir_all(&run).map_err(|e| io(&format!("{}: {e}", run.display())))?;
+    super::atomic::atomic_write(&run.join("config.toml"), cfg.to_toml().as_bytes())
+        .map_err(|e| io(&format!("{}: {e}", run.join("config.toml").display())))?;
     let (train, val) = loaders(&cfg, &DataSource::Synthetic, true)?;
     let mut sys = build_system(&cfg)?;
     let stages: Vec<(Phase, f64)> = if gt_depth {
