@@ -46,5 +46,9 @@ fn demo_writes_a_report_with_every_phase_evaluated() {
     // the run folder can be evaluated and used for inference like any other
     let (cfg, _, ckpt) = resflow::train::runner::load_trained(&out.join("run")).unwrap();
     assert!(cfg.use_gt_depth);
-    assert!(ckpt.ends_with("phase3/best.safetensors"), "{}", ckpt.display());
+    assert!(
+        ckpt.ends_with("phase3/best.safetensors"),
+        "{}",
+        ckpt.display()
+    );
 }

@@ -369,8 +369,39 @@ fn plan_tiles(
     }
 }
 
+/// One column buffer per rayon worker for the duration of one kernel call, allocated on a
+/// worker's first task. (rayon's `for_each_init` would allocate and zero one per split job:
+/// dozens of megabytes per call, which profiles showed as a tenth of the stereo network's
+/// time.) Tasks never call back into rayon while holding their buffer.
+struct ScratchPool<T> {
+    bufs: Vec<std::sync::Mutex<Vec<T>>>,
+    len: usize,
+}
+
+impl<T: Element> ScratchPool<T> {
+    fn new(len: usize) -> Self {
+        let n = rayon::current_num_threads().max(1);
+        ScratchPool {
+            bufs: (0..n).map(|_| std::sync::Mutex::new(Vec::new())).collect(),
+            len,
+        }
+    }
+
+    /// Runs `f` with this worker's buffer of `len` elements (contents left by earlier tasks).
+    fn with<R>(&self, f: impl FnOnce(&mut [T]) -> R) -> R {
+        let i = rayon::current_thread_index().unwrap_or(0) % self.bufs.len();
+        let mut b = self.bufs[i]
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if b.len() < self.len {
+            b.resize(self.len, T::zero());
+        }
+        f(&mut b[..self.len])
+    }
+}
+
 /// Runs `task(i, scratch, par_gemm)` for `i < tasks`, each task with a column buffer of
-/// `scratch_len` elements that it owns for its duration.
+/// `scratch_len` elements that it owns for its duration (its contents are unspecified).
 fn run_tasks<T: Element>(
     tasks: usize,
     scratch_len: usize,
@@ -378,9 +409,12 @@ fn run_tasks<T: Element>(
     task: impl Fn(usize, &mut [T], bool) + Sync,
 ) {
     match mode {
-        Mode::Tasks => (0..tasks)
-            .into_par_iter()
-            .for_each_init(|| vec![T::zero(); scratch_len], |s, i| task(i, s, false)),
+        Mode::Tasks => {
+            let pool = ScratchPool::<T>::new(scratch_len);
+            (0..tasks)
+                .into_par_iter()
+                .for_each(|i| pool.with(|s| task(i, s, false)))
+        }
         Mode::Serial { par_gemm } => {
             let mut s = vec![T::zero(); scratch_len];
             for i in 0..tasks {
@@ -870,9 +904,12 @@ pub fn conv_backward_input<T: Element>(
         }
     };
     match mode {
-        Mode::Tasks => chunks
-            .par_iter_mut()
-            .for_each_init(|| vec![T::zero(); scratch], |s, c| work(c, s, false)),
+        Mode::Tasks => {
+            let pool = ScratchPool::<T>::new(scratch);
+            chunks
+                .par_iter_mut()
+                .for_each(|c| pool.with(|s| work(c, s, false)))
+        }
         Mode::Serial { par_gemm } => {
             let mut s = vec![T::zero(); scratch];
             for c in chunks.iter_mut() {
