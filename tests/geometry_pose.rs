@@ -10,51 +10,11 @@ use resflow::geometry::{
     pose_vec_to_isometry, pose_vec_to_mat, pose_vecs_to_isometries,
 };
 use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
-use serde_json::Value;
 
 // ----- fixture helpers -------------------------------------------------------------------
 
-fn fixture_case(file: &str, name: &str) -> Value {
-    let path = format!("{}/tests/fixtures/torch/{file}", env!("CARGO_MANIFEST_DIR"));
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    v["cases"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|c| c["name"] == name)
-        .unwrap_or_else(|| panic!("{file}: no case {name}"))
-        .clone()
-}
-
-fn values(t: &Value) -> Vec<f64> {
-    t["data"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
-}
-
-/// The f32 tensor of a fixture entry (decimals parsed as f64, then cast to f32 exactly).
-fn t32(t: &Value) -> Tensor<f32> {
-    let shape: Vec<usize> = t["shape"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_u64().unwrap() as usize)
-        .collect();
-    Tensor::from_f64s(&values(t), &shape)
-}
-
-fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
-    assert_eq!(got.len(), want.len(), "{what}: length");
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        assert!(
-            (g - w).abs() <= atol + rtol * w.abs(),
-            "{what}[{i}]: got {g}, want {w} (rtol {rtol}, atol {atol})"
-        );
-    }
-}
+mod tensor_common;
+use tensor_common::{allclose as assert_close, data_of as values, fixture_case, t32};
 
 // ----- gradients -------------------------------------------------------------------------
 

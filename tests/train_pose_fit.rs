@@ -106,4 +106,3 @@ fn minimising_the_rigid_warping_loss_over_the_pose_recovers_the_true_camera_moti
         "rotation error {err_r} rad: {p:?} vs {truth:?}"
     );
 }
-

@@ -135,3 +135,38 @@ pub fn values(n: usize, seed: u64) -> Vec<f64> {
         })
         .collect()
 }
+
+/// The case `name` of the fixture `file` (an owned copy).
+pub fn fixture_case(file: &str, name: &str) -> Value {
+    case(&fixture(file), name).clone()
+}
+
+/// The `data` of a `{"shape", "data"}` fixture entry.
+pub fn data_of(t: &Value) -> Vec<f64> {
+    t["data"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
+}
+
+/// The f32 tensor of a fixture entry (decimals parsed as f64, then cast to f32 exactly).
+pub fn t32(t: &Value) -> Tensor<f32> {
+    tensor::<f32>(t)
+}
+
+/// NumPy's `allclose`: every `|got − want| ≤ atol + rtol·|want|`; prints the worst fraction
+/// of the tolerance used.
+pub fn allclose(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = 0.0f64;
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= atol + rtol * w.abs(),
+            "{what}[{i}]: got {g}, want {w} (rtol {rtol}, atol {atol})"
+        );
+        worst = worst.max((g - w).abs() / (atol + rtol * w.abs()));
+    }
+    eprintln!("{what}: worst error {worst:.3} of tolerance");
+}
