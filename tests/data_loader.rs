@@ -356,3 +356,78 @@ fn loader_reports_bad_files_as_errors() {
         Err(DataError::Config(_))
     ));
 }
+
+/// The ground-truth camera motion of every augmented sample (flip, reversal, both) agrees
+/// with that sample's own ground-truth disparity and flow: the rigid flow it implies,
+/// `π(K·(T·D·K⁻¹p̃)) − p`, matches the true flow on most pixels (all but the moving cars and
+/// the far, depth-clamped sky). A wrong conjugation by the baseline or mirror would not.
+#[test]
+fn augmented_ground_truth_pose_agrees_with_the_samples_depth_and_flow() {
+    // a turning rig, so that the mirror's sign flips of tx, ry, rz show in the flow (the
+    // conjugation by the baseline changes the flow by ~b·angle, too little to test here)
+    let ds = Dataset::open(&[Source::Synthetic {
+        cache: false,
+        config: SynthConfig {
+            width: 96,
+            height: 32,
+            seed: 4,
+            max_rotation: 0.19,
+            ..SynthConfig::default()
+        },
+        pairs: 6,
+    }])
+    .unwrap();
+    let l = Loader::new(
+        ds,
+        LoaderConfig {
+            width: 96,
+            height: 32,
+            batch_size: 2,
+            with_gt: true,
+            ..LoaderConfig::default()
+        },
+    )
+    .unwrap();
+    for (flip, reverse) in [(false, false), (true, false), (false, true), (true, true)] {
+        let a = Augment {
+            flip,
+            reverse,
+            ..Augment::NONE
+        };
+        let s = l.load_with(3, &a).unwrap();
+        let t = s.pose.expect("the generator gives the camera motion");
+        let (d, f, c) = (s.disp.as_ref().unwrap(), s.flow.as_ref().unwrap(), s.calib);
+        let (w, h) = (d.width, d.height);
+        let (mut close, mut n) = (0usize, 0usize);
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if !(d.valid[i] && f.valid[i]) || d.disp[i] < 0.5 {
+                    continue;
+                }
+                let z = c.fx * c.baseline / d.disp[i] as f64;
+                let p = nalgebra::Vector4::new(
+                    (x as f64 - c.cx) / c.fx * z,
+                    (y as f64 - c.cy) / c.fy * z,
+                    z,
+                    1.0,
+                );
+                let q = t * p;
+                let (u, v) = (
+                    c.fx * q.x / q.z + c.cx - x as f64,
+                    c.fy * q.y / q.z + c.cy - y as f64,
+                );
+                n += 1;
+                if (u - f.u[i] as f64).hypot(v - f.v[i] as f64) < 0.5 {
+                    close += 1;
+                }
+            }
+        }
+        let frac = close as f64 / n as f64;
+        assert!(
+            n > w * h / 3 && frac > 0.8,
+            "flip {flip} reverse {reverse}: rigid flow of the GT pose matches the GT flow on {:.1}% of {n} pixels",
+            100.0 * frac
+        );
+    }
+}

@@ -218,3 +218,24 @@ fn a_nan_in_the_input_stops_the_run_naming_the_step_and_keeps_the_last_checkpoin
 
 #[allow(dead_code)]
 fn _uses(_: &Path, _: &ResidualFlowSystem, _: &Tensor<f32>) {}
+
+/// Validation reports the camera-motion error against the generator's true motion: an
+/// untrained PoseNet predicts almost no motion, so its translation error is about the rig's
+/// speed (0.6–1.3 m per frame by default). (That training lowers it is shown by the demo's
+/// and `cpu-small`'s figures; at this test's 64×32 a few hundred steps are not enough.)
+#[test]
+fn validation_reports_the_camera_motion_error() {
+    let mut cfg = tiny_config();
+    cfg.flip = false;
+    cfg.time_reversal = false;
+    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    let v = resflow::train::phases::validate(&mut sys, 1, &val, &cfg).unwrap();
+    let t = v.pose_t_err.expect("the generator gives the true motion");
+    assert!((0.4..1.5).contains(&t), "untrained: {t} m per frame");
+    let r = v.pose_r_err_deg.unwrap();
+    assert!(r.is_finite() && r >= 0.0, "rotation error {r}");
+    // stereo pre-training has no camera motion to score
+    let v0 = resflow::train::phases::validate(&mut sys, 0, &val, &cfg).unwrap();
+    assert!(v0.pose_t_err.is_none());
+}

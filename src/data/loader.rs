@@ -24,6 +24,7 @@ use std::sync::mpsc::{Receiver, sync_channel};
 use std::sync::{Arc, OnceLock};
 use std::thread::JoinHandle;
 
+use nalgebra::Matrix4;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -319,6 +320,7 @@ fn synth_raw(config: &SynthConfig, index: u64) -> Result<RawSample> {
             [Some(l0.flow_occ), Some(l1.flow_occ)],
             [Some(r0.flow_occ), Some(r1.flow_occ)],
         ],
+        pose: Some(p.pose_t_to_t1),
     })
 }
 
@@ -335,6 +337,9 @@ pub struct RawSample {
     pub disp: [[Option<DispMap>; 2]; 2],
     /// Flow ground truth `[eye][time]` (to the other time), where available.
     pub flow: [[Option<FlowMap>; 2]; 2],
+    /// Ground-truth camera motion `[R|T]_{t,t+1}` of the left camera (maps left-camera-t
+    /// points to left-camera-(t+1) points), where the source has it (the generator).
+    pub pose: Option<Matrix4<f64>>,
 }
 
 impl RawSample {
@@ -344,8 +349,30 @@ impl RawSample {
             calib,
             disp: [[None, None], [None, None]],
             flow: [[None, None], [None, None]],
+            pose: None,
         }
     }
+}
+
+/// The camera motion `[R|T]_{t,t+1}` of the sample's left camera after augmentation `a`,
+/// from the original left camera's `pose` and the baseline `b` (metres). A flip makes the
+/// old right camera the new left one, mirrored: with `B` the change of coordinates from the
+/// left camera to the right one (`x_R = x_L − b`) and `S = diag(−1, 1, 1, 1)` the mirror,
+/// the motion becomes `S·B·T·B⁻¹·S`; a time reversal inverts it.
+pub fn augmented_pose(pose: &Matrix4<f64>, baseline: f64, a: &Augment) -> Matrix4<f64> {
+    let mut t = *pose;
+    if a.flip {
+        let mut bm = Matrix4::identity();
+        bm[(0, 3)] = -baseline;
+        let mut bi = Matrix4::identity();
+        bi[(0, 3)] = baseline;
+        let s = Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, 1.0, 1.0, 1.0));
+        t = s * bm * t * bi * s;
+    }
+    if a.reverse {
+        t = t.try_inverse().expect("a rigid transform is invertible");
+    }
+    t
 }
 
 /// Photometric jitter ranges, applied identically to the four images of a sample.
@@ -486,6 +513,9 @@ pub struct Sample {
     pub disp_t1: Option<DispMap>,
     /// Ground-truth flow `left_t → left_t1`, if requested and available.
     pub flow: Option<FlowMap>,
+    /// Ground-truth camera motion `[R|T]_{t,t+1}` of this sample's left camera (after the
+    /// augmentation, [`augmented_pose`]), where the source has it.
+    pub pose: Option<Matrix4<f64>>,
     /// Provenance.
     pub meta: SampleMeta,
 }
@@ -607,6 +637,10 @@ pub fn augment_and_resize(
         .as_ref()
         .map(|f| resize_flow(f, w, h, a.flip));
     let [left_t, right_t, left_t1, right_t1] = imgs;
+    let pose = raw
+        .pose
+        .as_ref()
+        .map(|p| augmented_pose(p, raw.calib.baseline, a));
     Sample {
         left_t,
         right_t,
@@ -616,6 +650,7 @@ pub fn augment_and_resize(
         disp,
         disp_t1,
         flow,
+        pose,
         meta: SampleMeta {
             item: usize::MAX,
             group: String::new(),
@@ -654,6 +689,9 @@ pub struct Batch {
     pub disp_t1: Option<Vec<f32>>,
     /// Its validity, `B×1×H×W` of 0/1, when requested.
     pub disp_t1_valid: Option<Vec<f32>>,
+    /// Ground-truth camera motions `[R|T]_{t,t+1}`, one per sample, when every sample has
+    /// one.
+    pub pose: Option<Vec<Matrix4<f64>>>,
     /// Ground-truth flow `left_t → left_t1`, `B×2×H×W` (0 where invalid), when requested.
     pub flow: Option<Vec<f32>>,
     /// Its validity, `B×1×H×W` of 0/1, when requested.
@@ -753,6 +791,7 @@ impl Batch {
             disp_t1_valid,
             flow,
             flow_valid,
+            pose: samples.iter().map(|s| s.pose).collect(),
             meta: samples.iter().map(|s| s.meta.clone()).collect(),
         }
     }

@@ -94,6 +94,11 @@ pub struct Validation {
     pub loss: f64,
     /// Disparity EPE of the stereo network against ground truth, px (phase 0).
     pub disp_epe: f64,
+    /// Camera motion error, mean over samples of `‖T_pred − T_gt‖` in metres per frame,
+    /// where the source has ground-truth motion (phases 1–3; `None` otherwise).
+    pub pose_t_err: Option<f64>,
+    /// Mean rotation error `angle(R_gtᵀ·R_pred)` in degrees per frame, as `pose_t_err`.
+    pub pose_r_err_deg: Option<f64>,
 }
 
 /// One JSONL record per step.
@@ -287,6 +292,7 @@ pub fn validate(
     let mut acc = FlowAccumulator::new("val flow", FlowEvalConfig::default());
     let mut acc_rig = FlowAccumulator::new("val rigid flow", FlowEvalConfig::default());
     let (mut loss_sum, mut n_batches, mut disp_err, mut disp_n) = (0.0, 0usize, 0.0, 0usize);
+    let (mut pose_t_sum, mut pose_r_sum, mut pose_n) = (0.0, 0.0, 0usize);
     let lc = loss_config(cfg, phase.max(1));
     let photo = photometric(cfg);
     for bi in 0..val.batches_per_epoch() {
@@ -324,6 +330,15 @@ pub fn validate(
         });
         loss_sum += l;
         n_batches += 1;
+        if let Some(gt) = &b.pose {
+            let est = crate::geometry::pose_vecs_to_isometries(&pred.pose);
+            for (e, g) in est.iter().zip(gt) {
+                let g = crate::geometry::matrix4_to_isometry(g);
+                pose_t_sum += (e.translation.vector - g.translation.vector).norm();
+                pose_r_sum += (g.rotation.inverse() * e.rotation).angle().to_degrees();
+                pose_n += 1;
+            }
+        }
         if let (Some(gt), Some(valid)) = (&b.flow, &b.flow_valid) {
             let n = h * w;
             for i in 0..b.batch_size {
@@ -375,6 +390,8 @@ pub fn validate(
         } else {
             0.0
         },
+        pose_t_err: (pose_n > 0).then(|| pose_t_sum / pose_n as f64),
+        pose_r_err_deg: (pose_n > 0).then(|| pose_r_sum / pose_n as f64),
     })
 }
 
@@ -563,8 +580,15 @@ pub fn run_phase(
                         format!("{label} epoch {epoch}: val disparity EPE {:.3} px", v.disp_epe)
                     } else {
                         format!(
-                            "{label} epoch {epoch}: val EPE {:.3} px (rigid {:.3}), Fl {:.2}%, loss {:.4}",
-                            v.epe, v.epe_rigid, v.fl, v.loss
+                            "{label} epoch {epoch}: val EPE {:.3} px (rigid {:.3}), Fl {:.2}%, loss {:.4}{}",
+                            v.epe,
+                            v.epe_rigid,
+                            v.fl,
+                            v.loss,
+                            match (v.pose_t_err, v.pose_r_err_deg) {
+                                (Some(t), Some(r)) => format!(", pose error {t:.3} m {r:.3}°"),
+                                _ => String::new(),
+                            }
                         )
                     });
                     #[derive(Serialize)]
