@@ -273,6 +273,18 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
             .unwrap_or(0)
     );
     md += &table;
+    md += &format!(
+        "\nSettings chosen for a CPU budget (the `demo` preset; the `paper` preset has the \
+         paper's): PoseNet output ×{} (paper ×0.01), {} loss scales (paper 4), time reversal \
+         {}, each stage trained until its share of {:.1} minutes. After phase 1 the flow is the \
+         rigid flow (ResFlowNet is not trained yet). The run folder `run/` works with \
+         `resflow eval … --run {}` and `resflow infer`.\n",
+        cfg.posenet_output_scale,
+        cfg.num_scales,
+        if cfg.time_reversal { "on" } else { "off" },
+        opts.minutes,
+        run.display()
+    );
     md += "\nPictures: `pictures/` (image, depth, rigid, residual and total flow, and M^tot over the image in red where it rejects). Loss curves: `loss_curve_*.png`.\n";
     super::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes()).map_err(|e| io(&e))?;
     let report = DemoReport {
