@@ -91,10 +91,10 @@ use crate::eval::{
     DispAccumulator, DispEvalConfig, DispMetrics, DispView, EvalError, FlowAccumulator,
     FlowEvalConfig, FlowMetrics, FlowView, ImageErrors, InstanceMotion, KittiOdometryConfig,
     KittiOdometryMetrics, MotionConfig, MotionError, MotionEstimate, MotionScene, PrecisionRecall,
-    RansacConfig, RelativePoseErrors, ResizeMode, SegmentConfig, SnippetAte, SnippetAteConfig,
-    TrajectoryAte, chain_relative_poses, instance_motions, kitti_odometry_metrics, motion_error,
-    precision_recall, ransac_motion, relative_pose_errors, relative_poses, resize_disparity,
-    resize_flow, segment_residual_flow, snippet_ate, trajectory_ate,
+    RelativePoseErrors, ResizeMode, SegmentConfig, SnippetAte, SnippetAteConfig, TrajectoryAte,
+    chain_relative_poses, instance_motions, kitti_odometry_metrics, motion_error, precision_recall,
+    relative_pose_errors, relative_poses, resize_disparity, resize_flow, segment_residual_flow,
+    snippet_ate, trajectory_ate,
 };
 use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth, pose_vec_to_isometry};
 use crate::losses::{LossConfig, Photometric};
@@ -1508,31 +1508,6 @@ pub fn resize_ids_nearest(map: &ObjMap, w: usize, h: usize) -> Vec<u32> {
     out
 }
 
-fn ransac_estimate(
-    id: u32,
-    pixels: usize,
-    vectors: &[Vector3<f64>],
-    config: &MotionConfig,
-) -> Result<InstanceMotion, EvalError> {
-    let mut m = InstanceMotion {
-        id,
-        pixels,
-        vectors: vectors.len(),
-        inliers: 0,
-        estimate: None,
-    };
-    if !vectors.is_empty() && vectors.len() >= config.min_vectors {
-        let ransac = RansacConfig {
-            seed: config.ransac.seed.wrapping_add(u64::from(id)),
-            ..config.ransac
-        };
-        let r = ransac_motion(vectors, &ransac)?;
-        m.inliers = r.inliers;
-        m.estimate = Some(MotionEstimate::new(&r.motion, config.frame_interval_s));
-    }
-    Ok(m)
-}
-
 /// The 3D motion of every `obj_map` instance of a KITTI-2015 sample from ground truth:
 /// D_t from `disp_occ_0`, the t+1 depth of each pixel's point from `disp_occ_1`, the flow
 /// `flow_occ` and the camera motion `pose` = [R|T]_{t,t+1}:
@@ -1589,7 +1564,7 @@ pub fn ground_truth_instance_motions(
     groups
         .into_iter()
         .map(|(id, (pixels, vectors))| {
-            ransac_estimate(id, pixels, &vectors, config)
+            crate::eval::motion::estimate_instance(id, pixels, &vectors, config)
                 .map_err(|e| failed(format!("pair {:06}, object {id}: {e}", sample.index)))
         })
         .collect()

@@ -385,7 +385,9 @@ pub fn instance_motions(
         .collect()
 }
 
-fn estimate_instance(
+/// One instance's motion from its 3D motion vectors: RANSAC (seeded by `config.ransac.seed`
+/// plus the id) when it has at least `config.min_vectors`, else no estimate.
+pub fn estimate_instance(
     id: u32,
     pixels: usize,
     vectors: &[Vector3<f64>],
