@@ -52,37 +52,36 @@ pub struct PhaseProgress {
 impl PhaseProgress {
     /// A bar of `total` steps labelled `label` (e.g. "phase 2").
     pub fn new(label: &str, total: usize, quiet: bool) -> Self {
-        let bar = if quiet {
-            ProgressBar::hidden()
-        } else {
-            ProgressBar::new(total as u64)
-        };
-        bar.set_style(
-            ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} {msg} (ETA {eta})")
-                .expect("valid template")
-                .progress_chars("=> "),
-        );
-        bar.set_prefix(label.to_string());
-        PhaseProgress {
-            bar,
-            start: Instant::now(),
-            images: 0,
-            steps: 0,
-            timed: None,
+        Self::build(
+            label,
+            total as u64,
+            "{prefix:>8} [{bar:30}] {pos}/{len} {msg} (ETA {eta})",
+            None,
             quiet,
-        }
+        )
     }
 
     /// A bar for a phase that runs until a deadline `seconds` from now (the demo's budget):
-    /// it fills with elapsed time, and shows the step count, losses and images/s.
+    /// it fills with elapsed time (tenths of a second), and shows the step count, losses and
+    /// images/s.
     pub fn until(label: &str, seconds: f64, quiet: bool) -> Self {
+        Self::build(
+            label,
+            (seconds.max(0.0) * 10.0).ceil() as u64,
+            "{prefix:>8} [{bar:30}] {elapsed}/{duration} {msg}",
+            Some(seconds),
+            quiet,
+        )
+    }
+
+    fn build(label: &str, len: u64, template: &str, timed: Option<f64>, quiet: bool) -> Self {
         let bar = if quiet {
             ProgressBar::hidden()
         } else {
-            ProgressBar::new((seconds.max(0.0) * 10.0).ceil() as u64)
+            ProgressBar::new(len)
         };
         bar.set_style(
-            ProgressStyle::with_template("{prefix:>8} [{bar:30}] {elapsed}/{duration} {msg}")
+            ProgressStyle::with_template(template)
                 .expect("valid template")
                 .progress_chars("=> "),
         );
@@ -92,7 +91,7 @@ impl PhaseProgress {
             start: Instant::now(),
             images: 0,
             steps: 0,
-            timed: Some(seconds),
+            timed,
             quiet,
         }
     }
