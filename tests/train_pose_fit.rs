@@ -11,9 +11,20 @@ use resflow::geometry::camera::{DEFAULT_MAX_DEPTH, disparity_to_depth};
 use resflow::geometry::pose::isometry_to_pose_vec;
 use resflow::geometry::pose::matrix4_to_isometry;
 use resflow::losses::{DepthAwareSmoothness, FramePair, multi_scale_loss};
+use resflow::nn::optim::{Adam, AdamConfig, Optimizer};
+use resflow::nn::{Module, Visitor};
 use resflow::tensor::Tensor;
 use resflow::train::TrainConfig;
 use resflow::train::phases::{loss_config, photometric};
+
+/// The pose vector as the one parameter of a module, so the crate's optimizer can train it.
+struct PoseParam(Tensor<f64>);
+
+impl Module<f64> for PoseParam {
+    fn visit(&mut self, prefix: &str, v: &mut dyn Visitor<f64>) {
+        v.param(&format!("{prefix}pose"), &mut self.0);
+    }
+}
 
 fn image(v: &resflow::data::image::ImageF32) -> Tensor<f64> {
     Tensor::from_vec(
@@ -57,21 +68,22 @@ fn minimising_the_rigid_warping_loss_over_the_pose_recovers_the_true_camera_moti
     let cfg = TrainConfig::demo();
     let lc = loss_config(&cfg, 1);
     let photo = photometric(&cfg);
-    // Adam on the 6 numbers, from zero motion
-    let mut p = [0.0f64; 6];
-    let (mut m, mut v) = ([0.0f64; 6], [0.0f64; 6]);
-    let (b1, b2) = (0.9, 0.999);
+    // the crate's Adam on the 6 numbers, from zero motion
+    let mut pose = PoseParam(Tensor::from_vec(vec![0.0; 6], &[1, 6]).requires_grad());
+    let mut adam = Adam::<f64>::new(AdamConfig::new(0.02));
     let mut first = None;
     let mut last = 0.0;
     for step in 1..=400 {
-        let lr = if step <= 250 { 0.02 } else { 0.002 };
-        let pose = Tensor::from_vec(p.to_vec(), &[1, 6]).requires_grad();
+        if step == 251 {
+            adam.set_lr(0.002);
+        }
+        adam.zero_grad(&mut pose);
         let fp = FramePair {
             tgt: &tgt,
             src: &src,
             depth_t: &dt,
             depth_s: &ds,
-            pose: &pose,
+            pose: &pose.0,
             k: &k,
         };
         let out = multi_scale_loss(&fp, None, None, &lc, &photo, &DepthAwareSmoothness);
@@ -79,15 +91,9 @@ fn minimising_the_rigid_warping_loss_over_the_pose_recovers_the_true_camera_moti
         first.get_or_insert(l);
         last = l;
         out.loss.backward();
-        let g = pose.grad().expect("pose gradient").to_vec();
-        for i in 0..6 {
-            m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-            v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-            let mh = m[i] / (1.0 - b1.powi(step));
-            let vh = v[i] / (1.0 - b2.powi(step));
-            p[i] -= lr * mh / (vh.sqrt() + 1e-8);
-        }
+        adam.step(&mut pose);
     }
+    let p = pose.0.to_vec();
     let first = first.unwrap();
     let err_t =
         ((p[0] - truth[0]).powi(2) + (p[1] - truth[1]).powi(2) + (p[2] - truth[2]).powi(2)).sqrt();
