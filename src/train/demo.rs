@@ -18,11 +18,10 @@ use serde::Serialize;
 use super::config::TrainConfig;
 use super::evaluate::{EvalReport, PairOutput, evaluate_kitti2015, flow_map};
 use super::guard::RunError;
-use super::phases::{Phase, RunOptions, best_checkpoint, run_phase};
-use super::runner::{DataSource, build_system, load_previous, loaders};
+use super::phases::{Phase, RunOptions, run_phase};
+use super::runner::{DataSource, build_system, load_phase_checkpoint, load_previous, loaders};
 use crate::data::synth::{SynthConfig, generate};
 use crate::geometry::validity_mask;
-use crate::nn::load_module;
 use crate::vis;
 
 /// Settings of the demo.
@@ -226,9 +225,8 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
             r.steps, r.seconds, r.first_loss, r.last_loss
         ));
         let eval = if phase > 0 {
-            load_module(&mut sys, best_checkpoint(&run, phase)).map_err(|e| io(&e))?;
             // after phase 1 the flow is the rigid flow: ResFlowNet is not trained yet
-            sys.use_residual = phase >= 2;
+            load_phase_checkpoint(&mut sys, &run, phase)?;
             let (e, outs) = evaluate_kitti2015(&mut sys, &eval_root, &cfg, None, 2)?;
             pictures(&opts.out.join("pictures"), &outs, &format!("phase{phase}"))?;
             last_outs = outs;

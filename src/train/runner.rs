@@ -120,6 +120,19 @@ pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
     Ok(ResidualFlowSystem::new(&sc, cfg.seed))
 }
 
+/// Loads phase `phase`'s best checkpoint into `sys` and sets `sys.use_residual` to what
+/// those weights support: the residual flow only once ResFlowNet has been trained (phase ≥ 2).
+pub fn load_phase_checkpoint(
+    sys: &mut ResidualFlowSystem,
+    run: &Path,
+    phase: Phase,
+) -> Result<PathBuf, RunError> {
+    let path = best_checkpoint(run, phase);
+    load_module(sys, &path).map_err(|e| RunError::Io(e.to_string()))?;
+    sys.use_residual = phase >= 2;
+    Ok(path)
+}
+
 /// Loads the weights of the checkpoint a phase starts from: for phase `p`, the best
 /// checkpoint of the latest earlier phase that has one (the stereo pre-training for phase 1).
 pub fn load_previous(
@@ -128,10 +141,8 @@ pub fn load_previous(
     phase: Phase,
 ) -> Result<Option<PathBuf>, RunError> {
     for prev in (0..phase).rev() {
-        let p = best_checkpoint(run, prev);
-        if p.exists() {
-            load_module(sys, &p).map_err(|e| RunError::Io(e.to_string()))?;
-            return Ok(Some(p));
+        if best_checkpoint(run, prev).exists() {
+            return load_phase_checkpoint(sys, run, prev).map(Some);
         }
     }
     Ok(None)
@@ -206,15 +217,11 @@ pub fn load_trained_phase(
                 run.display()
             )));
         }
-        load_module(&mut sys, &path).map_err(|e| RunError::Io(e.to_string()))?;
-        sys.use_residual = p >= 2;
+        let path = load_phase_checkpoint(&mut sys, run, p)?;
         return Ok((cfg, sys, path));
     }
     match load_previous(&mut sys, run, 4)? {
-        Some(p) => {
-            sys.use_residual = [2, 3].iter().any(|&q| p == best_checkpoint(run, q));
-            Ok((cfg, sys, p))
-        }
+        Some(p) => Ok((cfg, sys, p)),
         None => Err(RunError::Io(format!(
             "{}: no checkpoint (train it with `resflow train --run {}`)",
             run.display(),
