@@ -14,6 +14,9 @@ use serde_json::Value;
 
 // ----- fixture helpers -------------------------------------------------------------------
 
+mod tensor_common;
+use tensor_common::{allclose as assert_close, data_of as values};
+
 fn fixture() -> Value {
     let path = format!(
         "{}/tests/fixtures/torch/phase3_loss.json",
@@ -21,15 +24,6 @@ fn fixture() -> Value {
     );
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     v["cases"][0].clone()
-}
-
-fn values(t: &Value) -> Vec<f64> {
-    t["data"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
 }
 
 fn tensor<T: Element>(t: &Value) -> Tensor<T> {
@@ -42,20 +36,6 @@ fn tensor<T: Element>(t: &Value) -> Tensor<T> {
     // inputs are exact f32 decimals: cast through f32 so f64 runs see the same values
     let v: Vec<f64> = values(t).iter().map(|&x| x as f32 as f64).collect();
     Tensor::from_f64s(&v, &shape)
-}
-
-fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64, atol: f64) {
-    assert_eq!(got.len(), want.len(), "{what}: length");
-    let mut worst = 0.0f64;
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        let e = (g - w).abs() / (atol + rtol * w.abs());
-        assert!(
-            e <= 1.0,
-            "{what}[{i}]: got {g}, want {w} (rtol {rtol}, atol {atol})"
-        );
-        worst = worst.max(e);
-    }
-    eprintln!("{what}: worst error {worst:.3} of tolerance (rtol {rtol}, atol {atol})");
 }
 
 /// The fixture's inputs in element type `T`.
