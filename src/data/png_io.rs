@@ -106,11 +106,10 @@ fn colour_type(channels: usize, sixteen: bool) -> Option<ExtendedColorType> {
 }
 
 fn encode(path: &Path, bytes: &[u8], w: usize, h: usize, ct: ExtendedColorType) -> Result<()> {
-    if let Some(parent) = path.parent() {
-        if !parent.as_os_str().is_empty() {
-            std::fs::create_dir_all(parent)
-                .map_err(|e| DataError::io(parent, "output folder", e))?;
-        }
+    if let Some(parent) = path.parent()
+        && !parent.as_os_str().is_empty()
+    {
+        std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, "output folder", e))?;
     }
     let file = File::create(path).map_err(|e| DataError::io(path, "output file", e))?;
     let mut out = BufWriter::new(file);

@@ -170,7 +170,7 @@ impl PsmNetConfig {
             "PsmNetConfig: need at least one hourglass"
         );
         assert!(
-            self.maxdisp % 16 == 0,
+            self.maxdisp.is_multiple_of(16),
             "PsmNetConfig: maxdisp must be a multiple of 16, got {}",
             self.maxdisp
         );

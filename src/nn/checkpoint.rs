@@ -306,12 +306,11 @@ pub fn read_safetensors<T: Element>(
     }
     let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(fmt)?;
     let mut m = BTreeMap::new();
-    if let Some(h) = meta.metadata() {
-        if let Some(js) = h.get(METADATA_KEY) {
-            if let Ok(obj) = serde_json::from_str::<BTreeMap<String, String>>(js) {
-                m = obj;
-            }
-        }
+    if let Some(h) = meta.metadata()
+        && let Some(js) = h.get(METADATA_KEY)
+        && let Ok(obj) = serde_json::from_str::<BTreeMap<String, String>>(js)
+    {
+        m = obj;
     }
     Ok((out, m))
 }

@@ -330,11 +330,10 @@ pub fn write_cam_to_cam(path: impl AsRef<Path>, calib: &Calib, size: (usize, usi
 
 /// Writes `text` to `path`, creating parent folders.
 pub(crate) fn write_text(path: &Path, text: &str) -> Result<()> {
-    if let Some(parent) = path.parent() {
-        if !parent.as_os_str().is_empty() {
-            std::fs::create_dir_all(parent)
-                .map_err(|e| DataError::io(parent, "output folder", e))?;
-        }
+    if let Some(parent) = path.parent()
+        && !parent.as_os_str().is_empty()
+    {
+        std::fs::create_dir_all(parent).map_err(|e| DataError::io(parent, "output folder", e))?;
     }
     std::fs::write(path, text).map_err(|e| DataError::io(path, "output file", e))
 }

@@ -115,10 +115,10 @@ pub(crate) fn list_dirs(
         if !path.is_dir() {
             continue;
         }
-        if let Some(name) = entry.file_name().to_str() {
-            if keep(name) {
-                out.push((name.to_string(), path));
-            }
+        if let Some(name) = entry.file_name().to_str()
+            && keep(name)
+        {
+            out.push((name.to_string(), path));
         }
     }
     out.sort();
