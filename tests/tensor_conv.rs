@@ -11,6 +11,7 @@ use resflow::tensor::kernels::conv::{
     ConvGeom, ConvOptions, bias_backward, col2im, conv_backward_input, conv_backward_weight,
     conv_forward, conv_transpose_forward, im2col,
 };
+use resflow::tensor::kernels::direct_conv;
 
 // ---------------------------------------------------------------------------------------------
 // naive references (f64)
@@ -319,17 +320,23 @@ fn geom() -> impl Strategy<Value = ConvGeom> {
 fn opts() -> impl Strategy<Value = ConvOptions> {
     prop_oneof![
         Just(ConvOptions::default()),
-        (1usize..6, 1usize..14, any::<bool>()).prop_map(|(min, max, parallel)| ConvOptions {
-            scratch_bytes: 1,
-            min_tile_cols: min,
-            max_tile_cols: max,
-            parallel
-        }),
-        (1usize..4096, any::<bool>()).prop_map(|(bytes, parallel)| ConvOptions {
-            scratch_bytes: bytes,
-            min_tile_cols: 1,
-            max_tile_cols: usize::MAX,
-            parallel
+        (1usize..6, 1usize..14, any::<bool>(), any::<bool>()).prop_map(
+            |(min, max, parallel, direct)| ConvOptions {
+                scratch_bytes: 1,
+                min_tile_cols: min,
+                max_tile_cols: max,
+                parallel,
+                direct,
+            }
+        ),
+        (1usize..4096, any::<bool>(), any::<bool>()).prop_map(|(bytes, parallel, direct)| {
+            ConvOptions {
+                scratch_bytes: bytes,
+                min_tile_cols: 1,
+                max_tile_cols: usize::MAX,
+                parallel,
+                direct,
+            }
         }),
     ]
 }
@@ -402,6 +409,54 @@ proptest! {
             rel_err(&dw, &naive_backward_weight(&x, &dy, &g)),
         ];
         prop_assert!(e.iter().all(|&v| v <= 1e-4), "f32 rel errors (y, dx, dw) {e:?} for {g:?} {o:?}");
+    }
+
+    /// The direct AVX-512 kernel (f32 forward, and the stride-1 input gradient, which is a
+    /// forward convolution with the flipped kernel, accumulating), on geometries it takes:
+    /// 8–24 output channels (full and partial 8-channel blocks), output rows of 16–70 (full
+    /// 3-vector blocks, 2+2 splits, masked tails), strides 1–3 (the phase-split rows),
+    /// dilation, padding, 2-D and 3-D. Checked against the f64 loops and against the
+    /// im2col path, serial and parallel. (On a CPU without AVX-512 both paths are im2col.)
+    #[test]
+    fn direct_conv_matches_naive_f32(
+        (n, ci, co) in (1usize..3, 1usize..12, 8usize..25),
+        three_d: bool,
+        (k, s, p, d) in (1usize..6, 1usize..4, 0usize..4, 1usize..3),
+        (h, wo) in (1usize..6, 16usize..70),
+        with_bias: bool, parallel: bool, acc: bool, seed: u64,
+    ) {
+        let w_in = (wo - 1) * s + d * (k - 1) + 1 - 2 * p.min(((wo - 1) * s + d * (k - 1)).div_ceil(2));
+        let dims = |v: usize, one: usize| if three_d { v } else { one };
+        let g = ConvGeom::new(n, ci, co, [dims(h, 1), h.max(k), w_in], [dims(k.min(3), 1), k, k],
+            [dims(s.min(2), 1), s, s], [dims(p.min(1), 0), p.min(k - 1), p], [dims(d, 1), d, d]);
+        prop_assume!(g.is_ok());
+        let g = g.unwrap();
+        prop_assume!(direct_conv::suits(&g));
+        let mut sd = seed;
+        let x = to64(&to32(&lcg_vec(&mut sd, g.x_len())));
+        let w = to64(&to32(&lcg_vec(&mut sd, g.w_len())));
+        let b = to64(&to32(&lcg_vec(&mut sd, g.c_out)));
+        let dy = to64(&to32(&lcg_vec(&mut sd, g.y_len())));
+        let dx0 = to64(&to32(&lcg_vec(&mut sd, g.x_len())));
+        let bias = with_bias.then_some(&b[..]);
+        let b32 = to32(&b);
+        let run = |direct: bool| {
+            let o = ConvOptions { direct, parallel, ..ConvOptions::default() };
+            let mut y = vec![f32::NAN; g.y_len()];
+            conv_forward(&to32(&x), &to32(&w), with_bias.then_some(&b32[..]), &mut y, &g, &o);
+            let mut dx = if acc { to32(&dx0) } else { vec![f32::NAN; g.x_len()] };
+            conv_backward_input(&to32(&dy), &to32(&w), &mut dx, &g, acc, &o);
+            (to64(&y), to64(&dx))
+        };
+        let (y, dx) = run(true);
+        let (y_gemm, dx_gemm) = run(false);
+        let y_ref = naive_forward(&x, &w, bias, &g);
+        let mut dx_ref = naive_backward_input(&dy, &w, &g);
+        if acc {
+            dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
+        }
+        let e = [rel_err(&y, &y_ref), rel_err(&dx, &dx_ref), rel_err(&y, &y_gemm), rel_err(&dx, &dx_gemm)];
+        prop_assert!(e.iter().all(|&v| v <= 1e-5), "rel errors (y, dx vs f64; y, dx vs im2col) {e:?} for {g:?}");
     }
 
     /// Transposed convolution vs PyTorch's scatter formula, and its backward (input gradient

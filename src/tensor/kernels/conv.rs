@@ -44,8 +44,25 @@
 
 use rayon::prelude::*;
 
+use std::any::TypeId;
+
+use super::direct_conv;
 use crate::tensor::Element;
 use crate::tensor::gemm::{MatMut, MatRef, RawMatMut};
+
+/// `s` as `&[f32]` when `T` is `f32`.
+fn as_f32<T: 'static>(s: &[T]) -> Option<&[f32]> {
+    // SAFETY: T and f32 are the same type, so the layout is the same.
+    (TypeId::of::<T>() == TypeId::of::<f32>())
+        .then(|| unsafe { std::slice::from_raw_parts(s.as_ptr().cast(), s.len()) })
+}
+
+/// `s` as `&mut [f32]` when `T` is `f32`.
+fn as_f32_mut<T: 'static>(s: &mut [T]) -> Option<&mut [f32]> {
+    // SAFETY: as in `as_f32`; the borrow is handed on.
+    (TypeId::of::<T>() == TypeId::of::<f32>())
+        .then(|| unsafe { std::slice::from_raw_parts_mut(s.as_mut_ptr().cast(), s.len()) })
+}
 
 /// The geometry of a batched 3-D convolution (2-D: `input[0] = kernel[0] = 1`).
 ///
@@ -263,6 +280,10 @@ pub struct ConvOptions {
     pub max_tile_cols: usize,
     /// Use the rayon pool at all (tasks or parallel GEMMs).
     pub parallel: bool,
+    /// Run `f32` forward convolutions (and stride-1 input gradients) that
+    /// [`direct_conv::suits`] with the direct AVX-512 kernel when the CPU has it, instead of
+    /// im2col + GEMM. Off, every convolution takes the im2col path (tests compare the two).
+    pub direct: bool,
 }
 
 /// Default column-buffer budget per task (bytes). Measured with `CONV_BENCH_TILES=1` (one
@@ -279,6 +300,7 @@ impl Default for ConvOptions {
             min_tile_cols: 64,
             max_tile_cols: usize::MAX,
             parallel: true,
+            direct: true,
         }
     }
 }
@@ -303,7 +325,7 @@ fn threads(opts: &ConvOptions) -> usize {
 /// Tasks share out "evenly" when every thread gets the same count, or there are so many
 /// that the remainder hardly matters.
 fn balanced(tasks: usize, threads: usize) -> bool {
-    tasks >= threads && (tasks % threads == 0 || tasks >= 4 * threads)
+    tasks >= threads && (tasks.is_multiple_of(threads) || tasks >= 4 * threads)
 }
 
 fn mode_for(tasks: usize, opts: &ConvOptions) -> Mode {
@@ -744,6 +766,15 @@ fn conv_forward_into<T: Element>(
             b.len(),
             g.c_out
         );
+    }
+    if opts.direct
+        && direct_conv::suits(g)
+        && direct_conv::available()
+        && let (Some(x), Some(w), Some(y)) = (as_f32(x), as_f32(w), as_f32_mut(y))
+    {
+        let bias = bias.map(|b| as_f32(b).expect("bias has the element type of x"));
+        direct_conv::conv_forward_direct(x, w, bias, y, g, accumulate, threads(opts) > 1);
+        return;
     }
     let (k, p, s_in, cout) = (g.col_rows(), g.out_spatial(), g.in_spatial(), g.c_out);
     let pointwise = g.is_pointwise();

@@ -1,0 +1,402 @@
+//! Direct convolution for `f32` on x86-64 CPUs with AVX-512: the forward pass (and, through
+//! [`super::conv`]'s flipped-kernel rewrite, the stride-1 input gradient) without a column
+//! matrix.
+//!
+//! `y[n, o, od, oh, ow] = bias[o] + Σ_{c,a,b,e} w[o, c, a, b, e] · xp[n, c, od·sd + a·dd,
+//! oh·sh + b·dh, ow·sw + e·dw]`, where `xp` is the input with its zero padding made explicit.
+//!
+//! ## Why
+//! im2col writes every input value `kD·kH·kW / (sD·sH·sW)` times into a column buffer and the
+//! GEMM reads it back; on the 2-core machine this crate is tuned on, copying runs at
+//! 20–40 GB/s even inside L2, so for the ResNet stem (7×7 stride 2, `K = 588`) the copy
+//! alone was a fifth of the forward time. Here the micro-kernel reads the (padded) input in
+//! place.
+//!
+//! ## How
+//! - `xp` is built once per call: per image and channel, each padded row is stored as `sw`
+//!   *phases* of `Wq = ⌈Wp/sw⌉` values, phase `φ` holding padded columns `φ, φ+sw, …`. The
+//!   input column of output `ow` and width tap `e` is then `(e·dw mod sw, ow + ⌊e·dw/sw⌋)`:
+//!   consecutive outputs read consecutive floats, whatever the stride.
+//! - A block of the output is `MR ≤ 8` output channels × `16·NV` consecutive `ow` (`NV ≤ 3`
+//!   vectors of 16 lanes), held in `MR·NV ≤ 24` registers over the whole reduction
+//!   `K = Cin·kD·kH·kW`: per tap, `NV` unaligned loads of input, `MR` broadcast weights (packed
+//!   `K × MR` per channel block) and `MR·NV` fused multiply–adds. The last vector of a row is
+//!   stored under a lane mask; lanes past the row read (and discard) whatever follows it in
+//!   `xp`, which ends with slack for that.
+//! - Tasks are output rows `(n, od, oh)`, spread over the rayon pool; each writes only its row
+//!   of every output channel.
+//!
+//! The sums run over `(c, a, b, e)` in the same order for every output, in f32 with FMA, so
+//! results differ from the im2col + GEMM path only by rounding (tests compare both with an
+//! f64 reference).
+
+use std::mem::MaybeUninit;
+
+use rayon::prelude::*;
+
+use super::conv::ConvGeom;
+
+/// Output channels per register block.
+const MR: usize = 8;
+/// Vectors of 16 lanes per register block along the output width.
+const NV: usize = 3;
+
+/// Whether this CPU can run the direct kernel (checked once; `is_x86_feature_detected!`
+/// caches).
+pub fn available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Whether [`conv_forward_direct`] is the faster choice for this geometry:
+/// - not a 1×1 stride-1 convolution (that is a plain GEMM on the input itself);
+/// - `8 ≤ Cout ≤ 64`: im2col's cost is per `K × P` column entry and the GEMM's per
+///   `Cout × K × P`, so the copy weighs most when `Cout` is small; from 128 output channels
+///   on, im2col + GEMM was faster (below). Under 8 the register block is mostly empty;
+/// - `K = Cin·kD·kH·kW ≤ 2048` (a `K × 8` weight panel of ≤ 64 KiB, near L1) and rows of at
+///   least 16 outputs (one full vector).
+///
+/// Measured (`examples`-style timing, batch 4, 2 threads, best of 15, direct vs im2col ms):
+/// stem 12→64 k7 s2 @416×128 20.2 vs 25.0; 6→16 k7 s2 @416×128 3.6 vs 6.4; 3×3 64→64
+/// @104×32 4.9 vs 5.3; 3×3 18→16 @416×128 6.9 vs 11.1; 3-D 3×3×3 64→32 @104×32×12 94 vs 134,
+/// 32→32 @52×16×6 6.0 vs 9.0; but 3×3 128→128 @52×16 9.7 vs 7.6, 3×3 256→256 @26×8 8.7 vs
+/// 5.5, 3×3 1536→512 @13×4 73 vs 21.
+pub fn suits(g: &ConvGeom) -> bool {
+    !g.is_pointwise()
+        && (8..=64).contains(&g.c_out)
+        && g.col_rows() <= 2048
+        && g.output[2] >= 16
+        && g.out_spatial() > 0
+}
+
+/// Padded-input layout: `(N, Cin, Dp, Hp, sw, Wq)` plus slack.
+#[derive(Clone, Copy, Debug)]
+struct Padded {
+    dp: usize,
+    hp: usize,
+    wq: usize,
+    sw: usize,
+}
+
+impl Padded {
+    fn new(g: &ConvGeom) -> Self {
+        let sw = g.stride[2];
+        let wp = g.input[2] + 2 * g.padding[2];
+        Padded {
+            dp: g.input[0] + 2 * g.padding[0],
+            hp: g.input[1] + 2 * g.padding[1],
+            wq: wp.div_ceil(sw),
+            sw,
+        }
+    }
+    fn row_len(&self) -> usize {
+        self.sw * self.wq
+    }
+    fn chan_len(&self) -> usize {
+        self.dp * self.hp * self.row_len()
+    }
+    /// Floats read past the last row by the widest masked block.
+    const SLACK: usize = 16 * NV + 16;
+}
+
+/// Builds `xp` (see the module doc) for all images.
+fn pad_input(x: &[f32], g: &ConvGeom, pd: Padded, parallel: bool) -> Box<[f32]> {
+    let [di, hi, wi] = g.input;
+    let [pz, py, px] = g.padding;
+    let (chans, cl, rl) = (g.batch * g.c_in, pd.chan_len(), pd.row_len());
+    let wp = wi + 2 * px;
+    // Every element is written below (zero rows, rows with zero borders, slack), so the
+    // buffer is not zeroed first: that memset was 4 % of the ResNet stem's time.
+    let mut xp = Box::<[f32]>::new_uninit_slice(chans * cl + Padded::SLACK);
+    let fill = |(nc, dst): (usize, &mut [MaybeUninit<f32>])| {
+        let src = &x[nc * di * hi * wi..][..di * hi * wi];
+        // one padded row, contiguous, then split into its sw phases
+        let mut padded = vec![0.0f32; pd.wq * pd.sw];
+        for (r, out) in dst.chunks_exact_mut(rl).enumerate() {
+            let (z, yy) = (r / pd.hp, r % pd.hp);
+            let inside = (pz..pz + di).contains(&z) && (py..py + hi).contains(&yy);
+            if !inside {
+                out.iter_mut().for_each(|o| {
+                    o.write(0.0);
+                });
+                continue;
+            }
+            let row = &src[((z - pz) * hi + yy - py) * wi..][..wi];
+            padded[px..px + wi].copy_from_slice(row);
+            match pd.sw {
+                1 => write_all(out, &padded),
+                2 => {
+                    let (even, odd) = out.split_at_mut(pd.wq);
+                    for ((e, o), pair) in even.iter_mut().zip(odd).zip(padded.chunks_exact(2)) {
+                        e.write(pair[0]);
+                        o.write(pair[1]);
+                    }
+                }
+                s => {
+                    for (phase, dst) in out.chunks_exact_mut(pd.wq).enumerate() {
+                        for (j, d) in dst.iter_mut().enumerate() {
+                            d.write(padded[j * s + phase]);
+                        }
+                    }
+                }
+            }
+        }
+        debug_assert!(padded.len() >= wp);
+    };
+    let (body, slack) = xp.split_at_mut(chans * cl);
+    slack.iter_mut().for_each(|o| {
+        o.write(0.0);
+    });
+    if parallel {
+        body.par_chunks_mut(cl).enumerate().for_each(fill);
+    } else {
+        body.chunks_mut(cl).enumerate().for_each(fill);
+    }
+    // SAFETY: every element was written: the slack above, and each channel's rows by `fill`
+    // (rows outside the image as zeros, rows inside as all `sw·Wq` phase slots of `padded`).
+    unsafe { xp.assume_init() }
+}
+
+fn write_all(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
+    for (d, &v) in dst.iter_mut().zip(src) {
+        d.write(v);
+    }
+}
+
+/// `w: (Cout, K)` → per block of `MR` output channels (the last one `Cout mod MR` wide), a
+/// `K × mr` row-major panel; block `b` starts at `b·MR·K`.
+fn pack_weights(w: &[f32], c_out: usize, k: usize) -> Vec<f32> {
+    let mut wp = vec![0.0f32; c_out * k];
+    for o0 in (0..c_out).step_by(MR) {
+        let mr = MR.min(c_out - o0);
+        let panel = &mut wp[o0 * k..][..mr * k];
+        for m in 0..mr {
+            let row = &w[(o0 + m) * k..][..k];
+            for (kk, &v) in row.iter().enumerate() {
+                panel[kk * mr + m] = v;
+            }
+        }
+    }
+    wp
+}
+
+/// `y = (accumulate ? y : 0) + bias + conv(x, w)` for `f32` with the direct kernel.
+/// Shapes as [`super::conv::conv_forward`]; the caller has checked the lengths and that
+/// [`available`] holds.
+pub(crate) fn conv_forward_direct(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    assert!(available(), "conv_forward_direct: the CPU has no AVX-512");
+    let pd = Padded::new(g);
+    let xp = pad_input(x, g, pd, parallel);
+    let k = g.col_rows();
+    let wp = pack_weights(w, g.c_out, k);
+    let [_, ho, wo] = g.output;
+    let po = g.out_spatial();
+    let [kd, kh, kw] = g.kernel;
+    let [sd, sh, sw] = g.stride;
+    let [dd, dh, dw] = g.dilation;
+    // width taps: offset of (phase, column) inside a padded row
+    let taps: Vec<usize> = (0..kw)
+        .map(|e| (e * dw % sw) * pd.wq + e * dw / sw)
+        .collect();
+    let rows_per_task = g.batch * g.output[0] * ho;
+    let y_ptr = SharedPtr(y.as_mut_ptr());
+    let task = |t: usize| {
+        let (n, od, oh) = (t / (g.output[0] * ho), (t / ho) % g.output[0], t % ho);
+        // start of each (c, a, b) input row inside image n's padded input
+        let mut rows = Vec::with_capacity(g.c_in * kd * kh);
+        for c in 0..g.c_in {
+            for a in 0..kd {
+                for b in 0..kh {
+                    rows.push(
+                        ((c * pd.dp + od * sd + a * dd) * pd.hp + oh * sh + b * dh) * pd.row_len(),
+                    );
+                }
+            }
+        }
+        let x_n = &xp[n * g.c_in * pd.chan_len()..];
+        for (ow0, nv) in width_blocks(wo) {
+            let lanes = (wo - ow0).min(16 * nv) - 16 * (nv - 1);
+            let mask = if lanes >= 16 {
+                u16::MAX
+            } else {
+                (1u16 << lanes) - 1
+            };
+            for o0 in (0..g.c_out).step_by(MR) {
+                let mr = MR.min(g.c_out - o0);
+                let mut init = [0.0f32; MR];
+                if let Some(b) = bias {
+                    init[..mr].copy_from_slice(&b[o0..o0 + mr]);
+                }
+                let out = n * g.c_out * po + o0 * po + (od * ho + oh) * wo + ow0;
+                let job = Block {
+                    x: x_n[ow0..].as_ptr(),
+                    x_len: x_n.len() - ow0,
+                    rows: &rows,
+                    taps: &taps,
+                    w: wp[o0 * k..][..mr * k].as_ptr(),
+                    init,
+                    // SAFETY (of the pointer arithmetic): `out` indexes y[n, o0, od, oh, ow0],
+                    // inside `y` (checked length); the block writes rows o0..o0+mr at stride
+                    // P, columns ow0.. under the mask, which stay in this task's row.
+                    y: unsafe { y_ptr.get().add(out) },
+                    y_stride: po,
+                    mask,
+                    accumulate,
+                };
+                // SAFETY: `available()` was asserted; see `Block` for the memory contract.
+                unsafe { dispatch(mr, nv, &job) };
+            }
+        }
+    };
+    if parallel {
+        (0..rows_per_task).into_par_iter().for_each(task);
+    } else {
+        (0..rows_per_task).for_each(task);
+    }
+}
+
+/// The output row cut into blocks `(ow0, nv)` of `nv ≤ NV` vectors of 16 lanes: as many full
+/// `NV`-vector blocks as fit, and a remainder of one vector merged with the block before it
+/// into two of two (a single-vector block keeps the FMA units half busy).
+fn width_blocks(wo: usize) -> Vec<(usize, usize)> {
+    let nvec = wo.div_ceil(16);
+    let mut sizes = vec![NV; nvec / NV];
+    match nvec % NV {
+        0 => {}
+        1 if !sizes.is_empty() => {
+            sizes.pop();
+            sizes.extend([2, 2]);
+        }
+        r => sizes.push(r),
+    }
+    let mut ow0 = 0;
+    sizes
+        .into_iter()
+        .map(|nv| {
+            let b = (ow0, nv);
+            ow0 += 16 * nv;
+            b
+        })
+        .collect()
+}
+
+/// A raw output pointer shared by tasks writing disjoint rows.
+#[derive(Clone, Copy)]
+struct SharedPtr(*mut f32);
+// SAFETY: every task writes only its own output row (see `conv_forward_direct`).
+unsafe impl Send for SharedPtr {}
+unsafe impl Sync for SharedPtr {}
+impl SharedPtr {
+    fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// One register block's inputs. Memory contract: for every row offset `r`, tap `t` and vector
+/// `v < NV`, `x[r + t + 16v .. +16]` lies in the first `x_len` floats; `w` holds `K × mr`
+/// floats; `y + m·y_stride + 16v + lane` is writable for `m < mr`, `v < nv` and every lane set
+/// in the mask (all lanes for `v < nv − 1`).
+struct Block<'a> {
+    x: *const f32,
+    x_len: usize,
+    rows: &'a [usize],
+    taps: &'a [usize],
+    w: *const f32,
+    init: [f32; MR],
+    y: *mut f32,
+    y_stride: usize,
+    mask: u16,
+    accumulate: bool,
+}
+
+/// Runs the kernel instantiated for `mr` channels and `nv` vectors.
+///
+/// # Safety
+/// The CPU has AVX-512F and `job` obeys [`Block`]'s contract.
+unsafe fn dispatch(mr: usize, nv: usize, job: &Block) {
+    debug_assert!(
+        job.rows.iter().max().copied().unwrap_or(0)
+            + job.taps.iter().max().copied().unwrap_or(0)
+            + 16 * nv
+            <= job.x_len
+    );
+    macro_rules! go {
+        ($($m:literal),*) => {
+            match (mr, nv) {
+                $(
+                    ($m, 1) => unsafe { kernel::<$m, 1>(job) },
+                    ($m, 2) => unsafe { kernel::<$m, 2>(job) },
+                    ($m, 3) => unsafe { kernel::<$m, 3>(job) },
+                )*
+                _ => unreachable!("direct conv block {mr}×{nv}"),
+            }
+        };
+    }
+    go!(1, 2, 3, 4, 5, 6, 7, 8)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn kernel<const M: usize, const V: usize>(job: &Block) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller guarantees AVX-512F and `Block`'s memory contract.
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); V]; M];
+        for (m, row) in acc.iter_mut().enumerate() {
+            let b = _mm512_set1_ps(job.init[m]);
+            for a in row.iter_mut() {
+                *a = b;
+            }
+        }
+        let mut wk = job.w;
+        for &r in job.rows {
+            let xr = job.x.add(r);
+            for &t in job.taps {
+                let xt = xr.add(t);
+                let mut xv = [_mm512_setzero_ps(); V];
+                for (v, xv) in xv.iter_mut().enumerate() {
+                    *xv = _mm512_loadu_ps(xt.add(16 * v));
+                }
+                for (m, row) in acc.iter_mut().enumerate() {
+                    let wv = _mm512_set1_ps(*wk.add(m));
+                    for (a, &xv) in row.iter_mut().zip(&xv) {
+                        *a = _mm512_fmadd_ps(wv, xv, *a);
+                    }
+                }
+                wk = wk.add(M);
+            }
+        }
+        for (m, row) in acc.iter().enumerate() {
+            let yr = job.y.add(m * job.y_stride);
+            for (v, &a) in row.iter().enumerate() {
+                let p = yr.add(16 * v);
+                let mask = if v + 1 == V { job.mask } else { u16::MAX };
+                let a = if job.accumulate {
+                    _mm512_add_ps(a, _mm512_maskz_loadu_ps(mask, p))
+                } else {
+                    a
+                };
+                _mm512_mask_storeu_ps(p, mask, a);
+            }
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn kernel<const M: usize, const V: usize>(_job: &Block) {
+    unreachable!("direct conv kernel without x86-64")
+}
