@@ -293,6 +293,14 @@ pub struct ConvOptions {
 /// noise. Past 2 MiB (the per-core L2) every shape slows down.
 pub const DEFAULT_SCRATCH_BYTES: usize = 1 << 20;
 
+/// `false` when the environment variable `RESFLOW_CONV` is `im2col` (read once): every
+/// convolution then takes the im2col + GEMM path, for timing the two side by side
+/// (`RESFLOW_CONV=im2col resflow bench`).
+fn direct_by_default() -> bool {
+    static DIRECT: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DIRECT.get_or_init(|| std::env::var("RESFLOW_CONV").map_or(true, |v| v != "im2col"))
+}
+
 impl Default for ConvOptions {
     fn default() -> Self {
         ConvOptions {
@@ -300,7 +308,7 @@ impl Default for ConvOptions {
             min_tile_cols: 64,
             max_tile_cols: usize::MAX,
             parallel: true,
-            direct: true,
+            direct: direct_by_default(),
         }
     }
 }

@@ -128,9 +128,17 @@ fn pad_input(x: &[f32], g: &ConvGeom, pd: Padded, parallel: bool) -> Box<[f32]> 
                 continue;
             }
             let row = &src[((z - pz) * hi + yy - py) * wi..][..wi];
+            if pd.sw == 1 {
+                let (left, rest) = out.split_at_mut(px);
+                let (mid, right) = rest.split_at_mut(wi);
+                left.iter_mut().chain(right).for_each(|o| {
+                    o.write(0.0);
+                });
+                write_all(mid, row);
+                continue;
+            }
             padded[px..px + wi].copy_from_slice(row);
             match pd.sw {
-                1 => write_all(out, &padded),
                 2 => {
                     let (even, odd) = out.split_at_mut(pd.wq);
                     for ((e, o), pair) in even.iter_mut().zip(odd).zip(padded.chunks_exact(2)) {

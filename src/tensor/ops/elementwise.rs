@@ -60,6 +60,7 @@ pub(crate) enum Unary<T> {
 }
 
 impl<T: Element> Unary<T> {
+    #[inline(always)]
     fn apply(self, x: T) -> T {
         let half = T::of(0.5);
         match self {
@@ -101,6 +102,68 @@ impl<T: Element> Unary<T> {
         }
     }
 
+    /// `apply` over a slice: the variant is matched once, outside the loop, so each loop is
+    /// specialised to one function and vectorises (a match per element compiled to a jump
+    /// table per element: 6 % of the stereo network's forward).
+    fn apply_all(self, x: &[T]) -> Vec<T> {
+        macro_rules! per_variant {
+            ($($v:ident $(($($a:ident),*))?),* $(,)?) => {
+                match self {
+                    $(Unary::$v $(($($a),*))? => map(x, move |v| Unary::$v $(($($a),*))?.apply(v)),)*
+                }
+            };
+        }
+        per_variant!(
+            Neg,
+            Exp,
+            Log,
+            Sqrt,
+            Abs,
+            Square,
+            Relu,
+            Elu(a),
+            Sigmoid,
+            Tanh,
+            Sin,
+            Cos,
+            Clamp(lo, hi),
+            AddScalar(c),
+            MulScalar(c),
+            Powf(p),
+            SmoothL1(b),
+        )
+    }
+
+    /// `g · derivative(s)` over slices, the variant matched once outside the loop.
+    fn chain_all(self, g: &[T], s: &[T]) -> Vec<T> {
+        macro_rules! per_variant {
+            ($($v:ident $(($($a:ident),*))?),* $(,)?) => {
+                match self {
+                    $(Unary::$v $(($($a),*))? => zip_map(g, s, move |g, s| g * Unary::$v $(($($a),*))?.derivative(s)),)*
+                }
+            };
+        }
+        per_variant!(
+            Neg,
+            Exp,
+            Log,
+            Sqrt,
+            Abs,
+            Square,
+            Relu,
+            Elu(a),
+            Sigmoid,
+            Tanh,
+            Sin,
+            Cos,
+            Clamp(lo, hi),
+            AddScalar(c),
+            MulScalar(c),
+            Powf(p),
+            SmoothL1(b),
+        )
+    }
+
     /// Whether the derivative is computed from the output (true) or the input (false).
     fn saves_output(self) -> bool {
         matches!(
@@ -115,6 +178,7 @@ impl<T: Element> Unary<T> {
     }
 
     /// dy/dx, from the saved value `s` (x or y as `saves_output` says).
+    #[inline(always)]
     fn derivative(self, s: T) -> T {
         let zero = T::zero();
         let one = T::one();
@@ -190,7 +254,7 @@ impl<T: Element> UnaryOp<T> {
                 let d = f.derivative(T::zero());
                 map(grad.data(), |g| g * d)
             }
-            Some(s) => zip_map(grad.data(), s.data(), |g, s| g * f.derivative(s)),
+            Some(s) => f.chain_all(grad.data(), s.data()),
         };
         vec![Some(Tensor::from_vec(g, grad.shape()))]
     }
@@ -198,7 +262,7 @@ impl<T: Element> UnaryOp<T> {
 
 impl<T: Element> Tensor<T> {
     pub(crate) fn unary(&self, f: Unary<T>) -> Tensor<T> {
-        let out = map(self.data(), |v| f.apply(v));
+        let out = f.apply_all(self.data());
         Tensor::from_op_with_output(out, self.shape().to_vec(), &[self], |y| {
             let saved = if f.saves_nothing() {
                 None
@@ -310,6 +374,7 @@ impl Binary {
             Binary::Minimum => "minimum",
         }
     }
+    #[inline(always)]
     fn apply<T: Element>(self, a: T, b: T) -> T {
         match self {
             Binary::Add => a + b,
@@ -457,7 +522,19 @@ impl<T: Element> BinaryOp<T> {
 impl<T: Element> Tensor<T> {
     pub(crate) fn binary(&self, other: &Tensor<T>, f: Binary) -> Tensor<T> {
         let out_shape = broadcast_shapes(f.name(), self.shape(), other.shape());
-        let out = broadcast_apply(|a, b| f.apply(a, b), self, other, &out_shape);
+        // one specialised loop per function (see `Unary::apply_all`)
+        let out = match f {
+            Binary::Add => broadcast_apply(|a, b| Binary::Add.apply(a, b), self, other, &out_shape),
+            Binary::Sub => broadcast_apply(|a, b| Binary::Sub.apply(a, b), self, other, &out_shape),
+            Binary::Mul => broadcast_apply(|a, b| Binary::Mul.apply(a, b), self, other, &out_shape),
+            Binary::Div => broadcast_apply(|a, b| Binary::Div.apply(a, b), self, other, &out_shape),
+            Binary::Maximum => {
+                broadcast_apply(|a, b| Binary::Maximum.apply(a, b), self, other, &out_shape)
+            }
+            Binary::Minimum => {
+                broadcast_apply(|a, b| Binary::Minimum.apply(a, b), self, other, &out_shape)
+            }
+        };
         let keeps_inputs = !matches!(f, Binary::Add | Binary::Sub);
         Tensor::from_op(out, out_shape, &[self, other], || {
             Op::Binary(BinaryOp {
