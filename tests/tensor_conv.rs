@@ -419,7 +419,7 @@ proptest! {
     /// im2col path, serial and parallel. (On a CPU without AVX-512 both paths are im2col.)
     #[test]
     fn direct_conv_matches_naive_f32(
-        (n, ci, co) in (1usize..3, 1usize..12, 8usize..25),
+        (n, ci, co) in (1usize..3, 1usize..20, 8usize..25),
         three_d: bool,
         (k, s, p, d) in (1usize..6, 1usize..4, 0usize..4, 1usize..3),
         (h, wo) in (1usize..6, 16usize..70),
@@ -457,6 +457,44 @@ proptest! {
         }
         let e = [rel_err(&y, &y_ref), rel_err(&dx, &dx_ref), rel_err(&y, &y_gemm), rel_err(&dx, &dx_gemm)];
         prop_assert!(e.iter().all(|&v| v <= 1e-5), "rel errors (y, dx vs f64; y, dx vs im2col) {e:?} for {g:?}");
+    }
+
+    /// The strided input gradient by stride phases (each a stride-1 correlation run by the
+    /// direct kernel, then interleaved): 8–24 input channels (the kernel's channel blocks),
+    /// any output channels, strides 2–3 on some axes, kernels smaller and larger than the
+    /// stride (phases with no taps), dilation, padding, 2-D and 3-D; accumulating or not.
+    /// Against the f64 loops and the col2im path.
+    #[test]
+    fn strided_input_gradient_by_phases_matches_naive_f32(
+        (n, ci, co) in (1usize..3, 8usize..25, 1usize..10),
+        three_d: bool,
+        (k, s, p, d) in (1usize..6, 2usize..4, 0usize..3, 1usize..3),
+        (h, w_in) in (1usize..7, 32usize..90),
+        acc: bool, parallel: bool, seed: u64,
+    ) {
+        let dims = |v: usize, one: usize| if three_d { v } else { one };
+        let g = ConvGeom::new(n, ci, co, [dims(h + 2, 1), h + k, w_in], [dims(k.min(3), 1), k, k],
+            [dims(s, 1), s.min(2), s], [dims(p.min(1), 0), p, p], [dims(1, 1), d, d]);
+        prop_assume!(g.is_ok());
+        let g = g.unwrap();
+        prop_assume!(direct_conv::suits_input_grad(&g));
+        let mut sd = seed;
+        let w = to64(&to32(&lcg_vec(&mut sd, g.w_len())));
+        let dy = to64(&to32(&lcg_vec(&mut sd, g.y_len())));
+        let dx0 = to64(&to32(&lcg_vec(&mut sd, g.x_len())));
+        let run = |direct: bool| {
+            let o = ConvOptions { direct, parallel, ..ConvOptions::default() };
+            let mut dx = if acc { to32(&dx0) } else { vec![f32::NAN; g.x_len()] };
+            conv_backward_input(&to32(&dy), &to32(&w), &mut dx, &g, acc, &o);
+            to64(&dx)
+        };
+        let (dx, dx_col2im) = (run(true), run(false));
+        let mut dx_ref = naive_backward_input(&dy, &w, &g);
+        if acc {
+            dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
+        }
+        let e = [rel_err(&dx, &dx_ref), rel_err(&dx, &dx_col2im)];
+        prop_assert!(e.iter().all(|&v| v <= 1e-5), "rel errors (vs f64, vs col2im) {e:?} for {g:?}");
     }
 
     /// Transposed convolution vs PyTorch's scatter formula, and its backward (input gradient

@@ -21,6 +21,12 @@
 //!
 //! The column buffer lives only inside a call (one per task); nothing is kept afterwards.
 //!
+//! For `f32` on CPUs with AVX-512, the forward and the input gradient of convolutions with
+//! few output (resp. input) channels skip im2col / col2im altogether and run the
+//! register-blocked kernel of [`super::direct_conv`] (see [`super::direct_conv::suits`] and
+//! [`super::direct_conv::suits_input_grad`] for when, and why); [`ConvOptions::direct`] or
+//! `RESFLOW_CONV=im2col` turns that off. The weight gradient always takes the path below.
+//!
 //! ## Parallelism (rayon)
 //! - forward and weight gradient: tasks are `(n, tile)`; the tile count is raised (down to a
 //!   minimum tile width) until the tasks share out evenly over the pool's threads;
@@ -882,6 +888,14 @@ pub fn conv_backward_input<T: Element>(
         // instead of Cout deep followed by a col2im scatter.
         let wt = flip_transpose_kernel(w, g);
         conv_forward_into(dy, &wt, None, dx, &flipped, accumulate, opts);
+        return;
+    }
+    if opts.direct
+        && direct_conv::suits_input_grad(g)
+        && direct_conv::available()
+        && let (Some(dy), Some(w), Some(dx)) = (as_f32(dy), as_f32(w), as_f32_mut(dx))
+    {
+        direct_conv::conv_input_grad_direct(dy, w, dx, g, accumulate, threads(opts) > 1);
         return;
     }
     if !accumulate {

@@ -1,6 +1,8 @@
-//! Direct convolution for `f32` on x86-64 CPUs with AVX-512: the forward pass (and, through
-//! [`super::conv`]'s flipped-kernel rewrite, the stride-1 input gradient) without a column
-//! matrix.
+//! Direct convolution for `f32` on x86-64 CPUs with AVX-512, without a column matrix: the
+//! forward pass, the stride-1 input gradient (through [`super::conv`]'s flipped-kernel
+//! rewrite, a forward convolution) and the strided input gradient, which is also the forward
+//! of a transposed convolution ([`conv_input_grad_direct`]: one stride-1 correlation per
+//! stride phase).
 //!
 //! `y[n, o, od, oh, ow] = bias[o] + Σ_{c,a,b,e} w[o, c, a, b, e] · xp[n, c, od·sd + a·dd,
 //! oh·sh + b·dh, ow·sw + e·dw]`, where `xp` is the input with its zero padding made explicit.
@@ -407,4 +409,247 @@ unsafe fn kernel<const M: usize, const V: usize>(job: &Block) {
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn kernel<const M: usize, const V: usize>(_job: &Block) {
     unreachable!("direct conv kernel without x86-64")
+}
+
+// ---------------------------------------------------------------------------------------------
+// strided input gradient (and so the transposed convolution) by stride phases
+
+/// The taps of one axis that reach input positions `i ≡ r (mod s)`: for `i = s·j + r`, the
+/// output `o = j + off` with `off = (r + p − t·d)/s` for every tap `t` whose `r + p − t·d` is a
+/// multiple of `s`. Returns `(t, off)` pairs.
+fn phase_taps(r: usize, s: usize, p: usize, d: usize, k: usize) -> Vec<(usize, isize)> {
+    (0..k)
+        .filter_map(|t| {
+            let v = (r + p) as isize - (t * d) as isize;
+            (v.rem_euclid(s as isize) == 0).then_some((t, v.div_euclid(s as isize)))
+        })
+        .collect()
+}
+
+/// One axis of the phase decomposition: per residue `r < s`, its taps and the number
+/// `J_r = ⌈(I − r)/s⌉` of input positions in it.
+struct AxisPhases {
+    s: usize,
+    taps: Vec<Vec<(usize, isize)>>,
+    len: Vec<usize>,
+}
+
+impl AxisPhases {
+    fn new(g: &ConvGeom, a: usize) -> Self {
+        let (s, p, d, k, i) = (
+            g.stride[a],
+            g.padding[a],
+            g.dilation[a],
+            g.kernel[a],
+            g.input[a],
+        );
+        AxisPhases {
+            s,
+            taps: (0..s).map(|r| phase_taps(r, s, p, d, k)).collect(),
+            len: (0..s)
+                .map(|r| if r < i { (i - r).div_ceil(s) } else { 0 })
+                .collect(),
+        }
+    }
+    /// Zero padding of `dy` along this axis so that `o = j + off` is always in the buffer.
+    fn pad(&self, out: usize) -> usize {
+        let mut pad = 0isize;
+        for (taps, &len) in self.taps.iter().zip(&self.len) {
+            for &(_, off) in taps {
+                if len > 0 {
+                    pad = pad
+                        .max(-off)
+                        .max(len as isize - 1 + off - (out as isize - 1));
+                }
+            }
+        }
+        pad.max(0) as usize
+    }
+}
+
+/// Whether [`conv_input_grad_direct`] takes this strided geometry: a stride above 1 on some
+/// axis, 8–64 input channels (the register block runs over them), at most 2048 taps per
+/// phase, and phase rows of at least 16 positions.
+pub fn suits_input_grad(g: &ConvGeom) -> bool {
+    if g.stride == [1, 1, 1] || !(8..=64).contains(&g.c_in) || g.x_len() == 0 || g.y_len() == 0 {
+        return false;
+    }
+    let taps_max: usize = (0..3)
+        .map(|a| g.kernel[a].div_ceil(g.stride[a]).max(1))
+        .product();
+    g.c_out * taps_max <= 2048 && g.input[2] / g.stride[2] >= 16
+}
+
+/// `dx = (accumulate ? dx : 0) + convᵀ(dy)` for a strided convolution, without col2im:
+/// input positions split into `sD·sH·sW` phases (`i ≡ r mod s` per axis); each phase is a
+/// stride-1 correlation of `dy` with the taps that reach it,
+/// `dx[n, c, s·j + r] = Σ_{o, t ∈ T_r} w[o, c, t] · dy[n, o, j + off_t]`,
+/// run by the same register-blocked kernel as the forward (blocks over input channels `c`),
+/// then interleaved into `dx`. Shapes as [`super::conv::conv_backward_input`].
+pub(crate) fn conv_input_grad_direct(
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    assert!(
+        available(),
+        "conv_input_grad_direct: the CPU has no AVX-512"
+    );
+    let axes = [
+        AxisPhases::new(g, 0),
+        AxisPhases::new(g, 1),
+        AxisPhases::new(g, 2),
+    ];
+    let pads = [
+        axes[0].pad(g.output[0]),
+        axes[1].pad(g.output[1]),
+        axes[2].pad(g.output[2]),
+    ];
+    // dy with that padding, as a stride-1 "input" (the Padded layout with sw = 1)
+    let dy_geom = ConvGeom {
+        batch: g.batch,
+        c_in: g.c_out,
+        c_out: g.c_in,
+        input: g.output,
+        kernel: [1, 1, 1],
+        stride: [1, 1, 1],
+        padding: pads,
+        dilation: [1, 1, 1],
+        output: g.output,
+    };
+    let pd = Padded::new(&dy_geom);
+    let dyp = pad_input(dy, &dy_geom, pd, parallel);
+    let [_, hi, wi] = g.input;
+    let s_in = g.in_spatial();
+    let (cin, cout) = (g.c_in, g.c_out);
+    let any_empty = (0..3).any(|a| axes[a].taps.iter().any(|t| t.is_empty()));
+    if !accumulate && any_empty {
+        dx.fill(0.0);
+    }
+    let add = accumulate || any_empty;
+    let max_phase: usize = (0..3)
+        .map(|a| axes[a].len.iter().max().copied().unwrap_or(0))
+        .product();
+    let mut out = vec![0.0f32; g.batch * cin * max_phase];
+    for rd in 0..axes[0].s {
+        for rh in 0..axes[1].s {
+            for rw in 0..axes[2].s {
+                let (td, th, tw) = (&axes[0].taps[rd], &axes[1].taps[rh], &axes[2].taps[rw]);
+                let jl = [axes[0].len[rd], axes[1].len[rh], axes[2].len[rw]];
+                let jp = jl[0] * jl[1] * jl[2];
+                if jp == 0 || td.is_empty() || th.is_empty() || tw.is_empty() {
+                    continue;
+                }
+                // weights of this phase: rows (o, ud, uh, uw), blocks of MR input channels
+                let k = cout * td.len() * th.len() * tw.len();
+                let mut wp = vec![0.0f32; cin * k];
+                for c0 in (0..cin).step_by(MR) {
+                    let mr = MR.min(cin - c0);
+                    let panel = &mut wp[c0 * k..][..mr * k];
+                    let mut row = 0;
+                    for o in 0..cout {
+                        for &(a, _) in td {
+                            for &(b, _) in th {
+                                for &(e, _) in tw {
+                                    for m in 0..mr {
+                                        let wi_ = (((o * cin + c0 + m) * g.kernel[0] + a)
+                                            * g.kernel[1]
+                                            + b)
+                                            * g.kernel[2]
+                                            + e;
+                                        panel[row * mr + m] = w[wi_];
+                                    }
+                                    row += 1;
+                                }
+                            }
+                        }
+                    }
+                }
+                let taps: Vec<usize> = tw
+                    .iter()
+                    .map(|&(_, off)| (off + pads[2] as isize) as usize)
+                    .collect();
+                let rows_total = g.batch * jl[0] * jl[1];
+                let out_ptr = SharedPtr(out.as_mut_ptr());
+                let task = |t: usize| {
+                    let (n, jd, jh) = (t / (jl[0] * jl[1]), (t / jl[1]) % jl[0], t % jl[1]);
+                    let mut rows = Vec::with_capacity(cout * td.len() * th.len());
+                    for o in 0..cout {
+                        for &(_, od) in td {
+                            for &(_, oh) in th {
+                                let zd = (jd as isize + od + pads[0] as isize) as usize;
+                                let zh = (jh as isize + oh + pads[1] as isize) as usize;
+                                rows.push(((o * pd.dp + zd) * pd.hp + zh) * pd.row_len());
+                            }
+                        }
+                    }
+                    let x_n = &dyp[n * cout * pd.chan_len()..];
+                    for (j0, nv) in width_blocks(jl[2]) {
+                        let lanes = (jl[2] - j0).min(16 * nv) - 16 * (nv - 1);
+                        let mask = if lanes >= 16 {
+                            u16::MAX
+                        } else {
+                            (1u16 << lanes) - 1
+                        };
+                        for c0 in (0..cin).step_by(MR) {
+                            let mr = MR.min(cin - c0);
+                            let o_idx =
+                                ((n * cin + c0) * jl[0] + jd) * jl[1] * jl[2] + jh * jl[2] + j0;
+                            let job = Block {
+                                x: x_n[j0..].as_ptr(),
+                                x_len: x_n.len() - j0,
+                                rows: &rows,
+                                taps: &taps,
+                                w: wp[c0 * k..][..mr * k].as_ptr(),
+                                init: [0.0; MR],
+                                // SAFETY (pointer arithmetic): o_idx is inside `out`
+                                // (N·Cin·J ≤ its length); rows c0..c0+mr at stride J.
+                                y: unsafe { out_ptr.get().add(o_idx) },
+                                y_stride: jp,
+                                mask,
+                                accumulate: false,
+                            };
+                            // SAFETY: AVX-512 asserted; the padding makes every read lie in
+                            // `dyp`; this task writes only its own row of `out`.
+                            unsafe { dispatch(mr, nv, &job) };
+                        }
+                    }
+                };
+                if parallel {
+                    (0..rows_total).into_par_iter().for_each(task);
+                } else {
+                    (0..rows_total).for_each(task);
+                }
+                // interleave the phase into dx
+                let (sd, sh, sw) = (axes[0].s, axes[1].s, axes[2].s);
+                let scatter = |(nc, dx_c): (usize, &mut [f32])| {
+                    let src = &out[nc * jp..][..jp];
+                    for jd in 0..jl[0] {
+                        for jh in 0..jl[1] {
+                            let s_row = &src[(jd * jl[1] + jh) * jl[2]..][..jl[2]];
+                            let base = ((rd + sd * jd) * hi + rh + sh * jh) * wi + rw;
+                            let d_row = &mut dx_c[base..];
+                            if add {
+                                for (j, &v) in s_row.iter().enumerate() {
+                                    d_row[j * sw] += v;
+                                }
+                            } else {
+                                for (j, &v) in s_row.iter().enumerate() {
+                                    d_row[j * sw] = v;
+                                }
+                            }
+                        }
+                    }
+                };
+                if parallel {
+                    dx.par_chunks_mut(s_in).enumerate().for_each(scatter);
+                } else {
+                    dx.chunks_mut(s_in).enumerate().for_each(scatter);
+                }
+            }
+        }
+    }
 }
