@@ -317,6 +317,9 @@ fn geom() -> impl Strategy<Value = ConvGeom> {
     prop_oneof![4 => two_d, 2 => three_d, 1 => pointwise, 1 => cube]
 }
 
+/// Default options (small images merged, direct kernel), tiny tiles (tile edges; images
+/// never merged, so the per-image tiling is what runs), and random budgets with merging on
+/// or off.
 fn opts() -> impl Strategy<Value = ConvOptions> {
     prop_oneof![
         Just(ConvOptions::default()),
@@ -326,18 +329,20 @@ fn opts() -> impl Strategy<Value = ConvOptions> {
                 min_tile_cols: min,
                 max_tile_cols: max,
                 parallel,
+                merge_below: 0,
                 direct,
             }
         ),
-        (1usize..4096, any::<bool>(), any::<bool>()).prop_map(|(bytes, parallel, direct)| {
-            ConvOptions {
+        (1usize..4096, any::<bool>(), any::<bool>(), any::<bool>()).prop_map(
+            |(bytes, parallel, merge, direct)| ConvOptions {
                 scratch_bytes: bytes,
                 min_tile_cols: 1,
                 max_tile_cols: usize::MAX,
                 parallel,
+                merge_below: if merge { 256 } else { 0 },
                 direct,
             }
-        }),
+        ),
     ]
 }
 

@@ -286,6 +286,11 @@ pub struct ConvOptions {
     pub max_tile_cols: usize,
     /// Use the rayon pool at all (tasks or parallel GEMMs).
     pub parallel: bool,
+    /// Images with fewer than this many output positions `P` are convolved together: their
+    /// columns side by side in one `K × N·P` matrix, so the forward and the weight gradient
+    /// are one GEMM each, `N·P` wide (per image, ResNet's last stage at 208×64 gives GEMMs
+    /// 14 columns wide, and the weight gradient re-reads all of `dW` per image). 0 turns it off.
+    pub merge_below: usize,
     /// Run `f32` forward convolutions (and stride-1 input gradients) that
     /// [`direct_conv::suits`] with the direct AVX-512 kernel when the CPU has it, instead of
     /// im2col + GEMM. Off, every convolution takes the im2col path (tests compare the two).
@@ -314,6 +319,7 @@ impl Default for ConvOptions {
             min_tile_cols: 64,
             max_tile_cols: usize::MAX,
             parallel: true,
+            merge_below: 256,
             direct: direct_by_default(),
         }
     }
@@ -736,6 +742,40 @@ fn check_lens(what: &str, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
     }
 }
 
+/// Whether the images of this call are convolved together (see [`ConvOptions::merge_below`]).
+fn merges(g: &ConvGeom, opts: &ConvOptions) -> bool {
+    g.batch > 1 && g.out_spatial() > 0 && g.out_spatial() < opts.merge_below
+}
+
+/// The columns of all images side by side: `col[r, n·P + q] = im2col(x[n])[r, q]`
+/// (`K × N·P`, row-major).
+fn merged_columns<T: Element>(x: &[T], g: &ConvGeom) -> Vec<T> {
+    let (k, p, s_in) = (g.col_rows(), g.out_spatial(), g.in_spatial());
+    let np = g.batch * p;
+    let mut col = vec![T::zero(); k * np];
+    let mut one = vec![T::zero(); k * p];
+    let segs = segments(g, 0, p);
+    for n in 0..g.batch {
+        im2col_tile(
+            &x[n * g.c_in * s_in..][..g.c_in * s_in],
+            g,
+            g.c_in,
+            &segs,
+            p,
+            &mut one,
+        );
+        for (r, row) in one.chunks_exact(p).enumerate() {
+            col[r * np + n * p..][..p].copy_from_slice(row);
+        }
+    }
+    col
+}
+
+/// Faer's own threads for a lone GEMM, unless already inside a rayon task.
+fn lone_gemm_parallel(opts: &ConvOptions) -> bool {
+    threads(opts) > 1 && rayon::current_thread_index().is_none()
+}
+
 /// Forward convolution, overwriting `y`:
 /// `y[n, o, q] = bias[o] + Σ_{c,a,b,e} w[o, c, a, b, e] · x[n, c, q·s − p + (a,b,e)·d]`.
 ///
@@ -791,6 +831,32 @@ fn conv_forward_into<T: Element>(
         return;
     }
     let (k, p, s_in, cout) = (g.col_rows(), g.out_spatial(), g.in_spatial(), g.c_out);
+    if merges(g, opts) {
+        // y_all (Cout × N·P) = W · col_all, then y[n, o, q] (+)= y_all[o, n·P + q] (+ bias)
+        let np = g.batch * p;
+        let col = merged_columns(x, g);
+        let mut y_all = vec![T::zero(); cout * np];
+        T::gemm(
+            MatMut::row_major(&mut y_all, cout, np),
+            MatRef::row_major(w, cout, k),
+            MatRef::row_major(&col, k, np),
+            T::one(),
+            false,
+            lone_gemm_parallel(opts),
+        );
+        for (n, y_n) in y.chunks_exact_mut(cout * p).enumerate() {
+            for (o, y_o) in y_n.chunks_exact_mut(p).enumerate() {
+                let src = &y_all[o * np + n * p..][..p];
+                let b = bias.map_or(T::zero(), |b| b[o]);
+                if accumulate {
+                    y_o.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
+                } else {
+                    y_o.iter_mut().zip(src).for_each(|(d, &v)| *d = v + b);
+                }
+            }
+        }
+        return;
+    }
     let pointwise = g.is_pointwise();
     let tiling = plan_tiles(p, k, size_of::<T>(), Some(g.batch), opts);
     let tasks = g.batch * tiling.ntiles;
@@ -1042,6 +1108,26 @@ pub fn conv_backward_weight<T: Element>(
         ],
     );
     let (k, p, s_in, cout) = (g.col_rows(), g.out_spatial(), g.in_spatial(), g.c_out);
+    if merges(g, opts) {
+        // dW (+)= dy_all · col_allᵀ, dy_all[o, n·P + q] = dy[n, o, q]: one GEMM N·P deep
+        let np = g.batch * p;
+        let col = merged_columns(x, g);
+        let mut dy_all = vec![T::zero(); cout * np];
+        for (n, dy_n) in dy.chunks_exact(cout * p).enumerate() {
+            for (o, dy_o) in dy_n.chunks_exact(p).enumerate() {
+                dy_all[o * np + n * p..][..p].copy_from_slice(dy_o);
+            }
+        }
+        T::gemm(
+            MatMut::row_major(dw, cout, k),
+            MatRef::row_major(&dy_all, cout, np),
+            MatRef::row_major(&col, k, np).t(),
+            T::one(),
+            accumulate,
+            lone_gemm_parallel(opts),
+        );
+        return;
+    }
     let pointwise = g.is_pointwise();
     let tiling = plan_tiles(p, k, size_of::<T>(), Some(g.batch), opts);
     let tasks = g.batch * tiling.ntiles;
