@@ -970,6 +970,34 @@ pub fn conv_backward_input<T: Element>(
     if p == 0 {
         return;
     }
+    if merges(g, opts) {
+        // dcol_all (K × N·P) = Wᵀ · dy_all, then dx[n] += col2im(dcol_all[:, n·P..(n+1)·P])
+        let np = g.batch * p;
+        let mut dy_all = vec![T::zero(); cout * np];
+        for (n, dy_n) in dy.chunks_exact(cout * p).enumerate() {
+            for (o, dy_o) in dy_n.chunks_exact(p).enumerate() {
+                dy_all[o * np + n * p..][..p].copy_from_slice(dy_o);
+            }
+        }
+        let mut dcol = vec![T::zero(); k * np];
+        T::gemm(
+            MatMut::row_major(&mut dcol, k, np),
+            MatRef::row_major(w, cout, k).t(),
+            MatRef::row_major(&dy_all, cout, np),
+            T::one(),
+            false,
+            lone_gemm_parallel(opts),
+        );
+        let segs = segments(g, 0, p);
+        let mut one = vec![T::zero(); k * p];
+        for (n, dx_n) in dx.chunks_exact_mut(g.c_in * s_in).enumerate() {
+            for (r, row) in one.chunks_exact_mut(p).enumerate() {
+                row.copy_from_slice(&dcol[r * np + n * p..][..p]);
+            }
+            col2im_tile(&one, g, g.c_in, &segs, p, dx_n);
+        }
+        return;
+    }
     let pointwise = g.is_pointwise();
     // Tasks (n, channel group), each owning dx[n][group]; enough groups to share out.
     let th = threads(opts);
