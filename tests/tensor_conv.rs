@@ -339,7 +339,7 @@ fn opts() -> impl Strategy<Value = ConvOptions> {
                 min_tile_cols: 1,
                 max_tile_cols: usize::MAX,
                 parallel,
-                merge_below: if merge { 256 } else { 0 },
+                merge_below: if merge { usize::MAX } else { 0 },
                 direct,
             }
         ),

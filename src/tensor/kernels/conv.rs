@@ -287,9 +287,14 @@ pub struct ConvOptions {
     /// Use the rayon pool at all (tasks or parallel GEMMs).
     pub parallel: bool,
     /// Images with fewer than this many output positions `P` are convolved together: their
-    /// columns side by side in one `K × N·P` matrix, so the forward and the weight gradient
-    /// are one GEMM each, `N·P` wide (per image, ResNet's last stage at 208×64 gives GEMMs
-    /// 14 columns wide, and the weight gradient re-reads all of `dW` per image). 0 turns it off.
+    /// columns side by side in one `K × N·P` matrix, so the forward and both gradients are
+    /// one GEMM each, `N·P` wide (per image, ResNet's last stage at 208×64 gives GEMMs 14
+    /// columns wide, and the weight gradient re-reads all of `dW` per image). 0 turns it off.
+    /// The default, 32, is measured (batch 4, 2 threads, best of 7, per-image vs merged ms):
+    /// at P = 14, 3×3 512→512 weight gradient 5.7–12.3 vs 2.4–2.5, 1×1 2048→512 input
+    /// gradient 4.2–4.3 vs 2.5–2.8; at P = 52 and P = 208 the per-image tasks were faster
+    /// (3×3 256→256 @13×4 forward 1.6–2.0 vs 2.5–3.7) — one lone GEMM scales worse over the
+    /// two cores than per-image GEMMs run side by side.
     pub merge_below: usize,
     /// Run `f32` forward convolutions (and stride-1 input gradients) that
     /// [`direct_conv::suits`] with the direct AVX-512 kernel when the CPU has it, instead of
@@ -319,7 +324,7 @@ impl Default for ConvOptions {
             min_tile_cols: 64,
             max_tile_cols: usize::MAX,
             parallel: true,
-            merge_below: 256,
+            merge_below: 32,
             direct: direct_by_default(),
         }
     }
@@ -771,6 +776,18 @@ fn merged_columns<T: Element>(x: &[T], g: &ConvGeom) -> Vec<T> {
     col
 }
 
+/// `y: (N, C, P)` as the `C × N·P` matrix `y_all[c, n·P + q] = y[n, c, q]` (row-major).
+fn merged_outputs<T: Element>(y: &[T], c: usize, p: usize) -> Vec<T> {
+    let np = y.len() / c;
+    let mut all = vec![T::zero(); c * np];
+    for (n, y_n) in y.chunks_exact(c * p).enumerate() {
+        for (o, y_o) in y_n.chunks_exact(p).enumerate() {
+            all[o * np + n * p..][..p].copy_from_slice(y_o);
+        }
+    }
+    all
+}
+
 /// Faer's own threads for a lone GEMM, unless already inside a rayon task.
 fn lone_gemm_parallel(opts: &ConvOptions) -> bool {
     threads(opts) > 1 && rayon::current_thread_index().is_none()
@@ -973,12 +990,7 @@ pub fn conv_backward_input<T: Element>(
     if merges(g, opts) {
         // dcol_all (K × N·P) = Wᵀ · dy_all, then dx[n] += col2im(dcol_all[:, n·P..(n+1)·P])
         let np = g.batch * p;
-        let mut dy_all = vec![T::zero(); cout * np];
-        for (n, dy_n) in dy.chunks_exact(cout * p).enumerate() {
-            for (o, dy_o) in dy_n.chunks_exact(p).enumerate() {
-                dy_all[o * np + n * p..][..p].copy_from_slice(dy_o);
-            }
-        }
+        let dy_all = merged_outputs(dy, cout, p);
         let mut dcol = vec![T::zero(); k * np];
         T::gemm(
             MatMut::row_major(&mut dcol, k, np),
@@ -1140,12 +1152,7 @@ pub fn conv_backward_weight<T: Element>(
         // dW (+)= dy_all · col_allᵀ, dy_all[o, n·P + q] = dy[n, o, q]: one GEMM N·P deep
         let np = g.batch * p;
         let col = merged_columns(x, g);
-        let mut dy_all = vec![T::zero(); cout * np];
-        for (n, dy_n) in dy.chunks_exact(cout * p).enumerate() {
-            for (o, dy_o) in dy_n.chunks_exact(p).enumerate() {
-                dy_all[o * np + n * p..][..p].copy_from_slice(dy_o);
-            }
-        }
+        let dy_all = merged_outputs(dy, cout, p);
         T::gemm(
             MatMut::row_major(dw, cout, k),
             MatRef::row_major(&dy_all, cout, np),

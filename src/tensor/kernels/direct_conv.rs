@@ -238,39 +238,23 @@ pub(crate) fn conv_forward_direct(
             }
         }
         let x_n = &xp[n * g.c_in * pd.chan_len()..];
-        for (ow0, nv) in width_blocks(wo) {
-            let lanes = (wo - ow0).min(16 * nv) - 16 * (nv - 1);
-            let mask = if lanes >= 16 {
-                u16::MAX
-            } else {
-                (1u16 << lanes) - 1
-            };
-            for o0 in (0..g.c_out).step_by(MR) {
-                let mr = MR.min(g.c_out - o0);
-                let mut init = [0.0f32; MR];
-                if let Some(b) = bias {
-                    init[..mr].copy_from_slice(&b[o0..o0 + mr]);
-                }
-                let out = n * g.c_out * po + o0 * po + (od * ho + oh) * wo + ow0;
-                let job = Block {
-                    x: x_n[ow0..].as_ptr(),
-                    x_len: x_n.len() - ow0,
-                    rows: &rows,
-                    taps: &taps,
-                    w: wp[o0 * k..][..mr * k].as_ptr(),
-                    init,
-                    // SAFETY (of the pointer arithmetic): `out` indexes y[n, o0, od, oh, ow0],
-                    // inside `y` (checked length); the block writes rows o0..o0+mr at stride
-                    // P, columns ow0.. under the mask, which stay in this task's row.
-                    y: unsafe { y_ptr.get().add(out) },
-                    y_stride: po,
-                    mask,
-                    accumulate,
-                };
-                // SAFETY: `available()` was asserted; see `Block` for the memory contract.
-                unsafe { dispatch(mr, nv, &job) };
-            }
-        }
+        let row = Row {
+            x: x_n,
+            rows: &rows,
+            taps: &taps,
+            w: &wp,
+            k,
+            channels: g.c_out,
+            width: wo,
+            y: y_ptr,
+            y_base: n * g.c_out * po + (od * ho + oh) * wo,
+            y_stride: po,
+            bias,
+            accumulate,
+        };
+        // SAFETY: `available()` was asserted; `row` obeys `Row`'s contract: the padding and
+        // slack of `xp` cover every read, and this task writes only output row (n, od, oh).
+        unsafe { row.run() };
     };
     if parallel {
         (0..rows_per_task).into_par_iter().for_each(task);
@@ -302,6 +286,63 @@ fn width_blocks(wo: usize) -> Vec<(usize, usize)> {
             b
         })
         .collect()
+}
+
+/// One output row of a direct convolution: all `channels` (in blocks of `MR`) × `width`
+/// positions (in [`width_blocks`]), output channel `c` at `y + y_base + c·y_stride`.
+struct Row<'a> {
+    /// The padded input of this image, from its first element.
+    x: &'a [f32],
+    rows: &'a [usize],
+    taps: &'a [usize],
+    /// Packed weights (see [`pack_weights`]): block `c0` at `c0·k`, `k × mr`.
+    w: &'a [f32],
+    k: usize,
+    channels: usize,
+    width: usize,
+    y: SharedPtr,
+    y_base: usize,
+    y_stride: usize,
+    bias: Option<&'a [f32]>,
+    accumulate: bool,
+}
+
+impl Row<'_> {
+    /// # Safety
+    /// The CPU has AVX-512F; every `rows[i] + taps[j] + width + 15` lies in `x`; the output
+    /// row `y + y_base + c·y_stride + [0, width)` is in bounds and written by no other task.
+    unsafe fn run(&self) {
+        for (j0, nv) in width_blocks(self.width) {
+            let lanes = (self.width - j0).min(16 * nv) - 16 * (nv - 1);
+            let mask = if lanes >= 16 {
+                u16::MAX
+            } else {
+                (1u16 << lanes) - 1
+            };
+            for c0 in (0..self.channels).step_by(MR) {
+                let mr = MR.min(self.channels - c0);
+                let mut init = [0.0f32; MR];
+                if let Some(b) = self.bias {
+                    init[..mr].copy_from_slice(&b[c0..c0 + mr]);
+                }
+                let job = Block {
+                    x: self.x[j0..].as_ptr(),
+                    x_len: self.x.len() - j0,
+                    rows: self.rows,
+                    taps: self.taps,
+                    w: self.w[c0 * self.k..][..mr * self.k].as_ptr(),
+                    init,
+                    // SAFETY: in bounds by this function's contract.
+                    y: unsafe { self.y.get().add(self.y_base + c0 * self.y_stride + j0) },
+                    y_stride: self.y_stride,
+                    mask,
+                    accumulate: self.accumulate,
+                };
+                // SAFETY: the caller's contract is `Block`'s.
+                unsafe { dispatch(mr, nv, &job) };
+            }
+        }
+    }
 }
 
 /// A raw output pointer shared by tasks writing disjoint rows.
@@ -586,37 +627,23 @@ pub(crate) fn conv_input_grad_direct(
                             }
                         }
                     }
-                    let x_n = &dyp[n * cout * pd.chan_len()..];
-                    for (j0, nv) in width_blocks(jl[2]) {
-                        let lanes = (jl[2] - j0).min(16 * nv) - 16 * (nv - 1);
-                        let mask = if lanes >= 16 {
-                            u16::MAX
-                        } else {
-                            (1u16 << lanes) - 1
-                        };
-                        for c0 in (0..cin).step_by(MR) {
-                            let mr = MR.min(cin - c0);
-                            let o_idx =
-                                ((n * cin + c0) * jl[0] + jd) * jl[1] * jl[2] + jh * jl[2] + j0;
-                            let job = Block {
-                                x: x_n[j0..].as_ptr(),
-                                x_len: x_n.len() - j0,
-                                rows: &rows,
-                                taps: &taps,
-                                w: wp[c0 * k..][..mr * k].as_ptr(),
-                                init: [0.0; MR],
-                                // SAFETY (pointer arithmetic): o_idx is inside `out`
-                                // (N·Cin·J ≤ its length); rows c0..c0+mr at stride J.
-                                y: unsafe { out_ptr.get().add(o_idx) },
-                                y_stride: jp,
-                                mask,
-                                accumulate: false,
-                            };
-                            // SAFETY: AVX-512 asserted; the padding makes every read lie in
-                            // `dyp`; this task writes only its own row of `out`.
-                            unsafe { dispatch(mr, nv, &job) };
-                        }
-                    }
+                    let row = Row {
+                        x: &dyp[n * cout * pd.chan_len()..],
+                        rows: &rows,
+                        taps: &taps,
+                        w: &wp,
+                        k,
+                        channels: cin,
+                        width: jl[2],
+                        y: out_ptr,
+                        y_base: n * cin * jp + (jd * jl[1] + jh) * jl[2],
+                        y_stride: jp,
+                        bias: None,
+                        accumulate: false,
+                    };
+                    // SAFETY: AVX-512 asserted; the padding of `dyp` covers every read, and
+                    // this task writes only its row (n, jd, jh) of `out`.
+                    unsafe { row.run() };
                 };
                 if parallel {
                     (0..rows_total).into_par_iter().for_each(task);
