@@ -475,12 +475,12 @@ fn run_tasks<T: Element>(
 /// elements. Accessed through [`SharedPtr::get`] so closures capture the wrapper (which is
 /// `Sync`), not the bare pointer.
 #[derive(Clone, Copy)]
-struct SharedPtr<T>(*mut T);
+pub(super) struct SharedPtr<T>(pub(super) *mut T);
 // SAFETY: see the type's doc; every use writes only the elements its task owns.
 unsafe impl<T: Send> Send for SharedPtr<T> {}
 unsafe impl<T: Send> Sync for SharedPtr<T> {}
 impl<T> SharedPtr<T> {
-    fn get(&self) -> *mut T {
+    pub(super) fn get(&self) -> *mut T {
         self.0
     }
 }

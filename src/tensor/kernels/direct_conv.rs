@@ -36,7 +36,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::conv::ConvGeom;
+use super::conv::{ConvGeom, SharedPtr};
 
 /// Output channels per register block.
 const MR: usize = 8;
@@ -300,7 +300,7 @@ struct Row<'a> {
     k: usize,
     channels: usize,
     width: usize,
-    y: SharedPtr,
+    y: SharedPtr<f32>,
     y_base: usize,
     y_stride: usize,
     bias: Option<&'a [f32]>,
@@ -342,18 +342,6 @@ impl Row<'_> {
                 unsafe { dispatch(mr, nv, &job) };
             }
         }
-    }
-}
-
-/// A raw output pointer shared by tasks writing disjoint rows.
-#[derive(Clone, Copy)]
-struct SharedPtr(*mut f32);
-// SAFETY: every task writes only its own output row (see `conv_forward_direct`).
-unsafe impl Send for SharedPtr {}
-unsafe impl Sync for SharedPtr {}
-impl SharedPtr {
-    fn get(&self) -> *mut f32 {
-        self.0
     }
 }
 

@@ -59,6 +59,24 @@ pub(crate) enum Unary<T> {
     SmoothL1(T),
 }
 
+/// Evaluates `body` with `op` bound to the same variant rebuilt in each match arm, so that
+/// inside `body` the variant is a constant the compiler specialises on (one loop per function).
+macro_rules! with_const_variant {
+    ($self:expr, |$op:ident| $body:expr) => {
+        with_const_variant!(@arms $self, $op, $body;
+            Neg, Exp, Log, Sqrt, Abs, Square, Relu, Elu(a), Sigmoid, Tanh, Sin, Cos,
+            Clamp(lo, hi), AddScalar(c), MulScalar(c), Powf(p), SmoothL1(b))
+    };
+    (@arms $self:expr, $op:ident, $body:expr; $($v:ident $(($($a:ident),*))?),*) => {
+        match $self {
+            $(Unary::$v $(($($a),*))? => {
+                let $op = Unary::$v $(($($a),*))?;
+                $body
+            })*
+        }
+    };
+}
+
 impl<T: Element> Unary<T> {
     #[inline(always)]
     fn apply(self, x: T) -> T {
@@ -106,62 +124,12 @@ impl<T: Element> Unary<T> {
     /// specialised to one function and vectorises (a match per element compiled to a jump
     /// table per element: 6 % of the stereo network's forward).
     fn apply_all(self, x: &[T]) -> Vec<T> {
-        macro_rules! per_variant {
-            ($($v:ident $(($($a:ident),*))?),* $(,)?) => {
-                match self {
-                    $(Unary::$v $(($($a),*))? => map(x, move |v| Unary::$v $(($($a),*))?.apply(v)),)*
-                }
-            };
-        }
-        per_variant!(
-            Neg,
-            Exp,
-            Log,
-            Sqrt,
-            Abs,
-            Square,
-            Relu,
-            Elu(a),
-            Sigmoid,
-            Tanh,
-            Sin,
-            Cos,
-            Clamp(lo, hi),
-            AddScalar(c),
-            MulScalar(c),
-            Powf(p),
-            SmoothL1(b),
-        )
+        with_const_variant!(self, |op| map(x, move |v| op.apply(v)))
     }
 
     /// `g · derivative(s)` over slices, the variant matched once outside the loop.
     fn chain_all(self, g: &[T], s: &[T]) -> Vec<T> {
-        macro_rules! per_variant {
-            ($($v:ident $(($($a:ident),*))?),* $(,)?) => {
-                match self {
-                    $(Unary::$v $(($($a),*))? => zip_map(g, s, move |g, s| g * Unary::$v $(($($a),*))?.derivative(s)),)*
-                }
-            };
-        }
-        per_variant!(
-            Neg,
-            Exp,
-            Log,
-            Sqrt,
-            Abs,
-            Square,
-            Relu,
-            Elu(a),
-            Sigmoid,
-            Tanh,
-            Sin,
-            Cos,
-            Clamp(lo, hi),
-            AddScalar(c),
-            MulScalar(c),
-            Powf(p),
-            SmoothL1(b),
-        )
+        with_const_variant!(self, |op| zip_map(g, s, move |g, s| g * op.derivative(s)))
     }
 
     /// Whether the derivative is computed from the output (true) or the input (false).
