@@ -270,3 +270,72 @@ fn frozen_leaf_gets_no_gradient() {
     assert!(w.grad().is_none());
     assert_eq!(x.grad().unwrap().to_vec(), vec![1.0, 1.0]);
 }
+
+/// Every unary op and the softmax family in f32 (whose `exp` is the vectorising polynomial of
+/// `tensor::fastmath`, not libm) agree with f64 to f32 precision, on values across the range
+/// the networks see, and values and gradients stay finite at large logits.
+#[test]
+fn f32_unary_ops_and_softmax_agree_with_f64() {
+    // the f64 reference sees the f32 values exactly
+    let x32: Tensor<f32> = rand_t(&[3, 7, 40], -9.0, 9.0, 11).cast();
+    let x64: T64 = x32.cast();
+    let close = |name: &str, a: &T64, b: &Tensor<f32>, tol: f64| {
+        for (i, (p, q)) in a.data().iter().zip(b.data()).enumerate() {
+            let err = (p - *q as f64).abs() / p.abs().max(1.0);
+            assert!(
+                err < tol,
+                "{name}[{i}]: f64 {p} vs f32 {q} (rel err {err:.2e})"
+            );
+        }
+    };
+    close("exp", &x64.exp(), &x32.exp(), 1e-6);
+    close("sigmoid", &x64.sigmoid(), &x32.sigmoid(), 1e-6);
+    close("elu", &x64.elu(0.7), &x32.elu(0.7), 1e-6);
+    close("relu", &x64.relu(), &x32.relu(), f64::EPSILON);
+    close("tanh", &x64.tanh(), &x32.tanh(), 1e-6);
+    close("abs", &x64.abs(), &x32.abs(), f64::EPSILON);
+    close("square", &x64.square(), &x32.square(), 1e-6);
+    close(
+        "clamp",
+        &x64.clamp(-2.0, 3.0),
+        &x32.clamp(-2.0, 3.0),
+        f64::EPSILON,
+    );
+    for axis in 0..3 {
+        close("softmax", &x64.softmax(axis), &x32.softmax(axis), 1e-6);
+        close(
+            "log_softmax",
+            &x64.log_softmax(axis),
+            &x32.log_softmax(axis),
+            1e-6,
+        );
+        close(
+            "disparity_regression",
+            &x64.disparity_regression(axis),
+            &x32.disparity_regression(axis),
+            1e-5,
+        );
+    }
+    // logits of ±1e3: softmax stays finite and sums to 1, exp saturates to +inf / 0
+    let big = Tensor::<f32>::from_vec(vec![1000.0, 999.0, -1000.0, 0.0], &[1, 4]);
+    let p = big.softmax(1);
+    assert!(p.data().iter().all(|v| v.is_finite()));
+    assert!((p.data().iter().sum::<f32>() - 1.0).abs() < 1e-6);
+    assert_eq!(big.exp().data(), &[f32::INFINITY, f32::INFINITY, 0.0, 1.0]);
+}
+
+/// `reshape`, `squeeze` and `unsqueeze` are views: the output shares the input's storage
+/// (no copy), and the gradient still comes back in the input's shape.
+#[test]
+fn reshape_is_a_view_sharing_storage() {
+    let x = rand_t(&[2, 1, 3, 4], -1.0, 1.0, 5).requires_grad();
+    let r = x.reshape(&[6, 4]);
+    let s = x.squeeze(1);
+    let u = s.unsqueeze(0);
+    assert!(r.shares_storage(&x) && s.shares_storage(&x) && u.shares_storage(&x));
+    assert_eq!(u.shape(), &[1, 2, 3, 4]);
+    r.mul_scalar(2.0).sum().add(&u.sum()).backward();
+    let g = x.grad().unwrap();
+    assert_eq!(g.shape(), &[2, 1, 3, 4]);
+    assert!(g.data().iter().all(|&v| v == 3.0));
+}

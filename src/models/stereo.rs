@@ -689,7 +689,9 @@ impl<T: Element> PsmNet<T> {
             [self.config.maxdisp, h, w],
             self.config.upsample_align_corners,
         );
-        disparity_regression(&up.squeeze(1).softmax(1))
+        // fused softmax + Σ_d d·p_d over the D axis (Tensor::disparity_regression): no
+        // probability volume is built in forward or backward
+        up.squeeze(1).disparity_regression(1)
     }
 
     /// Disparities of the left image, each (N, 1, H, W): one per hourglass in training mode
@@ -783,15 +785,6 @@ impl<T: Element> Module<T> for PsmNet<T> {
         }
         v.training_flag(&mut self.training);
     }
-}
-
-/// PSMNet's regression: probabilities (N, D, H, W) → expected disparity Σ_d d·p(d), d = 0..D−1,
-/// as (N, 1, H, W).
-pub fn disparity_regression<T: Element>(prob: &Tensor<T>) -> Tensor<T> {
-    let d = prob.shape()[1];
-    let levels: Vec<f64> = (0..d).map(|i| i as f64).collect();
-    let dv = Tensor::from_f64s(&levels, &[1, d, 1, 1]);
-    prob.mul(&dv).sum_axes(&[1], true)
 }
 
 /// The stereo training loss (SPEC §2): Σ_k w_k · SmoothL1(d̂_k − gt) (β = 1), each a mean over

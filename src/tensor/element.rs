@@ -36,6 +36,10 @@ pub trait Element:
     fn as_f64(self) -> f64;
     /// Runs `f` with this element type's thread-local tape.
     fn with_tape<R>(f: impl FnOnce(&mut Tape<Self>) -> R) -> R;
+    /// `eˣ` in a form loops vectorise: [`fastmath::exp_f32`](super::fastmath::exp_f32)
+    /// (≤ 2 ulp, no libm call) for `f32`; libm's `exp` for `f64`, so gradient checks see the
+    /// correctly rounded function.
+    fn fast_exp(self) -> Self;
 }
 
 thread_local! {
@@ -56,6 +60,10 @@ impl Element for f32 {
     fn with_tape<R>(f: impl FnOnce(&mut Tape<Self>) -> R) -> R {
         TAPE_F32.with(|t| f(&mut t.borrow_mut()))
     }
+    #[inline(always)]
+    fn fast_exp(self) -> Self {
+        super::fastmath::exp_f32(self)
+    }
 }
 
 impl Element for f64 {
@@ -70,5 +78,9 @@ impl Element for f64 {
     }
     fn with_tape<R>(f: impl FnOnce(&mut Tape<Self>) -> R) -> R {
         TAPE_F64.with(|t| f(&mut t.borrow_mut()))
+    }
+    #[inline(always)]
+    fn fast_exp(self) -> Self {
+        self.exp()
     }
 }

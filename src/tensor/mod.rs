@@ -10,6 +10,7 @@
 
 pub mod autograd;
 pub mod element;
+pub mod fastmath;
 pub mod gemm;
 pub mod gradcheck;
 pub mod kernels;

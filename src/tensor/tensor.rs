@@ -128,6 +128,19 @@ impl<T: Element> Tensor<T> {
         }
     }
 
+    /// The output of a view op (reshape, squeeze, …): `self`'s storage, shared, under a new
+    /// `shape` with the same number of elements, recorded on the tape like [`Tensor::from_op`].
+    /// No copy: ops never write to their inputs, and [`Tensor::data_mut`] copies on write.
+    pub(crate) fn view_op(&self, shape: Vec<usize>, op: impl FnOnce() -> Op<T>) -> Self {
+        debug_assert_eq!(self.numel(), shape::numel(&shape));
+        let grad = autograd::record(&[self], &shape, op);
+        Tensor {
+            data: Arc::clone(&self.data),
+            shape,
+            grad,
+        }
+    }
+
     /// Like [`Tensor::from_op`], for ops whose backward needs their own output: `op` receives
     /// a detached view of the output (sharing its storage, no copy).
     pub(crate) fn from_op_with_output(

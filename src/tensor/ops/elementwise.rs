@@ -59,8 +59,12 @@ pub(crate) enum Unary<T> {
     SmoothL1(T),
 }
 
-/// Evaluates `body` with `op` bound to the same variant rebuilt in each match arm, so that
-/// inside `body` the variant is a constant the compiler specialises on (one loop per function).
+/// Evaluates `body` with `op` bound, in each match arm, to a closure that rebuilds that arm's
+/// variant from its parameters: a loop that calls `op()` per element constructs the variant
+/// inside the loop body, where the compiler sees it as a constant and specialises the
+/// `match` away (one loop per function). Binding the variant itself as a value would not do:
+/// captured by the per-element closure, it is a runtime field again (measured: `relu` over
+/// 2.5 M values took 11 ms, a jump-table dispatch per element).
 macro_rules! with_const_variant {
     ($self:expr, |$op:ident| $body:expr) => {
         with_const_variant!(@arms $self, $op, $body;
@@ -70,7 +74,7 @@ macro_rules! with_const_variant {
     (@arms $self:expr, $op:ident, $body:expr; $($v:ident $(($($a:ident),*))?),*) => {
         match $self {
             $(Unary::$v $(($($a),*))? => {
-                let $op = Unary::$v $(($($a),*))?;
+                let $op = move || Unary::<T>::$v $(($($a),*))?;
                 $body
             })*
         }
@@ -83,7 +87,7 @@ impl<T: Element> Unary<T> {
         let half = T::of(0.5);
         match self {
             Unary::Neg => -x,
-            Unary::Exp => x.exp(),
+            Unary::Exp => x.fast_exp(),
             Unary::Log => x.ln(),
             Unary::Sqrt => x.sqrt(),
             Unary::Abs => x.abs(),
@@ -99,10 +103,10 @@ impl<T: Element> Unary<T> {
                 if x > T::zero() {
                     x
                 } else {
-                    a * (x.exp() - T::one())
+                    a * (x.fast_exp() - T::one())
                 }
             }
-            Unary::Sigmoid => T::one() / (T::one() + (-x).exp()),
+            Unary::Sigmoid => T::one() / (T::one() + (-x).fast_exp()),
             Unary::Tanh => x.tanh(),
             Unary::Sin => x.sin(),
             Unary::Cos => x.cos(),
@@ -124,12 +128,12 @@ impl<T: Element> Unary<T> {
     /// specialised to one function and vectorises (a match per element compiled to a jump
     /// table per element: 6 % of the stereo network's forward).
     fn apply_all(self, x: &[T]) -> Vec<T> {
-        with_const_variant!(self, |op| map(x, move |v| op.apply(v)))
+        with_const_variant!(self, |op| map(x, move |v| op().apply(v)))
     }
 
     /// `g · derivative(s)` over slices, the variant matched once outside the loop.
     fn chain_all(self, g: &[T], s: &[T]) -> Vec<T> {
-        with_const_variant!(self, |op| zip_map(g, s, move |g, s| g * op.derivative(s)))
+        with_const_variant!(self, |op| zip_map(g, s, move |g, s| g * op().derivative(s)))
     }
 
     /// Whether the derivative is computed from the output (true) or the input (false).
@@ -176,7 +180,7 @@ impl<T: Element> Unary<T> {
                 if s > zero {
                     one
                 } else {
-                    a * s.exp()
+                    a * s.fast_exp()
                 }
             }
             Unary::Sigmoid => s * (one - s),

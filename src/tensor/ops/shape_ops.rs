@@ -146,7 +146,8 @@ impl<T: Element> Tensor<T> {
         if shape == self.shape() {
             return self.clone();
         }
-        Tensor::from_op(self.to_vec(), shape.to_vec(), &[self], || {
+        // a view: the storage is shared, not copied
+        self.view_op(shape.to_vec(), || {
             Op::Shape(ShapeOp::Reshape {
                 in_shape: self.shape().to_vec(),
             })

@@ -115,32 +115,36 @@ fn row<T>(x: &[T], v: AxisView, o: usize, d: usize) -> &[T] {
 /// the magnitude of `x`: with f32 logits near 1000 a folded `x − lse` would lose ~5 digits.
 fn exp_stats<T: Element>(x: &[T], v: AxisView, with_mean: bool) -> Vec<[T; 3]> {
     phase_a::<T, 3>(v, |o, i0, out| {
+        // the statistics as three contiguous arrays while they accumulate, so that each pass
+        // over a row is a loop over plain slices and vectorises
         let n = out.len();
-        for s in out.iter_mut() {
-            *s = [T::neg_infinity(), T::zero(), T::zero()];
-        }
+        let mut m = [T::neg_infinity(); STAT_CHUNK];
+        let mut s = [T::zero(); STAT_CHUNK];
+        let mut r = [T::zero(); STAT_CHUNK];
+        let (m, s, r) = (&mut m[..n], &mut s[..n], &mut r[..n]);
         for d in 0..v.len {
-            for (s, &e) in out.iter_mut().zip(&row(x, v, o, d)[i0..i0 + n]) {
-                if e > s[0] || e.is_nan() {
-                    s[0] = e;
-                }
+            for (mv, &e) in m.iter_mut().zip(&row(x, v, o, d)[i0..i0 + n]) {
+                *mv = if e > *mv || e.is_nan() { e } else { *mv };
             }
         }
         // sum of exp (and of d·exp) relative to the max
         for d in 0..v.len {
-            let dd = T::of(d as f64);
-            for (s, &e) in out.iter_mut().zip(&row(x, v, o, d)[i0..i0 + n]) {
-                let p = (e - s[0]).exp();
-                s[1] += p;
-                if with_mean {
-                    s[2] += dd * p;
+            let xs = &row(x, v, o, d)[i0..i0 + n];
+            if with_mean {
+                let dd = T::of(d as f64);
+                for (((sv, rv), &e), &mv) in s.iter_mut().zip(r.iter_mut()).zip(xs).zip(&*m) {
+                    let p = (e - mv).fast_exp();
+                    *sv += p;
+                    *rv += dd * p;
+                }
+            } else {
+                for ((sv, &e), &mv) in s.iter_mut().zip(xs).zip(&*m) {
+                    *sv += (e - mv).fast_exp();
                 }
             }
         }
-        if with_mean {
-            for s in out.iter_mut() {
-                s[2] /= s[1];
-            }
+        for (k, st) in out.iter_mut().enumerate() {
+            *st = [m[k], s[k], if with_mean { r[k] / s[k] } else { T::zero() }];
         }
     })
 }
@@ -150,16 +154,26 @@ fn exp_stats<T: Element>(x: &[T], v: AxisView, with_mean: bool) -> Vec<[T; 3]> {
 pub(crate) fn softmax_forward<T: Element>(x: &[T], v: AxisView, log: bool) -> Vec<T> {
     assert_eq!(x.len(), v.numel(), "softmax_forward: buffer length");
     let st = exp_stats(x, v, false);
+    // per output position: the max, and 1/s (softmax) or ln s (log-softmax), as plain arrays
+    let m: Vec<T> = st.iter().map(|s| s[0]).collect();
+    let k: Vec<T> = if log {
+        st.iter().map(|s| s[1].ln()).collect()
+    } else {
+        st.iter().map(|s| T::one() / s[1]).collect()
+    };
     phase_b(v, |o, d, out| {
         let xs = row(x, v, o, d);
-        let ss = &st[o * v.inner..(o + 1) * v.inner];
+        let (ms, ks) = (
+            &m[o * v.inner..(o + 1) * v.inner],
+            &k[o * v.inner..(o + 1) * v.inner],
+        );
         if log {
-            for ((y, &e), s) in out.iter_mut().zip(xs).zip(ss) {
-                *y = (e - s[0]) - s[1].ln();
+            for (((y, &e), &mv), &lv) in out.iter_mut().zip(xs).zip(ms).zip(ks) {
+                *y = (e - mv) - lv;
             }
         } else {
-            for ((y, &e), s) in out.iter_mut().zip(xs).zip(ss) {
-                *y = (e - s[0]).exp() / s[1];
+            for (((y, &e), &mv), &iv) in out.iter_mut().zip(xs).zip(ms).zip(ks) {
+                *y = (e - mv).fast_exp() * iv;
             }
         }
     })
@@ -193,7 +207,7 @@ pub(crate) fn softmax_backward<T: Element>(y: &[T], g: &[T], v: AxisView, log: b
         let ss = &st[o * v.inner..(o + 1) * v.inner];
         if log {
             for (((dx, &yv), &gv), s) in out.iter_mut().zip(ys).zip(gs).zip(ss) {
-                *dx = gv - yv.exp() * s[0];
+                *dx = gv - yv.fast_exp() * s[0];
             }
         } else {
             for (((dx, &yv), &gv), s) in out.iter_mut().zip(ys).zip(gs).zip(ss) {
@@ -241,7 +255,7 @@ pub(crate) fn soft_argmax_backward<T: Element>(
             .zip(&r[k.clone()])
             .zip(&g[k])
         {
-            *dx = gv * ((xv - st[0]).exp() / st[1]) * (dd - rv);
+            *dx = gv * ((xv - st[0]).fast_exp() / st[1]) * (dd - rv);
         }
     })
 }
