@@ -188,8 +188,13 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 }
 
 /// max_i |got − want| / (max_i |want| + tiny): a relative error over the whole tensor.
+/// Max abs difference over the max magnitude of `want`; infinite if any value is NaN
+/// (`f64::max` would silently skip it: an output element never written stays NaN).
 fn rel_err(got: &[f64], want: &[f64]) -> f64 {
     assert_eq!(got.len(), want.len());
+    if got.iter().chain(want).any(|v| v.is_nan()) {
+        return f64::INFINITY;
+    }
     let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs())) + 1e-300;
     got.iter()
         .zip(want)

@@ -118,24 +118,16 @@ impl<T: Element> Optimizer<T> for Adam<T> {
             let t = slot.step as f64;
             let bc1 = 1.0 - c.beta1.powf(t);
             let bc2 = 1.0 - c.beta2.powf(t);
-            let step_size = T::of(c.lr / bc1);
-            let bc2_sqrt = T::of(bc2.sqrt());
-            let (b1c, b2, b2c) = (T::of(1.0 - c.beta1), T::of(c.beta2), T::of(1.0 - c.beta2));
-            let (eps, wd) = (T::of(c.eps), T::of(c.weight_decay));
-            let g = g.data();
-            let data = p.data_mut();
-            for i in 0..data.len() {
-                let mut gi = g[i];
-                if c.weight_decay != 0.0 {
-                    gi += wd * data[i];
-                }
-                let m = &mut slot.m[i];
-                *m = *m + b1c * (gi - *m);
-                let v = &mut slot.v[i];
-                *v = *v * b2 + b2c * gi * gi;
-                let denom = v.sqrt() / bc2_sqrt + eps;
-                data[i] -= step_size * (*m / denom);
-            }
+            let coef = AdamStep {
+                step_size: T::of(c.lr / bc1),
+                bc2_sqrt: T::of(bc2.sqrt()),
+                b1c: T::of(1.0 - c.beta1),
+                b2: T::of(c.beta2),
+                b2c: T::of(1.0 - c.beta2),
+                eps: T::of(c.eps),
+                wd: (c.weight_decay != 0.0).then(|| T::of(c.weight_decay)),
+            };
+            adam_update(p.data_mut(), g.data(), &mut slot.m, &mut slot.v, coef);
         });
     }
 
@@ -145,6 +137,59 @@ impl<T: Element> Optimizer<T> for Adam<T> {
 
     fn set_lr(&mut self, lr: f64) {
         self.config.lr = lr;
+    }
+}
+
+/// The constants of one Adam step (bias corrections folded in as PyTorch does).
+#[derive(Clone, Copy)]
+struct AdamStep<T> {
+    /// `lr / (1 − β1ᵗ)`.
+    step_size: T,
+    /// `√(1 − β2ᵗ)`.
+    bc2_sqrt: T,
+    /// `1 − β1`.
+    b1c: T,
+    b2: T,
+    /// `1 − β2`.
+    b2c: T,
+    eps: T,
+    /// The L2 penalty, if any.
+    wd: Option<T>,
+}
+
+/// Elements per task of [`adam_update`]: big enough that a task outweighs its scheduling.
+const ADAM_CHUNK: usize = 1 << 15;
+
+/// One Adam step over a parameter, in PyTorch's order of operations:
+/// `g ← g + wd·p`; `m ← m + (1 − β1)(g − m)`; `v ← β2·v + (1 − β2)·g²`;
+/// `p ← p − step_size · m / (√v / √(1 − β2ᵗ) + ε)`. In parallel chunks for large parameters;
+/// each chunk is a loop over zipped slices, so it vectorises.
+fn adam_update<T: Element>(p: &mut [T], g: &[T], m: &mut [T], v: &mut [T], c: AdamStep<T>) {
+    assert!(
+        g.len() == p.len() && m.len() == p.len() && v.len() == p.len(),
+        "adam_update: parameter, gradient and moments differ in length"
+    );
+    let body = |p: &mut [T], g: &[T], m: &mut [T], v: &mut [T]| {
+        for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            let g = match c.wd {
+                Some(wd) => g + wd * *p,
+                None => g,
+            };
+            *m = *m + c.b1c * (g - *m);
+            *v = *v * c.b2 + c.b2c * g * g;
+            let denom = v.sqrt() / c.bc2_sqrt + c.eps;
+            *p -= c.step_size * (*m / denom);
+        }
+    };
+    if p.len() >= 2 * ADAM_CHUNK {
+        use rayon::prelude::*;
+        p.par_chunks_mut(ADAM_CHUNK)
+            .zip(g.par_chunks(ADAM_CHUNK))
+            .zip(m.par_chunks_mut(ADAM_CHUNK))
+            .zip(v.par_chunks_mut(ADAM_CHUNK))
+            .for_each(|(((p, g), m), v)| body(p, g, m, v));
+    } else {
+        body(p, g, m, v);
     }
 }
 

@@ -1114,12 +1114,19 @@ fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
 fn flip_transpose_kernel<T: Element>(w: &[T], g: &ConvGeom) -> Vec<T> {
     let ks = g.kernel_spatial();
     let mut wt = vec![T::zero(); w.len()];
-    for o in 0..g.c_out {
-        for c in 0..g.c_in {
-            let src = &w[(o * g.c_in + c) * ks..][..ks];
-            let dst = &mut wt[(c * g.c_out + o) * ks..][..ks];
-            for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
-                *d = *s;
+    // in tiles of channels: for 1×1 kernels this is a matrix transpose, and a row-by-row
+    // walk strides through `wt` by Cout·ks per element (2 % of a training step at Cin = 1024)
+    const TILE: usize = 32;
+    for o0 in (0..g.c_out).step_by(TILE) {
+        for c0 in (0..g.c_in).step_by(TILE) {
+            for o in o0..(o0 + TILE).min(g.c_out) {
+                for c in c0..(c0 + TILE).min(g.c_in) {
+                    let src = &w[(o * g.c_in + c) * ks..][..ks];
+                    let dst = &mut wt[(c * g.c_out + o) * ks..][..ks];
+                    for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
+                        *d = *s;
+                    }
+                }
             }
         }
     }

@@ -513,8 +513,12 @@ pub fn suits_input_grad(g: &ConvGeom) -> bool {
 /// input positions split into `sD·sH·sW` phases (`i ≡ r mod s` per axis); each phase is a
 /// stride-1 correlation of `dy` with the taps that reach it,
 /// `dx[n, c, s·j + r] = Σ_{o, t ∈ T_r} w[o, c, t] · dy[n, o, j + off_t]`,
-/// run by the same register-blocked kernel as the forward (blocks over input channels `c`),
-/// then interleaved into `dx`. Shapes as [`super::conv::conv_backward_input`].
+/// run by the same register-blocked kernel as the forward (blocks over input channels `c`).
+/// Tasks are rows `(n, d, h)` of `dx`: the D and H phases pick the taps, the `sW` W phases of
+/// the row are computed into a per-thread scratch and interleaved straight into the row
+/// (measured on the stereo network's 3-D transposed conv 32→16 at 6×8×26: 7.1 ms with one
+/// pass per phase over a phase-major buffer and then over `dx`, 2.1 ms this way). Shapes as
+/// [`super::conv::conv_backward_input`].
 pub(crate) fn conv_input_grad_direct(
     dy: &[f32],
     w: &[f32],
@@ -551,28 +555,21 @@ pub(crate) fn conv_input_grad_direct(
     };
     let pd = Padded::new(&dy_geom);
     let dyp = pad_input(dy, &dy_geom, pd, parallel);
-    let [_, hi, wi] = g.input;
-    let s_in = g.in_spatial();
+    let [di, hi, wi] = g.input;
     let (cin, cout) = (g.c_in, g.c_out);
-    let any_empty = (0..3).any(|a| axes[a].taps.iter().any(|t| t.is_empty()));
-    if !accumulate && any_empty {
-        dx.fill(0.0);
-    }
-    let add = accumulate || any_empty;
-    let max_phase: usize = (0..3)
-        .map(|a| axes[a].len.iter().max().copied().unwrap_or(0))
-        .product();
-    let mut out = vec![0.0f32; g.batch * cin * max_phase];
-    for rd in 0..axes[0].s {
-        for rh in 0..axes[1].s {
-            for rw in 0..axes[2].s {
+    let (sd, sh, sw) = (axes[0].s, axes[1].s, axes[2].s);
+    // per (rd, rh, rw) phase with taps on every axis: its packed weights (rows (o, ud, uh, uw),
+    // blocks of MR input channels) and reduction length
+    let phase_index = |rd: usize, rh: usize, rw: usize| (rd * sh + rh) * sw + rw;
+    let mut packed: Vec<Option<(Vec<f32>, usize)>> = Vec::with_capacity(sd * sh * sw);
+    for rd in 0..sd {
+        for rh in 0..sh {
+            for rw in 0..sw {
                 let (td, th, tw) = (&axes[0].taps[rd], &axes[1].taps[rh], &axes[2].taps[rw]);
-                let jl = [axes[0].len[rd], axes[1].len[rh], axes[2].len[rw]];
-                let jp = jl[0] * jl[1] * jl[2];
-                if jp == 0 || td.is_empty() || th.is_empty() || tw.is_empty() {
+                if td.is_empty() || th.is_empty() || tw.is_empty() {
+                    packed.push(None);
                     continue;
                 }
-                // weights of this phase: rows (o, ud, uh, uw), blocks of MR input channels
                 let k = cout * td.len() * th.len() * tw.len();
                 let mut wp = vec![0.0f32; cin * k];
                 for c0 in (0..cin).step_by(MR) {
@@ -597,74 +594,95 @@ pub(crate) fn conv_input_grad_direct(
                         }
                     }
                 }
-                let taps: Vec<usize> = tw
-                    .iter()
-                    .map(|&(_, off)| (off + pads[2] as isize) as usize)
-                    .collect();
-                let rows_total = g.batch * jl[0] * jl[1];
-                let out_ptr = SharedPtr(out.as_mut_ptr());
-                let task = |t: usize| {
-                    let (n, jd, jh) = (t / (jl[0] * jl[1]), (t / jl[1]) % jl[0], t % jl[1]);
-                    let mut rows = Vec::with_capacity(cout * td.len() * th.len());
-                    for o in 0..cout {
-                        for &(_, od) in td {
-                            for &(_, oh) in th {
-                                let zd = (jd as isize + od + pads[0] as isize) as usize;
-                                let zh = (jh as isize + oh + pads[1] as isize) as usize;
-                                rows.push(((o * pd.dp + zd) * pd.hp + zh) * pd.row_len());
-                            }
-                        }
-                    }
-                    let row = Row {
-                        x: &dyp[n * cout * pd.chan_len()..],
-                        rows: &rows,
-                        taps: &taps,
-                        w: &wp,
-                        k,
-                        channels: cin,
-                        width: jl[2],
-                        y: out_ptr,
-                        y_base: n * cin * jp + (jd * jl[1] + jh) * jl[2],
-                        y_stride: jp,
-                        bias: None,
-                        accumulate: false,
-                    };
-                    // SAFETY: AVX-512 asserted; the padding of `dyp` covers every read, and
-                    // this task writes only its row (n, jd, jh) of `out`.
-                    unsafe { row.run() };
-                };
-                if parallel {
-                    (0..rows_total).into_par_iter().for_each(task);
-                } else {
-                    (0..rows_total).for_each(task);
-                }
-                // interleave the phase into dx
-                let (sd, sh, sw) = (axes[0].s, axes[1].s, axes[2].s);
-                let scatter = |(nc, dx_c): (usize, &mut [f32])| {
-                    let src = &out[nc * jp..][..jp];
-                    for jd in 0..jl[0] {
-                        for jh in 0..jl[1] {
-                            let s_row = &src[(jd * jl[1] + jh) * jl[2]..][..jl[2]];
-                            let base = ((rd + sd * jd) * hi + rh + sh * jh) * wi + rw;
-                            let d_row = &mut dx_c[base..];
-                            if add {
-                                for (j, &v) in s_row.iter().enumerate() {
-                                    d_row[j * sw] += v;
-                                }
-                            } else {
-                                for (j, &v) in s_row.iter().enumerate() {
-                                    d_row[j * sw] = v;
-                                }
-                            }
-                        }
-                    }
-                };
-                if parallel {
-                    dx.par_chunks_mut(s_in).enumerate().for_each(scatter);
-                } else {
-                    dx.chunks_mut(s_in).enumerate().for_each(scatter);
+                packed.push(Some((wp, k)));
+            }
+        }
+    }
+    // width taps of each W phase, as offsets into a padded dy row
+    let taps_w: Vec<Vec<usize>> = axes[2]
+        .taps
+        .iter()
+        .map(|tw| {
+            tw.iter()
+                .map(|&(_, off)| (off + pads[2] as isize) as usize)
+                .collect()
+        })
+        .collect();
+    let jw_max = axes[2].len.iter().max().copied().unwrap_or(0);
+    let dx_ptr = SharedPtr(dx.as_mut_ptr());
+    // One task per dx row (n, d, h), all channels: each W phase of the row is computed into
+    // `buf` (sw × Cin × J_w, in L1) and interleaved straight into dx — no phase-sized
+    // intermediate, no second pass over dx.
+    let task = |buf: &mut Vec<f32>, t: usize| {
+        let (n, d, h) = (t / (di * hi), (t / hi) % di, t % hi);
+        let (rd, jd, rh, jh) = (d % sd, d / sd, h % sh, h / sh);
+        let (td, th) = (&axes[0].taps[rd], &axes[1].taps[rh]);
+        let mut rows = Vec::with_capacity(cout * td.len() * th.len());
+        for o in 0..cout {
+            for &(_, od) in td {
+                for &(_, oh) in th {
+                    let zd = (jd as isize + od + pads[0] as isize) as usize;
+                    let zh = (jh as isize + oh + pads[1] as isize) as usize;
+                    rows.push(((o * pd.dp + zd) * pd.hp + zh) * pd.row_len());
                 }
             }
         }
+        let buf_ptr = SharedPtr(buf.as_mut_ptr());
+        let mut live = vec![false; sw];
+        for rw in 0..sw {
+            let Some((wp, k)) = &packed[phase_index(rd, rh, rw)] else {
+                continue;
+            };
+            let len = axes[2].len[rw];
+            if len == 0 {
+                continue;
+            }
+            live[rw] = true;
+            let row = Row {
+                x: &dyp[n * cout * pd.chan_len()..],
+                rows: &rows,
+                taps: &taps_w[rw],
+                w: wp,
+                k: *k,
+                channels: cin,
+                width: len,
+                y: buf_ptr,
+                y_base: rw * cin * jw_max,
+                y_stride: jw_max,
+                bias: None,
+                accumulate: false,
+            };
+            // SAFETY: AVX-512 asserted; the padding of `dyp` covers every read; `buf` holds
+            // sw·Cin·J_w floats and this W phase writes its own Cin × len block of it.
+            unsafe { row.run() };
+        }
+        for c in 0..cin {
+            let base = (((n * cin + c) * di + d) * hi + h) * wi;
+            // SAFETY: dx row (n, c, d, h) is in bounds and owned by this task alone.
+            let dst = unsafe { std::slice::from_raw_parts_mut(dx_ptr.get().add(base), wi) };
+            for rw in 0..sw.min(wi) {
+                let lane = dst[rw..].iter_mut().step_by(sw);
+                if live[rw] {
+                    let src = &buf[(rw * cin + c) * jw_max..][..axes[2].len[rw]];
+                    if accumulate {
+                        lane.zip(src).for_each(|(o, &v)| *o += v);
+                    } else {
+                        lane.zip(src).for_each(|(o, &v)| *o = v);
+                    }
+                } else if !accumulate {
+                    lane.for_each(|o| *o = 0.0);
+                }
+            }
+        }
+    };
+    let rows_total = g.batch * di * hi;
+    let scratch = || vec![0.0f32; sw * cin * jw_max];
+    if parallel {
+        (0..rows_total)
+            .into_par_iter()
+            .for_each_init(scratch, |buf, t| task(buf, t));
+    } else {
+        let mut buf = scratch();
+        (0..rows_total).for_each(|t| task(&mut buf, t));
     }
 }

@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 
 use crate::tensor::Element;
-use crate::tensor::kernels::pool::{PAR_MIN_WORK, for_each_plane};
+use crate::tensor::kernels::pool::{PAR_MIN_WORK, for_each_plane, map_planes};
 
 /// The `N × C × S` view of a batch-norm input.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -31,6 +31,30 @@ fn per_channel_f64<R: Send>(dims: NormDims, f: impl Fn(usize) -> R + Sync + Send
     }
 }
 
+/// Lanes of independent f64 partial sums in [`sum_f64`]: a single running sum is one long
+/// chain of dependent additions the compiler may not reorder, so it neither vectorises nor
+/// pipelines; eight partial sums do both, and the result is as accurate (still f64).
+const LANES: usize = 8;
+
+/// `Σ_i f(a_i, b_i)` in f64 over two equal-length slices, in [`LANES`] partial sums.
+#[inline]
+fn sum_f64<T: Element>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> f64) -> f64 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [0.0f64; LANES];
+    let (ac, bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (ca, cb) in ac.zip(bc) {
+        for l in 0..LANES {
+            acc[l] += f(ca[l].as_f64(), cb[l].as_f64());
+        }
+    }
+    let mut tail = 0.0f64;
+    for (x, y) in ar.iter().zip(br) {
+        tail += f(x.as_f64(), y.as_f64());
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// Per-channel mean and **biased** variance: `μ_c = (1/M) Σ_{n,s} x[n,c,s]`,
 /// `σ²_c = (1/M) Σ (x − μ_c)²`, `M = N·S`, accumulated in f64.
 pub fn channel_mean_var<T: Element>(x: &[T], dims: NormDims) -> (Vec<f64>, Vec<f64>) {
@@ -38,24 +62,17 @@ pub fn channel_mean_var<T: Element>(x: &[T], dims: NormDims) -> (Vec<f64>, Vec<f
     assert_eq!(x.len(), n * c * s, "channel_mean_var: buffer length");
     let m = (n * s) as f64;
     let stats = per_channel_f64(dims, |ch| {
-        let mut sum = 0.0f64;
-        for b in 0..n {
-            sum += x[(b * c + ch) * s..(b * c + ch + 1) * s]
-                .iter()
-                .map(|v| v.as_f64())
-                .sum::<f64>();
-        }
+        let plane = |b: usize| &x[(b * c + ch) * s..(b * c + ch + 1) * s];
+        let sum: f64 = (0..n).map(|b| sum_f64(plane(b), plane(b), |v, _| v)).sum();
         let mean = sum / m;
-        let mut sq = 0.0f64;
-        for b in 0..n {
-            sq += x[(b * c + ch) * s..(b * c + ch + 1) * s]
-                .iter()
-                .map(|v| {
-                    let d = v.as_f64() - mean;
+        let sq: f64 = (0..n)
+            .map(|b| {
+                sum_f64(plane(b), plane(b), |v, _| {
+                    let d = v - mean;
                     d * d
                 })
-                .sum::<f64>();
-        }
+            })
+            .sum();
         (mean, sq / m)
     });
     stats.into_iter().unzip()
@@ -75,15 +92,11 @@ pub fn channel_affine<T: Element>(
         center.len() == c && scale.len() == c && shift.len() == c,
         "channel_affine: per-channel lengths"
     );
-    let mut y = vec![T::zero(); x.len()];
-    for_each_plane(&mut y, s, x.len(), |p, yp| {
+    map_planes(x, s, |p| {
         let ch = p % c;
         let (m, a, b) = (center[ch], scale[ch], shift[ch]);
-        for (o, &v) in yp.iter_mut().zip(&x[p * s..(p + 1) * s]) {
-            *o = a * (v - m) + b;
-        }
-    });
-    y
+        move |v| a * (v - m) + b
+    })
 }
 
 /// Per-channel gradient sums `(Σ_{n,s} g, Σ_{n,s} g·x̂)` with `x̂ = (x − μ_c)·inv_std_c`,
@@ -102,17 +115,14 @@ pub fn channel_grad_sums<T: Element>(
     );
     let sums = per_channel_f64(dims, |ch| {
         let (mu, is) = (mean[ch].as_f64(), inv_std[ch].as_f64());
-        let mut sg = 0.0f64;
-        let mut sgx = 0.0f64;
+        let (mut sg, mut sgx) = (0.0f64, 0.0f64);
         for b in 0..n {
             let r = (b * c + ch) * s..(b * c + ch + 1) * s;
-            for (gv, xv) in g[r.clone()].iter().zip(&x[r]) {
-                let gv = gv.as_f64();
-                sg += gv;
-                sgx += gv * (xv.as_f64() - mu) * is;
-            }
+            let (gp, xp) = (&g[r.clone()], &x[r]);
+            sg += sum_f64(gp, gp, |gv, _| gv);
+            sgx += sum_f64(gp, xp, |gv, xv| gv * (xv - mu));
         }
-        (sg, sgx)
+        (sg, sgx * is)
     });
     sums.into_iter().unzip()
 }
