@@ -788,9 +788,47 @@ fn merged_outputs<T: Element>(y: &[T], c: usize, p: usize) -> Vec<T> {
     all
 }
 
-/// Faer's own threads for a lone GEMM, unless already inside a rayon task.
-fn lone_gemm_parallel(opts: &ConvOptions) -> bool {
-    threads(opts) > 1 && rayon::current_thread_index().is_none()
+/// `c (+)= a·b` for a row-major `c` of `m × n` (`a: m × k`, `b: k × n`, any strides): with
+/// more than one thread, `c`'s rows are cut into one block per thread and each block is a
+/// serial GEMM in its own rayon task. The merged-image GEMMs are wide and few; faer's own
+/// threading of a lone GEMM scaled worse over the two cores than this split (measured on
+/// the merged weight gradient of a 3×3 256→256 at 13×4, batch 4).
+fn gemm_split_rows<T: Element>(
+    c: &mut [T],
+    (m, n): (usize, usize),
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    accumulate: bool,
+    opts: &ConvOptions,
+) {
+    let th = threads(opts);
+    if th <= 1 || m < 2 * 16 {
+        let par = th > 1 && rayon::current_thread_index().is_none();
+        T::gemm(MatMut::row_major(c, m, n), a, b, T::one(), accumulate, par);
+        return;
+    }
+    // blocks of whole 16-row panels, one per thread
+    let rows_per = m.div_ceil(th).div_ceil(16) * 16;
+    c.par_chunks_mut(rows_per * n)
+        .enumerate()
+        .for_each(|(i, cb)| {
+            let (r0, rows) = (i * rows_per, cb.len() / n);
+            let ab = MatRef::new(
+                &a.data[r0 * a.row_stride..],
+                rows,
+                a.cols,
+                a.row_stride,
+                a.col_stride,
+            );
+            T::gemm(
+                MatMut::row_major(cb, rows, n),
+                ab,
+                b,
+                T::one(),
+                accumulate,
+                false,
+            );
+        });
 }
 
 /// Forward convolution, overwriting `y`:
@@ -853,13 +891,13 @@ fn conv_forward_into<T: Element>(
         let np = g.batch * p;
         let col = merged_columns(x, g);
         let mut y_all = vec![T::zero(); cout * np];
-        T::gemm(
-            MatMut::row_major(&mut y_all, cout, np),
+        gemm_split_rows(
+            &mut y_all,
+            (cout, np),
             MatRef::row_major(w, cout, k),
             MatRef::row_major(&col, k, np),
-            T::one(),
             false,
-            lone_gemm_parallel(opts),
+            opts,
         );
         for (n, y_n) in y.chunks_exact_mut(cout * p).enumerate() {
             for (o, y_o) in y_n.chunks_exact_mut(p).enumerate() {
@@ -992,13 +1030,13 @@ pub fn conv_backward_input<T: Element>(
         let np = g.batch * p;
         let dy_all = merged_outputs(dy, cout, p);
         let mut dcol = vec![T::zero(); k * np];
-        T::gemm(
-            MatMut::row_major(&mut dcol, k, np),
+        gemm_split_rows(
+            &mut dcol,
+            (k, np),
             MatRef::row_major(w, cout, k).t(),
             MatRef::row_major(&dy_all, cout, np),
-            T::one(),
             false,
-            lone_gemm_parallel(opts),
+            opts,
         );
         let segs = segments(g, 0, p);
         let mut one = vec![T::zero(); k * p];
@@ -1160,13 +1198,13 @@ pub fn conv_backward_weight<T: Element>(
         let np = g.batch * p;
         let col = merged_columns(x, g);
         let dy_all = merged_outputs(dy, cout, p);
-        T::gemm(
-            MatMut::row_major(dw, cout, k),
+        gemm_split_rows(
+            dw,
+            (cout, k),
             MatRef::row_major(&dy_all, cout, np),
             MatRef::row_major(&col, k, np).t(),
-            T::one(),
             accumulate,
-            lone_gemm_parallel(opts),
+            opts,
         );
         return;
     }
