@@ -293,8 +293,9 @@ pub struct ConvOptions {
     /// The default, 32, is measured (batch 4, 2 threads, best of 7, per-image vs merged ms):
     /// at P = 14, 3×3 512→512 weight gradient 5.7–12.3 vs 2.4–2.5, 1×1 2048→512 input
     /// gradient 4.2–4.3 vs 2.5–2.8; at P = 52 and P = 208 the per-image tasks were faster
-    /// (3×3 256→256 @13×4 forward 1.6–2.0 vs 2.5–3.7) — one lone GEMM scales worse over the
-    /// two cores than per-image GEMMs run side by side.
+    /// (3×3 256→256 @13×4 forward 1.6–2.0 vs 2.5–3.7). A merged GEMM is split by output rows
+    /// over the rayon pool. The weight gradient also merges when `2·P < Cout`
+    /// (`merges_weight_grad`).
     pub merge_below: usize,
     /// Run `f32` forward convolutions (and stride-1 input gradients) that
     /// [`direct_conv::suits`] with the direct AVX-512 kernel when the CPU has it, instead of
@@ -752,6 +753,20 @@ fn merges(g: &ConvGeom, opts: &ConvOptions) -> bool {
     g.batch > 1 && g.out_spatial() > 0 && g.out_spatial() < opts.merge_below
 }
 
+/// [`merges`] for the weight gradient, which also merges when the output has fewer than
+/// `Cout / 2` positions (and merging is on, `merge_below > 0`): per image, the GEMM writes the
+/// whole `Cout × K` gradient and is only `P` deep, so with a large kernel and few positions
+/// the traffic on `dW` outweighs the copies that merging costs. Measured (batch 4, 2
+/// threads, `examples`-style timing, median of 5): 3×3 1536→512 at 13×4 (a decoder layer of
+/// ResFlowNet at 208×64), per image 52–53 ms, merged 34–43 ms.
+fn merges_weight_grad(g: &ConvGeom, opts: &ConvOptions) -> bool {
+    merges(g, opts)
+        || (opts.merge_below > 0
+            && g.batch > 1
+            && g.out_spatial() > 0
+            && 2 * g.out_spatial() < g.c_out)
+}
+
 /// The columns of all images side by side: `col[r, n·P + q] = im2col(x[n])[r, q]`
 /// (`K × N·P`, row-major).
 fn merged_columns<T: Element>(x: &[T], g: &ConvGeom) -> Vec<T> {
@@ -1193,7 +1208,7 @@ pub fn conv_backward_weight<T: Element>(
         ],
     );
     let (k, p, s_in, cout) = (g.col_rows(), g.out_spatial(), g.in_spatial(), g.c_out);
-    if merges(g, opts) {
+    if merges_weight_grad(g, opts) {
         // dW (+)= dy_all · col_allᵀ, dy_all[o, n·P + q] = dy[n, o, q]: one GEMM N·P deep
         let np = g.batch * p;
         let col = merged_columns(x, g);
