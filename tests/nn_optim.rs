@@ -1,4 +1,5 @@
-//! Optimisers against PyTorch: Adam's three reference steps (misc.json), SGD with momentum,
+//! Optimisers against PyTorch: Adam's three reference steps (misc.json) and its recurrence with
+//! weight decay on a parameter large enough for the parallel update, SGD with momentum,
 //! step decay, frozen parameters.
 
 mod models_common;
@@ -63,6 +64,40 @@ fn adam_matches_pytorchs_three_reference_steps() {
         assert!((a - b).abs() < 1e-16, "exp_avg_sq {a} vs {b}");
     }
     assert_eq!(opt.step_count("p"), 3);
+}
+
+/// A parameter large enough for the update's parallel chunks (100 003 values: not a multiple
+/// of the chunk), with weight decay, over three steps, against PyTorch's Adam recurrence
+/// written out per element in f64: `g += wd·p; m = β1·m + (1−β1)·g; v = β2·v + (1−β2)·g²;
+/// p −= lr/(1−β1ᵗ) · m / (√v/√(1−β2ᵗ) + ε)`.
+#[test]
+fn adam_with_weight_decay_matches_the_recurrence_on_a_large_parameter() {
+    let n = 100_003;
+    let x0: Vec<f64> = (0..n)
+        .map(|i| ((i * 37 % 101) as f64 - 50.0) / 40.0)
+        .collect();
+    let mut m = One(Tensor::from_vec(x0.clone(), &[n]).requires_grad());
+    let mut cfg = AdamConfig::new(1e-2);
+    cfg.weight_decay = 0.05;
+    let mut opt = Adam::new(cfg);
+    let (mut p, mut m1, mut v1) = (x0, vec![0.0; n], vec![0.0; n]);
+    for t in 1..=3 {
+        let g: Vec<f64> = (0..n)
+            .map(|i| (((i * 13 + t * 7) % 29) as f64 - 14.0) / 9.0)
+            .collect();
+        set_grad(&mut m, &g);
+        opt.step(&mut m);
+        let (bc1, bc2) = (1.0 - 0.9f64.powi(t as i32), 1.0 - 0.999f64.powi(t as i32));
+        for i in 0..n {
+            let gi = g[i] + 0.05 * p[i];
+            m1[i] += (1.0 - 0.9) * (gi - m1[i]);
+            v1[i] = 0.999 * v1[i] + (1.0 - 0.999) * gi * gi;
+            p[i] -= 1e-2 / bc1 * (m1[i] / (v1[i].sqrt() / bc2.sqrt() + 1e-8));
+        }
+        for (i, (a, b)) in m.0.data().iter().zip(&p).enumerate() {
+            assert!((a - b).abs() <= 1e-14, "step {t} [{i}]: {a} vs {b}");
+        }
+    }
 }
 
 #[test]
