@@ -222,12 +222,12 @@ pub(crate) fn conv_forward_direct(
     let taps: Vec<usize> = (0..kw)
         .map(|e| (e * dw % sw) * pd.wq + e * dw / sw)
         .collect();
-    let rows_per_task = g.batch * g.output[0] * ho;
+    let out_rows = g.batch * g.output[0] * ho;
     let y_ptr = SharedPtr(y.as_mut_ptr());
-    let task = |t: usize| {
+    let task = |rows: &mut Vec<usize>, t: usize| {
         let (n, od, oh) = (t / (g.output[0] * ho), (t / ho) % g.output[0], t % ho);
         // start of each (c, a, b) input row inside image n's padded input
-        let mut rows = Vec::with_capacity(g.c_in * kd * kh);
+        rows.clear();
         for c in 0..g.c_in {
             for a in 0..kd {
                 for b in 0..kh {
@@ -240,7 +240,7 @@ pub(crate) fn conv_forward_direct(
         let x_n = &xp[n * g.c_in * pd.chan_len()..];
         let row = Row {
             x: x_n,
-            rows: &rows,
+            rows,
             taps: &taps,
             w: &wp,
             k,
@@ -256,10 +256,14 @@ pub(crate) fn conv_forward_direct(
         // slack of `xp` cover every read, and this task writes only output row (n, od, oh).
         unsafe { row.run() };
     };
+    let offsets = || Vec::with_capacity(g.c_in * kd * kh);
     if parallel {
-        (0..rows_per_task).into_par_iter().for_each(task);
+        (0..out_rows)
+            .into_par_iter()
+            .for_each_init(offsets, |rows, t| task(rows, t));
     } else {
-        (0..rows_per_task).for_each(task);
+        let mut rows = offsets();
+        (0..out_rows).for_each(|t| task(&mut rows, t));
     }
 }
 
@@ -613,11 +617,17 @@ pub(crate) fn conv_input_grad_direct(
     // One task per dx row (n, d, h), all channels: each W phase of the row is computed into
     // `buf` (sw × Cin × J_w, in L1) and interleaved straight into dx — no phase-sized
     // intermediate, no second pass over dx.
-    let task = |buf: &mut Vec<f32>, t: usize| {
+    let task = |(buf, rows): &mut (Vec<f32>, Vec<usize>), t: usize| {
         let (n, d, h) = (t / (di * hi), (t / hi) % di, t % hi);
         let (rd, jd, rh, jh) = (d % sd, d / sd, h % sh, h / sh);
         let (td, th) = (&axes[0].taps[rd], &axes[1].taps[rh]);
-        let mut rows = Vec::with_capacity(cout * td.len() * th.len());
+        // the W phases of this row that have taps and positions
+        let phase = |rw: usize| {
+            packed[phase_index(rd, rh, rw)]
+                .as_ref()
+                .filter(|_| axes[2].len[rw] > 0)
+        };
+        rows.clear();
         for o in 0..cout {
             for &(_, od) in td {
                 for &(_, oh) in th {
@@ -628,24 +638,18 @@ pub(crate) fn conv_input_grad_direct(
             }
         }
         let buf_ptr = SharedPtr(buf.as_mut_ptr());
-        let mut live = vec![false; sw];
-        for rw in 0..sw {
-            let Some((wp, k)) = &packed[phase_index(rd, rh, rw)] else {
+        for (rw, taps) in taps_w.iter().enumerate() {
+            let Some((wp, k)) = phase(rw) else {
                 continue;
             };
-            let len = axes[2].len[rw];
-            if len == 0 {
-                continue;
-            }
-            live[rw] = true;
             let row = Row {
                 x: &dyp[n * cout * pd.chan_len()..],
-                rows: &rows,
-                taps: &taps_w[rw],
+                rows,
+                taps,
                 w: wp,
                 k: *k,
                 channels: cin,
-                width: len,
+                width: axes[2].len[rw],
                 y: buf_ptr,
                 y_base: rw * cin * jw_max,
                 y_stride: jw_max,
@@ -662,7 +666,7 @@ pub(crate) fn conv_input_grad_direct(
             let dst = unsafe { std::slice::from_raw_parts_mut(dx_ptr.get().add(base), wi) };
             for rw in 0..sw.min(wi) {
                 let lane = dst[rw..].iter_mut().step_by(sw);
-                if live[rw] {
+                if phase(rw).is_some() {
                     let src = &buf[(rw * cin + c) * jw_max..][..axes[2].len[rw]];
                     if accumulate {
                         lane.zip(src).for_each(|(o, &v)| *o += v);
@@ -676,13 +680,14 @@ pub(crate) fn conv_input_grad_direct(
         }
     };
     let rows_total = g.batch * di * hi;
-    let scratch = || vec![0.0f32; sw * cin * jw_max];
+    // per worker: the row's W phases, and the input-row offsets of its taps
+    let scratch = || (vec![0.0f32; sw * cin * jw_max], Vec::new());
     if parallel {
         (0..rows_total)
             .into_par_iter()
-            .for_each_init(scratch, |buf, t| task(buf, t));
+            .for_each_init(scratch, |state, t| task(state, t));
     } else {
-        let mut buf = scratch();
-        (0..rows_total).for_each(|t| task(&mut buf, t));
+        let mut state = scratch();
+        (0..rows_total).for_each(|t| task(&mut state, t));
     }
 }
