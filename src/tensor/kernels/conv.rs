@@ -750,7 +750,12 @@ fn check_lens(what: &str, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
 
 /// Whether the images of this call are convolved together (see [`ConvOptions::merge_below`]).
 fn merges(g: &ConvGeom, opts: &ConvOptions) -> bool {
-    g.batch > 1 && g.out_spatial() > 0 && g.out_spatial() < opts.merge_below
+    mergeable(g) && g.out_spatial() < opts.merge_below
+}
+
+/// Whether merging could apply at all: more than one image, and output positions.
+fn mergeable(g: &ConvGeom) -> bool {
+    g.batch > 1 && g.out_spatial() > 0
 }
 
 /// [`merges`] for the weight gradient, which also merges when the output has fewer than
@@ -760,11 +765,7 @@ fn merges(g: &ConvGeom, opts: &ConvOptions) -> bool {
 /// threads, `examples`-style timing, median of 5): 3×3 1536→512 at 13×4 (a decoder layer of
 /// ResFlowNet at 208×64), per image 52–53 ms, merged 34–43 ms.
 fn merges_weight_grad(g: &ConvGeom, opts: &ConvOptions) -> bool {
-    merges(g, opts)
-        || (opts.merge_below > 0
-            && g.batch > 1
-            && g.out_spatial() > 0
-            && 2 * g.out_spatial() < g.c_out)
+    merges(g, opts) || (opts.merge_below > 0 && mergeable(g) && 2 * g.out_spatial() < g.c_out)
 }
 
 /// The columns of all images side by side: `col[r, n·P + q] = im2col(x[n])[r, q]`
@@ -1167,19 +1168,12 @@ fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
 fn flip_transpose_kernel<T: Element>(w: &[T], g: &ConvGeom) -> Vec<T> {
     let ks = g.kernel_spatial();
     let mut wt = vec![T::zero(); w.len()];
-    // in tiles of channels: for 1×1 kernels this is a matrix transpose, and a row-by-row
-    // walk strides through `wt` by Cout·ks per element (2 % of a training step at Cin = 1024)
-    const TILE: usize = 32;
-    for o0 in (0..g.c_out).step_by(TILE) {
-        for c0 in (0..g.c_in).step_by(TILE) {
-            for o in o0..(o0 + TILE).min(g.c_out) {
-                for c in c0..(c0 + TILE).min(g.c_in) {
-                    let src = &w[(o * g.c_in + c) * ks..][..ks];
-                    let dst = &mut wt[(c * g.c_out + o) * ks..][..ks];
-                    for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
-                        *d = *s;
-                    }
-                }
+    for o in 0..g.c_out {
+        for c in 0..g.c_in {
+            let src = &w[(o * g.c_in + c) * ks..][..ks];
+            let dst = &mut wt[(c * g.c_out + o) * ks..][..ks];
+            for (d, s) in dst.iter_mut().zip(src.iter().rev()) {
+                *d = *s;
             }
         }
     }
