@@ -31,14 +31,20 @@ fn per_channel_f64<R: Send>(dims: NormDims, f: impl Fn(usize) -> R + Sync + Send
     }
 }
 
-/// Lanes of independent f64 partial sums in [`sum_f64`]: a single running sum is one long
+/// Lanes of independent f64 partial sums in [`sum_pairs_f64`]: a single running sum is one long
 /// chain of dependent additions the compiler may not reorder, so it neither vectorises nor
 /// pipelines; eight partial sums do both, and the result is as accurate (still f64).
 const LANES: usize = 8;
 
+/// `Σ_i f(a_i)` in f64, in [`LANES`] partial sums.
+#[inline]
+fn sum_f64<T: Element>(a: &[T], f: impl Fn(f64) -> f64) -> f64 {
+    sum_pairs_f64(a, a, |v, _| f(v))
+}
+
 /// `Σ_i f(a_i, b_i)` in f64 over two equal-length slices, in [`LANES`] partial sums.
 #[inline]
-fn sum_f64<T: Element>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> f64) -> f64 {
+fn sum_pairs_f64<T: Element>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> f64) -> f64 {
     debug_assert_eq!(a.len(), b.len());
     let mut acc = [0.0f64; LANES];
     let (ac, bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
@@ -63,11 +69,11 @@ pub fn channel_mean_var<T: Element>(x: &[T], dims: NormDims) -> (Vec<f64>, Vec<f
     let m = (n * s) as f64;
     let stats = per_channel_f64(dims, |ch| {
         let plane = |b: usize| &x[(b * c + ch) * s..(b * c + ch + 1) * s];
-        let sum: f64 = (0..n).map(|b| sum_f64(plane(b), plane(b), |v, _| v)).sum();
+        let sum: f64 = (0..n).map(|b| sum_f64(plane(b), |v| v)).sum();
         let mean = sum / m;
         let sq: f64 = (0..n)
             .map(|b| {
-                sum_f64(plane(b), plane(b), |v, _| {
+                sum_f64(plane(b), |v| {
                     let d = v - mean;
                     d * d
                 })
@@ -119,8 +125,8 @@ pub fn channel_grad_sums<T: Element>(
         for b in 0..n {
             let r = (b * c + ch) * s..(b * c + ch + 1) * s;
             let (gp, xp) = (&g[r.clone()], &x[r]);
-            sg += sum_f64(gp, gp, |gv, _| gv);
-            sgx += sum_f64(gp, xp, |gv, xv| gv * (xv - mu));
+            sg += sum_f64(gp, |gv| gv);
+            sgx += sum_pairs_f64(gp, xp, |gv, xv| gv * (xv - mu));
         }
         (sg, sgx * is)
     });
