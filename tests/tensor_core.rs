@@ -183,6 +183,22 @@ fn gradcheck_catches_a_wrong_gradient() {
 }
 
 #[test]
+fn gradcheck_round_off_comes_only_from_the_outputs_that_move() {
+    // x² beside 1000 outputs of 1e8 that no input moves: summed as Σ c ⊙ f(x ± εe), the
+    // unmoved outputs would put ulp(1e11) ≈ 1e-5 of round-off into each difference (≈ 10
+    // after dividing by 2ε); summed as Σ c ⊙ (f(x + εe) − f(x − εe)) they add exactly zero.
+    let big = T64::from_vec(vec![1e8; 1000], &[1000]);
+    let x = rand_t(&[4], -1.0, 1.0, 3);
+    let r = gradcheck(
+        |xs| T64::cat(&[&xs[0].square(), &big], 0),
+        &[x],
+        &GradcheckOptions::default(),
+    )
+    .unwrap();
+    assert!(r.max_rel_error < 1e-8, "{r:?}");
+}
+
+#[test]
 fn leaf_gradients_accumulate_across_backward_calls_and_reset() {
     let x = T64::from_vec(vec![1.0, -2.0], &[2]).requires_grad();
     x.mul_scalar(3.0).sum().backward();

@@ -3,7 +3,8 @@
 //!
 //! For `y = f(x₁, …, xₙ)` and a fixed random cotangent `c` (seeded), the scalar
 //! `s(x) = Σ c ⊙ f(x)` is differentiated twice: by the tape (`backward`) and by central
-//! differences `(s(x + εeᵢ) − s(x − εeᵢ)) / 2ε` for every input element `i` (or, in the
+//! differences `(s(x + εeᵢ) − s(x − εeᵢ)) / 2ε`, summed as `Σ c ⊙ (f(x + εeᵢ) − f(x − εeᵢ)) / 2ε`
+//! so that unmoved outputs add no round-off, for every input element `i` (or, in the
 //! directional variant, along `k` random directions `v`: `⟨∇s, v⟩` against
 //! `(s(x + εv) − s(x − εv)) / 2ε`, which costs 2k evaluations whatever the input size).
 //! The error of an entry is `|analytic − numeric| / max(|analytic|, |numeric|, floor)`.
@@ -95,10 +96,18 @@ where
     let consts: Vec<Tensor<f64>> = inputs.iter().map(|t| t.detach()).collect();
     let shape = no_grad(|| f(&consts)).shape().to_vec();
     let cot = Tensor::<f64>::rand_uniform(&shape, -1.0, 1.0, &mut rng);
-    let s = |xs: &[Tensor<f64>]| -> f64 {
+    // `s(x + εv) − s(x − εv)` as `Σ c ⊙ (f(x + εv) − f(x − εv))`: outputs that the step
+    // leaves unchanged then contribute exactly zero, so the round-off is that of the outputs
+    // that move, not `ulp(s)` — which, over 2ε, can reach 1e-9 when `s` sums many outputs.
+    let ds = |plus: &[Tensor<f64>], minus: &[Tensor<f64>]| -> f64 {
         no_grad(|| {
-            let y = f(xs);
-            y.data().iter().zip(cot.data()).map(|(a, b)| a * b).sum()
+            let (yp, ym) = (f(plus), f(minus));
+            yp.data()
+                .iter()
+                .zip(ym.data())
+                .zip(cot.data())
+                .map(|((p, m), c)| c * (p - m))
+                .sum()
         })
     };
 
@@ -158,7 +167,7 @@ where
                 xs[i] = Tensor::from_vec(v, x.shape());
                 xs
             };
-            let numeric = (s(&shifted(1.0)) - s(&shifted(-1.0))) / (2.0 * opts.eps);
+            let numeric = ds(&shifted(1.0), &shifted(-1.0)) / (2.0 * opts.eps);
             let a: f64 = analytic[i].iter().zip(&dir).map(|(g, d)| g * d).sum();
             let r = rel(a, numeric);
             worst.checked += 1;
