@@ -36,24 +36,22 @@ proptest! {
     fn softmax_gradcheck((shape, axis, x) in sm_case()) {
         let x = Tensor::<f64>::from_vec(x, &shape);
         check_grad("softmax", std::slice::from_ref(&x), |t| t[0].softmax(axis));
-        // log-probabilities reach −10 here, so Σ cot·y is large and the round-off of the
-        // central differences (∝ |Σ cot·y|/ε) needs the larger step ε = 1e-5 (the truncation
-        // error, ε² times the third derivative over 6, about 1e-11, stays negligible); the
-        // tolerance is still 1e-6
+        // log-probabilities reach −10 here and a step moves every output of its row, so the
+        // round-off of the central differences (∝ Σ_row |cot|·ulp(y)/ε) needs the larger
+        // step ε = 1e-5 (the truncation error, ε² times the third derivative over 6, about
+        // 1e-11, stays negligible); the tolerance is still 1e-6
         let opts = GradcheckOptions { eps: 1e-5, ..GradcheckOptions::default() };
         if let Err(e) = gradcheck(|t| t[0].log_softmax(axis), &[x], &opts) {
             panic!("log_softmax: {e}");
         }
     }
 
-    // The finite differences' round-off is about |Σ cot·r|·1e-16/ε, and r ranges over
-    // [0, D − 1]: the check centres r on (D − 1)/2 (a constant shift, same gradient) and keeps
-    // at most 16 outputs, so that round-off stays well under the 1e-9 that the 1e-6 tolerance
-    // allows on entries below the 1e-3 floor.
+    // A step moves one output r ∈ [0, D − 1], whose round-off in the central differences is
+    // about ulp(r)/ε: the check centres r on (D − 1)/2 (a constant shift, same gradient), so
+    // that round-off stays well under the 1e-9 that the 1e-6 tolerance allows on entries
+    // below the 1e-3 floor.
     #[test]
-    fn disparity_regression_gradcheck_and_composition(
-        (shape, axis, x) in sm_case().prop_filter("≤ 16 outputs", |(s, a, _)| s.iter().product::<usize>() / s[*a] <= 16)
-    ) {
+    fn disparity_regression_gradcheck_and_composition((shape, axis, x) in sm_case()) {
         let x = Tensor::<f64>::from_vec(x, &shape);
         let half = (shape[axis] as f64 - 1.0) / 2.0;
         check_grad("disparity_regression", std::slice::from_ref(&x), |t| t[0].disparity_regression(axis).add_scalar(-half));
