@@ -11,7 +11,7 @@ use resflow::losses::{
     disparity_loss, dssim, first_order_smoothness, masked_mean, photometric_error, reflect_pad1,
     second_difference, ssim,
 };
-use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
+use resflow::tensor::{GradcheckOptions, Stencil, Tensor, gradcheck};
 
 // ----- fixture helpers -------------------------------------------------------------------
 
@@ -26,6 +26,15 @@ use tensor_common::{allclose as assert_close, data_of as values, fixture_case, t
 fn opts() -> GradcheckOptions {
     GradcheckOptions {
         eps: 3e-6,
+        ..GradcheckOptions::default()
+    }
+}
+
+/// The fourth-order central difference with step `eps`.
+fn five_point(eps: f64) -> GradcheckOptions {
+    GradcheckOptions {
+        eps,
+        stencil: Stencil::FivePoint,
         ..GradcheckOptions::default()
     }
 }
@@ -109,17 +118,23 @@ proptest! {
 
     #[test]
     fn ssim_gradient(seed in 0u64..10_000) {
-        // SSIM is smooth (the denominators are ≥ C1·C2 > 0): no kinks to avoid.
+        // SSIM is smooth (the denominators are ≥ C1·C2 > 0): no kinks to avoid. Its variances
+        // E[x²] − μ² cancel, so its outputs carry more round-off than ulp: with the three-point
+        // difference no step suits every seed (ε = 3e-6: 4 of the 10 000 seeds over 1e-6 by
+        // round-off; ε = 3e-5: 200 over by truncation). The five-point difference at ε = 3e-4
+        // passes all 10 000 with the largest error 2.1e-8 (scratch sweep over the whole range).
         let x = rand(&[1, 2, 4, 5], 0.0, 1.0, seed);
         let y = rand(&[1, 2, 4, 5], 0.0, 1.0, seed + 1);
-        gradcheck(|i| ssim(&i[0], &i[1], &SsimConfig::default()), &[x, y], &opts()).unwrap();
+        gradcheck(|i| ssim(&i[0], &i[1], &SsimConfig::default()), &[x, y], &five_point(3e-4)).unwrap();
     }
 
     #[test]
     fn photometric_error_gradient(seed in 0u64..10_000, alpha in 0.1f64..0.9) {
         // Kept away from the kinks: |tgt − warped| ≥ 0.05 everywhere (|x| is not
         // differentiable at 0), and the check below asserts that every DSSIM value is at
-        // least 1e-3 inside (0, 1), away from the clamp edges.
+        // least 5e-3 inside (0, 1), away from the clamp edges, which the five-point stencil's
+        // reach of 2ε = 2e-4 cannot cross. Five-point for SSIM's round-off (see ssim_gradient):
+        // the three-point one at ε = 3e-6 went over 1e-6 on 2 of 40 000 (seed, α) samples.
         let tgt = rand(&[2, 3, 4, 5], 0.2, 0.8, seed);
         let mut rng = ChaCha8Rng::seed_from_u64(seed + 7);
         let d = Tensor::<f64>::rand_uniform(&[2, 3, 4, 5], 0.05, 0.2, &mut rng);
@@ -127,8 +142,8 @@ proptest! {
         let dd: Vec<f64> = d.data().iter().zip(sign.data()).map(|(a, s)| if *s < 0.0 { -a } else { *a }).collect();
         let warped = tgt.add(&Tensor::from_vec(dd, &[2, 3, 4, 5]));
         let ds = dssim(&tgt, &warped, &SsimConfig::default());
-        prop_assume!(ds.data().iter().all(|v| *v > 1e-3 && *v < 1.0 - 1e-3));
-        gradcheck(|i| photometric_error(&i[0], &i[1], alpha), &[tgt, warped], &opts()).unwrap();
+        prop_assume!(ds.data().iter().all(|v| *v > 5e-3 && *v < 1.0 - 5e-3));
+        gradcheck(|i| photometric_error(&i[0], &i[1], alpha), &[tgt, warped], &five_point(1e-4)).unwrap();
     }
 
     #[test]

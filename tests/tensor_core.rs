@@ -4,7 +4,7 @@
 use proptest::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use resflow::tensor::{GradcheckOptions, Tensor, gradcheck, no_grad, tape_len};
+use resflow::tensor::{GradcheckOptions, Stencil, Tensor, gradcheck, no_grad, tape_len};
 
 type T64 = Tensor<f64>;
 
@@ -196,6 +196,28 @@ fn gradcheck_round_off_comes_only_from_the_outputs_that_move() {
     )
     .unwrap();
     assert!(r.max_rel_error < 1e-8, "{r:?}");
+}
+
+#[test]
+fn the_five_point_stencil_is_fourth_order() {
+    // exp at step h = 1e-3: the three-point difference is off by h²/6 ≈ 1.7e-7 (relative),
+    // the five-point one by h⁴/30 ≈ 3e-14 (plus round-off ≈ 1e-13)
+    let x = rand_t(&[6], -1.0, 1.0, 5);
+    let at = |stencil| {
+        let opts = GradcheckOptions {
+            eps: 1e-3,
+            tol: 1.0,
+            stencil,
+            ..GradcheckOptions::default()
+        };
+        gradcheck(|xs| xs[0].exp(), std::slice::from_ref(&x), &opts)
+            .unwrap()
+            .max_rel_error
+    };
+    let three = at(Stencil::ThreePoint);
+    let five = at(Stencil::FivePoint);
+    assert!((1.5e-7..1.8e-7).contains(&three), "three-point {three:e}");
+    assert!(five < 1e-11, "five-point {five:e}");
 }
 
 #[test]

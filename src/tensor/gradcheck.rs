@@ -7,6 +7,7 @@
 //! so that unmoved outputs add no round-off, for every input element `i` (or, in the
 //! directional variant, along `k` random directions `v`: `⟨∇s, v⟩` against
 //! `(s(x + εv) − s(x − εv)) / 2ε`, which costs 2k evaluations whatever the input size).
+//! [`Stencil::FivePoint`] takes the fourth-order central difference instead.
 //! The error of an entry is `|analytic − numeric| / max(|analytic|, |numeric|, floor)`.
 
 use rand::{Rng, SeedableRng};
@@ -28,6 +29,22 @@ pub struct GradcheckOptions {
     pub seed: u64,
     /// `None`: every element of every input. `Some(k)`: `k` random directions per input.
     pub directions: Option<usize>,
+    /// Which central difference estimates the derivative.
+    pub stencil: Stencil,
+}
+
+/// The central-difference formula of [`gradcheck`], for a step `h = eps` along `v`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Stencil {
+    /// `(s(x + hv) − s(x − hv)) / 2h`: truncation error `h²·s‴/6`, 2 evaluations.
+    #[default]
+    ThreePoint,
+    /// `(8(s(x + hv) − s(x − hv)) − (s(x + 2hv) − s(x − 2hv))) / 12h`: truncation error
+    /// `h⁴·s⁽⁵⁾/30`, 4 evaluations. For functions whose outputs carry more round-off than
+    /// `ulp` (ill-conditioned ones, such as SSIM's variances `E[x²] − μ²`): the step can then
+    /// be 10–100× larger, and the round-off, `∝ 1/h`, that much smaller. The samples must
+    /// stay `2h` away from kinks.
+    FivePoint,
 }
 
 impl Default for GradcheckOptions {
@@ -38,6 +55,7 @@ impl Default for GradcheckOptions {
             floor: 1e-3,
             seed: 0,
             directions: None,
+            stencil: Stencil::ThreePoint,
         }
     }
 }
@@ -156,18 +174,26 @@ where
                     .collect(),
                 Some(_) => (0..x.numel()).map(|_| rng.gen_range(-1.0..1.0)).collect(),
             };
-            let shifted = |sign: f64| -> Vec<Tensor<f64>> {
+            let shifted = |step: f64| -> Vec<Tensor<f64>> {
                 let mut xs = consts.clone();
                 let v: Vec<f64> = x
                     .data()
                     .iter()
                     .zip(&dir)
-                    .map(|(a, d)| a + sign * opts.eps * d)
+                    .map(|(a, d)| a + step * d)
                     .collect();
                 xs[i] = Tensor::from_vec(v, x.shape());
                 xs
             };
-            let numeric = ds(&shifted(1.0), &shifted(-1.0)) / (2.0 * opts.eps);
+            let h = opts.eps;
+            let numeric = match opts.stencil {
+                Stencil::ThreePoint => ds(&shifted(h), &shifted(-h)) / (2.0 * h),
+                Stencil::FivePoint => {
+                    (8.0 * ds(&shifted(h), &shifted(-h))
+                        - ds(&shifted(2.0 * h), &shifted(-2.0 * h)))
+                        / (12.0 * h)
+                }
+            };
             let a: f64 = analytic[i].iter().zip(&dir).map(|(g, d)| g * d).sum();
             let r = rel(a, numeric);
             worst.checked += 1;

@@ -22,7 +22,7 @@ mod tensor;
 
 pub use autograd::{NoGradGuard, clear_tape, is_grad_enabled, no_grad, tape_len};
 pub use element::Element;
-pub use gradcheck::{GradcheckError, GradcheckOptions, GradcheckReport, gradcheck};
+pub use gradcheck::{GradcheckError, GradcheckOptions, GradcheckReport, Stencil, gradcheck};
 pub use ops::custom::CustomOp;
 pub use ops::pad::PadMode;
 pub use ops::sample::Padding;
