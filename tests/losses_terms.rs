@@ -11,7 +11,7 @@ use resflow::losses::{
     disparity_loss, dssim, first_order_smoothness, masked_mean, photometric_error, reflect_pad1,
     second_difference, ssim,
 };
-use resflow::tensor::{GradcheckOptions, Stencil, Tensor, gradcheck};
+use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
 
 // ----- fixture helpers -------------------------------------------------------------------
 
@@ -26,15 +26,6 @@ use tensor_common::{allclose as assert_close, data_of as values, fixture_case, t
 fn opts() -> GradcheckOptions {
     GradcheckOptions {
         eps: 3e-6,
-        ..GradcheckOptions::default()
-    }
-}
-
-/// The fourth-order central difference with step `eps`.
-fn five_point(eps: f64) -> GradcheckOptions {
-    GradcheckOptions {
-        eps,
-        stencil: Stencil::FivePoint,
         ..GradcheckOptions::default()
     }
 }
@@ -125,7 +116,7 @@ proptest! {
         // passes all 10 000 with the largest error 2.1e-8 (scratch sweep over the whole range).
         let x = rand(&[1, 2, 4, 5], 0.0, 1.0, seed);
         let y = rand(&[1, 2, 4, 5], 0.0, 1.0, seed + 1);
-        gradcheck(|i| ssim(&i[0], &i[1], &SsimConfig::default()), &[x, y], &five_point(3e-4)).unwrap();
+        gradcheck(|i| ssim(&i[0], &i[1], &SsimConfig::default()), &[x, y], &GradcheckOptions::five_point(3e-4)).unwrap();
     }
 
     #[test]
@@ -143,7 +134,7 @@ proptest! {
         let warped = tgt.add(&Tensor::from_vec(dd, &[2, 3, 4, 5]));
         let ds = dssim(&tgt, &warped, &SsimConfig::default());
         prop_assume!(ds.data().iter().all(|v| *v > 5e-3 && *v < 1.0 - 5e-3));
-        gradcheck(|i| photometric_error(&i[0], &i[1], alpha), &[tgt, warped], &five_point(1e-4)).unwrap();
+        gradcheck(|i| photometric_error(&i[0], &i[1], alpha), &[tgt, warped], &GradcheckOptions::five_point(1e-4)).unwrap();
     }
 
     #[test]

@@ -34,10 +34,10 @@ pub struct GradcheckOptions {
 }
 
 /// The central-difference formula of [`gradcheck`], for a step `h = eps` along `v`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stencil {
-    /// `(s(x + hv) − s(x − hv)) / 2h`: truncation error `h²·s‴/6`, 2 evaluations.
-    #[default]
+    /// `(s(x + hv) − s(x − hv)) / 2h`: truncation error `h²·s‴/6`, 2 evaluations (the
+    /// default).
     ThreePoint,
     /// `(8(s(x + hv) − s(x − hv)) − (s(x + 2hv) − s(x − 2hv))) / 12h`: truncation error
     /// `h⁴·s⁽⁵⁾/30`, 4 evaluations. For functions whose outputs carry more round-off than
@@ -65,6 +65,16 @@ impl GradcheckOptions {
     pub fn directional(k: usize) -> Self {
         GradcheckOptions {
             directions: Some(k),
+            ..Self::default()
+        }
+    }
+
+    /// The five-point stencil ([`Stencil::FivePoint`]) with step `eps`, for ill-conditioned
+    /// functions (see there).
+    pub fn five_point(eps: f64) -> Self {
+        GradcheckOptions {
+            eps,
+            stencil: Stencil::FivePoint,
             ..Self::default()
         }
     }
