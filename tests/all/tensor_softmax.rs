@@ -8,7 +8,7 @@ use proptest::prelude::*;
 
 // ---- shared test helpers: tests/tensor_common/mod.rs ----------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::*;
 /// `(shape, axis, x)` for ranks 1..=4; softmax is smooth, any values do (scaled to ±4 so the
 /// probabilities are far from uniform).

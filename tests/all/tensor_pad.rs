@@ -8,7 +8,7 @@ use resflow::tensor::PadMode;
 
 // ---- shared test helpers: tests/tensor_common/mod.rs ----------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::*;
 /// `(shape (N,C,H,W), [top, bottom, left, right], x)` with reflection-valid pads (< H, W).
 fn pad_case() -> impl Strategy<Value = (Vec<usize>, [usize; 4], Vec<f64>)> {

@@ -2,7 +2,7 @@
 //! parameter gradient and the input gradient match in f32 and f64. Fixture written by a
 //! scratch adaptation of export_psmnet_fixture.py (see tests/fixtures/models/README.md).
 
-mod models_common;
+use super::models_common;
 
 use std::collections::BTreeMap;
 

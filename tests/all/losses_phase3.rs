@@ -14,7 +14,7 @@ use serde_json::Value;
 
 // ----- fixture helpers -------------------------------------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::{allclose as assert_close, data_of as values};
 
 fn fixture() -> Value {

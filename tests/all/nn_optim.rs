@@ -2,7 +2,7 @@
 //! weight decay on a parameter large enough for the parallel update, SGD with momentum,
 //! step decay, frozen parameters.
 
-mod models_common;
+use super::models_common;
 
 use resflow::nn::{Adam, AdamConfig, Module, Optimizer, Sgd, SgdConfig, StepLr, Visitor};
 use resflow::tensor::Tensor;

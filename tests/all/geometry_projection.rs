@@ -14,7 +14,7 @@ use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
 
 // ----- fixture helpers -------------------------------------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::{allclose as assert_close, data_of as values, fixture_case, t32};
 
 // ----- helpers ---------------------------------------------------------------------------

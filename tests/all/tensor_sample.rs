@@ -8,7 +8,7 @@ use resflow::tensor::Padding;
 
 // ---- shared test helpers: tests/tensor_common/mod.rs ----------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::*;
 /// Sample coordinates along an axis of `n` pixels that stay clear of every kink: an integer
 /// part in `-2..=n` and a fractional part in `[0.05, 0.95]`. The bilinear weights are only

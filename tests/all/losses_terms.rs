@@ -15,7 +15,7 @@ use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
 
 // ----- fixture helpers -------------------------------------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::{allclose as assert_close, data_of as values, fixture_case, t32};
 
 /// f64 central differences, tolerance 1e-6 (relative, floor 1e-3). ε = 3e-6 rather than the

@@ -3,7 +3,7 @@
 //! statistics), train flows (batch statistics), loss, every parameter gradient, the input
 //! gradient and the updated BatchNorm statistics match, in f32 and f64.
 
-mod models_common;
+use super::models_common;
 
 use models_common::{fixture, max_abs_diff, max_rel_diff, read_json};
 use rand::SeedableRng;

@@ -6,7 +6,7 @@ use proptest::prelude::*;
 
 // ---- shared test helpers: tests/tensor_common/mod.rs ----------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::*;
 // ---- generators ---------------------------------------------------------------------------
 

@@ -3,7 +3,7 @@
 //! gradients and the updated BatchNorm statistics match (tolerances from PSMNET.md §4), in
 //! f32 and — through the same generic code — in f64.
 
-mod models_common;
+use super::models_common;
 
 use models_common::{fixture, max_abs_diff, max_rel_diff, read_json, tensor};
 use rand::SeedableRng;

@@ -1,7 +1,7 @@
 //! Parameter counts and PyTorch state-dict names of the three networks (no conv needed:
 //! these only build the networks).
 
-mod models_common;
+use super::models_common;
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;

@@ -7,7 +7,7 @@ use proptest::prelude::*;
 
 // ---- shared test helpers: tests/tensor_common/mod.rs ----------------------------------------
 
-mod tensor_common;
+use super::tensor_common;
 use tensor_common::*;
 /// Training-mode batch norm with fresh running buffers (rm 0, rv 1), momentum 0.1, eps 1e-5.
 fn bn_train(x: &Tensor<f64>, g: &Tensor<f64>, b: &Tensor<f64>) -> Tensor<f64> {
