@@ -34,6 +34,30 @@ pub enum Command {
     Bench(BenchArgs),
     /// The main job: synthetic data → stereo → phases 1–3 → evaluation → a report folder.
     Demo(DemoArgs),
+    /// Ask the objective: every term of the phase-2/3 losses, per scale and region, at
+    /// F^res = 0 and at the oracle F_gt − F^rig, on generated pairs with exact ground truth
+    /// (and phase 1's L_rig against the translation's scale).
+    ProbeLoss(ProbeLossArgs),
+}
+
+/// `resflow probe-loss`.
+#[derive(Args, Debug, Clone)]
+pub struct ProbeLossArgs {
+    /// Preset whose loss settings and resolution to probe: demo, cpu-small or paper.
+    #[arg(long, default_value = "demo")]
+    pub preset: String,
+    /// A TOML configuration file (overrides --preset).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Number of generated pairs.
+    #[arg(long, default_value_t = 8)]
+    pub pairs: usize,
+    /// Seed of the generated pairs (choose one no training run used).
+    #[arg(long, default_value_t = 9_000_001)]
+    pub seed: u64,
+    /// Also write the whole report as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// `resflow synth`.

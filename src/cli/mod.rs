@@ -43,6 +43,14 @@ fn config(preset: &str, file: Option<&Path>) -> Result<TrainConfig, CliError> {
     })
 }
 
+fn resflow_probe_options(pairs: usize, seed: u64) -> crate::train::probe::ProbeOptions {
+    crate::train::probe::ProbeOptions {
+        pairs,
+        seed,
+        ..Default::default()
+    }
+}
+
 fn source(d: &DataArgs) -> DataSource {
     match &d.data {
         Some(p) => DataSource::Folder(p.clone()),
@@ -109,6 +117,15 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                 ..Default::default()
             };
             for r in run_phases(&cfg, &source(&a.data), &a.run, &phases(&a.phase)?, &opts)? {
+                if r.already_finished {
+                    println!(
+                        "phase {}: already finished ({} steps); --resume changed nothing ({})",
+                        r.phase,
+                        r.steps,
+                        r.checkpoint.display()
+                    );
+                    continue;
+                }
                 let v = r
                     .validation
                     .as_ref()
@@ -127,6 +144,19 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                         ""
                     }
                 );
+            }
+            Ok(())
+        }
+        Command::ProbeLoss(a) => {
+            let cfg = config(&a.preset, a.config.as_deref())?;
+            let opts = resflow_probe_options(a.pairs, a.seed);
+            let r = crate::train::probe::probe_loss(&cfg, &opts)?;
+            print!("{}", crate::train::probe::format_report(&r));
+            if let Some(path) = &a.json {
+                let json = serde_json::to_string_pretty(&r)
+                    .map_err(|e| CliError::Failed(e.to_string()))?;
+                crate::train::atomic::atomic_write(path, json.as_bytes())
+                    .map_err(|e| CliError::Failed(format!("{}: {e}", path.display())))?;
             }
             Ok(())
         }

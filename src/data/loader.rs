@@ -820,6 +820,9 @@ pub struct BatchTensors {
     pub flow: Option<Tensor<f32>>,
     /// Its 0/1 validity, `[B, 1, H, W]`.
     pub flow_valid: Option<Tensor<f32>>,
+    /// The true camera motion `[R|T]_{t,t+1}` as pose vectors `[tx, ty, tz, rx, ry, rz]`,
+    /// `[B, 6]`, when the batch has it (the `use_gt_pose` switch).
+    pub pose: Option<Tensor<f32>>,
 }
 
 impl Batch {
@@ -842,6 +845,13 @@ impl Batch {
             disp_valid: map(&self.disp_valid, 1),
             flow: map(&self.flow, 2),
             flow_valid: map(&self.flow_valid, 1),
+            pose: self.pose.as_ref().map(|ps| {
+                let v: Vec<f32> = ps
+                    .iter()
+                    .flat_map(|p| crate::data::kitti::pose::pose_to_vec(p).map(|x| x as f32))
+                    .collect();
+                Tensor::from_vec(v, &[b, 6])
+            }),
         }
     }
 }

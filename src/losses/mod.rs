@@ -31,7 +31,8 @@ pub use photometric::{
     photometric_error_with,
 };
 pub use smoothness::{
-    DepthAwareSmoothness, FirstOrderSmoothness, SmoothnessFn, depth_aware_smoothness,
+    DepthAwareSmoothness, FirstOrderSmoothness, Smoothness, SmoothnessFn, SmoothnessGuide,
+    SmoothnessOrder, depth_aware_smoothness,
     first_difference, first_order_smoothness, mean_normalised_depth, second_difference,
 };
 pub use ssim::{SsimConfig, box_mean3, dssim, reflect_pad1, ssim};

@@ -7,10 +7,10 @@
 
 use super::photometric::{Photometric, PhotometricFn, masked_mean};
 use super::smoothness::{DepthAwareSmoothness, SmoothnessFn};
-use super::warping::{total_flow, warp_error, warping_loss};
+use super::warping::{total_flow, warp_error};
 use crate::geometry::{
-    MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN, pyramid, rigid_flow_from_transform,
-    scale_intrinsics, validity_mask,
+    MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN, forward_backward_check, pyramid,
+    rigid_flow_from_transform, scale_intrinsics, validity_mask,
 };
 use crate::tensor::{Element, Tensor, no_grad};
 
@@ -48,11 +48,16 @@ impl Lambda {
 
 /// Which validity mask the total warping loss uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum TotalMask {
     /// `M^rig`, the forward–backward test of the rigid flows (phase 2).
     Rigid,
     /// `M^tot`, the test of the total flows (phase 3: "we replace M^rig with M^tot").
     Total,
+    /// Only the out-of-image test of the total flow (no forward–backward test): every pixel
+    /// whose total flow stays inside the image counts, including the strip a moving object
+    /// uncovers, which `M^rig` rejects. (choice, for phase 2)
+    InImage,
 }
 
 /// Settings of the multi-scale objective. Defaults are the phase-3 settings of the SPEC.
@@ -223,6 +228,10 @@ pub struct ScaleTerms<T: Element> {
     pub mask_tot_fwd: Option<Tensor<T>>,
     /// `M^tot` of the backward flow.
     pub mask_tot_bwd: Option<Tensor<T>>,
+    /// The photometric error maps of the total warp `(E(I_t, I_{t+1}∘F^tot_f),
+    /// E(I_{t+1}, I_t∘F^tot_b))`, each `(N,1,H_s,W_s)`, and the masks `L_tot` used (if
+    /// residual flows were given): `L_tot = ½(masked_mean(e_f, m_f) + masked_mean(e_b, m_b))`.
+    pub tot_maps: Option<[(Tensor<T>, Tensor<T>); 2]>,
 }
 
 /// The objective and its parts.
@@ -359,6 +368,7 @@ where
         add(lam.rig, &rig);
 
         let (mut tot, mut das, mut mask_tot_fwd, mut mask_tot_bwd) = (None, None, None, None);
+        let mut tot_maps = None;
         if let Some(res) = residual_flows {
             let r = &res[s];
             let [h, w] = [tgt.shape()[2], tgt.shape()[3]];
@@ -378,15 +388,20 @@ where
                     mask_tot_bwd = Some(mb.clone());
                     (mf, mb)
                 }
+                TotalMask::InImage => (
+                    forward_backward_check(&ff, &bf, &cfg.mask).inside,
+                    forward_backward_check(&bf, &ff, &cfg.mask).inside,
+                ),
             };
-            let t = weighted(lam.tot, || {
-                both(
-                    warping_loss(tgt, src, &ff, &mf, photometric, cfg.padding),
-                    warping_loss(src, tgt, &bf, &mb, photometric, cfg.padding),
-                )
+            let (t, maps) = weighted(lam.tot, || {
+                let ef = warp_error(tgt, src, &ff, photometric, cfg.padding).1;
+                let eb = warp_error(src, tgt, &bf, photometric, cfg.padding).1;
+                let t = both(masked_mean(&ef, &mf), masked_mean(&eb, &mb));
+                (t, [(ef, mf), (eb, mb)])
             });
             add(lam.tot, &t);
             tot = Some(t);
+            tot_maps = Some(maps);
             let decay = if cfg.smoothness_scale_decay {
                 0.5f64.powi(s as i32)
             } else {
@@ -412,6 +427,7 @@ where
             mask_rig_bwd,
             mask_tot_fwd,
             mask_tot_bwd,
+            tot_maps,
         });
     }
     MultiScaleLoss {

@@ -112,3 +112,121 @@ impl<T: Element> SmoothnessFn<T> for FirstOrderSmoothness {
         first_order_smoothness(flow, image)
     }
 }
+
+/// Order of the smoothness prior's differences.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SmoothnessOrder {
+    /// Second differences `∇²` (Eq. 7, the paper): piecewise-*affine* flow is free, a step
+    /// of height `h` costs `2h` per crossing.
+    Second,
+    /// First differences `∇` (GeoNet, monodepth): piecewise-*constant* flow is free, a step
+    /// of height `h` costs `h` per crossing.
+    First,
+}
+
+/// What discounts the smoothness penalty at a pixel: `w = exp(−|∇ᵏ g|)` with the guide `g`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SmoothnessGuide {
+    /// Depth divided by its per-image mean, `g = D / mean(D)` (SPEC §6 choice; the crate's
+    /// default so far).
+    DepthMean,
+    /// Depth in metres, `g = D` (Eq. 7 as printed): the weight vanishes wherever depth
+    /// changes by more than a few metres between neighbours (far edges, the horizon).
+    DepthRaw,
+    /// Inverse depth in 1/m scaled by 10, `g = 10/D`: object boundaries against a farther
+    /// background are discounted whatever the range, with the same curvature for near and
+    /// far surfaces of one object.
+    InverseDepth,
+    /// The image: `w = exp(−mean_c |∇ᵏ I|)` (GeoNet's edge-aware weight).
+    Image,
+    /// No discount: `w = 1`.
+    None,
+}
+
+/// The configurable smoothness prior of the residual flow at one scale:
+/// `S = Σ_{d∈{x,y}} mean_x |∇ᵏ_d F(x)|₁ · exp(−|∇ᵏ_d g(x)|)` with `k` = [`SmoothnessOrder`]
+/// and `g` = [`SmoothnessGuide`] (a constant; for the image guide the per-channel
+/// differences are averaged). `Smoothness { order: Second, guide: DepthMean }` is
+/// [`depth_aware_smoothness`] exactly.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Smoothness {
+    /// First or second differences.
+    pub order: SmoothnessOrder,
+    /// The edge guide of the weight.
+    pub guide: SmoothnessGuide,
+}
+
+impl Default for Smoothness {
+    /// Eq. 7 with the SPEC's mean-normalised depth.
+    fn default() -> Self {
+        Smoothness {
+            order: SmoothnessOrder::Second,
+            guide: SmoothnessGuide::DepthMean,
+        }
+    }
+}
+
+impl Smoothness {
+    fn difference<T: Element>(&self, x: &Tensor<T>, axis: usize) -> Tensor<T> {
+        match self.order {
+            SmoothnessOrder::Second => second_difference(x, axis),
+            SmoothnessOrder::First => first_difference(x, axis),
+        }
+    }
+
+    /// The per-pixel penalty maps `[x, y]`: `|∇ᵏ_d F|₁ · w_d`, shapes `(N,1,H,W−k)` and
+    /// `(N,1,H−k,W)`; [`SmoothnessFn::smoothness`] is the sum of their means. Entry `i` of a
+    /// second difference belongs to pixel `i + 1`, of a first difference to pixel `i`.
+    pub fn maps<T: Element>(
+        &self,
+        flow: &Tensor<T>,
+        depth: &Tensor<T>,
+        image: &Tensor<T>,
+    ) -> [Tensor<T>; 2] {
+        let [n, _, h, w] = flow.dims::<4>("Smoothness::maps");
+        assert_eq!(
+            depth.shape(),
+            &[n, 1, h, w],
+            "Smoothness::maps: depth {:?} does not match flow {:?}",
+            depth.shape(),
+            flow.shape()
+        );
+        let guide = match self.guide {
+            SmoothnessGuide::DepthMean => Some(mean_normalised_depth(depth)),
+            SmoothnessGuide::DepthRaw => Some(depth.detach()),
+            SmoothnessGuide::InverseDepth => Some(
+                depth
+                    .detach()
+                    .maximum_scalar(1e-3)
+                    .rdiv_scalar(10.0),
+            ),
+            SmoothnessGuide::Image => Some(image.detach()),
+            SmoothnessGuide::None => None,
+        };
+        let term = |axis: usize| {
+            let f = self.difference(flow, axis).abs().sum_axes(&[1], true);
+            match &guide {
+                Some(g) => {
+                    let wgt = self
+                        .difference(g, axis)
+                        .abs()
+                        .mean_axes(&[1], true)
+                        .neg()
+                        .exp();
+                    f.mul(&wgt)
+                }
+                None => f,
+            }
+        };
+        [term(3), term(2)]
+    }
+}
+
+impl<T: Element> SmoothnessFn<T> for Smoothness {
+    fn smoothness(&self, flow: &Tensor<T>, depth: &Tensor<T>, image: &Tensor<T>) -> Tensor<T> {
+        let [x, y] = self.maps(flow, depth, image);
+        x.mean().add(&y.mean())
+    }
+}

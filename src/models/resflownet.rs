@@ -51,6 +51,21 @@ pub struct ResFlowNetConfig {
     pub bn_eps: f64,
     /// BatchNorm momentum (0.1).
     pub bn_momentum: f64,
+    /// Initialise the four flow heads at zero (weights and bias): the untrained network
+    /// predicts `F^res = 0`, so training starts from the rigid flow. (false: PyTorch's default
+    /// init, as the reference.)
+    pub zero_init_heads: bool,
+    /// Scale the input's rigid-flow channels 9–10 by `1/(0.1·W)`, `1/(0.1·H)` (the heads'
+    /// own units) and its rigid-error channel 11 by 10 before the first conv, so the ±20 px
+    /// flow does not drown the ~0.05 error that marks where the rigid flow fails. (false:
+    /// the raw input, as the reference.)
+    pub input_norm: bool,
+    /// Coarse-to-fine heads: each finer head predicts a *correction* to the coarser
+    /// prediction upsampled bilinearly, `p_s = head_s + up(p_{s+1})` (in the heads'
+    /// normalised units, where upsampling keeps the value), so the finest flow starts where
+    /// the coarse scales, whose losses see farther, have found the motion. (false: each head
+    /// predicts its scale's flow on its own, the reference's decoder.)
+    pub coarse_to_fine: bool,
 }
 
 impl ResFlowNetConfig {
@@ -68,6 +83,9 @@ impl ResFlowNetConfig {
             flow_scaling: 0.1,
             bn_eps: 1e-5,
             bn_momentum: 0.1,
+            zero_init_heads: false,
+            input_norm: false,
+            coarse_to_fine: false,
         }
     }
 
@@ -271,7 +289,17 @@ impl<T: Element> ResFlowNet<T> {
         let head = ConvOptions::default().padding(1);
         let preds = [d[2], d[3], d[4], d[5]]
             .iter()
-            .map(|&ci| Conv2d::new(ci, 2, 3, head, rng))
+            .map(|&ci| {
+                let mut p = Conv2d::new(ci, 2, 3, head, rng);
+                if cfg.zero_init_heads {
+                    let zeros = vec![T::zero(); p.weight.numel()];
+                    p.weight.assign_values(&zeros);
+                    if let Some(b) = p.bias.as_mut() {
+                        b.assign_values(&[T::zero(), T::zero()]);
+                    }
+                }
+                p
+            })
             .collect();
         ResFlowNet {
             config,
@@ -296,6 +324,17 @@ impl<T: Element> ResFlowNet<T> {
             "ResFlowNet::forward: expected {} input channels, got {c}",
             self.config.in_channels
         );
+        let normed;
+        let x = if self.config.input_norm && c == 12 {
+            let mut f = vec![1.0f64; 12];
+            f[9] = 1.0 / (0.1 * w as f64);
+            f[10] = 1.0 / (0.1 * h as f64);
+            f[11] = 10.0;
+            normed = x.mul(&Tensor::from_f64s(&f, &[1, 12, 1, 1]));
+            &normed
+        } else {
+            x
+        };
         let s1 = self.conv1.forward(x);
         let s2 = Layer::<T>::forward(&mut self.pool1, &s1);
         let s3 = self.layers[0].forward(&s2);
@@ -314,15 +353,22 @@ impl<T: Element> ResFlowNet<T> {
         let u3 = self.ups[3].forward(&i4, hw(&s2));
         let f3 = up2_like(&p4, hw(&s2));
         let i3 = self.iconvs[3].forward(&Tensor::cat(&[&u3, &s2, &f3], 1));
-        let p3 = self.preds[1].forward(&i3).mul_scalar(k);
+        let refine = |p: Tensor<T>, coarse: &Tensor<T>| {
+            if self.config.coarse_to_fine {
+                p.add(&coarse.resize_bilinear(hw(&p), false))
+            } else {
+                p
+            }
+        };
+        let p3 = refine(self.preds[1].forward(&i3).mul_scalar(k), &p4);
         let u2 = self.ups[4].forward(&i3, hw(&s1));
         let f2 = up2_like(&p3, hw(&s1));
         let i2 = self.iconvs[4].forward(&Tensor::cat(&[&u2, &s1, &f2], 1));
-        let p2 = self.preds[2].forward(&i2).mul_scalar(k);
+        let p2 = refine(self.preds[2].forward(&i2).mul_scalar(k), &p3);
         let u1 = self.ups[5].forward(&i2, [h, w]);
         let f1 = up2_like(&p2, [h, w]);
         let i1 = self.iconvs[5].forward(&Tensor::cat(&[&u1, &f1], 1));
-        let p1 = self.preds[3].forward(&i1).mul_scalar(k);
+        let p1 = refine(self.preds[3].forward(&i1).mul_scalar(k), &p2);
 
         [p1, p2, p3, p4]
             .into_iter()

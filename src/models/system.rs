@@ -152,6 +152,36 @@ impl ResidualFlowSystem {
         loss: &LossConfig,
         photometric: &Photometric,
     ) -> Prediction {
+        self.predict_with_pose(
+            left_t,
+            right_t,
+            left_t1,
+            right_t1,
+            k,
+            focal_baseline,
+            depth,
+            None,
+            loss,
+            photometric,
+        )
+    }
+
+    /// [`predict`](Self::predict) with the camera motion `(N,6)` given (e.g. the ground truth,
+    /// to isolate ResFlowNet) instead of PoseNet's when `pose` is `Some`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn predict_with_pose(
+        &mut self,
+        left_t: &Tensor<f32>,
+        right_t: &Tensor<f32>,
+        left_t1: &Tensor<f32>,
+        right_t1: &Tensor<f32>,
+        k: &Tensor<f32>,
+        focal_baseline: &[f64],
+        depth: Option<(&Tensor<f32>, &Tensor<f32>)>,
+        pose: Option<&Tensor<f32>>,
+        loss: &LossConfig,
+        photometric: &Photometric,
+    ) -> Prediction {
         let (disp_t, depth_t, disp_t1, depth_t1) = match depth {
             Some((dt, dt1)) => (
                 depth_to_disparity(dt, focal_baseline, DEFAULT_MAX_DEPTH).detach(),
@@ -168,7 +198,10 @@ impl ResidualFlowSystem {
         no_grad(|| {
             self.posenet.eval();
             self.resflownet.eval();
-            let pose = self.posenet.forward(&Tensor::cat(&[left_t, left_t1], 1));
+            let pose = match pose {
+                Some(p) => p.detach(),
+                None => self.posenet.forward(&Tensor::cat(&[left_t, left_t1], 1)),
+            };
             let pair = FramePair {
                 tgt: left_t,
                 src: left_t1,

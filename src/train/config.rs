@@ -4,6 +4,8 @@
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
+pub use crate::losses::{SmoothnessGuide, SmoothnessOrder, TotalMask};
+
 /// Errors reading a configuration file.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -66,6 +68,22 @@ pub struct PhaseConfig {
 
 fn default_posenet_output_scale() -> f64 {
     0.01
+}
+
+fn default_true() -> bool {
+    true
+}
+
+fn default_smoothness_order() -> SmoothnessOrder {
+    SmoothnessOrder::Second
+}
+
+fn default_smoothness_guide() -> SmoothnessGuide {
+    SmoothnessGuide::DepthMean
+}
+
+fn default_phase2_mask() -> TotalMask {
+    TotalMask::Rigid
 }
 
 /// Everything about a run.
@@ -134,6 +152,43 @@ pub struct TrainConfig {
     pub flip: bool,
     /// Augment with time reversal.
     pub time_reversal: bool,
+    /// Order of the residual flow's smoothness prior L_das: `second` (Eq. 7, the paper) or
+    /// `first` (GeoNet). **(choice)** Omitted in a file: `second`.
+    #[serde(default = "default_smoothness_order")]
+    pub smoothness_order: SmoothnessOrder,
+    /// Edge guide of L_das's weight `exp(−|∇ᵏ g|)`: `depth-mean` (D / mean D, SPEC §6's
+    /// choice), `depth-raw` (metres, Eq. 7 as printed), `inverse-depth` (10/D), `image`
+    /// (GeoNet's edge-aware weight) or `none`. **(choice)** Omitted in a file: `depth-mean`.
+    #[serde(default = "default_smoothness_guide")]
+    pub smoothness_guide: SmoothnessGuide,
+    /// Divide L_das at scale `s` by `2^s` (GeoNet). Omitted in a file: true.
+    #[serde(default = "default_true")]
+    pub smoothness_scale_decay: bool,
+    /// Mask of L_tot in phase 2: `rigid` (M^rig, the paper), `total` (M^tot) or `in-image`
+    /// (only the out-of-image test). Phase 3 always uses M^tot. **(choice)** Omitted in a
+    /// file: `rigid`.
+    #[serde(default = "default_phase2_mask")]
+    pub phase2_mask: TotalMask,
+    /// Initialise ResFlowNet's four flow heads at zero (weights and bias), so training starts
+    /// from F^res = 0 = the rigid flow, instead of PyTorch's default (a residual of several
+    /// pixels at the first step). **(choice)** Omitted in a file: false.
+    #[serde(default)]
+    pub resflownet_zero_init: bool,
+    /// Feed ResFlowNet its rigid-flow channels in units of 0.1·width/height (the heads'
+    /// own units, ±1 for ±10 % of the image) and its rigid error ×10, so that the cue of where
+    /// the rigid flow fails is not ~100× weaker than the flow. **(choice)** Omitted: false.
+    #[serde(default)]
+    pub resflownet_input_norm: bool,
+    /// ResFlowNet's finer flow heads refine the coarser prediction upsampled
+    /// (`p_s = head_s + up(p_{s+1})`) instead of predicting their scale's flow on their own.
+    /// **(choice)** Omitted in a file: false.
+    #[serde(default)]
+    pub resflownet_coarse_to_fine: bool,
+    /// Use the ground-truth camera motion instead of PoseNet in phases 2 and validation (an
+    /// experiment switch that isolates ResFlowNet, beside `use_gt_depth`; needs a source with
+    /// poses). Omitted in a file: false.
+    #[serde(default)]
+    pub use_gt_pose: bool,
     /// Phase 1: PoseNet alone, Λ1 = {0.2, 0, 0}.
     pub phase1: PhaseConfig,
     /// Phase 2: ResFlowNet with PoseNet frozen, Λ2 = {0, 1.0, 0.2}, L_tot masked by M^rig.
@@ -174,6 +229,14 @@ impl TrainConfig {
             val_fraction: 0.1,
             flip: true,
             time_reversal: true,
+            smoothness_order: SmoothnessOrder::Second,
+            smoothness_guide: SmoothnessGuide::DepthMean,
+            smoothness_scale_decay: true,
+            phase2_mask: TotalMask::Rigid,
+            resflownet_zero_init: false,
+            resflownet_input_norm: false,
+            resflownet_coarse_to_fine: false,
+            use_gt_pose: false,
             phase1: PhaseConfig {
                 lambda: LambdaConfig {
                     rig: 0.2,

@@ -20,6 +20,7 @@ use super::evaluate::{EvalReport, PairOutput, evaluate_kitti2015, flow_map};
 use super::guard::RunError;
 use super::phases::{Phase, RunOptions, run_phase};
 use super::runner::{DataSource, build_system, load_phase_checkpoint, load_previous, loaders};
+use crate::data::kitti::FlowMap;
 use crate::data::synth::{SynthConfig, generate};
 use crate::geometry::validity_mask;
 use crate::vis;
@@ -110,14 +111,50 @@ pub fn report_table(rows: &[DemoRow]) -> String {
     s
 }
 
-fn pictures(dir: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError> {
+/// The ground-truth residual `F_gt − F^rig` of a pair (the oracle ResFlowNet should learn),
+/// at the prediction's size, invalid where the ground truth is; `None` without ground truth
+/// at that size.
+fn gt_residual(data: &Path, index: usize, rigid: &FlowMap) -> Option<FlowMap> {
+    let ds = crate::data::kitti::SceneFlowDataset::open(data).ok()?;
+    let gt = ds.load_sample(index).ok()?.flow_occ?;
+    if (gt.width, gt.height) != (rigid.width, rigid.height) {
+        return None;
+    }
+    let mut r = gt.clone();
+    for i in 0..r.u.len() {
+        r.u[i] -= rigid.u[i];
+        r.v[i] -= rigid.v[i];
+    }
+    Some(r)
+}
+
+fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError> {
     let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
     std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
     for o in outs {
         let p = &o.prediction;
         let total = vis::flow_color::flow_to_image(&flow_map(&p.total_flow, 0), None);
-        let rigid = vis::flow_color::flow_to_image(&flow_map(&p.rigid_flow, 0), None);
-        let residual = vis::flow_color::flow_to_image(&flow_map(&p.residual_flow, 0), None);
+        let rigid_map = flow_map(&p.rigid_flow, 0);
+        let rigid = vis::flow_color::flow_to_image(&rigid_map, None);
+        // learned and true residual on one colour scale: the larger of the two maxima
+        let res_map = flow_map(&p.residual_flow, 0);
+        let gt_res = gt_residual(data, o.index, &rigid_map);
+        let max_of = |f: &FlowMap| {
+            f.u.iter()
+                .zip(&f.v)
+                .zip(&f.valid)
+                .filter(|(_, ok)| **ok)
+                .map(|((u, v), _)| (u * u + v * v).sqrt())
+                .fold(0.0f32, f32::max)
+        };
+        let rmax = gt_res
+            .as_ref()
+            .map_or(max_of(&res_map), |g| max_of(g).max(max_of(&res_map)))
+            .max(1.0);
+        let residual = vis::flow_color::flow_to_image(&res_map, Some(rmax));
+        let gt_residual_img = gt_res
+            .as_ref()
+            .map(|g| vis::flow_color::flow_to_image(g, Some(rmax)));
         let [_, _, h, w] = p.depth_t.dims::<4>("pictures");
         let depth = vis::colormap::colorize(
             p.depth_t.data(),
@@ -130,11 +167,12 @@ fn pictures(dir: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError
         let mask = validity_mask(&p.total_flow, &p.total_flow_bwd, &Default::default());
         let m: Vec<bool> = mask.data().iter().map(|v| *v < 0.5).collect();
         let masked = vis::panel::overlay_mask(&o.image, &m, [1.0, 0.0, 0.0], 0.5);
-        let panel = vis::panel::grid(
-            &[&o.image, &depth, &rigid, &residual, &total, &masked],
-            2,
-            2,
-        );
+        let mut tiles = vec![&o.image, &depth, &rigid, &total, &residual];
+        if let Some(g) = &gt_residual_img {
+            tiles.push(g);
+        }
+        tiles.push(&masked);
+        let panel = vis::panel::grid(&tiles, 2, 2);
         let name = format!("{stage}_{:06}", o.index);
         panel
             .save_png(dir.join(format!("{name}_panel.png")))
@@ -145,6 +183,10 @@ fn pictures(dir: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError
         residual
             .save_png(dir.join(format!("{name}_residual_flow.png")))
             .map_err(|e| io(&e))?;
+        if let Some(g) = &gt_residual_img {
+            g.save_png(dir.join(format!("{name}_residual_flow_gt.png")))
+                .map_err(|e| io(&e))?;
+        }
         depth
             .save_png(dir.join(format!("{name}_depth.png")))
             .map_err(|e| io(&e))?;
@@ -228,7 +270,12 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
             // after phase 1 the flow is the rigid flow: ResFlowNet is not trained yet
             load_phase_checkpoint(&mut sys, &run, phase)?;
             let (e, outs) = evaluate_kitti2015(&mut sys, &eval_root, &cfg, None, 2)?;
-            pictures(&opts.out.join("pictures"), &outs, &format!("phase{phase}"))?;
+            pictures(
+                &opts.out.join("pictures"),
+                &eval_root,
+                &outs,
+                &format!("phase{phase}"),
+            )?;
             last_outs = outs;
             Some(e)
         } else {
@@ -283,7 +330,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
         opts.minutes,
         run.display()
     );
-    md += "\nPictures: `pictures/` (image, depth, rigid, residual and total flow, and M^tot over the image in red where it rejects). Loss curves: `loss_curve_*.png`.\n";
+    md += "\nPictures: `pictures/`, one panel per pair and phase, two tiles a row: the image and its depth; the rigid and the total flow; the learned residual flow F^res and the ground-truth residual F_gt − F^rig (the same colour scale); M^tot over the image in red where it rejects. Loss curves: `loss_curve_*.png`.\n";
     super::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes()).map_err(|e| io(&e))?;
     let report = DemoReport {
         gt_depth,

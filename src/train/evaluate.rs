@@ -154,7 +154,25 @@ pub fn evaluate_kitti2015(
         } else {
             None
         };
-        let pred = sys.predict(
+        let motion_path = root_split(root)
+            .join("motion")
+            .join(format!("{index:06}.json"));
+        let motion = std::fs::read_to_string(&motion_path)
+            .ok()
+            .and_then(|text| serde_json::from_str::<MotionFile>(&text).ok());
+        let gt_pose = if cfg.use_gt_pose {
+            let m = motion.as_ref().ok_or_else(|| {
+                io(&format!(
+                    "{}: use_gt_pose needs the generator's motion file",
+                    motion_path.display()
+                ))
+            })?;
+            let v: Vec<f32> = m.pose_vec_t_to_t1.iter().map(|&x| x as f32).collect();
+            Some(Tensor::from_vec(v, &[1, 6]))
+        } else {
+            None
+        };
+        let pred = sys.predict_with_pose(
             &lt,
             &rt,
             &lt1,
@@ -162,6 +180,7 @@ pub fn evaluate_kitti2015(
             &k,
             &fb,
             gt_depth.as_ref().map(|(a, b)| (a, b)),
+            gt_pose.as_ref(),
             &lc,
             &photo,
         );
@@ -235,12 +254,7 @@ pub fn evaluate_kitti2015(
             write_disp_png(o.join("disp_0").join(format!("{index:06}_10.png")), &dm)
                 .map_err(|e| io(&e))?;
         }
-        let motion_path = root_split(root)
-            .join("motion")
-            .join(format!("{index:06}.json"));
-        if let Ok(text) = std::fs::read_to_string(&motion_path)
-            && let Ok(m) = serde_json::from_str::<MotionFile>(&text)
-        {
+        if let Some(m) = &motion {
             let p: Vec<f64> = pred.pose.data().iter().map(|&v| v as f64).collect();
             let gt = crate::geometry::pose_vec_to_isometry(&m.pose_vec_t_to_t1);
             let est = crate::geometry::pose_vec_to_isometry(&[p[0], p[1], p[2], p[3], p[4], p[5]]);

@@ -8,6 +8,7 @@ pub mod evaluate;
 pub mod guard;
 pub mod log;
 pub mod phases;
+pub mod probe;
 pub mod runner;
 
 pub use config::{ConfigError, LambdaConfig, PhaseConfig, TrainConfig};

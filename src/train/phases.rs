@@ -25,7 +25,7 @@ use crate::data::loader::{Batch, BatchTensors, Loader};
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowView};
 use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth};
 use crate::losses::{
-    DepthAwareSmoothness, FramePair, Lambda, LossConfig, Photometric, TotalMask, multi_scale_loss,
+    FramePair, Lambda, LossConfig, Photometric, Smoothness, TotalMask, multi_scale_loss,
     resflownet_input,
 };
 use crate::models::psmnet_loss;
@@ -78,6 +78,9 @@ pub struct PhaseReport {
     pub interrupted: bool,
     /// The phase's latest checkpoint.
     pub checkpoint: PathBuf,
+    /// `--resume` found the phase already finished (its step count reached the plan): nothing
+    /// was trained or written.
+    pub already_finished: bool,
 }
 
 /// Validation numbers (flow against the ground truth the loader provides; pose against the
@@ -144,8 +147,9 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
         total_mask: if phase == 3 {
             TotalMask::Total
         } else {
-            TotalMask::Rigid
+            cfg.phase2_mask
         },
+        smoothness_scale_decay: cfg.smoothness_scale_decay,
         num_scales: cfg.num_scales,
         mask: MaskConfig {
             gamma1: cfg.gamma1,
@@ -153,6 +157,27 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
             out_of_image: cfg.mask_out_of_image,
         },
         ..LossConfig::phase3()
+    }
+}
+
+/// The smoothness prior of the configuration (`smoothness_order`, `smoothness_guide`).
+pub fn smoothness(cfg: &TrainConfig) -> Smoothness {
+    Smoothness {
+        order: cfg.smoothness_order,
+        guide: cfg.smoothness_guide,
+    }
+}
+
+/// The camera motion of a step: PoseNet on `cat(I_t, I_{t+1})`, or with `use_gt_pose` the
+/// batch's true motion (a constant). `(N,6)`.
+pub fn batch_pose(sys: &mut ResidualFlowSystem, t: &BatchTensors, cfg: &TrainConfig) -> Tensor<f32> {
+    if cfg.use_gt_pose {
+        t.pose
+            .clone()
+            .expect("use_gt_pose: the loader gave no ground-truth camera motion")
+    } else {
+        sys.posenet
+            .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1))
     }
 }
 
@@ -199,8 +224,15 @@ pub fn batch_depths(
     }
 }
 
-/// Freezes and unfreezes the networks for `phase` and sets train/eval modes.
+/// Freezes and unfreezes the networks for `phase`, sets train/eval modes, and sets
+/// `sys.use_residual` to what the phase trains: from phase 2 on, the system's flow (and so
+/// validation and the best checkpoint) is the total flow `F^rig + F^res`. (Loading phase 1's
+/// checkpoint to start phase 2 clears `use_residual`; without this, phase 2 validated the
+/// rigid flow alone and kept its first epoch as "best".)
 pub fn set_trainable(sys: &mut ResidualFlowSystem, phase: Phase) {
+    if phase > 0 {
+        sys.use_residual = phase >= 2;
+    }
     sys.stereo.set_requires_grad(phase == 0);
     sys.posenet.set_requires_grad(phase == 1 || phase == 3);
     sys.resflownet.set_requires_grad(phase == 2 || phase == 3);
@@ -220,9 +252,8 @@ pub fn phase_objective(
 ) -> (Tensor<f32>, Vec<(String, f64)>) {
     let lc = loss_config(cfg, phase);
     let photo = photometric(cfg);
-    let pose = sys
-        .posenet
-        .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1));
+    let smooth = smoothness(cfg);
+    let pose = batch_pose(sys, t, cfg);
     let pair = FramePair {
         tgt: &t.left_t,
         src: &t.left_t1,
@@ -232,7 +263,7 @@ pub fn phase_objective(
         k: &t.k,
     };
     let out = if phase == 1 {
-        multi_scale_loss(&pair, None, None, &lc, &photo, &DepthAwareSmoothness)
+        multi_scale_loss(&pair, None, None, &lc, &photo, &smooth)
     } else {
         let stage = resflownet_input(&pair, &photo, &lc, cfg.detach_input || phase == 2);
         let res = sys.resflownet.forward(&stage.input);
@@ -242,7 +273,7 @@ pub fn phase_objective(
             Some(&stage),
             &lc,
             &photo,
-            &DepthAwareSmoothness,
+            &smooth,
         )
     };
     let terms = out.values();
@@ -312,7 +343,7 @@ pub fn validate(
             continue;
         }
         let (z0, z1) = batch_depths(sys, &b, &t, cfg);
-        let pred = sys.predict(
+        let pred = sys.predict_with_pose(
             &t.left_t,
             &t.right_t,
             &t.left_t1,
@@ -320,6 +351,7 @@ pub fn validate(
             &t.k,
             &focal_baseline(&b),
             Some((&z0, &z1)),
+            if cfg.use_gt_pose { t.pose.as_ref() } else { None },
             &lc,
             &photo,
         );
@@ -469,6 +501,22 @@ pub fn run_phase(
         _ => PhaseProgress::new(&label, total_steps, opts.quiet),
     };
     bar.step_to(step);
+    if opts.resume && step > 0 && step >= total_steps {
+        // a finished phase: resuming it trains nothing and writes nothing
+        bar.finish();
+        return Ok(PhaseReport {
+            phase,
+            steps: step,
+            first_loss: f64::NAN,
+            last_loss: f64::NAN,
+            losses: Vec::new(),
+            validation: None,
+            seconds: 0.0,
+            interrupted: false,
+            checkpoint: latest,
+            already_finished: true,
+        });
+    }
     let start = Instant::now();
     let mut losses = Vec::new();
     let mut interrupted = false;
@@ -651,5 +699,6 @@ pub fn run_phase(
         seconds: start.elapsed().as_secs_f64(),
         interrupted,
         checkpoint: latest,
+        already_finished: false,
     })
 }

@@ -117,6 +117,9 @@ pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
         ))
     })?;
     sc.posenet.output_scale = cfg.posenet_output_scale;
+    sc.resflownet.zero_init_heads = cfg.resflownet_zero_init;
+    sc.resflownet.input_norm = cfg.resflownet_input_norm;
+    sc.resflownet.coarse_to_fine = cfg.resflownet_coarse_to_fine;
     Ok(ResidualFlowSystem::new(&sc, cfg.seed))
 }
 
@@ -160,7 +163,7 @@ pub fn run_phases(
     std::fs::create_dir_all(run).map_err(|e| RunError::Io(format!("{}: {e}", run.display())))?;
     super::atomic::atomic_write(&run.join("config.toml"), cfg.to_toml().as_bytes())
         .map_err(|e| RunError::Io(format!("{}: {e}", run.display())))?;
-    let needs_gt = cfg.use_gt_depth || phases.contains(&0);
+    let needs_gt = cfg.use_gt_depth || cfg.use_gt_pose || phases.contains(&0);
     let (train, val) = loaders(cfg, source, needs_gt)?;
     let mut sys = build_system(cfg)?;
     let _ = &mut sys;

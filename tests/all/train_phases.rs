@@ -239,3 +239,71 @@ fn validation_reports_the_camera_motion_error() {
     let v0 = resflow::train::phases::validate(&mut sys, 0, &val, &cfg).unwrap();
     assert!(v0.pose_t_err.is_none());
 }
+
+/// Phase 2 starts from phase 1's checkpoint (which holds an untrained ResFlowNet, so loading
+/// it clears `use_residual`); its validation must still measure the total flow
+/// `F^rig + F^res` — once ResFlowNet has trained, the validation EPE differs from the rigid
+/// EPE — and `best.safetensors` must be the weights of the best *total*-flow EPE.
+#[test]
+fn phase2_validates_the_total_flow_after_starting_from_phase1() {
+    let mut cfg = tiny_config();
+    cfg.phase1.max_steps = 2;
+    cfg.phase2.max_steps = 6;
+    cfg.phase2.lr = 1e-2;
+    let dir = tempfile::tempdir().unwrap();
+    let opts = RunOptions {
+        quiet: true,
+        ..RunOptions::default()
+    };
+    let reports = resflow::train::runner::run_phases(
+        &cfg,
+        &DataSource::Synthetic,
+        dir.path(),
+        &[1, 2],
+        &opts,
+    )
+    .unwrap();
+    let v1 = reports[0].validation.as_ref().expect("phase 1 validated");
+    assert_eq!(v1.epe, v1.epe_rigid, "phase 1's flow is the rigid flow");
+    let v2 = reports[1].validation.as_ref().expect("phase 2 validated");
+    assert!(
+        (v2.epe - v2.epe_rigid).abs() > 1e-4,
+        "phase 2 validated the rigid flow: total {} vs rigid {}",
+        v2.epe,
+        v2.epe_rigid
+    );
+    // the best checkpoint is the one whose total-flow EPE was lowest of phase 2's
+    // validations (metrics.jsonl): re-validate it
+    let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    let epes: Vec<f64> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["phase"] == 2 && v.get("validation").is_some())
+        .map(|v| v["validation"]["epe"].as_f64().unwrap())
+        .collect();
+    assert!(epes.len() >= 2, "phase 2 validated {} times", epes.len());
+    let min = epes.iter().cloned().fold(f64::INFINITY, f64::min);
+    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    resflow::train::runner::load_phase_checkpoint(&mut sys, dir.path(), 2).unwrap();
+    let vb = resflow::train::phases::validate(&mut sys, 2, &val, &cfg).unwrap();
+    assert!(
+        (vb.epe - min).abs() < 1e-6,
+        "best.safetensors of phase 2 re-validates at {} px; the best validation was {min} px (all: {epes:?})",
+        vb.epe
+    );
+    // and resuming the finished phase changes nothing
+    let again = resflow::train::runner::run_phases(
+        &cfg,
+        &DataSource::Synthetic,
+        dir.path(),
+        &[2],
+        &RunOptions {
+            resume: true,
+            ..opts
+        },
+    )
+    .unwrap();
+    assert!(again[0].already_finished, "resume of a finished phase");
+    assert_eq!(again[0].steps, 6);
+}
