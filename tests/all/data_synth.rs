@@ -368,10 +368,346 @@ fn bad_config_is_rejected() {
             camera_speed: (1.0, 0.5),
             ..SynthConfig::default()
         },
+        SynthConfig {
+            mover_speed_scale: 0.0,
+            ..SynthConfig::default()
+        },
+        SynthConfig {
+            mover_speed_scale: f64::NAN,
+            ..SynthConfig::default()
+        },
+        SynthConfig {
+            mover_weights: Some(resflow::data::synth::MoverWeights::default()),
+            ..SynthConfig::default()
+        },
+        SynthConfig {
+            mover_weights: Some(resflow::data::synth::MoverWeights {
+                ahead: -1.0,
+                crossing: 2.0,
+                ..Default::default()
+            }),
+            ..SynthConfig::default()
+        },
     ] {
         assert!(matches!(
             render_pair(&cfg, 0),
             Err(resflow::data::DataError::Config(_))
         ));
     }
+}
+
+/// Luminance statistics of the moving cars in the left images at t and t+1 of pairs
+/// `0..pairs`: pooled standard deviation over all car pixels, the mean of each car's own
+/// standard deviation (cars of ≥ 30 pixels, weighted by pixels), and the mean absolute
+/// luminance difference to the right and lower neighbours over interior car pixels.
+fn car_luma_stats(cfg: &SynthConfig, pairs: u64) -> (f64, f64, f64) {
+    let (mut all, mut per_car, mut per_n, mut grad, mut grad_n) = (Vec::new(), 0.0, 0.0, 0.0, 0.0);
+    for i in 0..pairs {
+        let p = render_pair(cfg, i).unwrap();
+        let (w, h) = (p.width, p.height);
+        for v in &p.left {
+            let n = w * h;
+            let d = &v.image.data;
+            let luma: Vec<f64> = (0..n)
+                .map(|k| {
+                    0.299 * d[k] as f64 + 0.587 * d[n + k] as f64 + 0.114 * d[2 * n + k] as f64
+                })
+                .collect();
+            let ids = &v.obj_map.ids;
+            let mut cars: BTreeMap<u16, Vec<f64>> = BTreeMap::new();
+            for k in 0..n {
+                if ids[k] > 0 {
+                    cars.entry(ids[k]).or_default().push(luma[k]);
+                    all.push(luma[k]);
+                }
+            }
+            for (_, l) in cars {
+                if l.len() >= 30 {
+                    per_car += std(&l) * l.len() as f64;
+                    per_n += l.len() as f64;
+                }
+            }
+            for y in 1..h - 1 {
+                for x in 1..w - 1 {
+                    let k = y * w + x;
+                    let id = ids[k];
+                    if id > 0 && [k - 1, k + 1, k - w, k + w].iter().all(|&j| ids[j] == id) {
+                        grad +=
+                            0.5 * ((luma[k + 1] - luma[k]).abs() + (luma[k + w] - luma[k]).abs());
+                        grad_n += 1.0;
+                    }
+                }
+            }
+        }
+    }
+    (std(&all), per_car / per_n, grad / grad_n)
+}
+
+fn std(x: &[f64]) -> f64 {
+    let m = x.iter().sum::<f64>() / x.len() as f64;
+    (x.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / x.len() as f64).sqrt()
+}
+
+/// Relative luminance spread (std / mean) of the body panels of the moving cars between the
+/// wheel tops and the body's top edge (car-frame height 0.68–1.12 m, all four neighbours
+/// there too), per car and face of the body box (so that the faces' different lighting does
+/// not count), averaged over faces with ≥ 12 such pixels (weighted by pixels), left image at
+/// t of pairs `0..pairs`. The pixel set depends on the geometry only, so it is the same with
+/// and without `car_texture`.
+fn body_panel_spread(cfg: &SynthConfig, pairs: u64) -> f64 {
+    use resflow::data::synth::raycast::{Snapshot, render_view};
+    use resflow::data::synth::{Eye, Scene};
+    let (mut acc, mut n_acc) = (0.0, 0.0);
+    for i in 0..pairs {
+        let scene = Scene::random(cfg, &mut cfg.pair_rng(i), 2);
+        let snap = Snapshot::new(&scene, 0.0);
+        let v = render_view(&snap, Eye::Left, &cfg.rig(), cfg.render_options());
+        let (w, h) = (cfg.width, cfg.height);
+        let n = w * h;
+        let d = &v.image.data;
+        let band = |k: usize| v.owner[k] > 0 && v.point[k].y > -1.12 && v.point[k].y < -0.68;
+        let mut cars: BTreeMap<(u16, usize), Vec<f64>> = BTreeMap::new();
+        for y in 1..h - 1 {
+            for x in 1..w - 1 {
+                let k = y * w + x;
+                let id = v.owner[k];
+                if band(k)
+                    && [k - 1, k + 1, k - w, k + w]
+                        .iter()
+                        .all(|&j| band(j) && v.owner[j] == id)
+                {
+                    // The face of the body box (the car's first box) the point lies on.
+                    let body = scene.boxes.iter().find(|b| b.owner == id).unwrap();
+                    let q = body
+                        .box_to_owner
+                        .inverse_transform_point(&nalgebra::Point3::from(v.point[k]));
+                    let axis = (0..3)
+                        .max_by(|&a, &b| {
+                            let ra = q[a].abs() / body.half[a];
+                            ra.partial_cmp(&(q[b].abs() / body.half[b])).unwrap()
+                        })
+                        .unwrap();
+                    let face = 2 * axis + usize::from(q[axis] > 0.0);
+                    let l =
+                        0.299 * d[k] as f64 + 0.587 * d[n + k] as f64 + 0.114 * d[2 * n + k] as f64;
+                    cars.entry((id, face)).or_default().push(l);
+                }
+            }
+        }
+        for (_, l) in cars {
+            if l.len() >= 12 {
+                let m = l.iter().sum::<f64>() / l.len() as f64;
+                acc += std(&l) / m * l.len() as f64;
+                n_acc += l.len() as f64;
+            }
+        }
+    }
+    acc / n_acc
+}
+
+/// Photometric error `|I_t(p) − I_{t+1}(p + F(p) + shift)|` (mean over channels, bilinear) on
+/// the interior pixels of moving cars: `flow_noc` valid, the 3×3 neighbourhood of `p` at t
+/// and the 2×2 bilinear support at t+1 (grown by one pixel) all on the same car. Returns the
+/// sorted errors.
+fn car_warp_errors(p: &resflow::data::synth::SynthPair, shift: (f64, f64)) -> Vec<f64> {
+    let (w, h) = (p.width, p.height);
+    let (ids0, ids1) = (&p.left[0].obj_map.ids, &p.left[1].obj_map.ids);
+    let f = p.flow_noc();
+    let mut out = Vec::new();
+    for y in 1..h - 1 {
+        for x in 1..w - 1 {
+            let k = y * w + x;
+            let id = ids0[k];
+            if id == 0 || !f.valid[k] {
+                continue;
+            }
+            if !(-1..=1).all(|dy: i64| {
+                (-1..=1).all(|dx: i64| {
+                    ids0[(y as i64 + dy) as usize * w + (x as i64 + dx) as usize] == id
+                })
+            }) {
+                continue;
+            }
+            let (tx, ty) = (
+                x as f64 + f.u[k] as f64 + shift.0,
+                y as f64 + f.v[k] as f64 + shift.1,
+            );
+            let (x0, y0): (i64, i64) = (tx.floor() as i64, ty.floor() as i64);
+            if x0 < 1 || y0 < 1 || x0 + 2 >= w as i64 || y0 + 2 >= h as i64 {
+                continue;
+            }
+            if !(y0 - 1..=y0 + 2).all(|yy: i64| {
+                (x0 - 1..=x0 + 2).all(|xx: i64| ids1[yy as usize * w + xx as usize] == id)
+            }) {
+                continue;
+            }
+            let a = p.left_t().pixel(x, y);
+            let b = verify::bilinear(p.left_t1(), tx, ty).unwrap();
+            out.push((0..3).map(|c| (a[c] - b[c]).abs() as f64).sum::<f64>() / 3.0);
+        }
+    }
+    out.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    out
+}
+
+#[test]
+fn car_texture_gives_moving_cars_real_texture() {
+    // Measured over these 12 pairs (same scenes, only the cars' patterns differ): body-panel
+    // spread 0.054 → 0.164 at 128×64 and 0.066 → 0.200 at 208×64 (3.0×), interior |ΔL|
+    // 0.022 → 0.040 and 0.024 → 0.043 (1.8×); the pooled std barely moves (0.172 → 0.156,
+    // 0.173 → 0.166): glass, tyres and face lighting dominate it already in the flat look.
+    for (width, height) in [(128, 64), (208, 64)] {
+        let stats = |tex: bool| {
+            let cfg = SynthConfig {
+                width,
+                height,
+                car_texture: tex,
+                ..SynthConfig::default()
+            };
+            (car_luma_stats(&cfg, 12), body_panel_spread(&cfg, 12))
+        };
+        let ((flat, flat_body), (tex, tex_body)) = (stats(false), stats(true));
+        for (name, s, b) in [("flat", flat, flat_body), ("textured", tex, tex_body)] {
+            println!(
+                "{width}x{height} {name}: pooled std {:.4}, per-car std {:.4}, interior |dL| {:.4}, body std/mean {b:.4}",
+                s.0, s.1, s.2
+            );
+        }
+        assert!(
+            tex_body > 2.2 * flat_body && tex_body > 0.14,
+            "{width}x{height} body panels: {tex_body} vs flat {flat_body}"
+        );
+        assert!(
+            tex.2 > 1.4 * flat.2,
+            "{width}x{height} interior luminance steps: {} vs flat {}",
+            tex.2,
+            flat.2
+        );
+    }
+}
+
+#[test]
+fn textured_cars_keep_their_colours_along_the_gt_flow() {
+    // Measured over these 12 pairs (5229 interior car pixels): MAE 0.0090, p90 0.020, p99
+    // 0.066, and 0.026 with the flow off by one pixel.
+    let cfg = SynthConfig::default();
+    assert!(cfg.car_texture);
+    let (mut gt, mut off) = (Vec::new(), Vec::new());
+    for i in 0..12 {
+        let p = render_pair(&cfg, i).unwrap();
+        gt.extend(car_warp_errors(&p, (0.0, 0.0)));
+        off.extend(car_warp_errors(&p, (1.0, 0.0)));
+    }
+    gt.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (m, p90, m_off) = (mean(&gt), gt[gt.len() * 9 / 10], mean(&off));
+    println!(
+        "{} interior car pixels: |I_t(p) − I_t+1(p + F)| mean {m:.4}, p90 {p90:.4}; flow off by 1 px: {m_off:.4}",
+        gt.len()
+    );
+    assert!(gt.len() > 2000, "only {} pixels", gt.len());
+    assert!(m < 0.015 && p90 < 0.035, "mean {m}, p90 {p90}");
+    // The texture is strong enough that a one-pixel error in the flow shows.
+    assert!(m < 0.5 * m_off, "GT {m} vs off by one pixel {m_off}");
+}
+
+#[test]
+fn mover_speed_scale_scales_true_motion() {
+    let mut n = 0;
+    for i in 0..4 {
+        let base = SynthConfig {
+            min_moving: 3,
+            max_moving: 4,
+            ..tiny(31)
+        };
+        let fast = SynthConfig {
+            mover_speed_scale: 2.0,
+            ..base.clone()
+        };
+        let (a, b) = (
+            render_pair(&base, i).unwrap(),
+            render_pair(&fast, i).unwrap(),
+        );
+        // The cars stand where they stood at t; only their motion changes.
+        assert_eq!(a.objects.len(), b.objects.len(), "pair {i}");
+        assert_eq!(a.pose_t_to_t1, b.pose_t_to_t1);
+        for (oa, ob) in a.objects.iter().zip(&b.objects) {
+            assert_eq!((oa.id, oa.kind), (ob.id, ob.kind));
+            let dc = Vector3::from(oa.centre_t) - Vector3::from(ob.centre_t);
+            assert!(dc.norm() < 1e-9, "pair {i}: centre moved by {dc:?}");
+            let (ma, mb) = (
+                Vector3::from(oa.centre_motion).norm(),
+                Vector3::from(ob.centre_motion).norm(),
+            );
+            println!("pair {i} {:?}: |M| {ma:.4} → {mb:.4} m/frame", oa.kind);
+            assert!(ma > 0.05, "{oa:?}");
+            assert!(
+                (mb / ma - 2.0).abs() < 1e-9,
+                "pair {i} {:?}: {ma} → {mb}",
+                oa.kind
+            );
+            assert!((ob.speed_mps / oa.speed_mps - 2.0).abs() < 1e-9);
+            assert!((ob.rotation_angle - oa.rotation_angle).abs() < 1e-12);
+            n += 1;
+        }
+    }
+    assert!(n >= 8, "only {n} cars compared");
+}
+
+#[test]
+fn mover_weights_choose_the_kinds() {
+    use resflow::data::synth::{MotionKind, MoverWeights};
+    let cfg = SynthConfig {
+        min_moving: 4,
+        max_moving: 4,
+        mover_weights: Some(MoverWeights {
+            oncoming: 1.0,
+            crossing: 2.0,
+            ..MoverWeights::default()
+        }),
+        ..tiny(41)
+    };
+    let (mut crossing, mut oncoming) = (0, 0);
+    for i in 0..6 {
+        let p = render_pair(&cfg, i).unwrap();
+        for o in &p.objects {
+            match o.kind {
+                MotionKind::Crossing => crossing += 1,
+                MotionKind::Oncoming => oncoming += 1,
+                k => panic!("pair {i}: kind {k:?} has weight 0"),
+            }
+        }
+    }
+    println!("6 pairs of 4 movers: {crossing} crossing, {oncoming} oncoming");
+    // The default cycles through the four kinds: at most one crossing car per scene.
+    assert!(crossing > 6, "{crossing} crossing cars");
+    assert!(
+        oncoming > 0 && crossing > oncoming,
+        "{crossing} vs {oncoming}"
+    );
+}
+
+#[test]
+fn configs_without_the_new_fields_still_parse() {
+    let mut v = serde_json::to_value(SynthConfig::default()).unwrap();
+    let m = v.as_object_mut().unwrap();
+    for k in ["car_texture", "mover_speed_scale", "mover_weights"] {
+        assert!(m.remove(k).is_some(), "{k}");
+    }
+    let c: SynthConfig = serde_json::from_value(v).unwrap();
+    assert_eq!(c, SynthConfig::default());
+    assert!(c.car_texture && c.mover_speed_scale == 1.0 && c.mover_weights.is_none());
+    let c: SynthConfig = serde_json::from_str(
+        &serde_json::to_string(&SynthConfig {
+            mover_weights: Some(resflow::data::synth::MoverWeights {
+                crossing: 1.0,
+                ..Default::default()
+            }),
+            ..SynthConfig::default()
+        })
+        .unwrap()
+        .replace(r#""ahead":0.0,"#, ""),
+    )
+    .unwrap();
+    assert_eq!(c.mover_weights.unwrap().crossing, 1.0);
 }

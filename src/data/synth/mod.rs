@@ -73,6 +73,60 @@ pub struct SynthConfig {
     pub sequence_ground_truth: bool,
     /// Seconds between frames, for `times.txt` and speeds (default 0.1, KITTI's).
     pub frame_interval: f64,
+    /// Give every car (moving and parked) detailed surface texture (default true): shaded body
+    /// panels with gaps, sills, bumpers, door handles and mirrors, side windows between
+    /// pillars, windscreen and rear window, head and tail lights, licence plates, and wheels
+    /// with tyre, rim and hub — all fixed to the car's own frame, so colours move with it.
+    /// Off: the flat look of earlier versions (paint with ±10 % noise, a trim band and two
+    /// seams), bit for bit the same images. The scene's geometry is the same either way.
+    #[serde(default = "default_true")]
+    pub car_texture: bool,
+    /// Factor on the speed of every independently moving car (default 1.0, i.e. the
+    /// generator's own speed ranges; allowed (0, 4]). Cars driving ahead, oncoming and
+    /// crossing move `mover_speed_scale` times as far per frame; turning cars keep their
+    /// angular rate on an arc of `mover_speed_scale` times the radius, so every car's true
+    /// 3D motion (`centre_motion`, `speed_mps`) is scaled by exactly this factor. Where the
+    /// cars are at time t = 0 does not change.
+    #[serde(default = "default_one")]
+    pub mover_speed_scale: f64,
+    /// Relative weights of the kinds of the moving cars (default `None`: each scene cycles
+    /// through the four kinds in a random order, so kinds repeat only beyond 4 cars). With
+    /// weights, each moving car's kind is drawn independently with these probabilities
+    /// (normalised by their sum), e.g. `{ oncoming: 1, crossing: 2 }` for two crossing cars
+    /// to one oncoming on average; crossing and turning cars share the scene's side streets
+    /// when there are more of them than streets.
+    #[serde(default)]
+    pub mover_weights: Option<MoverWeights>,
+}
+
+/// Relative weights (≥ 0, not all 0) of the kinds of moving cars, for
+/// [`SynthConfig::mover_weights`]. A missing field is 0.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MoverWeights {
+    /// Weight of [`MotionKind::Ahead`] (driving ahead of the camera in its lane).
+    pub ahead: f64,
+    /// Weight of [`MotionKind::Oncoming`] (coming towards the camera in the other lane).
+    pub oncoming: f64,
+    /// Weight of [`MotionKind::Crossing`] (crossing the street at a side street).
+    pub crossing: f64,
+    /// Weight of [`MotionKind::Turning`] (turning on a circular arc).
+    pub turning: f64,
+}
+
+impl MoverWeights {
+    /// The weights in the order of [`MotionKind`]: ahead, oncoming, crossing, turning.
+    pub fn as_array(&self) -> [f64; 4] {
+        [self.ahead, self.oncoming, self.crossing, self.turning]
+    }
+}
+
+fn default_true() -> bool {
+    true
+}
+
+fn default_one() -> f64 {
+    1.0
 }
 
 impl Default for SynthConfig {
@@ -93,6 +147,9 @@ impl Default for SynthConfig {
             supersample: 3,
             sequence_ground_truth: true,
             frame_interval: 0.1,
+            car_texture: true,
+            mover_speed_scale: 1.0,
+            mover_weights: None,
         }
     }
 }
@@ -171,6 +228,20 @@ impl SynthConfig {
         }
         if !(self.frame_interval > 0.0 && self.frame_interval.is_finite()) {
             return bad(format!("frame interval {}", self.frame_interval));
+        }
+        if !(self.mover_speed_scale > 0.0 && self.mover_speed_scale <= 4.0) {
+            return bad(format!(
+                "mover_speed_scale {} out of (0, 4]",
+                self.mover_speed_scale
+            ));
+        }
+        if let Some(w) = &self.mover_weights {
+            let a = w.as_array();
+            if a.iter().any(|x| !(x.is_finite() && *x >= 0.0)) || a.iter().sum::<f64>() <= 0.0 {
+                return bad(format!(
+                    "mover_weights {w:?}: need finite weights ≥ 0, not all 0"
+                ));
+            }
         }
         Ok(())
     }

@@ -297,7 +297,8 @@ fn shade_hit(scene: &Scene, hit: &Hit, d: &Vector3<f64>, fx: f64, antialias: boo
                 1 => (q.x + h.x, q.z + h.z),
                 _ => (q.x + h.x, h.y - q.y),
             };
-            b.material.shade(s, t, FACE_LIGHT[hit.face], fp)
+            b.material
+                .shade_face(hit.face, s, t, FACE_LIGHT[hit.face], fp)
         }
     }
 }

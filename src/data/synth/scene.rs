@@ -263,25 +263,71 @@ fn car_paint(rng: &mut ChaCha8Rng) -> Rgb {
     jitter(rng, pick, 0.1)
 }
 
+/// Distance from either end of a car's body to the nearer wheel axle, metres.
+pub const CAR_WHEEL_INSET: f64 = 0.8;
+/// Radius of a car's wheels (half the height and length of a wheel box), metres.
+pub const CAR_WHEEL_RADIUS: f64 = 0.32;
+/// Height of a car body's lower face above the road, metres.
+pub const CAR_BODY_CLEARANCE: f64 = 0.28;
+/// Centre of a car's cabin along the car, as a fraction of the car's length (negative =
+/// behind the body's centre).
+pub const CAR_CABIN_CENTRE: f64 = -0.15;
+/// Half length of a car's cabin as a fraction of the car's length.
+pub const CAR_CABIN_HALF: f64 = 0.27;
+
 /// The boxes of a car in its own frame (origin on the ground at the car's centre, +z forward,
-/// y down): body, cabin and four wheels.
-fn car_boxes(rng: &mut ChaCha8Rng, owner: u16, car_to_owner: Isometry3<f64>) -> Vec<BoxShape> {
+/// y down): body, cabin and four wheels. `detailed` chooses the detailed car patterns
+/// ([`Pattern::CarBody`], [`Pattern::CarCabin`], [`Pattern::CarWheel`]) over the flat ones;
+/// both draw the same random numbers, so the geometry does not depend on it.
+fn car_boxes(
+    rng: &mut ChaCha8Rng,
+    owner: u16,
+    car_to_owner: Isometry3<f64>,
+    detailed: bool,
+) -> Vec<BoxShape> {
     let len = rng.gen_range(3.9..4.7);
     let wid = rng.gen_range(1.7..1.9);
+    let body_half = Vector3::new(0.5 * wid, 0.44, 0.5 * len);
+    let cabin_half = Vector3::new(0.5 * wid - 0.1, 0.30, CAR_CABIN_HALF * len);
+    let wheel_half = Vector3::new(0.12, CAR_WHEEL_RADIUS, CAR_WHEEL_RADIUS);
     let paint = Material {
-        pattern: Pattern::Paint,
+        pattern: if detailed {
+            Pattern::CarBody {
+                half: body_half.into(),
+            }
+        } else {
+            Pattern::Paint
+        },
         base: car_paint(rng),
         alt: [0.07, 0.07, 0.08],
         seed: rng.r#gen(),
     };
-    let glass = Material {
-        pattern: Pattern::Glass,
-        base: [0.12, 0.14, 0.17],
-        alt: paint.base,
-        seed: rng.r#gen(),
+    let glass = if detailed {
+        Material {
+            pattern: Pattern::CarCabin {
+                half: cabin_half.into(),
+                car_length: len,
+            },
+            base: paint.base,
+            alt: [0.07, 0.07, 0.08],
+            seed: rng.r#gen(),
+        }
+    } else {
+        Material {
+            pattern: Pattern::Glass,
+            base: [0.12, 0.14, 0.17],
+            alt: paint.base,
+            seed: rng.r#gen(),
+        }
     };
     let tyre = Material {
-        pattern: Pattern::Metal,
+        pattern: if detailed {
+            Pattern::CarWheel {
+                half: wheel_half.into(),
+            }
+        } else {
+            Pattern::Metal
+        },
         base: [0.07, 0.07, 0.07],
         alt: [0.30, 0.30, 0.30],
         seed: rng.r#gen(),
@@ -291,13 +337,13 @@ fn car_boxes(rng: &mut ChaCha8Rng, owner: u16, car_to_owner: Isometry3<f64>) -> 
         BoxShape {
             owner,
             box_to_owner: place(Vector3::new(0.0, -0.72, 0.0)),
-            half: Vector3::new(0.5 * wid, 0.44, 0.5 * len),
+            half: body_half,
             material: paint,
         },
         BoxShape {
             owner,
-            box_to_owner: place(Vector3::new(0.0, -1.45, -0.15 * len)),
-            half: Vector3::new(0.5 * wid - 0.1, 0.30, 0.27 * len),
+            box_to_owner: place(Vector3::new(0.0, -1.45, CAR_CABIN_CENTRE * len)),
+            half: cabin_half,
             material: glass,
         },
     ];
@@ -307,10 +353,10 @@ fn car_boxes(rng: &mut ChaCha8Rng, owner: u16, car_to_owner: Isometry3<f64>) -> 
                 owner,
                 box_to_owner: place(Vector3::new(
                     sx * (0.5 * wid - 0.08),
-                    -0.32,
-                    sz * (0.5 * len - 0.8),
+                    -CAR_WHEEL_RADIUS,
+                    sz * (0.5 * len - CAR_WHEEL_INSET),
                 )),
-                half: Vector3::new(0.12, 0.32, 0.32),
+                half: wheel_half,
                 material: tyre,
             });
         }
@@ -381,14 +427,39 @@ impl Scene {
 
         // Moving cars: kinds, and a side street for each crossing or turning car.
         let n_moving = rng.gen_range(cfg.min_moving..=cfg.max_moving.max(cfg.min_moving));
-        let mut kinds = vec![
+        const ALL_KINDS: [MotionKind; 4] = [
             MotionKind::Ahead,
             MotionKind::Oncoming,
             MotionKind::Crossing,
             MotionKind::Turning,
         ];
-        kinds.shuffle(rng);
-        let mut kinds: Vec<MotionKind> = kinds.into_iter().cycle().take(n_moving).collect();
+        let mut kinds: Vec<MotionKind> = match &cfg.mover_weights {
+            None => {
+                let mut kinds = ALL_KINDS.to_vec();
+                kinds.shuffle(rng);
+                kinds.into_iter().cycle().take(n_moving).collect()
+            }
+            Some(w) => {
+                let w = w.as_array();
+                let total: f64 = w.iter().sum();
+                (0..n_moving)
+                    .map(|_| {
+                        let mut x = rng.gen_range(0.0..total);
+                        let mut pick = MotionKind::Ahead;
+                        for (k, wk) in ALL_KINDS.iter().zip(w) {
+                            if wk > 0.0 {
+                                pick = *k;
+                                if x < wk {
+                                    break;
+                                }
+                                x -= wk;
+                            }
+                        }
+                        pick
+                    })
+                    .collect()
+            }
+        };
         kinds.sort_by_key(|k| *k as u8);
         let mut streets: Vec<f64> = Vec::new();
         for k in &kinds {
@@ -402,6 +473,9 @@ impl Scene {
                 }
             }
         }
+        // The side streets of the crossing and turning cars, shared when weighted kinds ask for
+        // more such cars than streets were found.
+        let mover_streets = streets.clone();
         // A few extra side streets / gaps further away.
         let mut z = 45.0;
         while z < z_max {
@@ -537,7 +611,7 @@ impl Scene {
                         } else {
                             std::f64::consts::PI
                         };
-                    boxes.extend(car_boxes(rng, 0, iso(p, yaw)));
+                    boxes.extend(car_boxes(rng, 0, iso(p, yaw), cfg.car_texture));
                     parked.push(p);
                 }
                 z += rng.gen_range(5.5..11.0);
@@ -557,9 +631,16 @@ impl Scene {
         let mut objects = Vec::new();
         let mut placed: Vec<Vector3<f64>> = Vec::new();
         let mut street_iter = streets.clone().into_iter();
+        let mut n_side = 0;
+        let vs = cfg.mover_speed_scale;
         for kind in kinds {
             let street = if matches!(kind, MotionKind::Crossing | MotionKind::Turning) {
-                street_iter.next()
+                n_side += 1;
+                if cfg.mover_weights.is_some() && !mover_streets.is_empty() {
+                    Some(mover_streets[(n_side - 1) % mover_streets.len()])
+                } else {
+                    street_iter.next()
+                }
             } else {
                 None
             };
@@ -568,7 +649,7 @@ impl Scene {
                 let traj = match kind {
                     MotionKind::Ahead => {
                         let z = rng.gen_range(7.0..22.0);
-                        let v = speed * rng.gen_range(1.0..1.35);
+                        let v = speed * rng.gen_range(1.0..1.35) * vs;
                         Trajectory::Linear {
                             start: Vector3::new(rng.gen_range(-0.3..0.3), g, z),
                             velocity: Vector3::new(0.0, 0.0, v),
@@ -577,7 +658,7 @@ impl Scene {
                     }
                     MotionKind::Oncoming => {
                         let z = rng.gen_range(9.0..35.0);
-                        let v = rng.gen_range(0.5..1.4);
+                        let v = rng.gen_range(0.5..1.4) * vs;
                         Trajectory::Linear {
                             start: Vector3::new(-lw + rng.gen_range(-0.3..0.3), g, z),
                             velocity: Vector3::new(0.0, 0.0, -v),
@@ -587,7 +668,7 @@ impl Scene {
                     MotionKind::Crossing => {
                         let z = street.unwrap_or(20.0) + rng.gen_range(-2.0..2.0);
                         let dir = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
-                        let v = rng.gen_range(0.3..0.9);
+                        let v = rng.gen_range(0.3..0.9) * vs;
                         Trajectory::Linear {
                             start: Vector3::new(rng.gen_range(-7.0..4.0), g, z),
                             velocity: Vector3::new(dir * v, 0.0, 0.0),
@@ -609,7 +690,7 @@ impl Scene {
                         );
                         let omega: f64 =
                             rng.gen_range(0.04..0.10) * if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
-                        let v = rng.gen_range(0.3..0.8);
+                        let v = rng.gen_range(0.3..0.8) * vs;
                         let radius = v / omega.abs();
                         let yaw = yaw0 + rng.gen_range(-0.4..0.4);
                         let angle0 = if omega >= 0.0 {
@@ -638,7 +719,7 @@ impl Scene {
                 if apart && in_view {
                     // The centre must be seen (not hidden by a parked or earlier car).
                     let id = objects.len() as u16 + 1;
-                    let car = car_boxes(rng, id, Isometry3::identity());
+                    let car = car_boxes(rng, id, Isometry3::identity(), cfg.car_texture);
                     let mut trial = Scene {
                         boxes: boxes.clone(),
                         objects: objects.clone(),
