@@ -14,6 +14,7 @@
 //! z forward; flows `(N,2,H,W)` with channel 0 = dx, in pixels of their resolution.
 
 pub mod camera;
+pub mod cost_volume;
 pub mod mask;
 pub mod pose;
 pub mod projection;
@@ -24,6 +25,7 @@ pub use camera::{
     DEFAULT_MAX_DEPTH, Intrinsics, PrincipalPointRule, StereoCamera, depth_to_disparity,
     disparity_to_depth, intrinsics_from_k, k_tensor, scale_intrinsics, scale_k,
 };
+pub use cost_volume::{CostVolumeConfig, local_cost_volume};
 pub use mask::{ForwardBackward, MaskConfig, forward_backward_check, validity_mask};
 pub use pose::{
     RigidTransform, euler_to_rotation, isometry_to_pose_vec, matrix4_to_isometry,

@@ -9,7 +9,8 @@ use super::photometric::{Photometric, PhotometricFn, masked_mean};
 use super::smoothness::{DepthAwareSmoothness, SmoothnessFn};
 use super::warping::{total_flow, warp_error};
 use crate::geometry::{
-    MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN, forward_backward_check, pyramid,
+    CostVolumeConfig, MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN,
+    forward_backward_check, local_cost_volume, pyramid,
     rigid_flow_from_transform, scale_intrinsics, validity_mask,
 };
 use crate::tensor::{Element, Tensor, no_grad};
@@ -77,6 +78,10 @@ pub struct LossConfig {
     pub z_min: f64,
     /// Divide `L_das` at scale `s` by `2^s` (SPEC §6 choice, GeoNet).
     pub smoothness_scale_decay: bool,
+    /// Append to ResFlowNet's 12 input channels the local cost volume of `I_a` against
+    /// `Î^rig_a` ([`local_cost_volume`]; `(2r+1)²` more channels, constant) — the matching
+    /// evidence for the residual displacement. `None`: the paper's 12 channels.
+    pub input_cost_volume: Option<CostVolumeConfig>,
 }
 
 impl LossConfig {
@@ -106,6 +111,7 @@ impl LossConfig {
             padding: WARP_PADDING,
             z_min: Z_MIN,
             smoothness_scale_decay: true,
+            input_cost_volume: None,
         }
     }
     /// The settings of training phase `1`, `2` or `3`.
@@ -189,8 +195,26 @@ pub fn resflownet_input<T: Element, P: PhotometricFn<T> + ?Sized>(
         warp_error(pair.tgt, pair.src, &fwd_flow, photometric, cfg.padding);
     let (bwd_warped, bwd_error) =
         warp_error(pair.src, pair.tgt, &bwd_flow, photometric, cfg.padding);
-    let xf = Tensor::cat(&[pair.tgt, pair.src, &fwd_warped, &fwd_flow, &fwd_error], 1);
-    let xb = Tensor::cat(&[pair.src, pair.tgt, &bwd_warped, &bwd_flow, &bwd_error], 1);
+    let (xf, xb) = match &cfg.input_cost_volume {
+        None => (
+            Tensor::cat(&[pair.tgt, pair.src, &fwd_warped, &fwd_flow, &fwd_error], 1),
+            Tensor::cat(&[pair.src, pair.tgt, &bwd_warped, &bwd_flow, &bwd_error], 1),
+        ),
+        Some(cv) => {
+            let cf = local_cost_volume(pair.tgt, &fwd_warped, cv);
+            let cb = local_cost_volume(pair.src, &bwd_warped, cv);
+            (
+                Tensor::cat(
+                    &[pair.tgt, pair.src, &fwd_warped, &fwd_flow, &fwd_error, &cf],
+                    1,
+                ),
+                Tensor::cat(
+                    &[pair.src, pair.tgt, &bwd_warped, &bwd_flow, &bwd_error, &cb],
+                    1,
+                ),
+            )
+        }
+    };
     let input = Tensor::cat(&[&xf, &xb], 0);
     RigidStage {
         input: if detach_input { input.detach() } else { input },

@@ -1,6 +1,6 @@
 //! The photometric error of Eq. 3 and the masked mean of Eq. 5–6.
 
-use super::ssim::{SsimConfig, dssim};
+use super::ssim::{SsimConfig, box_mean3, dssim, reflect_pad1};
 use crate::tensor::{Element, Tensor};
 
 /// The paper's SSIM weight `α` in Eq. 3 (SPEC §4; the reference also uses 0.7).
@@ -50,6 +50,13 @@ pub struct Photometric {
     pub alpha: f64,
     /// SSIM constants.
     pub ssim: SsimConfig,
+    /// Smooth both images with a 3×3 box (reflection at the border) before comparing them:
+    /// `E(B∗I_t, B∗Î_t)`. A bilinear warp at a fractional position blurs the source; on
+    /// texture at the pixel scale that blur alone costs error, so the plain error prefers
+    /// flows that land on whole pixels (an error the network can "win" by snapping the flow,
+    /// up to ±½ px off the truth); after a common blur the warp's own blur matters far less.
+    /// (false: Eq. 3 as printed.)
+    pub pre_smooth: bool,
 }
 
 impl Default for Photometric {
@@ -57,13 +64,19 @@ impl Default for Photometric {
         Photometric {
             alpha: DEFAULT_ALPHA,
             ssim: SsimConfig::default(),
+            pre_smooth: false,
         }
     }
 }
 
 impl<T: Element> PhotometricFn<T> for Photometric {
     fn error(&self, tgt: &Tensor<T>, warped: &Tensor<T>) -> Tensor<T> {
-        photometric_error_with(tgt, warped, self.alpha, &self.ssim)
+        if self.pre_smooth {
+            let b = |x: &Tensor<T>| box_mean3(&reflect_pad1(x));
+            photometric_error_with(&b(tgt), &b(warped), self.alpha, &self.ssim)
+        } else {
+            photometric_error_with(tgt, warped, self.alpha, &self.ssim)
+        }
     }
 }
 

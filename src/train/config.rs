@@ -82,6 +82,10 @@ fn default_smoothness_guide() -> SmoothnessGuide {
     SmoothnessGuide::DepthMean
 }
 
+fn default_cost_level() -> usize {
+    1
+}
+
 fn default_phase2_mask() -> TotalMask {
     TotalMask::Rigid
 }
@@ -152,6 +156,11 @@ pub struct TrainConfig {
     pub flip: bool,
     /// Augment with time reversal.
     pub time_reversal: bool,
+    /// Smooth both images with a 3×3 box before the photometric error (`losses::Photometric::
+    /// pre_smooth`): without it the error on pixel-scale texture rewards flows that avoid the
+    /// bilinear warp's blur. **(choice)** Omitted in a file: false (Eq. 3 as printed).
+    #[serde(default)]
+    pub photometric_pre_smooth: bool,
     /// Order of the residual flow's smoothness prior L_das: `second` (Eq. 7, the paper) or
     /// `first` (GeoNet). **(choice)** Omitted in a file: `second`.
     #[serde(default = "default_smoothness_order")]
@@ -184,6 +193,16 @@ pub struct TrainConfig {
     /// **(choice)** Omitted in a file: false.
     #[serde(default)]
     pub resflownet_coarse_to_fine: bool,
+    /// Radius `r` of the local cost volume appended to ResFlowNet's input (`(2r+1)²` more
+    /// channels: how well `I_t` matches `Î^rig_t` shifted by each displacement, see
+    /// `geometry::local_cost_volume`); 0 = off, the paper's 12 channels. **(choice)**
+    /// Omitted in a file: 0.
+    #[serde(default)]
+    pub resflownet_cost_radius: usize,
+    /// Level of that cost volume: the images are matched at `1/2^level` of the training
+    /// resolution, so the window spans `±radius·2^level` pixels. Omitted in a file: 1.
+    #[serde(default = "default_cost_level")]
+    pub resflownet_cost_level: usize,
     /// Use the ground-truth camera motion instead of PoseNet in phases 2 and validation (an
     /// experiment switch that isolates ResFlowNet, beside `use_gt_depth`; needs a source with
     /// poses). Omitted in a file: false.
@@ -229,6 +248,7 @@ impl TrainConfig {
             val_fraction: 0.1,
             flip: true,
             time_reversal: true,
+            photometric_pre_smooth: false,
             smoothness_order: SmoothnessOrder::Second,
             smoothness_guide: SmoothnessGuide::DepthMean,
             smoothness_scale_decay: true,
@@ -236,6 +256,8 @@ impl TrainConfig {
             resflownet_zero_init: false,
             resflownet_input_norm: false,
             resflownet_coarse_to_fine: false,
+            resflownet_cost_radius: 0,
+            resflownet_cost_level: 1,
             use_gt_pose: false,
             phase1: PhaseConfig {
                 lambda: LambdaConfig {
@@ -292,7 +314,22 @@ impl TrainConfig {
         c.phase1.epochs = 15;
         c.phase2.epochs = 10;
         c.phase3.epochs = 10;
+        c.small_scale_residual_flow();
         c
+    }
+
+    /// The departures that let ResFlowNet learn the moving cars in a CPU budget (measured in
+    /// the README's "Making the residual flow learn"): zero-initialised, coarse-to-fine flow
+    /// heads; a local cost volume of `I_t` against `Î^rig_t` (radius 3 at 1/2 resolution) as
+    /// extra input channels; and a thousand generated scenes rather than about a hundred, so
+    /// the network learns to match rather than memorise.
+    fn small_scale_residual_flow(&mut self) {
+        self.resflownet_zero_init = true;
+        self.resflownet_coarse_to_fine = true;
+        self.resflownet_cost_radius = 3;
+        self.resflownet_cost_level = 1;
+        self.synth_sequences = 50;
+        self.synth_frames = 20;
     }
 
     /// Minutes on 2 cores: 128×64, small PoseNet, tiny ResFlowNet and StereoNet, few steps
@@ -329,6 +366,13 @@ impl TrainConfig {
         c.phase3.epochs = 8;
         c.phase3.max_steps = 80;
         c.phase3.lr = 2.5e-4;
+        c.small_scale_residual_flow();
+        // (choices) the full PoseNet (1.6 M parameters, ~5 ms a pair at this size) and the
+        // small ResFlowNet: the fixture-size `tiny` networks did not learn in 600 steps
+        // (README), and 5 % of a thousand scenes are enough to validate on
+        c.posenet_preset = "full".into();
+        c.resflownet_preset = "small".into();
+        c.val_fraction = 0.05;
         c
     }
 
@@ -375,6 +419,15 @@ impl TrainConfig {
         toml::to_string_pretty(self).expect("a TrainConfig always serialises")
     }
 
+    /// The cost-volume input of ResFlowNet, if enabled (`resflownet_cost_radius > 0`).
+    pub fn cost_volume(&self) -> Option<crate::geometry::CostVolumeConfig> {
+        (self.resflownet_cost_radius > 0).then_some(crate::geometry::CostVolumeConfig {
+            radius: self.resflownet_cost_radius,
+            level: self.resflownet_cost_level,
+            temperature: 0.02,
+        })
+    }
+
     /// Checks ranges; the error names the key.
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
         let bad = |key: &str, message: &str| {
@@ -395,6 +448,18 @@ impl TrainConfig {
         }
         if !(self.posenet_output_scale > 0.0 && self.posenet_output_scale.is_finite()) {
             return bad("posenet_output_scale", "must be positive");
+        }
+        if self.resflownet_cost_radius > 6 {
+            return bad("resflownet_cost_radius", "must be at most 6 (169 channels)");
+        }
+        if self.resflownet_cost_radius > 0 {
+            let f = 1usize << self.resflownet_cost_level.max(self.num_scales.saturating_sub(1));
+            if self.width % f != 0 || self.height % f != 0 {
+                return bad(
+                    "resflownet_cost_level",
+                    "width and height must be divisible by 2^level",
+                );
+            }
         }
         if !(0.0..=1.0).contains(&self.alpha) {
             return bad("alpha", "must be in [0, 1]");
@@ -469,6 +534,55 @@ mod tests {
             (c.width, c.height, c.batch_size, c.lr_halve_every),
             (832, 256, 4, 30)
         );
+    }
+
+    #[test]
+    fn paper_preset_keeps_the_papers_method_and_old_files_still_parse() {
+        let c = TrainConfig::paper();
+        assert_eq!(c.smoothness_order, SmoothnessOrder::Second);
+        assert_eq!(c.smoothness_guide, SmoothnessGuide::DepthMean);
+        assert!(c.smoothness_scale_decay);
+        assert_eq!(c.phase2_mask, TotalMask::Rigid);
+        assert!(!c.photometric_pre_smooth);
+        assert!(!c.resflownet_zero_init && !c.resflownet_input_norm);
+        assert!(!c.resflownet_coarse_to_fine && c.resflownet_cost_radius == 0);
+        assert!(!c.use_gt_pose && c.cost_volume().is_none());
+        // a file written before these keys existed reads as the paper's method
+        let mut text = String::new();
+        for line in c.to_toml().lines() {
+            let key = line.split('=').next().unwrap_or("").trim();
+            let new = [
+                "photometric_pre_smooth",
+                "smoothness_order",
+                "smoothness_guide",
+                "smoothness_scale_decay",
+                "phase2_mask",
+                "resflownet_zero_init",
+                "resflownet_input_norm",
+                "resflownet_coarse_to_fine",
+                "resflownet_cost_radius",
+                "resflownet_cost_level",
+                "use_gt_pose",
+            ];
+            if !new.contains(&key) {
+                text += line;
+                text += "\n";
+            }
+        }
+        assert!(!text.contains("phase2_mask"));
+        let back = TrainConfig::from_toml(&text, "old.toml").unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn a_wrong_enum_value_names_the_key() {
+        let text = TrainConfig::demo()
+            .to_toml()
+            .replace("phase2_mask = \"rigid\"", "phase2_mask = \"rigd\"");
+        let e = TrainConfig::from_toml(&text, "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("phase2_mask") || e.contains("rigd"), "{e}");
     }
 
     #[test]

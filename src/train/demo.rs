@@ -243,7 +243,8 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
     let stages: Vec<(Phase, f64)> = if gt_depth {
         vec![(1, 0.25), (2, 0.30), (3, 0.30)]
     } else {
-        vec![(0, 0.25), (1, 0.18), (2, 0.24), (3, 0.20)]
+        // phase 2 is where ResFlowNet learns the moving cars: it gets the largest share
+        vec![(0, 0.22), (1, 0.15), (2, 0.36), (3, 0.15)]
     };
     let mut rows = Vec::new();
     let mut last_outs = Vec::new();

@@ -150,6 +150,7 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
             cfg.phase2_mask
         },
         smoothness_scale_decay: cfg.smoothness_scale_decay,
+        input_cost_volume: cfg.cost_volume(),
         num_scales: cfg.num_scales,
         mask: MaskConfig {
             gamma1: cfg.gamma1,
@@ -185,6 +186,7 @@ pub fn batch_pose(sys: &mut ResidualFlowSystem, t: &BatchTensors, cfg: &TrainCon
 pub fn photometric(cfg: &TrainConfig) -> Photometric {
     Photometric {
         alpha: cfg.alpha,
+        pre_smooth: cfg.photometric_pre_smooth,
         ..Photometric::default()
     }
 }

@@ -29,6 +29,7 @@ use crate::data::kitti::pose::pose_to_vec;
 use crate::data::synth::{SynthConfig, SynthPair, render_pair};
 use crate::geometry::{DEFAULT_MAX_DEPTH, disparity_to_depth, pyramid};
 use crate::losses::{FramePair, LossConfig, multi_scale_loss, resflownet_input};
+use crate::nn::Module;
 use crate::tensor::{Tensor, no_grad};
 
 /// What to probe on.
@@ -125,6 +126,9 @@ pub struct ProbeReport {
     pub verdicts: Vec<ProbeVerdict>,
     /// Phase 1's `L_rig` against the translation's scale.
     pub pose_scale: PoseScaleProbe,
+    /// What the "oracle" columns hold: `"oracle"` (F_gt − F^rig) or `"network"` (a trained
+    /// ResFlowNet's residual).
+    pub compared: String,
 }
 
 /// The tensors of one generated pair, `N = 1`.
@@ -207,6 +211,17 @@ fn crop_to(region: &Tensor<f32>, map: &Tensor<f32>, axis: usize, order: usize) -
 
 /// Runs the probe (see the module docs).
 pub fn probe_loss(cfg: &TrainConfig, opts: &ProbeOptions) -> Result<ProbeReport, RunError> {
+    probe_loss_against(cfg, opts, None)
+}
+
+/// [`probe_loss`] with the oracle column replaced by a trained ResFlowNet's residual (run in
+/// eval mode on the stage input of the true depth and camera motion) when `network` is given:
+/// where does the network's loss come from, and is it where the oracle's is?
+pub fn probe_loss_against(
+    cfg: &TrainConfig,
+    opts: &ProbeOptions,
+    mut network: Option<&mut crate::models::ResFlowNet<f32>>,
+) -> Result<ProbeReport, RunError> {
     let scfg = SynthConfig {
         width: cfg.width,
         height: cfg.height,
@@ -221,6 +236,7 @@ pub fn probe_loss(cfg: &TrainConfig, opts: &ProbeOptions) -> Result<ProbeReport,
     };
     let factors = vec![0.8, 0.9, 1.0, 1.1, 1.2];
     let mut report = ProbeReport {
+        compared: if network.is_some() { "network" } else { "oracle" }.into(),
         pairs: opts.pairs,
         pose_scale: PoseScaleProbe {
             factors: factors.clone(),
@@ -268,7 +284,14 @@ pub fn probe_loss(cfg: &TrainConfig, opts: &ProbeOptions) -> Result<ProbeReport,
                     })
                     .collect()
             };
-            let (zero, orc) = (residuals(false), residuals(true));
+            let zero = residuals(false);
+            let orc = match network.as_deref_mut() {
+                Some(net) => {
+                    net.set_training(false);
+                    net.forward(&stage.input).into_iter().take(ns).collect()
+                }
+                None => residuals(true),
+            };
             for (pi, &phase) in phases.iter().enumerate() {
                 let lc: LossConfig = loss_config(cfg, phase);
                 let lz = multi_scale_loss(&fp, Some(&zero), Some(&stage), &lc, &photo, &smooth);
@@ -399,7 +422,8 @@ pub fn format_report(r: &ProbeReport) -> String {
         r.pairs,
         100.0 * r.moving_fraction
     );
-    s += "| phase | scale | term | moving @0 | moving @oracle | static @0 | static @oracle | Δ (oracle − 0) |\n|---|---|---|---|---|---|---|---|\n";
+    let o = &r.compared;
+    s += &format!("| phase | scale | term | moving @0 | moving @{o} | static @0 | static @{o} | Δ ({o} − 0) |\n|---|---|---|---|---|---|---|---|\n");
     for t in &r.terms {
         s += &format!(
             "| {} | {} | {} | {:.5} | {:.5} | {:.5} | {:.5} | {:+.5} |\n",
@@ -420,7 +444,11 @@ pub fn format_report(r: &ProbeReport) -> String {
             v.phase,
             v.loss_zero,
             v.loss_oracle,
-            if v.prefers_oracle { "the ORACLE" } else { "ZERO (the wrong answer)" },
+            if v.prefers_oracle {
+                format!("the {}", r.compared.to_uppercase())
+            } else {
+                "ZERO".to_string()
+            },
             (v.loss_zero - v.loss_oracle).abs(),
             100.0 * (v.loss_zero - v.loss_oracle).abs() / v.loss_zero.max(1e-12),
             v.moving_photometric_gain,
@@ -450,4 +478,120 @@ pub fn format_report(r: &ProbeReport) -> String {
             .join(", ")
     );
     s
+}
+
+/// What free-form optimisation of the residual reached on one pair.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct FreeFormProbe {
+    /// Pair index (of the probe's generated pairs).
+    pub pair: usize,
+    /// Adam steps on the residual field.
+    pub steps: usize,
+    /// End-point error of the total flow on moving-car pixels (valid ground truth) at
+    /// `F^res = 0`, px.
+    pub moving_epe_zero: f64,
+    /// The same after optimisation.
+    pub moving_epe: f64,
+    /// End-point error on static pixels after optimisation (at zero it is the rigid flow's).
+    pub static_epe: f64,
+    /// The objective before and after.
+    pub loss_before: f64,
+    /// See `loss_before`.
+    pub loss_after: f64,
+}
+
+/// The landscape test: optimise the residual flow *itself* — a free field `R` at full
+/// resolution, one value per pixel and direction, each scale's residual its area average
+/// divided by `2^s` — on the phase-`phase` objective of one generated pair with true depth and
+/// camera motion, by Adam (`lr` pixels per step) from `R = 0`. If this does not find the
+/// moving cars, no network trained on the same objective will: the objective (or its basin)
+/// is the problem, not the network.
+pub fn free_form_probe(
+    cfg: &TrainConfig,
+    opts: &ProbeOptions,
+    pair_index: usize,
+    phase: u8,
+    steps: usize,
+    lr: f64,
+) -> Result<FreeFormProbe, RunError> {
+    let scfg = SynthConfig {
+        width: cfg.width,
+        height: cfg.height,
+        seed: opts.seed,
+        ..opts.synth.clone()
+    };
+    let pair = render_pair(&scfg, pair_index as u64).map_err(|e| RunError::Io(e.to_string()))?;
+    let pt = pair_tensors(&pair);
+    let photo = photometric(cfg);
+    let smooth = smoothness(cfg);
+    let lc = loss_config(cfg, phase);
+    let ns = cfg.num_scales;
+    let fp = FramePair {
+        tgt: &pt.tgt,
+        src: &pt.src,
+        depth_t: &pt.depth_t,
+        depth_s: &pt.depth_s,
+        pose: &pt.pose,
+        k: &pt.k,
+    };
+    let stage = no_grad(|| resflownet_input(&fp, &photo, &lc, true));
+    let [_, _, h, w] = pt.tgt.dims::<4>("free_form_probe");
+    let shape = [2, 2, h, w];
+    let mut r = Tensor::<f32>::zeros(&shape).requires_grad();
+    let (mut m, mut v) = (vec![0.0f64; r.numel()], vec![0.0f64; r.numel()]);
+    let loss_of = |r: &Tensor<f32>| {
+        let res: Vec<Tensor<f32>> = (0..ns)
+            .map(|s| pyramid(r, s + 1).swap_remove(s).mul_scalar(0.5f64.powi(s as i32)))
+            .collect();
+        multi_scale_loss(&fp, Some(&res), Some(&stage), &lc, &photo, &smooth).loss
+    };
+    let epe = |r: &Tensor<f32>, moving: bool| {
+        let n = h * w;
+        let (f, g, valid, mv) = (
+            stage.fwd_flow.data(),
+            pt.flow_gt[0].0.data(),
+            pt.flow_gt[0].1.data(),
+            pt.moving[0].data(),
+        );
+        let rd = r.data();
+        let (mut sum, mut cnt) = (0.0, 0.0);
+        for i in 0..n {
+            if valid[i] > 0.5 && (mv[i] > 0.5) == moving {
+                let du = f[i] + rd[i] - g[i];
+                let dv = f[n + i] + rd[n + i] - g[n + i];
+                sum += ((du * du + dv * dv) as f64).sqrt();
+                cnt += 1.0;
+            }
+        }
+        sum / f64::max(cnt, 1.0)
+    };
+    let moving_epe_zero = epe(&r, true);
+    let loss_before = no_grad(|| loss_of(&r).item() as f64);
+    let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+    for step in 1..=steps {
+        r.zero_grad();
+        let l = loss_of(&r);
+        l.backward();
+        let g = r.grad().expect("the residual field is a leaf with gradient");
+        let mut vals: Vec<f32> = r.to_vec();
+        for (i, gi) in g.data().iter().enumerate() {
+            let gi = *gi as f64;
+            m[i] = b1 * m[i] + (1.0 - b1) * gi;
+            v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
+            let mh = m[i] / (1.0 - b1.powi(step as i32));
+            let vh = v[i] / (1.0 - b2.powi(step as i32));
+            vals[i] -= (lr * mh / (vh.sqrt() + eps)) as f32;
+        }
+        r.assign_values(&vals);
+    }
+    let loss_after = no_grad(|| loss_of(&r).item() as f64);
+    Ok(FreeFormProbe {
+        pair: pair_index,
+        steps,
+        moving_epe_zero,
+        moving_epe: epe(&r, true),
+        static_epe: epe(&r, false),
+        loss_before,
+        loss_after,
+    })
 }

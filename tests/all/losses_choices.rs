@@ -1,0 +1,241 @@
+//! The configurable parts of the objective and of ResFlowNet's input added for the
+//! residual-flow experiments: the smoothness prior's order and guide (gradients in f64, and
+//! equal to the paper's Eq. 7 / GeoNet's term where they should be), the pre-smoothed
+//! photometric error, the local cost volume, zero-initialised and coarse-to-fine flow heads,
+//! and `probe-loss` on generated data.
+
+use proptest::prelude::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use resflow::geometry::{CostVolumeConfig, local_cost_volume};
+use resflow::losses::{
+    Photometric, PhotometricFn, Smoothness, SmoothnessFn, SmoothnessGuide, SmoothnessOrder,
+    depth_aware_smoothness, first_difference, first_order_smoothness, second_difference,
+};
+use resflow::models::{ResFlowNet, ResFlowNetConfig};
+use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
+use resflow::train::TrainConfig;
+use resflow::train::probe::{ProbeOptions, free_form_probe, probe_loss};
+
+fn rand(shape: &[usize], lo: f64, hi: f64, seed: u64) -> Tensor<f64> {
+    Tensor::rand_uniform(shape, lo, hi, &mut ChaCha8Rng::seed_from_u64(seed))
+}
+
+const ORDERS: [SmoothnessOrder; 2] = [SmoothnessOrder::Second, SmoothnessOrder::First];
+const GUIDES: [SmoothnessGuide; 5] = [
+    SmoothnessGuide::DepthMean,
+    SmoothnessGuide::DepthRaw,
+    SmoothnessGuide::InverseDepth,
+    SmoothnessGuide::Image,
+    SmoothnessGuide::None,
+];
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 16, ..ProptestConfig::default() })]
+
+    #[test]
+    fn every_smoothness_choice_has_the_gradient_of_central_differences(seed in 0u64..10_000) {
+        let flow = rand(&[1, 2, 5, 6], -2.0, 2.0, seed);
+        let depth = rand(&[1, 1, 5, 6], 2.0, 40.0, seed + 1);
+        let img = rand(&[1, 3, 5, 6], 0.0, 1.0, seed + 2);
+        // |∇ᵏF| kinks where a difference is 0: every one ≥ 1e-3 from 0 (ε moves it ≤ 4ε)
+        for axis in [2, 3] {
+            prop_assume!(second_difference(&flow, axis).data().iter().all(|v| v.abs() > 1e-3));
+            prop_assume!(first_difference(&flow, axis).data().iter().all(|v| v.abs() > 1e-3));
+        }
+        let opts = GradcheckOptions { eps: 3e-6, ..GradcheckOptions::default() };
+        for order in ORDERS {
+            for guide in GUIDES {
+                let s = Smoothness { order, guide };
+                gradcheck(|i| s.smoothness(&i[0], &depth, &img), std::slice::from_ref(&flow), &opts)
+                    .unwrap_or_else(|e| panic!("{order:?} {guide:?}: {e:?}"));
+            }
+        }
+    }
+
+    #[test]
+    fn the_default_smoothness_is_eq7_and_first_order_image_is_geonets(seed in 0u64..10_000) {
+        let flow = rand(&[2, 2, 5, 7], -2.0, 2.0, seed);
+        let depth = rand(&[2, 1, 5, 7], 2.0, 40.0, seed + 1);
+        let img = rand(&[2, 3, 5, 7], 0.0, 1.0, seed + 2);
+        let a = Smoothness::default().smoothness(&flow, &depth, &img).item();
+        let b = depth_aware_smoothness(&flow, &depth).item();
+        prop_assert!((a - b).abs() <= 1e-12 * b.abs().max(1.0), "{a} vs {b}");
+        let s = Smoothness { order: SmoothnessOrder::First, guide: SmoothnessGuide::Image };
+        let a = s.smoothness(&flow, &depth, &img).item();
+        let b = first_order_smoothness(&flow, &img).item();
+        prop_assert!((a - b).abs() <= 1e-12 * b.abs().max(1.0), "{a} vs {b}");
+    }
+}
+
+#[test]
+fn first_order_smoothness_is_free_on_a_constant_flow_and_second_order_on_an_affine_one() {
+    let (h, w) = (6, 8);
+    let depth = rand(&[1, 1, h, w], 2.0, 40.0, 3);
+    let img = rand(&[1, 3, h, w], 0.0, 1.0, 4);
+    let mut affine = vec![0.0; 2 * h * w];
+    for y in 0..h {
+        for x in 0..w {
+            affine[y * w + x] = 0.5 * x as f64 - 0.25 * y as f64;
+            affine[h * w + y * w + x] = 0.1 * x as f64;
+        }
+    }
+    let affine = Tensor::from_vec(affine, &[1, 2, h, w]);
+    let constant = Tensor::full(&[1, 2, h, w], 1.7);
+    for guide in GUIDES {
+        let second = Smoothness { order: SmoothnessOrder::Second, guide };
+        let first = Smoothness { order: SmoothnessOrder::First, guide };
+        assert!(second.smoothness(&affine, &depth, &img).item().abs() < 1e-12);
+        assert!(first.smoothness(&constant, &depth, &img).item().abs() < 1e-12);
+        assert!(first.smoothness(&affine, &depth, &img).item() > 0.01);
+    }
+}
+
+#[test]
+fn pre_smoothing_blurs_both_images_before_eq3() {
+    let a = rand(&[1, 3, 6, 7], 0.0, 1.0, 5);
+    let b = rand(&[1, 3, 6, 7], 0.0, 1.0, 6);
+    let plain = Photometric::default();
+    let smooth = Photometric {
+        pre_smooth: true,
+        ..plain
+    };
+    let blur = |x: &Tensor<f64>| resflow::losses::box_mean3(&resflow::losses::reflect_pad1(x));
+    let e1 = smooth.error(&a, &b);
+    let e2 = plain.error(&blur(&a), &blur(&b));
+    let d = e1.sub(&e2).abs().data().iter().cloned().fold(0.0, f64::max);
+    assert!(d < 1e-12, "pre-smoothed error differs by {d}");
+    // identical images: zero either way
+    assert!(smooth.error(&a, &a).data().iter().all(|v| v.abs() < 1e-9));
+}
+
+#[test]
+fn the_cost_volume_peaks_at_the_displacement_between_the_images() {
+    // b(p) = a(p − δ): a(p) matches b(p + δ)
+    let (h, w) = (24, 32);
+    let a = rand(&[1, 3, h, w], 0.0, 1.0, 7);
+    let (dy, dx) = (1isize, -2isize);
+    let mut b = vec![0.0; 3 * h * w];
+    for c in 0..3 {
+        for y in 0..h {
+            for x in 0..w {
+                let (sy, sx) = (y as isize - dy, x as isize - dx);
+                if sy >= 0 && sx >= 0 && (sy as usize) < h && (sx as usize) < w {
+                    b[c * h * w + y * w + x] = a.data()[c * h * w + sy as usize * w + sx as usize];
+                }
+            }
+        }
+    }
+    let b = Tensor::from_vec(b, &[1, 3, h, w]);
+    let cfg = CostVolumeConfig {
+        radius: 3,
+        level: 0,
+        temperature: 0.02,
+    };
+    let p = local_cost_volume(&a, &b, &cfg);
+    assert_eq!(p.shape(), &[1, 49, h, w]);
+    let k = ((dy + 3) * 7 + (dx + 3)) as usize;
+    // away from the borders every pixel's distribution peaks at δ
+    let mut right = 0;
+    let mut total = 0;
+    for y in 5..h - 5 {
+        for x in 5..w - 5 {
+            let col: Vec<f64> = (0..49).map(|c| p.data()[c * h * w + y * w + x]).collect();
+            let sum: f64 = col.iter().sum();
+            assert!((sum - 1.0).abs() < 1e-9, "a distribution over δ sums to 1: {sum}");
+            let best = (0..49).max_by(|&i, &j| col[i].total_cmp(&col[j])).unwrap();
+            right += usize::from(best == k);
+            total += 1;
+        }
+    }
+    assert_eq!(right, total, "{right} of {total} interior pixels peak at δ = ({dy}, {dx})");
+    // at level 1 the output has the input's size
+    let p1 = local_cost_volume(
+        &a,
+        &b,
+        &CostVolumeConfig {
+            level: 1,
+            ..cfg
+        },
+    );
+    assert_eq!(p1.shape(), &[1, 49, h, w]);
+}
+
+#[test]
+fn zero_initialised_heads_predict_no_residual_and_coarse_to_fine_adds_the_coarser_flow() {
+    let mut cfg = ResFlowNetConfig::tiny();
+    cfg.zero_init_heads = true;
+    let mut net = ResFlowNet::<f64>::new(cfg.clone(), &mut ChaCha8Rng::seed_from_u64(1));
+    let x = rand(&[2, 12, 64, 64], 0.0, 1.0, 2);
+    for f in net.forward(&x) {
+        assert!(f.data().iter().all(|v| *v == 0.0), "a zero-initialised head predicts 0");
+    }
+    // coarse-to-fine with a nonzero coarsest head: the finest flow carries it
+    cfg.coarse_to_fine = true;
+    let mut net = ResFlowNet::<f64>::new(cfg, &mut ChaCha8Rng::seed_from_u64(1));
+    if let Some(b) = net.preds[0].bias.as_mut() {
+        b.assign_values(&[0.1, -0.05]);
+    }
+    let out = net.forward(&x);
+    // p4 = 0.1·(0.1, −0.05) normalised; every scale's flow in pixels = that × its width/height
+    for f in &out {
+        let [_, _, hs, ws] = f.dims::<4>("test");
+        let n = hs * ws;
+        let u = f.data()[0];
+        let v = f.data()[n];
+        assert!((u - 0.01 * ws as f64).abs() < 1e-9, "u {u} at {ws}");
+        assert!((v + 0.005 * hs as f64).abs() < 1e-9, "v {v} at {hs}");
+    }
+}
+
+/// The probe's verdict on generated pairs the presets never train on: under the settings the
+/// `demo` and `cpu-small` presets ship, the oracle residual `F_gt − F^rig` scores better than
+/// zero in phase 3 (the phase whose objective the shipped networks end on), the moving cars'
+/// photometric term prefers the oracle in both phases, and `L_rig` is lowest at the true
+/// translation (not at ×0.8 or ×1.2).
+#[test]
+fn the_objective_prefers_the_oracle_residual_under_the_shipped_presets() {
+    for name in ["demo", "cpu-small"] {
+        let mut cfg = TrainConfig::preset(name).unwrap();
+        cfg.width = 128;
+        cfg.height = 64;
+        let opts = ProbeOptions {
+            pairs: 4,
+            ..ProbeOptions::default()
+        };
+        let r = probe_loss(&cfg, &opts).unwrap();
+        for v in &r.verdicts {
+            assert!(
+                v.moving_photometric_gain > 0.0,
+                "{name} phase {}: the oracle does not lower the moving cars' photometric error",
+                v.phase
+            );
+        }
+        let p3 = r.verdicts.iter().find(|v| v.phase == 3).unwrap();
+        assert!(
+            p3.prefers_oracle,
+            "{name}: phase 3 prefers zero ({} vs oracle {})",
+            p3.loss_zero,
+            p3.loss_oracle
+        );
+        let l = &r.pose_scale.loss;
+        let at_one = l[2];
+        assert!(l[0] > at_one && l[4] > at_one, "{name}: L_rig vs scale {l:?}");
+    }
+}
+
+/// The landscape test finds the moving cars by optimising a free residual field.
+#[test]
+fn free_form_optimisation_of_the_residual_finds_the_moving_cars() {
+    let mut cfg = TrainConfig::demo();
+    cfg.width = 128;
+    cfg.height = 64;
+    let f = free_form_probe(&cfg, &ProbeOptions::default(), 0, 2, 120, 0.05).unwrap();
+    assert!(f.loss_after < f.loss_before, "{f:?}");
+    assert!(
+        f.moving_epe < 0.7 * f.moving_epe_zero,
+        "moving-car EPE {} → {}",
+        f.moving_epe_zero,
+        f.moving_epe
+    );
+}
