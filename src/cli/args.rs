@@ -58,6 +58,21 @@ pub struct ProbeLossArgs {
     /// Also write the whole report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Also run the landscape test: optimise a free residual field (one value per pixel) on
+    /// the phase-2 objective of each of the first pairs for this many Adam steps, from zero,
+    /// and report the moving cars' EPE before and after (0 = skip).
+    #[arg(long, default_value_t = 0)]
+    pub free_form_steps: usize,
+    /// Compare zero with this run's trained ResFlowNet (phase 2's best checkpoint, or
+    /// `--phase`'s) instead of the oracle: where does its loss come from?
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// With `--run`: the phase whose checkpoint to load (2 or 3).
+    #[arg(long, default_value_t = 2)]
+    pub phase: u8,
+    /// Adam's step of the landscape test, pixels.
+    #[arg(long, default_value_t = 0.05)]
+    pub free_form_lr: f64,
 }
 
 /// `resflow synth`.
@@ -183,10 +198,13 @@ pub struct EvalOdomArgs {
     /// Sequence id, e.g. 09.
     #[arg(long)]
     pub seq: String,
-    /// Trained run folder.
+    /// Trained run folder. Needed by every method except `--method stereo-pnp --gt-depth`
+    /// with `--matches lk` or `gt-flow` (which uses no network and then runs at the data's
+    /// resolution; with a run, every method runs at the run's network size).
     #[arg(long)]
-    pub run: PathBuf,
-    /// Where to write SS.txt (KITTI pose format).
+    pub run: Option<PathBuf>,
+    /// Where to write SS.txt (KITTI pose format); default RUN/eval/odom (required without
+    /// --run).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Also write the metric table as JSON here.
@@ -196,6 +214,58 @@ pub struct EvalOdomArgs {
     /// the run has.
     #[arg(long)]
     pub phase: Option<u8>,
+    /// How the frame-to-frame camera motion is estimated. `posenet`: the run's PoseNet on
+    /// consecutive left frames. `stereo-pnp`: classical stereo visual odometry, no PoseNet —
+    /// depth at t and t+1 (the run's stereo network, or --gt-depth) and pixel matches
+    /// (--matches), RANSAC over 3-point rigid fits scored by reprojection error, Gauss–Newton
+    /// refinement. `refined`: PoseNet + ResFlowNet first, then the pose re-estimated as in
+    /// stereo-pnp from the static pixels only (those where the residual flow is at most
+    /// --static-residual-px), falling back to PoseNet's pose when that fit fails.
+    #[arg(long, value_enum, default_value_t = OdomMethod::Posenet)]
+    pub method: OdomMethod,
+    /// Pixel matches t → t+1 of stereo-pnp / refined. `lk`: pyramidal Lucas–Kanade tracks of
+    /// Shi–Tomasi points with a forward–backward check (for `refined`, seeded with the
+    /// system's total flow). `flow`: the trained system's total flow F^tot at every 2nd
+    /// pixel. `gt-flow`: the sequence's ground-truth flow (`flow_occ/`, written by
+    /// `resflow synth`), an upper bound that checks the pipeline.
+    #[arg(long, value_enum, default_value_t = OdomMatches::Lk)]
+    pub matches: OdomMatches,
+    /// Use ground-truth depth (`sequences/SS/disp_occ_0/`, written by `resflow synth`) instead
+    /// of the stereo network for stereo-pnp / refined.
+    #[arg(long)]
+    pub gt_depth: bool,
+    /// RANSAC inlier threshold of stereo-pnp / refined: reprojection error in pixels at the
+    /// resolution the method runs at (both directions, t → t+1 and t+1 → t).
+    #[arg(long, default_value_t = 1.0)]
+    pub inlier_px: f64,
+    /// `refined`: a pixel counts as static (allowed as a match) when ‖F^res‖ is at most this
+    /// many pixels.
+    #[arg(long, default_value_t = 1.0)]
+    pub static_residual_px: f64,
+}
+
+/// `eval odom --method`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OdomMethod {
+    /// The run's PoseNet.
+    Posenet,
+    /// Classical stereo visual odometry (no PoseNet).
+    StereoPnp,
+    /// PoseNet's pose re-estimated from the static pixels.
+    Refined,
+}
+
+/// `eval odom --matches`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OdomMatches {
+    /// Lucas–Kanade tracks.
+    Lk,
+    /// The trained system's total flow.
+    Flow,
+    /// The ground-truth flow of a generated sequence.
+    GtFlow,
 }
 
 /// `resflow score …`.

@@ -16,9 +16,13 @@
 //!   the per-snippet scale, mean ± std), full-trajectory ATE after SE3 and Sim3 (Umeyama)
 //!   alignment, mean relative pose error, and the KITTI devkit's segment metric when the
 //!   ground-truth path is longer than 100 m.
-//! - **`eval odom`** ([`eval_odom`]): PoseNet of a trained run on consecutive left frames of an
-//!   odometry sequence, chained into a trajectory, written as `PRED/SS.txt`, scored as
-//!   `score odom` against `poses/SS.txt`.
+//! - **`eval odom`** ([`eval_odom`]): the camera motion between consecutive frames of an
+//!   odometry sequence — by default PoseNet of a trained run on the left frames; with
+//!   `--method stereo-pnp` classical stereo visual odometry (depth at t and t+1 + Lucas–Kanade
+//!   tracks or a flow, RANSAC, Gauss–Newton; no PoseNet), with `--method refined` PoseNet's
+//!   pose re-estimated that way from the static pixels ([`odom_pnp`]) — chained into a
+//!   trajectory, written as `PRED/SS.txt`, scored as `score odom` against `poses/SS.txt`
+//!   (plus the per-frame translation error in % of the true motion).
 //! - **`eval motion`** ([`eval_motion`]): on generator output (`training/motion/NNNNNN.json`),
 //!   the 3D motion of every moving car (Eq. 9–10, one RANSAC motion per `obj_map` instance)
 //!   from the predicted depths, total flow and camera motion, against the true motion (speed
@@ -76,7 +80,9 @@ use nalgebra::{Isometry3, Matrix4, Point3, Vector3};
 use serde::Serialize;
 
 use super::CliError;
-use super::args::{EvalArgs, EvalCommand, EvalOdomArgs, InferArgs, ScoreCommand};
+use super::args::{
+    EvalArgs, EvalCommand, EvalOdomArgs, InferArgs, OdomMatches, OdomMethod, ScoreCommand,
+};
 use crate::data::DataError;
 use crate::data::image::ImageF32;
 use crate::data::kitti::{
@@ -96,13 +102,16 @@ use crate::eval::{
     relative_pose_errors, relative_poses, resize_disparity, resize_flow, segment_residual_flow,
     snippet_ate, trajectory_ate,
 };
-use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth, pose_vec_to_isometry};
+use crate::geometry::{DEFAULT_MAX_DEPTH, disparity_to_depth, pose_vec_to_isometry};
 use crate::losses::{LossConfig, Photometric};
 use crate::models::system::{Prediction, ResidualFlowSystem};
 use crate::nn::Module;
 use crate::tensor::{Tensor, no_grad};
 use crate::train::runner::load_trained_phase;
 use crate::train::{RunError, TrainConfig};
+
+pub mod odom_pnp;
+pub use odom_pnp::{PnpFallback, PnpPairStats, PnpSummary};
 
 // ---------------------------------------------------------------------------------------------
 // Entry points
@@ -815,6 +824,17 @@ impl fmt::Display for OdomScore {
             "relative pose error: translation mean {:.4} m (rmse {:.4}), rotation mean {:.4}° (rmse {:.4})",
             r.mean_translation_m, r.rmse_translation_m, r.mean_rotation_deg, r.rmse_rotation_deg
         )?;
+        writeln!(
+            f,
+            "per-frame motion error: translation {} of the motion ({} frames moving ≥ 1 cm), rotation {:.4}°/frame; Sim3 scale {}",
+            r.mean_translation_percent
+                .map_or("n/a".to_string(), |p| format!("{p:.2} %")),
+            r.translation_percent_frames,
+            r.mean_rotation_deg,
+            self.ate_sim3
+                .as_ref()
+                .map_or("n/a".to_string(), |a| format!("{:.4}", a.scale))
+        )?;
         match &self.kitti {
             Some(k) => writeln!(
                 f,
@@ -1022,18 +1042,10 @@ impl PairOutputs {
 /// and the forward-backward mask): phase 3's, with the run's α, γ1, γ2, out-of-image rule and
 /// number of scales — what training fed ResFlowNet.
 fn inference_settings(cfg: &TrainConfig) -> (LossConfig, Photometric) {
-    let mut loss = LossConfig::phase3();
-    loss.num_scales = cfg.num_scales;
-    loss.mask = MaskConfig {
-        gamma1: cfg.gamma1,
-        gamma2: cfg.gamma2,
-        out_of_image: cfg.mask_out_of_image,
-    };
-    let photometric = Photometric {
-        alpha: cfg.alpha,
-        ..Photometric::default()
-    };
-    (loss, photometric)
+    (
+        crate::train::phases::loss_config(cfg, 3),
+        crate::train::phases::photometric(cfg),
+    )
 }
 
 /// Ground-truth depth `(1,1,h,w)` for the network from a KITTI disparity map of the data's
@@ -1133,29 +1145,73 @@ fn depth_source_note(cfg: &TrainConfig) -> String {
 pub struct OdomEval {
     /// Sequence id.
     pub sequence: String,
-    /// Run folder.
-    pub run: PathBuf,
-    /// Checkpoint the networks came from.
-    pub checkpoint: PathBuf,
-    /// Network input size `[width, height]`.
+    /// How the camera motion was estimated (`posenet`, `stereo-pnp`, `refined`).
+    pub method: OdomMethod,
+    /// Run folder (`None` for `stereo-pnp --gt-depth` without a run).
+    pub run: Option<PathBuf>,
+    /// Checkpoint the networks came from (`None` without a run).
+    pub checkpoint: Option<PathBuf>,
+    /// The size `[width, height]` the method ran at: the run's network input size, or the
+    /// data's size without a run.
     pub network_size: [usize; 2],
     /// The predicted trajectory file written.
     pub trajectory_file: PathBuf,
     /// The table against `poses/SS.txt`.
     pub score: OdomScore,
+    /// `stereo-pnp` / `refined`: the fits (matches, inliers, fallbacks, settings).
+    pub pnp: Option<PnpSummary>,
 }
 
 impl fmt::Display for OdomEval {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let source = match (&self.pnp, &self.checkpoint) {
+            (None, Some(c)) => format!("PoseNet of {}", c.display()),
+            (None, None) => "PoseNet".to_string(),
+            (Some(p), c) => format!(
+                "{} (matches {}, depth {}{})",
+                match p.method {
+                    OdomMethod::Refined => "PoseNet refined by stereo PnP on static pixels",
+                    _ => "stereo PnP",
+                },
+                match p.matches {
+                    OdomMatches::Lk => "LK tracks",
+                    OdomMatches::Flow => "total flow",
+                    OdomMatches::GtFlow => "ground-truth flow",
+                },
+                p.depth_source,
+                c.as_ref()
+                    .map(|c| format!(", networks of {}", c.display()))
+                    .unwrap_or_default()
+            ),
+        };
         writeln!(
             f,
-            "eval odom: sequence {}, PoseNet of {} at {}x{}; trajectory written to {}",
+            "eval odom: sequence {}, {} at {}x{}; trajectory written to {}",
             self.sequence,
-            self.checkpoint.display(),
+            source,
             self.network_size[0],
             self.network_size[1],
             self.trajectory_file.display()
         )?;
+        if let Some(p) = &self.pnp {
+            writeln!(
+                f,
+                "stereo PnP: {} of {} pairs fitted; mean {:.0} matches, {:.0} with depth, {:.0} inliers, reprojection rmse {:.3} px",
+                p.fitted,
+                p.pairs,
+                p.mean_matches,
+                p.mean_correspondences,
+                p.mean_inliers,
+                p.mean_rmse_px
+            )?;
+            for b in &p.fallbacks {
+                writeln!(
+                    f,
+                    "note: pair {}: fit failed ({}); used {}",
+                    b.pair, b.reason, b.used
+                )?;
+            }
+        }
         write!(f, "{}", self.score)
     }
 }
@@ -1205,10 +1261,33 @@ pub fn predict_sequence_motion(
     Ok(out)
 }
 
-/// `resflow eval odom`: runs the run's PoseNet on sequence `--seq` of `--data`, writes the
-/// trajectory to `--out/SS.txt` (default `RUN/eval/odom/SS.txt`) and scores it against
+/// `resflow eval odom`: estimates the camera motion of every pair of consecutive frames of
+/// sequence `--seq` of `--data` by `--method` (the run's PoseNet; classical stereo PnP, see
+/// [`odom_pnp`]; or PoseNet refined by stereo PnP on the static pixels), chains it into a
+/// trajectory written to `--out/SS.txt` (default `RUN/eval/odom/SS.txt`) and scores it against
 /// `poses/SS.txt` (see [`score_trajectories`] and the module doc for the anchoring).
 pub fn eval_odom(a: &EvalOdomArgs) -> Result<OdomEval, CliError> {
+    let pnp_only = a.matches != OdomMatches::Lk || a.gt_depth;
+    if a.method == OdomMethod::Posenet && pnp_only {
+        return Err(CliError::Usage(
+            "--matches and --gt-depth apply to --method stereo-pnp or refined".into(),
+        ));
+    }
+    let needs_run = match a.method {
+        OdomMethod::StereoPnp => !a.gt_depth || a.matches == OdomMatches::Flow,
+        _ => true,
+    };
+    if needs_run && a.run.is_none() {
+        return Err(CliError::Usage(format!(
+            "--run is needed for --method {} (only `--method stereo-pnp --gt-depth` with \
+             --matches lk or gt-flow runs without networks)",
+            match a.method {
+                OdomMethod::Posenet => "posenet",
+                OdomMethod::StereoPnp => "stereo-pnp without --gt-depth or with --matches flow",
+                OdomMethod::Refined => "refined",
+            }
+        )));
+    }
     let seq = OdometrySequence::open(&a.data, &a.seq).map_err(data_err)?;
     let gt_path = a.data.join("poses").join(format!("{}.txt", a.seq));
     if seq.poses.is_none() {
@@ -1225,25 +1304,53 @@ pub fn eval_odom(a: &EvalOdomArgs) -> Result<OdomEval, CliError> {
             gt.len()
         )));
     }
-    let (cfg, mut sys, checkpoint) = load_trained_phase(&a.run, a.phase).map_err(run_err)?;
-    let rel = predict_sequence_motion(&mut sys, &seq, cfg.width, cfg.height, cfg.batch_size)?;
+    let out_dir = match (&a.out, &a.run) {
+        (Some(o), _) => o.clone(),
+        (None, Some(r)) => r.join("eval").join("odom"),
+        (None, None) => {
+            return Err(CliError::Usage(
+                "--out is needed without --run (where to write SS.txt)".into(),
+            ));
+        }
+    };
+    let mut loaded = match &a.run {
+        Some(run) => Some(load_trained_phase(run, a.phase).map_err(run_err)?),
+        None => None,
+    };
+    let (rel, size, pnp) = match (a.method, loaded.as_mut()) {
+        (OdomMethod::Posenet, Some((cfg, sys, _))) => (
+            predict_sequence_motion(sys, &seq, cfg.width, cfg.height, cfg.batch_size)?,
+            [cfg.width, cfg.height],
+            None,
+        ),
+        (_, Some((cfg, sys, _))) => {
+            let size = (cfg.width, cfg.height);
+            let nets = odom_pnp::Networks { cfg, sys };
+            let (rel, summary) = odom_pnp::pnp_sequence_motion(a, &seq, Some(nets), size)?;
+            (rel, [size.0, size.1], Some(summary))
+        }
+        (_, None) => {
+            let img = ImageF32::load_png(seq.left_path(0)).map_err(data_err)?;
+            let size = (img.width, img.height);
+            let (rel, summary) = odom_pnp::pnp_sequence_motion(a, &seq, None, size)?;
+            (rel, [size.0, size.1], Some(summary))
+        }
+    };
     let g0 = gt[0];
     let pred: Vec<Isometry3<f64>> = chain_relative_poses(&rel).iter().map(|g| g0 * g).collect();
-    let out_dir = a
-        .out
-        .clone()
-        .unwrap_or_else(|| a.run.join("eval").join("odom"));
     let trajectory_file = out_dir.join(format!("{}.txt", a.seq));
     let matrices: Vec<Matrix4<f64>> = pred.iter().map(|g| g.to_homogeneous()).collect();
     write_poses(&trajectory_file, &matrices).map_err(data_err)?;
     let score = score_trajectories(&gt, &pred)?;
     Ok(OdomEval {
         sequence: a.seq.clone(),
+        method: a.method,
         run: a.run.clone(),
-        checkpoint,
-        network_size: [cfg.width, cfg.height],
+        checkpoint: loaded.map(|(_, _, c)| c),
+        network_size: size,
         trajectory_file,
         score,
+        pnp,
     })
 }
 

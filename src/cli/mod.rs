@@ -148,10 +148,37 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             Ok(())
         }
         Command::ProbeLoss(a) => {
-            let cfg = config(&a.preset, a.config.as_deref())?;
+            let mut cfg = config(&a.preset, a.config.as_deref())?;
             let opts = resflow_probe_options(a.pairs, a.seed);
-            let r = crate::train::probe::probe_loss(&cfg, &opts)?;
+            let r = match &a.run {
+                Some(run) => {
+                    let (run_cfg, mut sys, path) =
+                        crate::train::runner::load_trained_phase(run, Some(a.phase))?;
+                    if a.config.is_none() {
+                        cfg = run_cfg;
+                    }
+                    eprintln!("comparing with the residual of {}", path.display());
+                    crate::train::probe::probe_loss_against(&cfg, &opts, Some(&mut sys.resflownet))?
+                }
+                None => crate::train::probe::probe_loss(&cfg, &opts)?,
+            };
             print!("{}", crate::train::probe::format_report(&r));
+            if a.free_form_steps > 0 {
+                for i in 0..a.pairs.min(4) {
+                    let f = crate::train::probe::free_form_probe(
+                        &cfg,
+                        &opts,
+                        i,
+                        2,
+                        a.free_form_steps,
+                        a.free_form_lr,
+                    )?;
+                    println!(
+                        "free-form residual, pair {i}: moving-car EPE {:.3} px at F^res = 0 → {:.3} px after {} steps (static {:.3} px); loss {:.5} → {:.5}",
+                        f.moving_epe_zero, f.moving_epe, f.steps, f.static_epe, f.loss_before, f.loss_after
+                    );
+                }
+            }
             if let Some(path) = &a.json {
                 let json = serde_json::to_string_pretty(&r)
                     .map_err(|e| CliError::Failed(e.to_string()))?;

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix4, Vector3};
 use resflow::cli::CliError;
-use resflow::cli::args::{EvalArgs, EvalOdomArgs, InferArgs};
+use resflow::cli::args::{EvalArgs, EvalOdomArgs, InferArgs, OdomMatches, OdomMethod};
 use resflow::cli::eval_cmd::{
     draw_arrow, draw_line, eval_motion, eval_odom, ground_truth_instance_motions, infer_files,
     infer_folder, read_calib_any,
@@ -18,7 +18,6 @@ use resflow::data::kitti::{
 };
 use resflow::data::synth::{SynthConfig, generate, read_motion_json};
 use resflow::eval::{MotionConfig, motion_error};
-use resflow::models::system::{ResidualFlowSystem, SystemConfig};
 use resflow::train::TrainConfig;
 
 fn message(e: CliError) -> String {
@@ -39,8 +38,9 @@ fn make_run(dir: &Path, w: usize, h: usize) -> PathBuf {
     let run = dir.join("run");
     std::fs::create_dir_all(run.join("phase3")).unwrap();
     std::fs::write(run.join("config.toml"), cfg.to_toml()).unwrap();
-    let sc = SystemConfig::from_presets("tiny", "tiny", "tiny").unwrap();
-    let mut sys = ResidualFlowSystem::new(&sc, cfg.seed);
+    // Built as the runner builds it, so the networks match every setting of the config
+    // (e.g. the demo preset's cost-volume input channels).
+    let mut sys = resflow::train::runner::build_system(&cfg).unwrap();
     resflow::nn::save_module(&mut sys, run.join("phase3").join("best.safetensors")).unwrap();
     run
 }
@@ -241,10 +241,15 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
     let o = eval_odom(&EvalOdomArgs {
         data: data.clone(),
         seq: "00".into(),
-        run,
+        run: Some(run),
         out: Some(pred.clone()),
         json: None,
         phase: None,
+        method: OdomMethod::Posenet,
+        matches: OdomMatches::Lk,
+        gt_depth: false,
+        inlier_px: 1.0,
+        static_residual_px: 1.0,
     })
     .unwrap();
     let written = read_poses(pred.join("00.txt")).unwrap();

@@ -11,15 +11,22 @@
 //! - [`snippet_ate`]: SfMLearner's ATE on 5-frame snippets, with and without the per-snippet
 //!   least-squares scale;
 //! - [`trajectory_ate`]: RMSE of positions after SE3 or Sim3 alignment ([`umeyama`]);
-//! - [`relative_pose_errors`]: per-frame translation (m) and rotation (deg) errors;
+//! - [`relative_pose_errors`]: per-frame translation (m and % of the true motion) and rotation
+//!   (deg) errors;
 //! - [`kitti_odometry_metrics`]: the KITTI devkit's segment metric (translation %, rotation
 //!   deg/100 m over 100…800 m).
+//!
+//! A classical reference that needs no PoseNet: [`stereo_pnp`] (the camera motion from two
+//! depth maps and pixel correspondences, RANSAC + Umeyama/Kabsch + Gauss–Newton on the
+//! reprojection error) with correspondences from [`lk`] (pyramidal Lucas–Kanade tracks).
 
 mod align;
 mod kitti;
+pub mod lk;
 mod poses;
 mod rpe;
 mod snippet;
+pub mod stereo_pnp;
 
 pub use align::{Alignment, Sim3, TrajectoryAte, trajectory_ate, umeyama};
 pub use kitti::{
@@ -27,10 +34,18 @@ pub use kitti::{
     kitti_odometry_metrics, kitti_segment_errors, last_frame_from_segment_length, rotation_error,
     trajectory_distances, translation_error,
 };
+pub use lk::{
+    FeatureConfig, LkConfig, LkPyramid, Track, gray_from_rgb, select_points, track_points,
+};
 pub use poses::{
     chain_relative_poses, isometry_from_kitti_row, isometry_from_matrix, relative_poses,
 };
-pub use rpe::{RelativePoseErrors, relative_pose_errors};
+pub use rpe::{MIN_MOTION_M, RelativePoseErrors, relative_pose_errors};
 pub use snippet::{
     MeanStd, SnippetAte, SnippetAteConfig, snippet_ate, snippet_ate_positions, snippet_positions,
+};
+pub use stereo_pnp::{
+    Correspondence, MatchSource, PnpFrame, PoseRansacConfig, RigidMotionFit, StereoPnpConfig,
+    StereoPnpEstimate, back_project_matches, estimate_stereo_motion, ransac_rigid_motion,
+    refine_motion, reprojection_residuals, rigid_transform_3d, sample_depth_inverse,
 };

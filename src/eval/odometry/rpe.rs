@@ -6,13 +6,24 @@ use serde::{Deserialize, Serialize};
 use super::poses::check_pair;
 use crate::eval::Result;
 
+/// Frames whose true translation is shorter than this (metres) have no relative translation
+/// error (1 cm).
+pub const MIN_MOTION_M: f64 = 0.01;
+
 /// Per-frame relative pose errors and their summaries.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RelativePoseErrors {
     /// ‖t_E‖ for E_k = T_gt,k⁻¹·T_pred,k, in metres (equals ‖t_pred,k − t_gt,k‖).
     pub translation_m: Vec<f64>,
-    /// Rotation angle of E_k, acos((tr R_E − 1)/2), in degrees.
+    /// Rotation angle of E_k, acos((tr R_E − 1)/2), in degrees (= angle(R_gtᵀ·R_pred)).
     pub rotation_deg: Vec<f64>,
+    /// ‖t_pred,k − t_gt,k‖ / ‖t_gt,k‖ · 100: the translation error as a percentage of the
+    /// frame's true motion; `None` for frames that move less than [`MIN_MOTION_M`].
+    pub translation_percent: Vec<Option<f64>>,
+    /// Mean of the defined `translation_percent` values; `None` if no frame moves.
+    pub mean_translation_percent: Option<f64>,
+    /// Number of frames in `mean_translation_percent`.
+    pub translation_percent_frames: usize,
     /// Mean of `translation_m`.
     pub mean_translation_m: f64,
     /// √(mean of squares) of `translation_m`.
@@ -25,7 +36,8 @@ pub struct RelativePoseErrors {
 
 /// Relative pose error of each predicted 2-frame motion against the ground truth
 /// (`gt_rel[k]`, `pred_rel[k]` = [R|T]_{k→k+1}): E_k = T_gt,k⁻¹·T_pred,k, translation error
-/// ‖t_E‖ (m), rotation error = angle of R_E (deg).
+/// ‖t_E‖ (m), rotation error = angle of R_E (deg), and the translation error relative to the
+/// true motion, ‖t_pred − t_gt‖/‖t_gt‖ (%, frames with ‖t_gt‖ ≥ [`MIN_MOTION_M`]).
 ///
 /// Errors: different lengths, empty or non-finite poses.
 pub fn relative_pose_errors(
@@ -49,6 +61,17 @@ pub fn relative_pose_errors(
             )
         })
         .unzip();
+    let translation_percent: Vec<Option<f64>> = gt_rel
+        .iter()
+        .zip(&translation_m)
+        .map(|(g, e)| {
+            let m = g.translation.vector.norm();
+            (m >= MIN_MOTION_M).then(|| 100.0 * e / m)
+        })
+        .collect();
+    let defined: Vec<f64> = translation_percent.iter().flatten().copied().collect();
+    let mean_translation_percent =
+        (!defined.is_empty()).then(|| defined.iter().sum::<f64>() / defined.len() as f64);
     let n = translation_m.len() as f64;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / n;
     let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
@@ -59,5 +82,8 @@ pub fn relative_pose_errors(
         rmse_rotation_deg: rms(&rotation_deg),
         translation_m,
         rotation_deg,
+        translation_percent,
+        mean_translation_percent,
+        translation_percent_frames: defined.len(),
     })
 }
