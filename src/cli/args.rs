@@ -100,6 +100,12 @@ pub struct SynthArgs {
     /// Seed: the same seed writes byte-identical files.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Cars with the old, nearly flat paint instead of the detailed body texture.
+    #[arg(long)]
+    pub flat_cars: bool,
+    /// Factor on every moving car's speed (in (0, 4]; 1 = the generator's speeds).
+    #[arg(long, default_value_t = 1.0)]
+    pub mover_speed_scale: f64,
 }
 
 /// Where training data comes from.

@@ -81,6 +81,8 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                 sequences: a.sequences,
                 frames: a.frames,
                 seed: a.seed,
+                car_texture: !a.flat_cars,
+                mover_speed_scale: a.mover_speed_scale,
                 ..Default::default()
             };
             let s = crate::data::synth::generate(&cfg, &a.out, true)
