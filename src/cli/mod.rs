@@ -177,7 +177,12 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     )?;
                     println!(
                         "free-form residual, pair {i}: moving-car EPE {:.3} px at F^res = 0 → {:.3} px after {} steps (static {:.3} px); loss {:.5} → {:.5}",
-                        f.moving_epe_zero, f.moving_epe, f.steps, f.static_epe, f.loss_before, f.loss_after
+                        f.moving_epe_zero,
+                        f.moving_epe,
+                        f.steps,
+                        f.static_epe,
+                        f.loss_before,
+                        f.loss_after
                     );
                 }
             }
@@ -255,7 +260,7 @@ fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
     Ok(())
 }
 
-/// `resflow bench`: the standard workloads of `../shared/reference/torch/bench.py`, same
+/// `resflow bench`: the standard workloads of the PyTorch comparison script, same
 /// names, batch 4, 416×128 and 208×64; a table and optionally JSON.
 fn bench(a: &BenchArgs) -> Result<(), CliError> {
     use crate::models::bench::{BenchOptions, run_benchmarks};

@@ -32,7 +32,11 @@ impl CostVolumeConfig {
 /// `P_δ(p) = softmax_δ(−c_δ(p)/τ)` — a distribution over displacements, peaked where one
 /// displacement matches and flat where none does (untextured regions) — upsampled to `H×W`
 /// by nearest neighbour. Output `(N, (2r+1)², H, W)`, a constant (no gradient).
-pub fn local_cost_volume<T: Element>(a: &Tensor<T>, b: &Tensor<T>, cfg: &CostVolumeConfig) -> Tensor<T> {
+pub fn local_cost_volume<T: Element>(
+    a: &Tensor<T>,
+    b: &Tensor<T>,
+    cfg: &CostVolumeConfig,
+) -> Tensor<T> {
     let [n, c, h, w] = a.dims::<4>("local_cost_volume");
     assert_eq!(
         b.shape(),

@@ -32,8 +32,8 @@ pub use photometric::{
 };
 pub use smoothness::{
     DepthAwareSmoothness, FirstOrderSmoothness, Smoothness, SmoothnessFn, SmoothnessGuide,
-    SmoothnessOrder, depth_aware_smoothness,
-    first_difference, first_order_smoothness, mean_normalised_depth, second_difference,
+    SmoothnessOrder, depth_aware_smoothness, first_difference, first_order_smoothness,
+    mean_normalised_depth, second_difference,
 };
 pub use ssim::{SsimConfig, box_mean3, dssim, reflect_pad1, ssim};
 pub use warping::{rigid_warping_loss, total_flow, total_warping_loss, warp_error, warping_loss};

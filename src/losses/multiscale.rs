@@ -10,8 +10,8 @@ use super::smoothness::{DepthAwareSmoothness, SmoothnessFn};
 use super::warping::{total_flow, warp_error};
 use crate::geometry::{
     CostVolumeConfig, MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN,
-    forward_backward_check, local_cost_volume, pyramid,
-    rigid_flow_from_transform, scale_intrinsics, validity_mask,
+    forward_backward_check, local_cost_volume, pyramid, rigid_flow_from_transform,
+    scale_intrinsics, validity_mask,
 };
 use crate::tensor::{Element, Tensor, no_grad};
 

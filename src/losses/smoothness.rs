@@ -196,12 +196,9 @@ impl Smoothness {
         let guide = match self.guide {
             SmoothnessGuide::DepthMean => Some(mean_normalised_depth(depth)),
             SmoothnessGuide::DepthRaw => Some(depth.detach()),
-            SmoothnessGuide::InverseDepth => Some(
-                depth
-                    .detach()
-                    .maximum_scalar(1e-3)
-                    .rdiv_scalar(10.0),
-            ),
+            SmoothnessGuide::InverseDepth => {
+                Some(depth.detach().maximum_scalar(1e-3).rdiv_scalar(10.0))
+            }
             SmoothnessGuide::Image => Some(image.detach()),
             SmoothnessGuide::None => None,
         };

@@ -8,7 +8,8 @@
 //! | [`StereoNet`] = [`PsmNet`] | disparity from a stereo pair (SPEC §2) | 5,224,768 |
 //!
 //! Parameter names equal the PyTorch reference modules' `state_dict()` keys
-//! (`/work/shared/reference/torch/models.py`, `psmnet.py`), so reference weights load by
+//! (the reference's PoseNet, ResFlowNet and PSMNet definitions; `tests/fixtures/` holds the
+//! weights and outputs the tests compare against), so reference weights load by
 //! name with [`crate::nn::load_module`]. Every forward is generic over the element type, so
 //! whole tiny networks run in `f64` for gradient checks. [`bench`] builds and times the
 //! reference benchmark workloads.

@@ -453,7 +453,10 @@ impl TrainConfig {
             return bad("resflownet_cost_radius", "must be at most 6 (169 channels)");
         }
         if self.resflownet_cost_radius > 0 {
-            let f = 1usize << self.resflownet_cost_level.max(self.num_scales.saturating_sub(1));
+            let f = 1usize
+                << self
+                    .resflownet_cost_level
+                    .max(self.num_scales.saturating_sub(1));
             if self.width % f != 0 || self.height % f != 0 {
                 return bad(
                     "resflownet_cost_level",

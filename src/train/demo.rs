@@ -114,9 +114,12 @@ pub fn report_table(rows: &[DemoRow]) -> String {
 /// The ground-truth residual `F_gt − F^rig` of a pair (the oracle ResFlowNet should learn),
 /// at the prediction's size, invalid where the ground truth is; `None` without ground truth
 /// at that size.
-fn gt_residual(data: &Path, index: usize, rigid: &FlowMap) -> Option<FlowMap> {
-    let ds = crate::data::kitti::SceneFlowDataset::open(data).ok()?;
-    let gt = ds.load_sample(index).ok()?.flow_occ?;
+fn gt_residual(
+    ds: Option<&crate::data::kitti::SceneFlowDataset>,
+    index: usize,
+    rigid: &FlowMap,
+) -> Option<FlowMap> {
+    let gt = ds?.load_sample(index).ok()?.flow_occ?;
     if (gt.width, gt.height) != (rigid.width, rigid.height) {
         return None;
     }
@@ -131,6 +134,7 @@ fn gt_residual(data: &Path, index: usize, rigid: &FlowMap) -> Option<FlowMap> {
 fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError> {
     let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
     std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
+    let ds = crate::data::kitti::SceneFlowDataset::open(data).ok();
     for o in outs {
         let p = &o.prediction;
         let total = vis::flow_color::flow_to_image(&flow_map(&p.total_flow, 0), None);
@@ -138,7 +142,7 @@ fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result
         let rigid = vis::flow_color::flow_to_image(&rigid_map, None);
         // learned and true residual on one colour scale: the larger of the two maxima
         let res_map = flow_map(&p.residual_flow, 0);
-        let gt_res = gt_residual(data, o.index, &rigid_map);
+        let gt_res = gt_residual(ds.as_ref(), o.index, &rigid_map);
         let max_of = |f: &FlowMap| {
             f.u.iter()
                 .zip(&f.v)

@@ -171,7 +171,11 @@ pub fn smoothness(cfg: &TrainConfig) -> Smoothness {
 
 /// The camera motion of a step: PoseNet on `cat(I_t, I_{t+1})`, or with `use_gt_pose` the
 /// batch's true motion (a constant). `(N,6)`.
-pub fn batch_pose(sys: &mut ResidualFlowSystem, t: &BatchTensors, cfg: &TrainConfig) -> Tensor<f32> {
+pub fn batch_pose(
+    sys: &mut ResidualFlowSystem,
+    t: &BatchTensors,
+    cfg: &TrainConfig,
+) -> Tensor<f32> {
     if cfg.use_gt_pose {
         t.pose
             .clone()
@@ -269,14 +273,7 @@ pub fn phase_objective(
     } else {
         let stage = resflownet_input(&pair, &photo, &lc, cfg.detach_input || phase == 2);
         let res = sys.resflownet.forward(&stage.input);
-        multi_scale_loss(
-            &pair,
-            Some(&res),
-            Some(&stage),
-            &lc,
-            &photo,
-            &smooth,
-        )
+        multi_scale_loss(&pair, Some(&res), Some(&stage), &lc, &photo, &smooth)
     };
     let terms = out.values();
     (out.loss, terms)
@@ -353,7 +350,11 @@ pub fn validate(
             &t.k,
             &focal_baseline(&b),
             Some((&z0, &z1)),
-            if cfg.use_gt_pose { t.pose.as_ref() } else { None },
+            if cfg.use_gt_pose {
+                t.pose.as_ref()
+            } else {
+                None
+            },
             &lc,
             &photo,
         );

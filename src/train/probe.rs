@@ -156,7 +156,11 @@ fn pair_tensors(p: &SynthPair) -> PairTensors {
             .zip(&v.valid)
             .map(|(d, ok)| if *ok { *d } else { 0.0 })
             .collect();
-        disparity_to_depth(&Tensor::from_vec(d, &[1, 1, h, w]), &[fb], DEFAULT_MAX_DEPTH)
+        disparity_to_depth(
+            &Tensor::from_vec(d, &[1, 1, h, w]),
+            &[fb],
+            DEFAULT_MAX_DEPTH,
+        )
     };
     let flow = |f: &crate::data::kitti::FlowMap| {
         let mut uv = f.u.clone();
@@ -168,7 +172,11 @@ fn pair_tensors(p: &SynthPair) -> PairTensors {
         )
     };
     let moving = |m: &crate::data::kitti::ObjMap| {
-        let v: Vec<f32> = m.ids.iter().map(|id| f32::from(u8::from(*id > 0))).collect();
+        let v: Vec<f32> = m
+            .ids
+            .iter()
+            .map(|id| f32::from(u8::from(*id > 0)))
+            .collect();
         Tensor::from_vec(v, &[1, 1, h, w])
     };
     let k = p.calib.k();
@@ -198,7 +206,11 @@ fn dot(a: &Tensor<f32>, b: &Tensor<f32>) -> f64 {
 /// A 0/1 region map at scale `s`: 1 where any pixel of the `2^s × 2^s` block is 1.
 fn region_at(m: &Tensor<f32>, s: usize) -> Tensor<f32> {
     let p = &pyramid(m, s + 1)[s];
-    let v: Vec<f32> = p.data().iter().map(|x| f32::from(u8::from(*x > 0.0))).collect();
+    let v: Vec<f32> = p
+        .data()
+        .iter()
+        .map(|x| f32::from(u8::from(*x > 0.0)))
+        .collect();
     Tensor::from_vec(v, p.shape())
 }
 
@@ -236,7 +248,12 @@ pub fn probe_loss_against(
     };
     let factors = vec![0.8, 0.9, 1.0, 1.1, 1.2];
     let mut report = ProbeReport {
-        compared: if network.is_some() { "network" } else { "oracle" }.into(),
+        compared: if network.is_some() {
+            "network"
+        } else {
+            "oracle"
+        }
+        .into(),
         pairs: opts.pairs,
         pose_scale: PoseScaleProbe {
             factors: factors.clone(),
@@ -423,7 +440,9 @@ pub fn format_report(r: &ProbeReport) -> String {
         100.0 * r.moving_fraction
     );
     let o = &r.compared;
-    s += &format!("| phase | scale | term | moving @0 | moving @{o} | static @0 | static @{o} | Δ ({o} − 0) |\n|---|---|---|---|---|---|---|---|\n");
+    s += &format!(
+        "| phase | scale | term | moving @0 | moving @{o} | static @0 | static @{o} | Δ ({o} − 0) |\n|---|---|---|---|---|---|---|---|\n"
+    );
     for t in &r.terms {
         s += &format!(
             "| {} | {} | {} | {:.5} | {:.5} | {:.5} | {:.5} | {:+.5} |\n",
@@ -541,7 +560,11 @@ pub fn free_form_probe(
     let (mut m, mut v) = (vec![0.0f64; r.numel()], vec![0.0f64; r.numel()]);
     let loss_of = |r: &Tensor<f32>| {
         let res: Vec<Tensor<f32>> = (0..ns)
-            .map(|s| pyramid(r, s + 1).swap_remove(s).mul_scalar(0.5f64.powi(s as i32)))
+            .map(|s| {
+                pyramid(r, s + 1)
+                    .swap_remove(s)
+                    .mul_scalar(0.5f64.powi(s as i32))
+            })
             .collect();
         multi_scale_loss(&fp, Some(&res), Some(&stage), &lc, &photo, &smooth).loss
     };
@@ -572,7 +595,9 @@ pub fn free_form_probe(
         r.zero_grad();
         let l = loss_of(&r);
         l.backward();
-        let g = r.grad().expect("the residual field is a leaf with gradient");
+        let g = r
+            .grad()
+            .expect("the residual field is a leaf with gradient");
         let mut vals: Vec<f32> = r.to_vec();
         for (i, gi) in g.data().iter().enumerate() {
             let gi = *gi as f64;

@@ -26,8 +26,9 @@ fn message(e: CliError) -> String {
     }
 }
 
-/// A run folder with the tiny networks at `w × h`, untrained, saved as phase 3's best checkpoint.
-fn make_run(dir: &Path, w: usize, h: usize) -> PathBuf {
+/// A run folder with the tiny networks at `w × h`, untrained, saved as phase 3's best checkpoint
+/// (also used by `eval_stereo_pnp`).
+pub(crate) fn make_run(dir: &Path, w: usize, h: usize) -> PathBuf {
     let mut cfg = TrainConfig::demo();
     cfg.width = w;
     cfg.height = h;

@@ -3,7 +3,7 @@
 //! depth and flow, robustness to noisy flow with gross outliers, Lucas–Kanade tracks, and the
 //! `eval odom --method stereo-pnp` command on written data.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::Isometry3;
 use rand::{Rng, SeedableRng};
@@ -17,7 +17,6 @@ use resflow::eval::odometry::{
     LkPyramid, MatchSource, PnpFrame, StereoPnpConfig, chain_relative_poses,
     estimate_stereo_motion, gray_from_rgb, isometry_from_matrix, rotation_error,
 };
-use resflow::train::TrainConfig;
 
 /// The frame pairs (n, n+1) of sequence `q` of `cfg`: the same scene and frames that
 /// `generate` writes as `sequences/QQ/` (rendered in memory, with exact f32 ground truth).
@@ -319,23 +318,7 @@ fn eval_odom_stereo_pnp_runs_without_a_run_on_ground_truth_depth() {
     assert!(usage(eval_odom(&a).unwrap_err()).contains("--gt-depth"));
 }
 
-/// A run folder with the tiny networks at `w × h`, untrained, saved as phase 3's best checkpoint.
-fn make_run(dir: &Path, w: usize, h: usize) -> PathBuf {
-    let mut cfg = TrainConfig::demo();
-    cfg.width = w;
-    cfg.height = h;
-    cfg.batch_size = 2;
-    cfg.posenet_preset = "tiny".into();
-    cfg.resflownet_preset = "tiny".into();
-    cfg.stereo_preset = "tiny".into();
-    let run = dir.join("run");
-    std::fs::create_dir_all(run.join("phase3")).unwrap();
-    std::fs::write(run.join("config.toml"), cfg.to_toml()).unwrap();
-    // Built as the runner builds it, so the networks match every setting of the config.
-    let mut sys = resflow::train::runner::build_system(&cfg).unwrap();
-    resflow::nn::save_module(&mut sys, run.join("phase3").join("best.safetensors")).unwrap();
-    run
-}
+use super::cli_infer::make_run;
 
 /// (f) With a (tiny, untrained) run, every method and match source runs end to end at the
 /// network size (inputs at 96×48, networks at 64×32): one pose per frame, every pair either

@@ -83,8 +83,14 @@ fn first_order_smoothness_is_free_on_a_constant_flow_and_second_order_on_an_affi
     let affine = Tensor::from_vec(affine, &[1, 2, h, w]);
     let constant = Tensor::full(&[1, 2, h, w], 1.7);
     for guide in GUIDES {
-        let second = Smoothness { order: SmoothnessOrder::Second, guide };
-        let first = Smoothness { order: SmoothnessOrder::First, guide };
+        let second = Smoothness {
+            order: SmoothnessOrder::Second,
+            guide,
+        };
+        let first = Smoothness {
+            order: SmoothnessOrder::First,
+            guide,
+        };
         assert!(second.smoothness(&affine, &depth, &img).item().abs() < 1e-12);
         assert!(first.smoothness(&constant, &depth, &img).item().abs() < 1e-12);
         assert!(first.smoothness(&affine, &depth, &img).item() > 0.01);
@@ -142,22 +148,21 @@ fn the_cost_volume_peaks_at_the_displacement_between_the_images() {
         for x in 5..w - 5 {
             let col: Vec<f64> = (0..49).map(|c| p.data()[c * h * w + y * w + x]).collect();
             let sum: f64 = col.iter().sum();
-            assert!((sum - 1.0).abs() < 1e-9, "a distribution over δ sums to 1: {sum}");
+            assert!(
+                (sum - 1.0).abs() < 1e-9,
+                "a distribution over δ sums to 1: {sum}"
+            );
             let best = (0..49).max_by(|&i, &j| col[i].total_cmp(&col[j])).unwrap();
             right += usize::from(best == k);
             total += 1;
         }
     }
-    assert_eq!(right, total, "{right} of {total} interior pixels peak at δ = ({dy}, {dx})");
-    // at level 1 the output has the input's size
-    let p1 = local_cost_volume(
-        &a,
-        &b,
-        &CostVolumeConfig {
-            level: 1,
-            ..cfg
-        },
+    assert_eq!(
+        right, total,
+        "{right} of {total} interior pixels peak at δ = ({dy}, {dx})"
     );
+    // at level 1 the output has the input's size
+    let p1 = local_cost_volume(&a, &b, &CostVolumeConfig { level: 1, ..cfg });
     assert_eq!(p1.shape(), &[1, 49, h, w]);
 }
 
@@ -168,7 +173,10 @@ fn zero_initialised_heads_predict_no_residual_and_coarse_to_fine_adds_the_coarse
     let mut net = ResFlowNet::<f64>::new(cfg.clone(), &mut ChaCha8Rng::seed_from_u64(1));
     let x = rand(&[2, 12, 64, 64], 0.0, 1.0, 2);
     for f in net.forward(&x) {
-        assert!(f.data().iter().all(|v| *v == 0.0), "a zero-initialised head predicts 0");
+        assert!(
+            f.data().iter().all(|v| *v == 0.0),
+            "a zero-initialised head predicts 0"
+        );
     }
     // coarse-to-fine with a nonzero coarsest head: the finest flow carries it
     cfg.coarse_to_fine = true;
@@ -215,12 +223,14 @@ fn the_objective_prefers_the_oracle_residual_under_the_shipped_presets() {
         assert!(
             p3.prefers_oracle,
             "{name}: phase 3 prefers zero ({} vs oracle {})",
-            p3.loss_zero,
-            p3.loss_oracle
+            p3.loss_zero, p3.loss_oracle
         );
         let l = &r.pose_scale.loss;
         let at_one = l[2];
-        assert!(l[0] > at_one && l[4] > at_one, "{name}: L_rig vs scale {l:?}");
+        assert!(
+            l[0] > at_one && l[4] > at_one,
+            "{name}: L_rig vs scale {l:?}"
+        );
     }
 }
 

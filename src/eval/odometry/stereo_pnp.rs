@@ -221,30 +221,8 @@ pub fn sample_depth_inverse(
     x: f64,
     y: f64,
 ) -> Option<f64> {
-    let (max_x, max_y) = ((width - 1) as f64, (height - 1) as f64);
-    if !(0.0..=max_x).contains(&x) || !(0.0..=max_y).contains(&y) {
-        return None;
-    }
-    let (x0, y0) = (x.floor() as usize, y.floor() as usize);
-    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
-    let (wx, wy) = (x - x0 as f64, y - y0 as f64);
-    let taps = [
-        (x0, y0, (1.0 - wx) * (1.0 - wy)),
-        (x1, y0, wx * (1.0 - wy)),
-        (x0, y1, (1.0 - wx) * wy),
-        (x1, y1, wx * wy),
-    ];
-    let mut inv = 0.0;
-    for (tx, ty, w) in taps {
-        if w > 0.0 {
-            let d = f64::from(depth[ty * width + tx]);
-            if !(d.is_finite() && d > 0.0) {
-                return None;
-            }
-            inv += w / d;
-        }
-    }
-    Some(1.0 / inv)
+    crate::eval::pinhole::bilinear_depth_sum(depth, width, height, x, y, |d| 1.0 / d)
+        .map(|inv| 1.0 / inv)
 }
 
 impl PnpFrame<'_> {
