@@ -14,14 +14,24 @@
 //!   augmentation is drawn from its own ChaCha8 stream of `(seed, epoch, item)`, so batches do
 //!   not depend on thread timing. Batches are assembled on a background thread and handed over
 //!   through a bounded channel (`prefetch` batches ahead).
+//! - Frame skipping (`LoaderConfig::frame_skip_max = K > 1`, training only): each sample's
+//!   pair is `(t, t+k)` with `k` drawn uniformly from `1..=K` from a ChaCha8 stream of its own
+//!   `(seed, epoch, item)` (so batches stay a pure function of `(seed, epoch, batch)`, and
+//!   `K = 1` draws nothing: the same batches as without the option). Synthetic pairs render
+//!   their own scene at 0 and `k` with all ground truth exact over the span (flow, disparity
+//!   at both times, the camera motion `[R|T]_{t,t+k}`, the composition of the `k` per-frame
+//!   motions); frame sources (raw drives, odometry sequences) join `k` consecutive pairs of
+//!   one sequence (`k` is shortened near a sequence's end); KITTI-2015-layout pairs have no
+//!   further frames and always give `k = 1`. [`SampleMeta::frame_skip`] records the `k` used.
 //! - [`Dataset::split`] assigns whole groups (a raw drive, an odometry sequence, a scene-flow
 //!   pair, a synthetic pair) to either train or validation, never both.
 //! - [`Batch`] holds plain `Vec<f32>` arrays with their shapes; [`Batch::to_tensors`] gives
 //!   the same as [`Tensor`]s.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, sync_channel};
-use std::sync::{Arc, OnceLock};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::thread::JoinHandle;
 
 use nalgebra::Matrix4;
@@ -36,7 +46,7 @@ use super::kitti::{
     Calib, CxRule, DispKind, DispMap, FlowMap, OdometrySequence, SceneFlowDataset, StereoQuad,
     check_size, list_raw_drives, list_sequences,
 };
-use super::synth::{SynthConfig, render_pair};
+use super::synth::{MAX_PAIR_SKIP, SynthConfig, render_pair, render_pair_skip};
 use crate::tensor::Tensor;
 
 /// Where training pairs come from.
@@ -70,7 +80,8 @@ pub enum Source {
         /// Number of pairs.
         pairs: usize,
         /// Keep each rendered pair in memory after its first use (about 1 MB per pair at
-        /// 208×64) instead of rendering it again every epoch.
+        /// 208×64) instead of rendering it again every epoch; with frame skipping, also each
+        /// `(pair, k)` rendered (one more such copy per distinct `k` a pair is drawn with).
         cache: bool,
     },
 }
@@ -89,8 +100,15 @@ enum ItemKind {
     Synth {
         config: Arc<SynthConfig>,
         index: u64,
-        cache: Option<Arc<OnceLock<RawSample>>>,
+        cache: Option<Arc<SynthCache>>,
     },
+}
+
+/// The rendered samples of one synthetic pair: `(0, 1)`, and `(0, k)` by `k ≥ 2`.
+#[derive(Debug, Default)]
+struct SynthCache {
+    pair: OnceLock<RawSample>,
+    skipped: Mutex<BTreeMap<usize, Arc<OnceLock<RawSample>>>>,
 }
 
 /// One consecutive stereo pair of a source.
@@ -183,7 +201,7 @@ impl Dataset {
                             kind: ItemKind::Synth {
                                 config: Arc::clone(&config),
                                 index,
-                                cache: cache.then(|| Arc::new(OnceLock::new())),
+                                cache: cache.then(|| Arc::new(SynthCache::default())),
                             },
                         });
                     }
@@ -291,22 +309,115 @@ impl Dataset {
                 index,
                 cache,
             } => match cache {
-                Some(cell) => {
+                Some(c) => {
+                    let cell = &c.pair;
                     if let Some(s) = cell.get() {
                         return Ok(s.clone());
                     }
-                    let s = synth_raw(config, *index)?;
+                    let s = synth_raw(config, *index, 1)?;
                     Ok(cell.get_or_init(|| s).clone())
                 }
-                None => synth_raw(config, *index),
+                None => synth_raw(config, *index, 1),
             },
+        }
+    }
+
+    /// Whether items `a` and `b` are consecutive pairs of one frame sequence (`b` starts at
+    /// the frame where `a` ends).
+    fn chained(&self, a: usize, b: usize) -> bool {
+        let (Some(x), Some(y)) = (self.items.get(a), self.items.get(b)) else {
+            return false;
+        };
+        match (&x.kind, &y.kind) {
+            (ItemKind::Frames { paths: p, .. }, ItemKind::Frames { paths: q, .. }) => {
+                x.group == y.group && p[2] == q[0] && p[3] == q[1]
+            }
+            _ => false,
+        }
+    }
+
+    /// The largest frame skip `k' ≤ k` item `i` can give (at least 1): `k` for a synthetic
+    /// pair (its scene rendered at 0 and `k`); for raw drives and odometry sequences the
+    /// number of consecutive pairs of the item's sequence, from it on, up to `k`; 1 for a
+    /// KITTI-2015-layout pair (no further frames) or an index out of range.
+    pub fn available_skip(&self, i: usize, k: usize) -> usize {
+        match self.items.get(i).map(|it| &it.kind) {
+            Some(ItemKind::Synth { .. }) => k.max(1),
+            Some(ItemKind::Frames { .. }) => {
+                let mut j = 1;
+                while j < k && self.chained(i + j - 1, i + j) {
+                    j += 1;
+                }
+                j
+            }
+            _ => 1,
+        }
+    }
+
+    /// Loads item `i` as the pair `(t, t+k)` at its source resolution, with the ground truth
+    /// the source has for that span: a synthetic pair rendered at 0 and `k` (flow over the
+    /// span, disparity at both times, the camera motion `[R|T]_{t,t+k}`, all exact); for a
+    /// frame sequence the images at `t` of item `i` and at `t+1` of item `i + k − 1` (no
+    /// ground truth, as for `k = 1`). `k = 1` is [`Dataset::load_raw`]. Errors when the item
+    /// cannot skip `k` frames ([`Dataset::available_skip`]) or `k` exceeds
+    /// [`MAX_PAIR_SKIP`], and with the readers' errors.
+    pub fn load_raw_skip(&self, i: usize, k: usize, with_gt: bool) -> Result<RawSample> {
+        if k <= 1 {
+            return self.load_raw(i, with_gt);
+        }
+        let avail = self.available_skip(i, k);
+        if k > MAX_PAIR_SKIP || avail < k {
+            return Err(DataError::Config(format!(
+                "item {i} cannot skip {k} frames (at most {})",
+                avail.min(MAX_PAIR_SKIP)
+            )));
+        }
+        match &self.items[i].kind {
+            ItemKind::Frames {
+                paths,
+                expected,
+                calib,
+            } => {
+                let ItemKind::Frames { paths: last, .. } = &self.items[i + k - 1].kind else {
+                    unreachable!("available_skip chains frame items only");
+                };
+                let q = StereoQuad::load([&paths[0], &paths[1], &last[2], &last[3]])?;
+                if let Some(e) = expected {
+                    check_size(&paths[0], "S_rect_02 of calib_cam_to_cam.txt", *e, q.size())?;
+                }
+                Ok(RawSample::from_quad(q, *calib))
+            }
+            ItemKind::Synth {
+                config,
+                index,
+                cache,
+            } => match cache {
+                Some(c) => {
+                    let cell = {
+                        let mut m = c.skipped.lock().unwrap_or_else(|e| e.into_inner());
+                        Arc::clone(m.entry(k).or_default())
+                    };
+                    if let Some(s) = cell.get() {
+                        return Ok(s.clone());
+                    }
+                    let s = synth_raw(config, *index, k)?;
+                    Ok(cell.get_or_init(|| s).clone())
+                }
+                None => synth_raw(config, *index, k),
+            },
+            ItemKind::SceneFlow { .. } => unreachable!("available_skip is 1 for scene-flow pairs"),
         }
     }
 }
 
-/// Renders synthetic pair `index` with the ground truth of both eyes and both directions.
-fn synth_raw(config: &SynthConfig, index: u64) -> Result<RawSample> {
-    let p = render_pair(config, index)?;
+/// Renders synthetic pair `index` at 0 and `k` with the ground truth of both eyes and both
+/// directions.
+fn synth_raw(config: &SynthConfig, index: u64, k: usize) -> Result<RawSample> {
+    let p = if k == 1 {
+        render_pair(config, index)?
+    } else {
+        render_pair_skip(config, index, k)?
+    };
     let [l0, l1] = p.left;
     let [r0, r1] = p.right;
     Ok(RawSample {
@@ -325,7 +436,7 @@ fn synth_raw(config: &SynthConfig, index: u64) -> Result<RawSample> {
 }
 
 /// A pair at its source resolution, indexed `[eye][time]` (eye 0 = left, 1 = right; time 0 =
-/// t, 1 = t+1). `flow[e][k]` goes from time `k` to the other time, in eye `e`; a right-eye
+/// t, 1 = t+1, or t+k for a pair `k` frames apart: [`Dataset::load_raw_skip`]). `flow[e][k]` goes from time `k` to the other time, in eye `e`; a right-eye
 /// disparity is right-aligned.
 #[derive(Clone, Debug)]
 pub struct RawSample {
@@ -338,7 +449,8 @@ pub struct RawSample {
     /// Flow ground truth `[eye][time]` (to the other time), where available.
     pub flow: [[Option<FlowMap>; 2]; 2],
     /// Ground-truth camera motion `[R|T]_{t,t+1}` of the left camera (maps left-camera-t
-    /// points to left-camera-(t+1) points), where the source has it (the generator).
+    /// points to left-camera-(t+1) points; for a pair `k` frames apart `[R|T]_{t,t+k}`, the
+    /// composition of the `k` per-frame motions), where the source has it (the generator).
     pub pose: Option<Matrix4<f64>>,
 }
 
@@ -460,6 +572,17 @@ pub struct LoaderConfig {
     /// Put ground-truth disparity and flow (where the source has them) into batches
     /// (default false).
     pub with_gt: bool,
+    /// Largest frame skip `K` (default 1 = consecutive frames, as without the option; at
+    /// most [`MAX_PAIR_SKIP`], checked by [`Loader::new`]): each sample's pair is `(t, t+k)`
+    /// with `k` uniform in `1..=K` (see the module docs; for training — a validation loader
+    /// keeps 1, so that its metrics are on consecutive frames).
+    pub frame_skip_max: usize,
+}
+
+/// The default of [`LoaderConfig::frame_skip_max`] (and of the training configuration's
+/// `frame_skip_max` key): 1.
+pub(crate) fn default_frame_skip_max() -> usize {
+    1
 }
 
 impl Default for LoaderConfig {
@@ -477,6 +600,7 @@ impl Default for LoaderConfig {
             cx_rule: CxRule::Exact,
             prefetch: 2,
             with_gt: false,
+            frame_skip_max: default_frame_skip_max(),
         }
     }
 }
@@ -490,6 +614,8 @@ pub struct SampleMeta {
     pub group: String,
     /// The augmentation applied.
     pub augment: Augment,
+    /// Frames between the pair's two images (1 = consecutive frames; `k` for `(t, t+k)`).
+    pub frame_skip: usize,
 }
 
 /// One training sample at the training resolution.
@@ -514,7 +640,8 @@ pub struct Sample {
     /// Ground-truth flow `left_t → left_t1`, if requested and available.
     pub flow: Option<FlowMap>,
     /// Ground-truth camera motion `[R|T]_{t,t+1}` of this sample's left camera (after the
-    /// augmentation, [`augmented_pose`]), where the source has it.
+    /// augmentation, [`augmented_pose`]), where the source has it. `left_t1` is the image
+    /// [`SampleMeta::frame_skip`] frames after `left_t` (before a time reversal).
     pub pose: Option<Matrix4<f64>>,
     /// Provenance.
     pub meta: SampleMeta,
@@ -655,6 +782,7 @@ pub fn augment_and_resize(
             item: usize::MAX,
             group: String::new(),
             augment: *a,
+            frame_skip: 1,
         },
     }
 }
@@ -689,8 +817,8 @@ pub struct Batch {
     pub disp_t1: Option<Vec<f32>>,
     /// Its validity, `B×1×H×W` of 0/1, when requested.
     pub disp_t1_valid: Option<Vec<f32>>,
-    /// Ground-truth camera motions `[R|T]_{t,t+1}`, one per sample, when every sample has
-    /// one.
+    /// Ground-truth camera motions `[R|T]_{t,t+1}` (`[R|T]_{t,t+k}` for a sample `k` frames
+    /// apart, [`SampleMeta::frame_skip`]), one per sample, when every sample has one.
     pub pose: Option<Vec<Matrix4<f64>>>,
     /// Ground-truth flow `left_t → left_t1`, `B×2×H×W` (0 where invalid), when requested.
     pub flow: Option<Vec<f32>>,
@@ -885,6 +1013,12 @@ impl Loader {
                 cfg.width, cfg.height, cfg.batch_size
             )));
         }
+        if !(1..=MAX_PAIR_SKIP).contains(&cfg.frame_skip_max) {
+            return Err(DataError::Config(format!(
+                "frame_skip_max {} not in 1..={MAX_PAIR_SKIP}",
+                cfg.frame_skip_max
+            )));
+        }
         let p_ok = |p: f64| (0.0..=1.0).contains(&p);
         if !p_ok(cfg.flip_prob) || !p_ok(cfg.reverse_prob) {
             return Err(DataError::Config(
@@ -951,9 +1085,30 @@ impl Loader {
         }
     }
 
+    /// The frame skip of `item` in `epoch`: 1 when `frame_skip_max` is 1 (nothing drawn);
+    /// otherwise `k` uniform in `1..=frame_skip_max` from the item's own ChaCha8 stream of
+    /// `(seed, epoch, item)` (separate from its augmentation's), shortened to what the item
+    /// can give ([`Dataset::available_skip`]).
+    pub fn frame_skip_for(&self, epoch: u64, item: usize) -> usize {
+        if self.cfg.frame_skip_max <= 1 {
+            return 1;
+        }
+        const SKIP_STREAM: u64 = 0x5EED_F4A3_E5C1_9000;
+        let mut rng =
+            ChaCha8Rng::seed_from_u64(mix_seed(self.cfg.seed ^ SKIP_STREAM, epoch, item as u64));
+        let k = rng.gen_range(1..=self.cfg.frame_skip_max);
+        self.dataset.available_skip(item, k)
+    }
+
     /// Loads `item` with an explicit augmentation, at the training resolution.
     pub fn load_with(&self, item: usize, a: &Augment) -> Result<Sample> {
-        let mut raw = self.dataset.load_raw(item, self.cfg.with_gt)?;
+        self.load_skip(item, a, 1)
+    }
+
+    /// Loads `item` as the pair `(t, t+k)` ([`Dataset::load_raw_skip`]) with an explicit
+    /// augmentation, at the training resolution; `k = 1` is [`Loader::load_with`].
+    pub fn load_skip(&self, item: usize, a: &Augment, k: usize) -> Result<Sample> {
+        let mut raw = self.dataset.load_raw_skip(item, k, self.cfg.with_gt)?;
         if !self.cfg.with_gt {
             raw.disp = Default::default();
             raw.flow = Default::default();
@@ -961,6 +1116,7 @@ impl Loader {
         let mut s = augment_and_resize(&raw, a, self.cfg.width, self.cfg.height, self.cfg.cx_rule);
         s.meta.item = item;
         s.meta.group = self.dataset.items[item].group.clone();
+        s.meta.frame_skip = k.max(1);
         Ok(s)
     }
 
@@ -979,7 +1135,10 @@ impl Loader {
         }
         let samples: Vec<Sample> = items
             .par_iter()
-            .map(|&i| self.load_with(i, &self.augment_for(epoch, i)))
+            .map(|&i| {
+                let a = self.augment_for(epoch, i);
+                self.load_skip(i, &a, self.frame_skip_for(epoch, i))
+            })
             .collect::<Result<_>>()?;
         Ok(Batch::from_samples(&samples, self.cfg.with_gt))
     }

@@ -691,12 +691,21 @@ fn mover_weights_choose_the_kinds() {
 fn configs_without_the_new_fields_still_parse() {
     let mut v = serde_json::to_value(SynthConfig::default()).unwrap();
     let m = v.as_object_mut().unwrap();
-    for k in ["car_texture", "mover_speed_scale", "mover_weights"] {
+    for k in [
+        "car_texture",
+        "mover_speed_scale",
+        "mover_weights",
+        "speed_profile",
+    ] {
         assert!(m.remove(k).is_some(), "{k}");
     }
     let c: SynthConfig = serde_json::from_value(v).unwrap();
     assert_eq!(c, SynthConfig::default());
     assert!(c.car_texture && c.mover_speed_scale == 1.0 && c.mover_weights.is_none());
+    assert_eq!(
+        c.speed_profile,
+        resflow::data::synth::SpeedProfile::Constant
+    );
     let c: SynthConfig = serde_json::from_str(
         &serde_json::to_string(&SynthConfig {
             mover_weights: Some(resflow::data::synth::MoverWeights {
@@ -710,4 +719,248 @@ fn configs_without_the_new_fields_still_parse() {
     )
     .unwrap();
     assert_eq!(c.mover_weights.unwrap().crossing, 1.0);
+}
+
+/// Per-frame 3-D displacement of the left camera (metres per frame) and heading (radians,
+/// about y) of sequence `q` of `cfg`, from the poses the generator writes to `poses/QQ.txt`
+/// (the scene's camera path at the integer frames).
+fn sequence_motion(cfg: &SynthConfig, q: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let scene = resflow::data::synth::Scene::random(cfg, &mut cfg.sequence_rng(q), cfg.frames);
+    let c: Vec<_> = (0..cfg.frames)
+        .map(|n| scene.camera.pose(n as f64).to_homogeneous())
+        .collect();
+    let speeds = (0..cfg.frames - 1)
+        .map(|n| {
+            let rel = relative_pose(&c[n], &c[n + 1]);
+            Vector3::new(rel[(0, 3)], rel[(1, 3)], rel[(2, 3)]).norm()
+        })
+        .collect();
+    let heading = c.iter().map(|p| p[(0, 2)].atan2(p[(2, 2)])).collect();
+    let lateral = c.iter().map(|p| p[(0, 3)]).collect();
+    (speeds, heading, lateral)
+}
+
+fn varied(seed: u64, frames: usize) -> SynthConfig {
+    SynthConfig {
+        frames,
+        speed_profile: resflow::data::synth::SpeedProfile::Varied,
+        ..tiny(seed)
+    }
+}
+
+#[test]
+fn varied_speed_profile_changes_speed_stops_and_stays_on_the_road() {
+    let cfg = varied(17, 20);
+    let (mut spreads, mut stops, mut lo, mut hi) = (Vec::new(), 0, f64::INFINITY, 0.0f64);
+    for q in 0..12 {
+        let (v, yaw, x) = sequence_motion(&cfg, q);
+        let (min, max) = v
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(a, b), &s| (a.min(s), b.max(s)));
+        let turn = yaw
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        let accel = v
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        let heading = yaw.iter().fold(0.0f64, |a, y| a.max(y.abs()));
+        let side = x.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        println!(
+            "sequence {q}: speed {min:.3}–{max:.3} m/frame, |Δv| ≤ {accel:.3}, heading ≤ {:.2}°, turn ≤ {:.2}°/frame, |x| ≤ {side:.2} m: {:?}",
+            heading.to_degrees(),
+            turn.to_degrees(),
+            v.iter()
+                .map(|s| (s * 100.0).round() / 100.0)
+                .collect::<Vec<_>>()
+        );
+        assert!(max <= 2.0, "sequence {q}: {max} m/frame");
+        // Smooth: the displacement per frame changes by at most the acceleration limit (plus
+        // the wander's and the bounce's share).
+        assert!(accel <= 0.16, "sequence {q}: speed jumps by {accel}");
+        assert!(
+            heading < 8f64.to_radians(),
+            "sequence {q}: heading {heading}"
+        );
+        assert!(turn < 1.6f64.to_radians(), "sequence {q}: turn {turn}");
+        assert!(side < 1.25, "sequence {q}: {side} m off the lane's centre");
+        spreads.push(max - min);
+        stops += usize::from(v.iter().any(|&s| s < 0.01));
+        lo = lo.min(min);
+        hi = hi.max(max);
+    }
+    let varying = spreads.iter().filter(|&&s| s > 0.5).count();
+    println!(
+        "{varying}/12 sequences vary by > 0.5 m/frame, {stops} have a stop; speeds {lo:.3}–{hi:.3}"
+    );
+    assert!(varying >= 4, "{spreads:?}");
+    assert!(stops >= 1, "no sequence stops");
+    assert!(lo < 0.01 && hi > 1.5, "speeds only span {lo}–{hi}");
+    // The constant profile keeps one speed per sequence (what the test above tells apart).
+    let constant = SynthConfig {
+        frames: 20,
+        ..tiny(17)
+    };
+    for q in 0..12 {
+        let (v, _, _) = sequence_motion(&constant, q);
+        let spread =
+            v.iter().fold(0.0f64, |a, s| a.max(*s)) - v.iter().fold(9.0f64, |a, s| a.min(*s));
+        assert!(spread < 0.05, "constant sequence {q}: {v:?}");
+    }
+}
+
+#[test]
+fn speed_profile_parses_by_name() {
+    use resflow::data::synth::SpeedProfile;
+    let c: SynthConfig = serde_json::from_str(
+        &serde_json::to_string(&SynthConfig::default())
+            .unwrap()
+            .replace(
+                r#""speed_profile":"constant""#,
+                r#""speed_profile":"varied""#,
+            ),
+    )
+    .unwrap();
+    assert_eq!(c.speed_profile, SpeedProfile::Varied);
+    assert_eq!(
+        "varied".parse::<SpeedProfile>().unwrap(),
+        SpeedProfile::Varied
+    );
+    assert_eq!(
+        "constant".parse::<SpeedProfile>().unwrap(),
+        SpeedProfile::Constant
+    );
+    assert!(matches!(
+        "fast".parse::<SpeedProfile>(),
+        Err(resflow::data::DataError::Config(_))
+    ));
+}
+
+/// A varied sequence's ground truth is exact: the written poses are the scene's camera path,
+/// every motion JSON is the relative pose of consecutive written poses, the static pixels'
+/// written flow is the rigid flow of the written depth and pose (standing still and setting
+/// off again), the moving cars' flow and depth agree with their JSON motion, and the
+/// ground-truth flow warps the images.
+#[test]
+fn varied_sequence_ground_truth_is_exact() {
+    use resflow::data::kitti::{read_disp_png, read_flow_png, read_obj_map_png};
+    use resflow::data::synth::{Scene, render_scene_pair};
+    let frames = 10;
+    // The first seed whose sequence 00 stands still for a frame pair and sets off again
+    // (> 0.2 m/frame after the stop), so that the check covers both.
+    let cfg = (0..200)
+        .map(|seed| SynthConfig {
+            pairs: 0,
+            ..varied(seed, frames)
+        })
+        .find(|cfg| {
+            let (v, _, _) = sequence_motion(cfg, 0);
+            v.iter()
+                .position(|&s| s < 1e-9)
+                .is_some_and(|i| v[i..].iter().any(|&s| s > 0.2))
+        })
+        .expect("a seed with a stop and motion after it");
+    let (v, _, _) = sequence_motion(&cfg, 0);
+    println!("seed {}: speeds {v:.3?}", cfg.seed);
+    let dir = tempfile::tempdir().unwrap();
+    generate(&cfg, dir.path(), false).unwrap();
+    let poses = read_poses(dir.path().join("poses/00.txt")).unwrap();
+    let scene = Scene::random(&cfg, &mut cfg.sequence_rng(0), frames);
+    let c0 = scene.camera.pose(0.0).to_homogeneous();
+    let calib = cfg.calib();
+    let (mut n_static, mut n_obj, mut n_stopped) = (0usize, 0usize, 0usize);
+    assert_eq!(poses.len(), frames);
+    for (n, p) in poses.iter().enumerate() {
+        let truth = relative_pose(&scene.camera.pose(n as f64).to_homogeneous(), &c0);
+        assert!((p - truth).abs().max() < 1e-9, "frame {n}");
+    }
+    for n in 0..frames - 1 {
+        let seq = dir.path().join("sequences/00");
+        let png = |folder: &str| seq.join(folder).join(format!("{n:06}.png"));
+        let m = read_motion_json(seq.join(format!("motion/{n:06}.json"))).unwrap();
+        let pose = relative_pose(&poses[n], &poses[n + 1]);
+        assert!((pose - m.pose_t_to_t1()).abs().max() < 1e-9, "frame {n}");
+        let moved = Vector3::new(pose[(0, 3)], pose[(1, 3)], pose[(2, 3)]).norm();
+        if v[n] < 1e-9 {
+            // Standing still: the camera does not move at all.
+            assert!(
+                (pose - nalgebra::Matrix4::identity()).abs().max() < 1e-12,
+                "frame {n}"
+            );
+        }
+        let (flow, d0, obj) = (
+            read_flow_png(png("flow_occ")).unwrap(),
+            read_disp_png(png("disp_occ_0")).unwrap(),
+            read_obj_map_png(png("obj_map")).unwrap(),
+        );
+        let (w, h) = (flow.width, flow.height);
+        for y in 0..h {
+            for x in 0..w {
+                let k = y * w + x;
+                if !(flow.valid[k] && d0.valid[k]) || obj.ids[k] != 0 {
+                    continue;
+                }
+                let rigid = |d: f64| {
+                    let z = calib.fx * calib.baseline / d;
+                    verify::rigid_flow(x as f64, y as f64, z, &calib, &pose).unwrap()
+                };
+                let d = d0.disp[k] as f64;
+                let (u, vv) = rigid(d);
+                let e = (u - flow.u[k] as f64)
+                    .abs()
+                    .max((vv - flow.v[k] as f64).abs());
+                // The flow PNG's 1/128 px plus what the disparity PNG's ±1/512 px does to the
+                // rigid flow (up to ~0.02 px on near points at 2 m/frame).
+                let spread = [d - 1.0 / 512.0, d + 1.0 / 512.0]
+                    .map(|dd| {
+                        let (a, b) = rigid(dd);
+                        (a - u).abs().max((b - vv).abs())
+                    })
+                    .into_iter()
+                    .fold(0.0, f64::max);
+                let tol = 1.0 / 128.0 + spread + 1e-4;
+                assert!(
+                    e <= tol,
+                    "frame {n} static pixel ({x}, {y}): {e} px > {tol}"
+                );
+                n_static += 1;
+                if moved < 1e-9 {
+                    assert!(flow.u[k].abs() < 1e-2 && flow.v[k].abs() < 1e-2);
+                    n_stopped += 1;
+                }
+            }
+        }
+        // In memory (disparity at t+1 on the t grid): the cars' motion, and the warp.
+        let p = render_scene_pair(&scene, &cfg.rig(), n as f64, cfg.render_options(), 0.1);
+        assert!((p.pose_t_to_t1 - pose).abs().max() < 1e-9, "frame {n}");
+        let (l0, c) = (&p.left[0], p.calib);
+        let inv = rigid_inverse(&p.pose_t_to_t1);
+        for o in &p.objects {
+            for k in 0..w * h {
+                if l0.obj_map.ids[k] != o.id || !l0.flow_occ.valid[k] {
+                    continue;
+                }
+                let (x, y) = ((k % w) as f64, (k / w) as f64);
+                let z = l0.depth[k] as f64;
+                let z1 = c.fx * c.baseline / l0.disp_other_occ.disp[k] as f64;
+                let xt = verify::back_project(x, y, z, &c);
+                let x1 = verify::back_project(
+                    x + l0.flow_occ.u[k] as f64,
+                    y + l0.flow_occ.v[k] as f64,
+                    z1,
+                    &c,
+                );
+                let err = (transform_point(&inv, &x1) - xt - o.motion_of_point(&xt)).norm();
+                assert!(err < 1e-4 * z, "frame {n} object {}: {err}", o.id);
+                n_obj += 1;
+            }
+        }
+        if moved > 0.2 {
+            let check = verify::flow_warp_check(p.left_t(), p.left_t1(), p.flow_noc());
+            assert!(check.mae_gt < 0.5 * check.mae_zero, "frame {n}: {check:?}");
+        }
+    }
+    println!("{n_static} static pixels ({n_stopped} while stopped), {n_obj} car pixels");
+    assert!(n_static > 1000 && n_stopped > 100 && n_obj > 20);
 }

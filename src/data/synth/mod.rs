@@ -4,12 +4,14 @@
 //! masks from a real visibility test, instance maps of the moving cars, camera poses, and each
 //! car's true 3D motion (SPEC §8).
 //!
-//! - [`render_pair`] gives one [`SynthPair`] in memory (tests, the training demo).
+//! - [`render_pair`] gives one [`SynthPair`] in memory (tests, the training demo);
+//!   [`render_pair_skip`] the same scene rendered `k` frames apart.
 //! - [`generate`] writes a KITTI-2015-layout folder of pairs (`training/…`) and a
 //!   KITTI-odometry-layout folder of sequences (`sequences/SS/…`, `poses/SS.txt`).
 //!
 //! Everything is a deterministic function of [`SynthConfig::seed`]: pair `i` is drawn from the
-//! ChaCha8 stream `i + 1` of the seed, sequence `s` from stream `2³² + s`; rendering is a pure
+//! ChaCha8 stream `i + 1` of the seed, sequence `s` from stream `2³² + s` (the rig's drive of
+//! [`SpeedProfile::Varied`] from that stream number with bit 63 set); rendering is a pure
 //! function per pixel (rayon over rows does not change any value) and PNG/JSON encodings are
 //! fixed, so the same configuration gives byte-identical files.
 
@@ -56,7 +58,8 @@ pub struct SynthConfig {
     /// Most independently moving cars per scene (default 3).
     pub max_moving: usize,
     /// Range of the rig's forward speed, metres per frame (default 0.6–1.3, i.e. 6–13 m/s at
-    /// KITTI's 10 Hz).
+    /// KITTI's 10 Hz), with [`SpeedProfile::Constant`] (one speed per scene drawn from it);
+    /// [`SpeedProfile::Varied`] has its own speeds (0–1.98 m/frame).
     pub camera_speed: (f64, f64),
     /// Largest amplitude of the rig's yaw oscillation in radians (pitch gets half, roll 30 %);
     /// default 0.02.
@@ -97,6 +100,53 @@ pub struct SynthConfig {
     /// when there are more of them than streets.
     #[serde(default)]
     pub mover_weights: Option<MoverWeights>,
+    /// How the rig's forward speed changes along a sequence (default
+    /// [`SpeedProfile::Constant`], the behaviour of earlier versions, bit for bit).
+    #[serde(default)]
+    pub speed_profile: SpeedProfile,
+}
+
+/// How the stereo rig moves forward, for [`SynthConfig::speed_profile`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SpeedProfile {
+    /// One forward speed per scene, drawn from [`SynthConfig::camera_speed`], with a small
+    /// lateral sway and small yaw, pitch, roll and bounce oscillations over time (the
+    /// generator's original behaviour; the same files, byte for byte).
+    #[default]
+    Constant,
+    /// A drive whose speed changes within the sequence ([`scene::VariedDrive`]): cruising
+    /// segments of 3–10 frames at speeds drawn from 0.1–1.98 m/frame, joined by
+    /// accelerating and braking ramps (per scene, acceleration limit 0.04–0.15 m/frame² and
+    /// braking limit 0.05–0.15 m/frame²), and with probability 0.35 a stop (speed exactly 0
+    /// for 3–8 frame pairs; a third of the stops at frame 0, i.e. the rig starts at rest and
+    /// sets off). The heading wanders gently: lateral offset `a·sin(f·s + φ)` along the
+    /// distance `s`, heading amplitude 0.5°–5.5°, lateral amplitude ≤ 0.9 m (the rig stays in
+    /// its lane), yaw rate from the wander ≤ 0.6° per metre (≤ 1.2°/frame at the top speed);
+    /// the small yaw, pitch, roll and bounce oscillations of `Constant` become functions of
+    /// the distance (one `Constant` frame per 2 m), so a stopped rig is exactly still.
+    /// [`SynthConfig::camera_speed`] does not bound these speeds. The random choices come
+    /// from a stream of their own (derived from the pair's or sequence's stream), so the rest
+    /// of the scene draws the same numbers as with `Constant`; the scene differs only where
+    /// it depends on the rig's path (its extent, the speed of the cars driving ahead, which
+    /// is at least the rig's top speed). A 3-D camera displacement per frame never exceeds
+    /// 2 m.
+    Varied,
+}
+
+impl std::str::FromStr for SpeedProfile {
+    type Err = DataError;
+
+    /// `constant` or `varied`.
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "constant" => Ok(SpeedProfile::Constant),
+            "varied" => Ok(SpeedProfile::Varied),
+            other => Err(DataError::Config(format!(
+                "speed profile {other:?}: expected constant or varied"
+            ))),
+        }
+    }
 }
 
 /// Relative weights (≥ 0, not all 0) of the kinds of moving cars, for
@@ -150,6 +200,7 @@ impl Default for SynthConfig {
             car_texture: true,
             mover_speed_scale: 1.0,
             mover_weights: None,
+            speed_profile: SpeedProfile::Constant,
         }
     }
 }
@@ -322,7 +373,8 @@ impl ObjectMotion {
     }
 }
 
-/// A rendered stereo pair at times t and t+1 with all ground truth.
+/// A rendered stereo pair at times t and t+1 with all ground truth ("t+1" is the pair's second
+/// time: t + k frames for a pair of [`render_pair_skip`] or [`render_scene_span`]).
 #[derive(Clone, Debug)]
 pub struct SynthPair {
     /// Calibration of the left camera and baseline.
@@ -341,7 +393,7 @@ pub struct SynthPair {
     pub pose_t_to_t1: Pose,
     /// The moving cars' true motions.
     pub objects: Vec<ObjectMotion>,
-    /// Seconds between t and t+1.
+    /// Seconds between t and t+1 (`k` frame intervals for a pair `k` frames apart).
     pub frame_interval: f64,
 }
 
@@ -495,7 +547,22 @@ pub fn render_scene_pair(
     opts: RenderOptions,
     frame_interval: f64,
 ) -> SynthPair {
-    let t1 = t0 + 1.0;
+    render_scene_span(scene, rig, t0, t0 + 1.0, opts, frame_interval)
+}
+
+/// Renders `scene` at times `t0` and `t1` (frames, any two times, e.g. `t1 = t0 + k` for a
+/// pair `k` frames apart) with all ground truth between them: flow, disparity at both times,
+/// the camera motion `[R|T]_{t0,t1}` and the cars' motions over the span. `interval` is the
+/// seconds between `t0` and `t1` (the resulting [`SynthPair::frame_interval`]; the cars'
+/// `speed_mps` divide by it).
+pub fn render_scene_span(
+    scene: &Scene,
+    rig: &Rig,
+    t0: f64,
+    t1: f64,
+    opts: RenderOptions,
+    frame_interval: f64,
+) -> SynthPair {
     let s0 = raycast::Snapshot::new(scene, t0);
     let s1 = raycast::Snapshot::new(scene, t1);
     let l0 = view_gt(
@@ -550,6 +617,38 @@ pub fn render_pair(cfg: &SynthConfig, index: u64) -> Result<SynthPair> {
         0.0,
         cfg.render_options(),
         cfg.frame_interval,
+    ))
+}
+
+/// Most frames [`render_pair_skip`] spans: the scene of a pair reaches 110 m beyond its
+/// second frame, so even at 2 m/frame the view at t = 16 still has ≥ 78 m of street ahead.
+pub const MAX_PAIR_SKIP: usize = 16;
+
+/// Pair `index`'s scene (the same scene as [`render_pair`]'s) rendered at t = 0 and
+/// t = `skip` (frames), with exact ground truth over the span: flow 0 → `skip` (both eyes,
+/// both directions), disparity at both times, the camera motion `[R|T]_{0,skip}` (the
+/// composition of the `skip` per-frame motions) and the cars' motions over the span
+/// ([`SynthPair::frame_interval`] is `skip` frame intervals). `skip = 1` is [`render_pair`].
+/// Errors with [`DataError::Config`] when `skip` is not in `1..=MAX_PAIR_SKIP`.
+pub fn render_pair_skip(cfg: &SynthConfig, index: u64, skip: usize) -> Result<SynthPair> {
+    if skip == 1 {
+        return render_pair(cfg, index);
+    }
+    if !(1..=MAX_PAIR_SKIP).contains(&skip) {
+        return Err(DataError::Config(format!(
+            "frame skip {skip} not in 1..={MAX_PAIR_SKIP}"
+        )));
+    }
+    cfg.validate()?;
+    let mut rng = cfg.pair_rng(index);
+    let scene = Scene::random(cfg, &mut rng, 2);
+    Ok(render_scene_span(
+        &scene,
+        &cfg.rig(),
+        0.0,
+        skip as f64,
+        cfg.render_options(),
+        cfg.frame_interval * skip as f64,
     ))
 }
 

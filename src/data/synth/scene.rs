@@ -3,15 +3,20 @@
 //!
 //! World frame = KITTI camera frame of the left camera at time 0 (x right, y down, z forward);
 //! the road is the plane `y = CAMERA_HEIGHT`. Time is measured in frames (continuous).
+//!
+//! The rig drives along +z either at one constant speed ([`SpeedProfile::Constant`]) or with a
+//! [`VariedDrive`] ([`SpeedProfile::Varied`]): speeds changing from frame to frame, stops, and
+//! a gently wandering heading. Either way its pose is a closed-form function of time
+//! ([`CameraPath::pose`]) that rendering and every piece of ground truth evaluate alike.
 
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
-use rand::Rng;
 use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::SynthConfig;
 use super::raycast::centre_visible;
 use super::texture::{Material, Pattern, Rgb};
+use super::{SpeedProfile, SynthConfig};
 use crate::data::kitti::pose::euler_to_matrix;
 
 /// Height of the cameras above the road, metres (KITTI: 1.65).
@@ -125,11 +130,12 @@ pub struct MovingObject {
 /// The stereo rig's path: forward motion with a lateral sway and small rotations.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CameraPath {
-    /// Forward speed, metres per frame.
+    /// Forward speed, metres per frame (the constant-speed path; unused with a `drive`).
     pub speed: f64,
     /// Lateral offset at the sway's zero, metres.
     pub x0: f64,
-    /// `[amplitude, angular frequency (rad/frame), phase]` of the lateral sway (metres).
+    /// `[amplitude, angular frequency (rad/frame), phase]` of the lateral sway (metres;
+    /// constant-speed path only — a `drive` has its own wander).
     pub sway: [f64; 3],
     /// Extra yaw oscillation (radians), added to the heading along the path.
     pub yaw: [f64; 3],
@@ -139,32 +145,220 @@ pub struct CameraPath {
     pub roll: [f64; 3],
     /// Vertical bounce (metres).
     pub bounce: [f64; 3],
+    /// `None`: constant speed `speed` ([`SpeedProfile::Constant`]). `Some`: the varied drive
+    /// of [`SpeedProfile::Varied`], which replaces `speed` and `sway`; the oscillations `yaw`,
+    /// `pitch`, `roll`, `bounce` then advance with the distance travelled, by one unit of
+    /// their phase per [`VARIED_OSCILLATION_METRES`] metres, instead of per frame.
+    pub drive: Option<VariedDrive>,
 }
 
 fn osc(p: [f64; 3], t: f64) -> f64 {
     p[0] * (p[1] * t + p[2]).sin()
 }
 
+fn rig_rotation(yaw: f64, pitch: f64, roll: f64) -> UnitQuaternion<f64> {
+    let ry = euler_to_matrix(0.0, yaw, 0.0);
+    let rx = euler_to_matrix(pitch, 0.0, 0.0);
+    let rz = euler_to_matrix(0.0, 0.0, roll);
+    let r: Matrix3<f64> = ry * rx * rz;
+    UnitQuaternion::from_matrix(&r)
+}
+
 impl CameraPath {
-    /// Left-camera-to-world transform at time `t`: position
-    /// `(x0 + sway(t), bounce(t), speed·t)`, rotation `Ry(heading + yaw(t))·Rx(pitch(t))·Rz(roll(t))`
-    /// with `heading = atan(sway'(t)/speed)`.
+    /// Left-camera-to-world transform at time `t` (frames).
+    ///
+    /// Constant speed (`drive = None`): position `(x0 + sway(t), bounce(t), speed·t)`,
+    /// rotation `Ry(heading + yaw(t))·Rx(pitch(t))·Rz(roll(t))` with
+    /// `heading = atan(sway'(t)/speed)`.
+    ///
+    /// Varied drive: with `s = drive.distance(t)` (metres along z) and
+    /// `τ = s / VARIED_OSCILLATION_METRES`, position `(x0 + w(s), bounce(τ), s)` with the
+    /// wander `w(s) = a·sin(f·s + φ)`, rotation `Ry(heading + yaw(τ))·Rx(pitch(τ))·Rz(roll(τ))`
+    /// with `heading = atan(w'(s))`, the direction the rig drives in. Where the rig stands
+    /// still (`s` unchanged) its pose is unchanged, bit for bit.
     pub fn pose(&self, t: f64) -> Isometry3<f64> {
+        if let Some(d) = &self.drive {
+            let s = d.distance(t);
+            let [a, f, phase] = d.wander;
+            let x = self.x0 + a * (f * s + phase).sin();
+            let heading = (a * f * (f * s + phase).cos()).atan();
+            let tau = s / VARIED_OSCILLATION_METRES;
+            let yaw = heading + osc(self.yaw, tau);
+            let rot = rig_rotation(yaw, osc(self.pitch, tau), osc(self.roll, tau));
+            return Isometry3::from_parts(Translation3::new(x, osc(self.bounce, tau), s), rot);
+        }
         let x = self.x0 + osc(self.sway, t);
         let dx = self.sway[0] * self.sway[1] * (self.sway[1] * t + self.sway[2]).cos();
         let heading = dx.atan2(self.speed);
         let yaw = heading + osc(self.yaw, t);
-        let (pitch, roll) = (osc(self.pitch, t), osc(self.roll, t));
-        let ry = euler_to_matrix(0.0, yaw, 0.0);
-        let rx = euler_to_matrix(pitch, 0.0, 0.0);
-        let rz = euler_to_matrix(0.0, 0.0, roll);
-        let r: Matrix3<f64> = ry * rx * rz;
-        let rot = UnitQuaternion::from_matrix(&r);
+        let rot = rig_rotation(yaw, osc(self.pitch, t), osc(self.roll, t));
         Isometry3::from_parts(
             Translation3::new(x, osc(self.bounce, t), self.speed * t),
             rot,
         )
     }
+
+    /// The fastest forward speed of the path, metres per frame (`speed` at constant speed).
+    pub fn max_speed(&self) -> f64 {
+        self.drive
+            .as_ref()
+            .map_or(self.speed, VariedDrive::max_speed)
+    }
+}
+
+/// Top forward speed of a [`VariedDrive`], metres per frame: with the heading wander and the
+/// bounce, a camera moves at most `1.98·1.005 < 2` m between two frames.
+pub const VARIED_MAX_SPEED: f64 = 1.98;
+/// Slowest cruising speed of a [`VariedDrive`] (other than its stops), metres per frame.
+pub const VARIED_MIN_CRUISE: f64 = 0.1;
+/// Largest acceleration and braking of a [`VariedDrive`], metres per frame².
+pub const VARIED_MAX_ACCEL: f64 = 0.15;
+/// Probability that a [`VariedDrive`] has a stop.
+pub const VARIED_STOP_PROBABILITY: f64 = 0.35;
+/// Largest heading amplitude of a [`VariedDrive`]'s wander, radians (5.5°).
+pub const VARIED_MAX_HEADING: f64 = 5.5 * std::f64::consts::PI / 180.0;
+/// Largest lateral amplitude of a [`VariedDrive`]'s wander, metres (the rig stays in its
+/// lane: `|x| ≤ 0.3 + 0.9` m from the lane's centre).
+pub const VARIED_MAX_LATERAL: f64 = 0.9;
+/// Largest rate of turn of a [`VariedDrive`]'s wander, radians per metre (0.6°/m, so at most
+/// 1.19°/frame at the top speed, plus the small yaw oscillation).
+pub const VARIED_MAX_TURN_PER_METRE: f64 = 0.6 * std::f64::consts::PI / 180.0;
+/// Metres of a [`VariedDrive`] per unit of the oscillations' phase (one constant-speed frame):
+/// at the top speed the rig shakes as fast per frame as a constant-speed rig does.
+pub const VARIED_OSCILLATION_METRES: f64 = 2.0;
+/// Fewest frames a [`VariedDrive`] is planned for (a pair's scene of 2 frames still gets a
+/// whole drive, of which it shows the first frame pair — or `k` of them, frame-skipped).
+pub const VARIED_MIN_KNOTS: usize = 24;
+
+/// The forward motion and heading wander of a [`SpeedProfile::Varied`] rig: speeds at integer
+/// frames (knots), linear in between (constant acceleration within each frame), so the
+/// distance is a piecewise quadratic, closed-form function of time.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VariedDrive {
+    /// Forward speed (along world z) at frame `n = 0, 1, …`, metres per frame, in
+    /// `[0, VARIED_MAX_SPEED]`; consecutive knots differ by at most `VARIED_MAX_ACCEL`.
+    /// After the last knot the speed stays at its value.
+    pub speeds: Vec<f64>,
+    /// Distance along z at frame `n`, metres: `distances[0] = 0`,
+    /// `distances[n+1] = distances[n] + (speeds[n] + speeds[n+1]) / 2`.
+    pub distances: Vec<f64>,
+    /// The lateral wander `[a (metres), f (radians per metre), φ]`: offset `a·sin(f·s + φ)` at
+    /// distance `s`, heading `atan(a·f·cos(f·s + φ))`.
+    pub wander: [f64; 3],
+}
+
+impl VariedDrive {
+    /// Distance travelled along z by time `t` (frames), metres: `∫₀ᵗ v`, with `v` linear
+    /// between the knots (before 0 and after the last knot: the end speeds). At a frame `n`
+    /// it is `distances[n]` exactly.
+    pub fn distance(&self, t: f64) -> f64 {
+        let last = self.speeds.len() - 1;
+        if t <= 0.0 {
+            return self.speeds[0] * t;
+        }
+        if t >= last as f64 {
+            return self.distances[last] + self.speeds[last] * (t - last as f64);
+        }
+        let n = (t.floor() as usize).min(last - 1);
+        let u = t - n as f64;
+        let (v0, v1) = (self.speeds[n], self.speeds[n + 1]);
+        if u == 0.0 {
+            return self.distances[n];
+        }
+        self.distances[n] + v0 * u + 0.5 * (v1 - v0) * u * u
+    }
+
+    /// Forward speed at time `t` (frames), metres per frame (linear between the knots).
+    pub fn speed(&self, t: f64) -> f64 {
+        let last = self.speeds.len() - 1;
+        if t <= 0.0 {
+            return self.speeds[0];
+        }
+        if t >= last as f64 {
+            return self.speeds[last];
+        }
+        let n = (t.floor() as usize).min(last - 1);
+        let u = t - n as f64;
+        self.speeds[n] + (self.speeds[n + 1] - self.speeds[n]) * u
+    }
+
+    /// The fastest knot speed, metres per frame.
+    pub fn max_speed(&self) -> f64 {
+        self.speeds.iter().copied().fold(0.0, f64::max)
+    }
+
+    /// A random drive of `knots` frames (at least 2) drawn from `rng`:
+    ///
+    /// - the wanted speed is piecewise constant: segments of 3–10 frames, each at a speed
+    ///   drawn uniformly from `[VARIED_MIN_CRUISE, VARIED_MAX_SPEED]`;
+    /// - with probability [`VARIED_STOP_PROBABILITY`] a stop: the wanted speed is 0 at
+    ///   `d + 1` consecutive knots (`d` in 3..=8 frame pairs standing still), starting at frame
+    ///   0 with probability 1/3 (the rig sets off from rest), otherwise anywhere after it;
+    /// - the speeds are the wanted ones limited by an acceleration `a⁺` (drawn from
+    ///   0.04–0.15 m/frame²; a forward pass `v[n] ≤ v[n−1] + a⁺`) and a braking `a⁻`
+    ///   (0.05–0.15 m/frame²; a backward pass `v[n] ≤ v[n+1] + a⁻`, so the rig brakes in time
+    ///   for a stop or a slower segment): cruising, accelerating and braking segments with
+    ///   continuous speed;
+    /// - the heading amplitude `A` is drawn from 0.5°–5.5°, the wander's frequency `f` from
+    ///   `[tan A / VARIED_MAX_LATERAL, min(VARIED_MAX_TURN_PER_METRE / tan A, 0.15)]` rad/m
+    ///   (wavelengths ≥ 42 m), `a = tan A / f`, and a uniform phase.
+    pub fn random(rng: &mut ChaCha8Rng, knots: usize) -> VariedDrive {
+        let n = knots.max(2);
+        let a_up = rng.gen_range(0.04..=VARIED_MAX_ACCEL);
+        let a_down = rng.gen_range(0.05..=VARIED_MAX_ACCEL);
+        let mut want = vec![0.0; n];
+        let mut i = 0;
+        while i < n {
+            let len = rng.gen_range(3..=10usize);
+            let target = rng.gen_range(VARIED_MIN_CRUISE..=VARIED_MAX_SPEED);
+            for w in want.iter_mut().skip(i).take(len) {
+                *w = target;
+            }
+            i += len;
+        }
+        if rng.gen_bool(VARIED_STOP_PROBABILITY) {
+            let d = rng.gen_range(3..=8usize).min(n - 1);
+            let start = if rng.gen_bool(1.0 / 3.0) {
+                0
+            } else {
+                rng.gen_range(1..=(n - 1 - d).max(1))
+            };
+            for w in want.iter_mut().skip(start).take(d + 1) {
+                *w = 0.0;
+            }
+        }
+        let mut speeds = want;
+        for i in 1..n {
+            speeds[i] = speeds[i].min(speeds[i - 1] + a_up);
+        }
+        for i in (0..n - 1).rev() {
+            speeds[i] = speeds[i].min(speeds[i + 1] + a_down);
+        }
+        let mut distances = vec![0.0; n];
+        for i in 1..n {
+            distances[i] = distances[i - 1] + 0.5 * (speeds[i - 1] + speeds[i]);
+        }
+        let heading = rng.gen_range(0.5f64..=5.5).to_radians();
+        let tan = heading.tan();
+        let f_lo = tan / VARIED_MAX_LATERAL;
+        let f_hi = (VARIED_MAX_TURN_PER_METRE / tan).min(0.15).max(f_lo);
+        let f = rng.gen_range(f_lo..=f_hi);
+        let wander = [tan / f, f, rng.gen_range(0.0..std::f64::consts::TAU)];
+        VariedDrive {
+            speeds,
+            distances,
+            wander,
+        }
+    }
+}
+
+/// The random stream of a scene's [`VariedDrive`]: the scene stream's seed, stream number with
+/// bit 63 set, and position — so drawing the drive leaves `rng` untouched.
+fn drive_rng(rng: &ChaCha8Rng) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::from_seed(rng.get_seed());
+    r.set_stream(rng.get_stream() ^ (1 << 63));
+    r.set_word_pos(rng.get_word_pos());
+    r
 }
 
 /// A complete scene.
@@ -393,7 +587,18 @@ impl Scene {
         let g = CAMERA_HEIGHT;
         let lw = LANE_WIDTH;
         let speed = rng.gen_range(cfg.camera_speed.0..=cfg.camera_speed.1);
-        let travel = speed * (frames.max(2) - 1) as f64;
+        let drive = match cfg.speed_profile {
+            SpeedProfile::Constant => None,
+            SpeedProfile::Varied => Some(VariedDrive::random(
+                &mut drive_rng(rng),
+                frames.max(VARIED_MIN_KNOTS),
+            )),
+        };
+        // The street reaches 110 m beyond where the rig is at the last frame.
+        let travel = match &drive {
+            None => speed * (frames.max(2) - 1) as f64,
+            Some(d) => d.distance((frames.max(2) - 1) as f64),
+        };
         let (z_min, z_max) = (-15.0, travel + 110.0);
         let camera = CameraPath {
             speed,
@@ -423,7 +628,10 @@ impl Scene {
                 rng.gen_range(0.5..1.2),
                 rng.gen_range(0.0..std::f64::consts::TAU),
             ],
+            drive,
         };
+        // Cars driving ahead are at least as fast as the rig ever is (never caught up with).
+        let ahead_speed = camera.max_speed();
 
         // Moving cars: kinds, and a side street for each crossing or turning car.
         let n_moving = rng.gen_range(cfg.min_moving..=cfg.max_moving.max(cfg.min_moving));
@@ -649,7 +857,7 @@ impl Scene {
                 let traj = match kind {
                     MotionKind::Ahead => {
                         let z = rng.gen_range(7.0..22.0);
-                        let v = speed * rng.gen_range(1.0..1.35) * vs;
+                        let v = ahead_speed * rng.gen_range(1.0..1.35) * vs;
                         Trajectory::Linear {
                             start: Vector3::new(rng.gen_range(-0.3..0.3), g, z),
                             velocity: Vector3::new(0.0, 0.0, v),
