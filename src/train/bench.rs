@@ -1,20 +1,59 @@
-//! `phase3_step`, the training-step workload of `resflow bench` (the reference's
-//! `bench.py` name): PoseNet + ResFlowNet forward for both directions, rigid and total warps
-//! at 4 scales, the Λ3 losses, backward, and an Adam step — on random images with a smooth
-//! synthetic depth and KITTI-like intrinsics, exactly as the PyTorch reference builds them.
+//! The training-step workloads of `resflow bench`:
+//!
+//! - `phase3_step` (the reference's `bench.py` name): PoseNet + ResFlowNet forward for both
+//!   directions, rigid and total warps at 4 scales, the Λ3 losses, backward, and an Adam
+//!   step — on random images with a smooth synthetic depth and KITTI-like intrinsics, exactly
+//!   as the PyTorch reference builds them (no stereo network);
+//! - `phase1_step`, `phase2_step`: one optimiser step of phase 1 / phase 2 as
+//!   [`super::phases::run_phase`] runs it, stereo depths included — through a warm depth
+//!   cache ([`super::depth_cache`], every frame a hit), and `phase1_step_nocache` /
+//!   `phase2_step_nocache` with the stereo network run on each frame. [`WORKLOADS_HELP`] (the
+//!   text of `resflow bench --help`) says what each row times.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::TrainConfig;
-use super::phases::photometric;
+use super::phases::{batch_depths, phase_objective, photometric, set_trainable};
+use crate::data::loader::{Batch, Dataset, Loader, LoaderConfig, Source};
+use crate::data::synth::SynthConfig;
 use crate::losses::{
     DepthAwareSmoothness, FramePair, LossConfig, multi_scale_loss, resflownet_input,
 };
 use crate::models::bench::{BenchOptions, BenchRow, peak_rss_mb, reset_peak_rss, time_ms};
+use crate::models::system::{ResidualFlowSystem, SystemConfig};
 use crate::models::{PoseNet, ResFlowNet};
-use crate::nn::{Adam, AdamConfig, Join, Optimizer};
+use crate::nn::{Adam, AdamConfig, Join, Module, Optimizer};
 use crate::tensor::Tensor;
+
+/// What every workload of `resflow bench` times (its `--help`).
+pub const WORKLOADS_HELP: &str = "\
+Workloads (batch 4, f32, at 416x128 and 208x64 width x height; --quick: 208x64 only). Each row
+is the median and minimum of --iters timed runs after one untimed run, and the peak resident
+memory while the workload ran. Networks: PoseNet full (1.59 M parameters), ResFlowNet full
+(58.5 M, 12 input channels), StereoNet = PSMNet small() (maxdisp 48), all freshly initialised.
+
+  posenet_fwd          PoseNet forward on (4, 6, H, W), eval mode, no gradient
+  posenet_fwd_bwd      zero grads, PoseNet forward (train mode), sum(pose^2), backward
+  resflownet_fwd       ResFlowNet forward on a random (4, 12, H, W) input, eval, no gradient
+  resflownet_fwd_bwd   zero grads, train-mode forward, sum over scales of mean(F_s^2), backward
+  stereo_fwd           PSMNet small() forward on a (4, 3, H, W) left/right pair, eval, no grad
+  phase3_step          the reference's training step (no stereo network): PoseNet on
+                       (4, 6, H, W), rigid stage, ResFlowNet on (8, 12, H, W) (both directions),
+                       the phase-3 losses (L_rig, L_tot with M^tot, L_das) at 4 scales,
+                       backward, Adam; random images, a smooth synthetic depth
+  phase1_step          one phase-1 optimiser step as training runs it (paper configuration, 4
+                       scales): the depths D_t, D_t+1 of the batch's 8 frames from the frozen
+                       PSMNet small() through a warm depth cache (every frame a hit), PoseNet
+                       forward (train mode), L_rig, backward, the non-finite gradient check,
+                       Adam on PoseNet; 4 generated stereo pairs (the loader is not timed)
+  phase1_step_nocache  phase1_step with stereo_cache_mb = 0: PSMNet small() run on each of the
+                       8 frames (batch 1 each, as training computes a frame the cache lacks)
+  phase2_step          one phase-2 step as training runs it: depths through the warm cache,
+                       PoseNet frozen (eval, no gradient), rigid stage, ResFlowNet forward
+                       (train) on (8, 12, H, W), L_tot masked by M^rig and L_das at 4 scales,
+                       backward, the non-finite check, Adam on ResFlowNet
+  phase2_step_nocache  phase2_step with the stereo network run on each of the 8 frames";
 
 /// KITTI-like pinhole for a `W × H` image (fx ≈ 0.58 W, fy ≈ 1.92 H, centred), `(B,3,3)` —
 /// the reference's `make_intrinsics`.
@@ -107,6 +146,126 @@ pub fn phase3_step_rows(opts: &BenchOptions) -> Vec<BenchRow> {
             iters: opts.iters,
             peak_rss_mb: peak_rss_mb().unwrap_or(0.0),
         });
+    }
+    rows
+}
+
+/// The first batch of generated stereo pairs at `w × h` (no augmentation), as a training
+/// loader gives it.
+fn generated_batch(batch: usize, w: usize, h: usize, seed: u64) -> Batch {
+    let config = SynthConfig {
+        width: w,
+        height: h,
+        pairs: batch,
+        seed,
+        ..SynthConfig::default()
+    };
+    let ds = Dataset::open(&[Source::Synthetic {
+        config,
+        pairs: batch,
+        cache: false,
+    }])
+    .expect("the generator's default scene at a bench resolution");
+    let loader = Loader::new(
+        ds,
+        LoaderConfig {
+            width: w,
+            height: h,
+            batch_size: batch,
+            seed,
+            shuffle: false,
+            flip_prob: 0.0,
+            reverse_prob: 0.0,
+            ..LoaderConfig::default()
+        },
+    )
+    .expect("a loader of the generated pairs");
+    loader.batch(0, 0).expect("one batch of generated pairs")
+}
+
+/// Whether some gradient of `module` is not finite (the guard of every training step).
+fn any_non_finite_grad(module: &mut dyn Module<f32>) -> bool {
+    let mut bad = false;
+    module.visit_params(&mut |_, p| {
+        if !bad && let Some(g) = p.grad() {
+            bad = g.data().iter().any(|v| !v.is_finite());
+        }
+    });
+    bad
+}
+
+/// Times `phase1_step`, `phase1_step_nocache`, `phase2_step` and `phase2_step_nocache` (those
+/// of them `opts.only` selects) at every resolution of `opts`: one optimiser step of the phase
+/// as [`super::phases::run_phase`] runs it (see [`WORKLOADS_HELP`]), networks from
+/// `opts.nets`, the paper's configuration at the bench resolution and batch.
+pub fn phase_step_rows(opts: &BenchOptions) -> Vec<BenchRow> {
+    let wanted = |n: &str| opts.only.as_ref().is_none_or(|o| o.iter().any(|x| x == n));
+    let mut rows = Vec::new();
+    for &(w, h) in &opts.resolutions {
+        let names: Vec<(u8, bool, String)> = [1u8, 2]
+            .into_iter()
+            .flat_map(|p| {
+                [true, false].map(|c| {
+                    let suffix = if c { "" } else { "_nocache" };
+                    (p, c, format!("phase{p}_step{suffix}"))
+                })
+            })
+            .filter(|(_, _, n)| wanted(n))
+            .collect();
+        if names.is_empty() {
+            continue;
+        }
+        reset_peak_rss();
+        let mut cfg = TrainConfig::paper();
+        cfg.width = w;
+        cfg.height = h;
+        cfg.batch_size = opts.batch;
+        let b = generated_batch(opts.batch, w, h, opts.seed);
+        let sc = SystemConfig {
+            posenet: opts.nets.posenet.clone(),
+            resflownet: opts.nets.resflownet.clone(),
+            stereo: opts.nets.stereo.clone(),
+        };
+        let mut sys = ResidualFlowSystem::new(&sc, opts.seed);
+        for (phase, cached, name) in names {
+            let mut c = cfg.clone();
+            if !cached {
+                c.stereo_cache_mb = 0;
+            }
+            set_trainable(&mut sys, phase);
+            let mut adam = Adam::<f32>::new(AdamConfig {
+                beta1: c.beta1,
+                beta2: c.beta2,
+                ..AdamConfig::new(c.phase(phase).lr)
+            });
+            if cached {
+                // warm: every frame of the batch in the cache before the first timed run
+                batch_depths(&mut sys, &b, &b.to_tensors(), &c);
+            }
+            let t = time_ms(opts.warmup, opts.iters, || {
+                let t = b.to_tensors();
+                let (z0, z1) = batch_depths(&mut sys, &b, &t, &c);
+                let (loss, _) = phase_objective(&mut sys, phase, &t, (&z0, &z1), &c);
+                assert!(loss.item().is_finite(), "{name}: the loss is not finite");
+                adam.zero_grad(&mut sys);
+                loss.backward();
+                assert!(
+                    !any_non_finite_grad(&mut sys),
+                    "{name}: a gradient is not finite"
+                );
+                adam.step(&mut sys);
+            });
+            rows.push(BenchRow {
+                name,
+                resolution: format!("{w}x{h}"),
+                median_ms: t.0,
+                min_ms: t.1,
+                iters: opts.iters,
+                peak_rss_mb: peak_rss_mb().unwrap_or(0.0),
+            });
+            super::depth_cache::with_thread_cache(|c| c.clear());
+            reset_peak_rss();
+        }
     }
     rows
 }
