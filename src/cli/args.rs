@@ -31,6 +31,7 @@ pub enum Command {
     /// Run a trained system on a pair of stereo frames (t, t+1), or on every pair of a folder.
     Infer(InferArgs),
     /// Time the standard workloads (same names as the PyTorch reference's bench.py).
+    #[command(after_help = crate::train::bench::WORKLOADS_HELP)]
     Bench(BenchArgs),
     /// The main job: synthetic data → stereo → phases 1–3 → evaluation → a report folder.
     Demo(DemoArgs),
@@ -106,6 +107,32 @@ pub struct SynthArgs {
     /// Factor on every moving car's speed (in (0, 4]; 1 = the generator's speeds).
     #[arg(long, default_value_t = 1.0)]
     pub mover_speed_scale: f64,
+    /// How the camera rig drives: `constant` (one speed per scene, 0.6–1.3 m/frame; the
+    /// original data, byte for byte) or `varied` (the speed changes within a sequence:
+    /// cruising at 0.1–1.98 m/frame, accelerating and braking at up to 0.15 m/frame², a stop
+    /// of 3–8 frames in about a third of the sequences, and a gently wandering heading of up
+    /// to ±5.5°, the rig staying in its lane; every ground truth follows the drive).
+    #[arg(long, value_enum, default_value_t = SpeedProfileArg::Constant)]
+    pub speed_profile: SpeedProfileArg,
+}
+
+/// `--speed-profile` of `resflow synth` (the generator's `SpeedProfile`).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SpeedProfileArg {
+    /// One forward speed per scene (the original generator).
+    Constant,
+    /// Speeds changing within a sequence: cruising, accelerating, braking, stops, and gentle
+    /// heading changes.
+    Varied,
+}
+
+impl From<SpeedProfileArg> for crate::data::synth::SpeedProfile {
+    fn from(a: SpeedProfileArg) -> Self {
+        match a {
+            SpeedProfileArg::Constant => crate::data::synth::SpeedProfile::Constant,
+            SpeedProfileArg::Varied => crate::data::synth::SpeedProfile::Varied,
+        }
+    }
 }
 
 /// Where training data comes from.
@@ -226,7 +253,12 @@ pub struct EvalOdomArgs {
     /// (--matches), RANSAC over 3-point rigid fits scored by reprojection error, Gauss–Newton
     /// refinement. `refined`: PoseNet + ResFlowNet first, then the pose re-estimated as in
     /// stereo-pnp from the static pixels only (those where the residual flow is at most
-    /// --static-residual-px), falling back to PoseNet's pose when that fit fails.
+    /// --static-residual-px), falling back to PoseNet's pose when that fit fails. `direct`:
+    /// PoseNet's pose refined by direct photometric alignment of I_{t+1} to I_t through the
+    /// rigid warp of the depth at t (the run's stereo network, or --gt-depth): robust
+    /// Gauss–Newton, coarse to fine (`geometry::direct_align`; --refine-iterations per level).
+    /// `posenet` always reports PoseNet's raw output, even for a run trained with
+    /// `pose_refine_iterations > 0`; `direct` is what such a run's system uses.
     #[arg(long, value_enum, default_value_t = OdomMethod::Posenet)]
     pub method: OdomMethod,
     /// Pixel matches t → t+1 of stereo-pnp / refined. `lk`: pyramidal Lucas–Kanade tracks of
@@ -237,7 +269,7 @@ pub struct EvalOdomArgs {
     #[arg(long, value_enum, default_value_t = OdomMatches::Lk)]
     pub matches: OdomMatches,
     /// Use ground-truth depth (`sequences/SS/disp_occ_0/`, written by `resflow synth`) instead
-    /// of the stereo network for stereo-pnp / refined.
+    /// of the stereo network for stereo-pnp / refined / direct.
     #[arg(long)]
     pub gt_depth: bool,
     /// RANSAC inlier threshold of stereo-pnp / refined: reprojection error in pixels at the
@@ -248,6 +280,14 @@ pub struct EvalOdomArgs {
     /// many pixels.
     #[arg(long, default_value_t = 1.0)]
     pub static_residual_px: f64,
+    /// `direct`: Gauss–Newton iterations per pyramid level (default: the run's
+    /// `pose_refine_iterations`, or 5 when the run has none).
+    #[arg(long)]
+    pub refine_iterations: Option<usize>,
+    /// `direct`: leave out pixels deeper than this many metres (default: the run's
+    /// `pose_refine_max_depth`; 0 = no limit).
+    #[arg(long)]
+    pub refine_max_depth: Option<f64>,
 }
 
 /// `eval odom --method`.
@@ -260,6 +300,8 @@ pub enum OdomMethod {
     StereoPnp,
     /// PoseNet's pose re-estimated from the static pixels.
     Refined,
+    /// PoseNet's pose refined by direct photometric alignment with the depth at t.
+    Direct,
 }
 
 /// `eval odom --matches`.

@@ -1171,6 +1171,7 @@ impl fmt::Display for OdomEval {
                 "{} (matches {}, depth {}{})",
                 match p.method {
                     OdomMethod::Refined => "PoseNet refined by stereo PnP on static pixels",
+                    OdomMethod::Direct => "PoseNet refined by direct photometric alignment",
                     _ => "stereo PnP",
                 },
                 match p.matches {
@@ -1285,6 +1286,7 @@ pub fn eval_odom(a: &EvalOdomArgs) -> Result<OdomEval, CliError> {
                 OdomMethod::Posenet => "posenet",
                 OdomMethod::StereoPnp => "stereo-pnp without --gt-depth or with --matches flow",
                 OdomMethod::Refined => "refined",
+                OdomMethod::Direct => "direct",
             }
         )));
     }
@@ -1327,7 +1329,12 @@ pub fn eval_odom(a: &EvalOdomArgs) -> Result<OdomEval, CliError> {
             let size = (cfg.width, cfg.height);
             let nets = odom_pnp::Networks { cfg, sys };
             let (rel, summary) = odom_pnp::pnp_sequence_motion(a, &seq, Some(nets), size)?;
-            (rel, [size.0, size.1], Some(summary))
+            // `direct` fits no PnP: no PnP summary to print
+            (
+                rel,
+                [size.0, size.1],
+                (a.method != OdomMethod::Direct).then_some(summary),
+            )
         }
         (_, None) => {
             let img = ImageF32::load_png(seq.left_path(0)).map_err(data_err)?;

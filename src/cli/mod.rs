@@ -83,6 +83,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                 seed: a.seed,
                 car_texture: !a.flat_cars,
                 mover_speed_scale: a.mover_speed_scale,
+                speed_profile: a.speed_profile.into(),
                 ..Default::default()
             };
             let s = crate::data::synth::generate(&cfg, &a.out, true)
@@ -264,12 +265,16 @@ fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
 /// names, batch 4, 416×128 and 208×64; a table and optionally JSON.
 fn bench(a: &BenchArgs) -> Result<(), CliError> {
     use crate::models::bench::{BenchOptions, run_benchmarks};
-    const NAMES: [&str; 6] = [
+    const NAMES: [&str; 10] = [
         "posenet_fwd",
         "posenet_fwd_bwd",
         "resflownet_fwd",
         "resflownet_fwd_bwd",
         "stereo_fwd",
+        "phase1_step",
+        "phase1_step_nocache",
+        "phase2_step",
+        "phase2_step_nocache",
         "phase3_step",
     ];
     let only: Option<Vec<String>> = a
@@ -298,6 +303,7 @@ fn bench(a: &BenchArgs) -> Result<(), CliError> {
         opts.resolutions = vec![(208, 64)];
     }
     let mut rows = run_benchmarks(&opts);
+    rows.extend(crate::train::bench::phase_step_rows(&opts));
     if only
         .as_ref()
         .is_none_or(|o| o.iter().any(|x| x == "phase3_step"))

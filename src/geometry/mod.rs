@@ -9,12 +9,15 @@
 //! - [`warp`](mod@warp): backward warping (the engine's fused bilinear `flow_warp`).
 //! - [`mask`]: the forward–backward validity mask of Eq. 4.
 //! - [`pyramid`](mod@pyramid): area-averaged image/depth pyramids and per-level intrinsics.
+//! - [`direct_align`](mod@direct_align): the camera motion by direct photometric alignment
+//!   (robust Gauss–Newton on the rigid warp), a refinement of PoseNet's.
 //!
 //! Conventions are SPEC §0: NCHW, integer pixel coordinates at pixel centres, x right, y down,
 //! z forward; flows `(N,2,H,W)` with channel 0 = dx, in pixels of their resolution.
 
 pub mod camera;
 pub mod cost_volume;
+pub mod direct_align;
 pub mod mask;
 pub mod pose;
 pub mod projection;
@@ -26,6 +29,7 @@ pub use camera::{
     disparity_to_depth, intrinsics_from_k, k_tensor, scale_intrinsics, scale_k,
 };
 pub use cost_volume::{CostVolumeConfig, local_cost_volume};
+pub use direct_align::{DirectAlignConfig, DirectAlignment, direct_align};
 pub use mask::{ForwardBackward, MaskConfig, forward_backward_check, validity_mask};
 pub use pose::{
     RigidTransform, euler_to_rotation, isometry_to_pose_vec, matrix4_to_isometry,

@@ -8,7 +8,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use super::{PoseNet, PoseNetConfig, PsmNet, PsmNetConfig, ResFlowNet, ResFlowNetConfig};
-use crate::geometry::{DEFAULT_MAX_DEPTH, depth_to_disparity, disparity_to_depth};
+use crate::geometry::{
+    DEFAULT_MAX_DEPTH, DirectAlignConfig, depth_to_disparity, direct_align, disparity_to_depth,
+};
 use crate::losses::{FramePair, LossConfig, Photometric, resflownet_input};
 use crate::nn::{Module, Visitor, child};
 use crate::tensor::{Tensor, no_grad};
@@ -65,6 +67,10 @@ pub struct ResidualFlowSystem {
     /// trained only up to phase 1, whose ResFlowNet is still untrained: the system's flow is
     /// then the rigid flow (F^res = 0). Not a parameter; set by whoever loads the weights.
     pub use_residual: bool,
+    /// Refine PoseNet's camera motion by direct photometric alignment
+    /// ([`direct_align`]) in [`predict`](Self::predict) (`None`: PoseNet's output is the
+    /// motion, the paper). Not a parameter; set from the run's configuration.
+    pub pose_refine: Option<DirectAlignConfig>,
 }
 
 impl Module<f32> for ResidualFlowSystem {
@@ -87,8 +93,12 @@ pub struct Prediction {
     pub depth_t: Tensor<f32>,
     /// Depth `D_{t+1}`, `(N,1,H,W)` metres.
     pub depth_t1: Tensor<f32>,
-    /// Camera motion t → t+1, `(N,6)` `[tx, ty, tz, rx, ry, rz]`.
+    /// Camera motion t → t+1, `(N,6)` `[tx, ty, tz, rx, ry, rz]`: PoseNet's, refined when
+    /// the system has `pose_refine`, or the pose given to `predict_with_pose`.
     pub pose: Tensor<f32>,
+    /// PoseNet's own output before any refinement, `(N,6)` (equal to `pose` without
+    /// refinement; the given pose when one was given).
+    pub pose_network: Tensor<f32>,
     /// `F^rig_{t,t+1}`, `(N,2,H,W)`.
     pub rigid_flow: Tensor<f32>,
     /// `F^res_{t,t+1}`, `(N,2,H,W)`.
@@ -111,6 +121,7 @@ impl ResidualFlowSystem {
             posenet,
             resflownet,
             use_residual: true,
+            pose_refine: None,
         }
     }
 
@@ -198,9 +209,16 @@ impl ResidualFlowSystem {
         no_grad(|| {
             self.posenet.eval();
             self.resflownet.eval();
-            let pose = match pose {
-                Some(p) => p.detach(),
-                None => self.posenet.forward(&Tensor::cat(&[left_t, left_t1], 1)),
+            let (pose, pose_network) = match pose {
+                Some(p) => (p.detach(), p.detach()),
+                None => {
+                    let net = self.posenet.forward(&Tensor::cat(&[left_t, left_t1], 1));
+                    let refined = match &self.pose_refine {
+                        Some(cfg) => direct_align(left_t, left_t1, &depth_t, k, &net, cfg).pose,
+                        None => net.clone(),
+                    };
+                    (refined, net)
+                }
             };
             let pair = FramePair {
                 tgt: left_t,
@@ -227,6 +245,7 @@ impl ResidualFlowSystem {
                 depth_t,
                 depth_t1,
                 pose,
+                pose_network,
                 rigid_flow: stage.fwd_flow,
                 residual_flow: res_f,
                 total_flow,

@@ -134,18 +134,56 @@ pub struct TrainConfig {
     /// `demo` and `cpu-small` presets therefore use ×1. Omitted in a file: 0.01.
     #[serde(default = "default_posenet_output_scale")]
     pub posenet_output_scale: f64,
+    /// Refine PoseNet's camera motion by direct photometric alignment
+    /// (`geometry::direct_align`: robust Gauss–Newton on the rigid warp with the stereo
+    /// depth, coarse to fine over `num_scales` levels) with this many iterations per level;
+    /// 0 = off, the paper (PoseNet's output is the camera motion). When on, the refined pose
+    /// is the one the losses, the rigid flow, validation and inference use; in training it
+    /// enters as `refined + (PoseNet − sg(PoseNet))`, so the value is the refined pose and
+    /// PoseNet still receives the losses' gradient. **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub pose_refine_iterations: usize,
+    /// Pixels deeper than this (metres) are left out of that alignment; 0 = none are.
+    /// **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub pose_refine_max_depth: f64,
+    /// Weight of a self-distillation term `|PoseNet − sg(refined)|₁` (mean over the 6
+    /// components, translation in metres, rotation in radians × 10) added to the objective of the
+    /// phases that train PoseNet (1 and 3); needs `pose_refine_iterations > 0`. No labels: the
+    /// target is the direct alignment of the same images. **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub pose_distill: f64,
+    /// Experiment switch: weight of a *supervised* term `|PoseNet − pose_gt|₁` (needs a source
+    /// with ground-truth motion). Not unsupervised learning — it measures what PoseNet can
+    /// learn in a budget when the signal is perfect, to separate the network from the
+    /// objective. Omitted in a file: 0.
+    #[serde(default)]
+    pub pose_supervision: f64,
     /// ResFlowNet preset: `full` (58.5 M, GeoNet-style ResNet-50), `small` (widths / 4) or `tiny`.
     pub resflownet_preset: String,
     /// Whether every ResFlowNet block has a 1×1 projection shortcut (GeoNet; the reference).
     pub always_project: bool,
     /// StereoNet preset: `full`, `small` or `tiny`.
     pub stereo_preset: String,
+    /// Override of the stereo preset's largest disparity `maxdisp` (a multiple of 16;
+    /// 0 = the preset's: 192 full, 48 small, 16 tiny). A range shorter than the scene's
+    /// disparities compresses the near ones, and a soft-argmin over few levels biases the
+    /// far ones up (depths short). **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub stereo_maxdisp: usize,
     /// Stereo pre-training epochs.
     pub stereo_epochs: usize,
     /// Stereo pre-training step cap (0 = none).
     pub stereo_max_steps: usize,
     /// Stereo learning rate.
     pub stereo_lr: f64,
+    /// Cap of the cache of the frozen stereo network's depths in phases 1–3, megabytes
+    /// (10^6 bytes; 0 = no cache). An entry is one frame's depth, `4·H·W` bytes: 1000 samples ×
+    /// 2 frames at 208×64 ≈ 106 MB (twice that with flips). Cached depths are bit for bit the
+    /// computed ones (`train::depth_cache`). Not used with `use_gt_depth`. Omitted in a file:
+    /// 1024.
+    #[serde(default = "crate::train::depth_cache::default_stereo_cache_mb")]
+    pub stereo_cache_mb: usize,
     /// Synthetic data: number of sequences to generate when no dataset is given.
     pub synth_sequences: usize,
     /// Synthetic data: frames per sequence.
@@ -208,6 +246,19 @@ pub struct TrainConfig {
     /// poses). Omitted in a file: false.
     #[serde(default)]
     pub use_gt_pose: bool,
+    /// Synthetic data: how the generated rig drives, `constant` (one speed per scene, the
+    /// original generator) or `varied` (speeds changing within a drive, with stops and a
+    /// wandering heading: `data::synth::SpeedProfile`). Applies to the in-memory synthetic
+    /// pairs (no `--data`). Omitted in a file: `constant`.
+    #[serde(default)]
+    pub synth_speed_profile: crate::data::synth::SpeedProfile,
+    /// Training pairs are `(t, t+k)` with `k` drawn uniformly from `1..=frame_skip_max` per
+    /// sample and epoch (`data::loader::LoaderConfig::frame_skip_max`; at most 16); the
+    /// ground-truth motion, disparity and (synthetic) flow are those of the span. 1 =
+    /// consecutive frames. The validation loader always uses consecutive frames. Omitted in a
+    /// file: 1.
+    #[serde(default = "crate::data::loader::default_frame_skip_max")]
+    pub frame_skip_max: usize,
     /// Phase 1: PoseNet alone, Λ1 = {0.2, 0, 0}.
     pub phase1: PhaseConfig,
     /// Phase 2: ResFlowNet with PoseNet frozen, Λ2 = {0, 1.0, 0.2}, L_tot masked by M^rig.
@@ -237,12 +288,18 @@ impl TrainConfig {
             use_gt_depth: false,
             posenet_preset: "full".into(),
             posenet_output_scale: 0.01,
+            pose_refine_iterations: 0,
+            pose_refine_max_depth: 0.0,
+            pose_distill: 0.0,
+            pose_supervision: 0.0,
             resflownet_preset: "full".into(),
             always_project: true,
             stereo_preset: "full".into(),
+            stereo_maxdisp: 0,
             stereo_epochs: 300,
             stereo_max_steps: 0,
             stereo_lr: 1e-3,
+            stereo_cache_mb: crate::train::depth_cache::DEFAULT_STEREO_CACHE_MB,
             synth_sequences: 20,
             synth_frames: 100,
             val_fraction: 0.1,
@@ -259,6 +316,8 @@ impl TrainConfig {
             resflownet_cost_radius: 0,
             resflownet_cost_level: 1,
             use_gt_pose: false,
+            synth_speed_profile: crate::data::synth::SpeedProfile::Constant,
+            frame_skip_max: 1,
             phase1: PhaseConfig {
                 lambda: LambdaConfig {
                     rig: 0.2,
@@ -314,6 +373,11 @@ impl TrainConfig {
         c.phase1.epochs = 15;
         c.phase2.epochs = 10;
         c.phase3.epochs = 10;
+        // (choice) step caps that fit the hour on 2 cores with the refinement's cost
+        // (README: the measured minutes per stage)
+        c.phase1.max_steps = 600;
+        c.phase2.max_steps = 800;
+        c.phase3.max_steps = 400;
         c.small_scale_residual_flow();
         c
     }
@@ -324,12 +388,22 @@ impl TrainConfig {
     /// extra input channels; and a thousand generated scenes rather than about a hundred, so
     /// the network learns to match rather than memorise.
     fn small_scale_residual_flow(&mut self) {
+        self.small_scale_camera_motion();
         self.resflownet_zero_init = true;
         self.resflownet_coarse_to_fine = true;
         self.resflownet_cost_radius = 3;
         self.resflownet_cost_level = 1;
         self.synth_sequences = 50;
         self.synth_frames = 20;
+    }
+
+    /// The departures that get the camera motion right in a CPU budget (README, "Getting the
+    /// camera motion right"): PoseNet's output refined by direct photometric alignment with
+    /// the stereo depth (5 Gauss–Newton iterations per level), and PoseNet trained towards
+    /// that refinement (self-distillation, weight 1) beside the paper's `L_rig`.
+    fn small_scale_camera_motion(&mut self) {
+        self.pose_refine_iterations = 5;
+        self.pose_distill = 1.0;
     }
 
     /// Minutes on 2 cores: 128×64, small PoseNet, tiny ResFlowNet and StereoNet, few steps
@@ -428,6 +502,21 @@ impl TrainConfig {
         })
     }
 
+    /// The direct photometric refinement of PoseNet's motion, if enabled
+    /// (`pose_refine_iterations > 0`): that many iterations on each of `num_scales` levels.
+    pub fn pose_refinement(&self) -> Option<crate::geometry::DirectAlignConfig> {
+        (self.pose_refine_iterations > 0).then_some(crate::geometry::DirectAlignConfig {
+            levels: self.num_scales,
+            iterations: self.pose_refine_iterations,
+            max_depth: if self.pose_refine_max_depth > 0.0 {
+                self.pose_refine_max_depth
+            } else {
+                f64::INFINITY
+            },
+            ..Default::default()
+        })
+    }
+
     /// Checks ranges; the error names the key.
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
         let bad = |key: &str, message: &str| {
@@ -448,6 +537,33 @@ impl TrainConfig {
         }
         if !(self.posenet_output_scale > 0.0 && self.posenet_output_scale.is_finite()) {
             return bad("posenet_output_scale", "must be positive");
+        }
+        if self.pose_distill < 0.0 || !self.pose_distill.is_finite() {
+            return bad("pose_distill", "must be a finite weight ≥ 0");
+        }
+        if self.pose_distill > 0.0 && self.pose_refine_iterations == 0 {
+            return bad(
+                "pose_distill",
+                "needs pose_refine_iterations > 0 (the distillation target is the refined pose)",
+            );
+        }
+        if !(1..=crate::data::synth::MAX_PAIR_SKIP).contains(&self.frame_skip_max) {
+            return bad(
+                "frame_skip_max",
+                &format!("must be in 1..={}", crate::data::synth::MAX_PAIR_SKIP),
+            );
+        }
+        if self.stereo_maxdisp % 16 != 0 {
+            return bad(
+                "stereo_maxdisp",
+                "must be a multiple of 16 (0 = the preset's)",
+            );
+        }
+        if !(self.pose_refine_max_depth >= 0.0) {
+            return bad("pose_refine_max_depth", "must be ≥ 0 metres (0 = no limit)");
+        }
+        if self.pose_supervision < 0.0 || !self.pose_supervision.is_finite() {
+            return bad("pose_supervision", "must be a finite weight ≥ 0");
         }
         if self.resflownet_cost_radius > 6 {
             return bad("resflownet_cost_radius", "must be at most 6 (169 channels)");
@@ -550,6 +666,8 @@ mod tests {
         assert!(!c.resflownet_zero_init && !c.resflownet_input_norm);
         assert!(!c.resflownet_coarse_to_fine && c.resflownet_cost_radius == 0);
         assert!(!c.use_gt_pose && c.cost_volume().is_none());
+        assert!(c.pose_refinement().is_none() && c.pose_distill == 0.0);
+        assert!(c.pose_supervision == 0.0 && c.stereo_maxdisp == 0);
         // a file written before these keys existed reads as the paper's method
         let mut text = String::new();
         for line in c.to_toml().lines() {
@@ -566,6 +684,11 @@ mod tests {
                 "resflownet_cost_radius",
                 "resflownet_cost_level",
                 "use_gt_pose",
+                "pose_refine_iterations",
+                "pose_refine_max_depth",
+                "stereo_maxdisp",
+                "pose_distill",
+                "pose_supervision",
             ];
             if !new.contains(&key) {
                 text += line;
@@ -575,6 +698,22 @@ mod tests {
         assert!(!text.contains("phase2_mask"));
         let back = TrainConfig::from_toml(&text, "old.toml").unwrap();
         assert_eq!(back, c);
+    }
+
+    #[test]
+    fn distillation_without_refinement_is_refused_naming_the_key() {
+        let mut c = TrainConfig::paper();
+        c.pose_distill = 1.0;
+        let e = TrainConfig::from_toml(&c.to_toml(), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("pose_distill") && e.contains("pose_refine_iterations"),
+            "{e}"
+        );
+        c.pose_refine_iterations = 5;
+        let ok = TrainConfig::from_toml(&c.to_toml(), "x.toml").unwrap();
+        assert_eq!(ok.pose_refinement().map(|r| r.iterations), Some(5));
     }
 
     #[test]

@@ -169,20 +169,38 @@ pub fn smoothness(cfg: &TrainConfig) -> Smoothness {
     }
 }
 
-/// The camera motion of a step: PoseNet on `cat(I_t, I_{t+1})`, or with `use_gt_pose` the
-/// batch's true motion (a constant). `(N,6)`.
+/// The camera motion of a step, `(N,6)`, and PoseNet's own output when PoseNet ran:
+/// - with `use_gt_pose`, the batch's true motion (a constant; no PoseNet output);
+/// - otherwise PoseNet on `cat(I_t, I_{t+1})`; with `pose_refine_iterations > 0` the motion
+///   is then the direct photometric alignment started from it
+///   ([`crate::geometry::direct_align`] on `depth_t`), entering as
+///   `refined + (PoseNet − sg(PoseNet))`: its value is the refined pose and PoseNet still
+///   receives every gradient the losses send to the pose (straight-through).
 pub fn batch_pose(
     sys: &mut ResidualFlowSystem,
     t: &BatchTensors,
+    depth_t: &Tensor<f32>,
     cfg: &TrainConfig,
-) -> Tensor<f32> {
+) -> (Tensor<f32>, Option<Tensor<f32>>) {
     if cfg.use_gt_pose {
-        t.pose
+        let gt = t
+            .pose
             .clone()
-            .expect("use_gt_pose: the loader gave no ground-truth camera motion")
-    } else {
-        sys.posenet
-            .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1))
+            .expect("use_gt_pose: the loader gave no ground-truth camera motion");
+        return (gt, None);
+    }
+    let net = sys
+        .posenet
+        .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1));
+    match cfg.pose_refinement() {
+        Some(rc) => {
+            let refined =
+                crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, &net, &rc).pose;
+            // value exactly `refined`, gradient that of PoseNet's output (straight-through)
+            let through = refined.add(&net.sub(&net.detach()));
+            (through, Some(net))
+        }
+        None => (net.clone(), Some(net)),
     }
 }
 
@@ -203,7 +221,9 @@ pub fn focal_baseline(b: &Batch) -> Vec<f64> {
 }
 
 /// Depths `(D_t, D_{t+1})` for a batch: from the frozen stereo network, or from ground-truth
-/// disparity when the configuration says so.
+/// disparity when the configuration says so. The stereo network runs on each frame alone,
+/// through the calling thread's cache of its depths (`stereo_cache_mb`; exact, keyed on the
+/// images and the weights, [`super::depth_cache`]).
 pub fn batch_depths(
     sys: &mut ResidualFlowSystem,
     b: &Batch,
@@ -224,9 +244,7 @@ pub fn batch_depths(
         )
     } else {
         let fb = focal_baseline(b);
-        let (_, z0) = sys.stereo_depth(&t.left_t, &t.right_t, &fb);
-        let (_, z1) = sys.stereo_depth(&t.left_t1, &t.right_t1, &fb);
-        (z0, z1)
+        super::depth_cache::stereo_depths(sys, t, &fb, cfg.stereo_cache_mb)
     }
 }
 
@@ -256,10 +274,38 @@ pub fn phase_objective(
     depth: (&Tensor<f32>, &Tensor<f32>),
     cfg: &TrainConfig,
 ) -> (Tensor<f32>, Vec<(String, f64)>) {
+    let o = phase_objective_parts(sys, phase, t, depth, cfg);
+    (o.loss, o.terms)
+}
+
+/// What [`phase_objective_parts`] computes on the way to the loss: [`validate`] takes its
+/// flows and camera motion from them instead of running PoseNet and the rigid stage again.
+pub struct PhaseParts {
+    /// The loss, with the graph recorded.
+    pub loss: Tensor<f32>,
+    /// Its named terms per scale.
+    pub terms: Vec<(String, f64)>,
+    /// The camera motion the losses used, `(N,6)` ([`batch_pose`]).
+    pub pose: Tensor<f32>,
+    /// The scale-0 rigid stage, ResFlowNet's input (phases 2 and 3).
+    pub stage: Option<crate::losses::RigidStage<f32>>,
+    /// ResFlowNet's residual flows per scale, `(2N,2,H/2^s,W/2^s)`, forward rows first
+    /// (phases 2 and 3).
+    pub residual: Option<Vec<Tensor<f32>>>,
+}
+
+/// [`phase_objective`] with what it computed on the way ([`PhaseParts`]).
+pub fn phase_objective_parts(
+    sys: &mut ResidualFlowSystem,
+    phase: Phase,
+    t: &BatchTensors,
+    depth: (&Tensor<f32>, &Tensor<f32>),
+    cfg: &TrainConfig,
+) -> PhaseParts {
     let lc = loss_config(cfg, phase);
     let photo = photometric(cfg);
     let smooth = smoothness(cfg);
-    let pose = batch_pose(sys, t, cfg);
+    let (pose, net) = batch_pose(sys, t, depth.0, cfg);
     let pair = FramePair {
         tgt: &t.left_t,
         src: &t.left_t1,
@@ -268,15 +314,59 @@ pub fn phase_objective(
         pose: &pose,
         k: &t.k,
     };
-    let out = if phase == 1 {
-        multi_scale_loss(&pair, None, None, &lc, &photo, &smooth)
+    let (stage, res) = if phase == 1 {
+        (None, None)
     } else {
         let stage = resflownet_input(&pair, &photo, &lc, cfg.detach_input || phase == 2);
         let res = sys.resflownet.forward(&stage.input);
-        multi_scale_loss(&pair, Some(&res), Some(&stage), &lc, &photo, &smooth)
+        (Some(stage), Some(res))
     };
-    let terms = out.values();
-    (out.loss, terms)
+    let out = multi_scale_loss(&pair, res.as_deref(), stage.as_ref(), &lc, &photo, &smooth);
+    let mut terms = out.values();
+    let mut loss = out.loss;
+    let trains_pose = phase == 1 || phase == 3;
+    if let (true, Some(net)) = (trains_pose, &net) {
+        // the two pose terms: self-distillation towards the refined pose (no labels) and the
+        // supervised experiment switch (ground truth)
+        if cfg.pose_distill > 0.0 {
+            let d = net
+                .sub(&pose.detach())
+                .mul(&pose_term_weights(net.shape()[0]))
+                .abs()
+                .mean();
+            terms.push(("pose_distill".into(), d.item() as f64));
+            loss = loss.add(&d.mul_scalar(cfg.pose_distill));
+        }
+        if cfg.pose_supervision > 0.0 {
+            let gt = t
+                .pose
+                .as_ref()
+                .expect("pose_supervision: the loader gave no ground-truth camera motion");
+            let d = net
+                .sub(gt)
+                .mul(&pose_term_weights(net.shape()[0]))
+                .abs()
+                .mean();
+            terms.push(("pose_supervised".into(), d.item() as f64));
+            loss = loss.add(&d.mul_scalar(cfg.pose_supervision));
+        }
+    }
+    PhaseParts {
+        loss,
+        terms,
+        pose,
+        stage,
+        residual: res,
+    }
+}
+
+/// Weights of the pose terms' components `[tx, ty, tz, rx, ry, rz]`: 1 per metre, 10 per
+/// radian (0.1° then weighs as 1.7 cm, so the rotation is not left to drift), `(N,6)`.
+fn pose_term_weights(n: usize) -> Tensor<f32> {
+    let w: Vec<f32> = (0..n)
+        .flat_map(|_| [1.0, 1.0, 1.0, 10.0, 10.0, 10.0])
+        .collect();
+    Tensor::from_vec(w, &[n, 6])
 }
 
 fn first_non_finite_grad(module: &mut dyn Module<f32>) -> Option<(String, f64)> {
@@ -324,7 +414,6 @@ pub fn validate(
     let (mut loss_sum, mut n_batches, mut disp_err, mut disp_n) = (0.0, 0usize, 0.0, 0usize);
     let (mut pose_t_sum, mut pose_r_sum, mut pose_n) = (0.0, 0.0, 0usize);
     let lc = loss_config(cfg, phase.max(1));
-    let photo = photometric(cfg);
     for bi in 0..val.batches_per_epoch() {
         let b = val.batch(0, bi).map_err(|e| RunError::Io(e.to_string()))?;
         let t = b.to_tensors();
@@ -342,31 +431,34 @@ pub fn validate(
             continue;
         }
         let (z0, z1) = batch_depths(sys, &b, &t, cfg);
-        let pred = sys.predict_with_pose(
-            &t.left_t,
-            &t.right_t,
-            &t.left_t1,
-            &t.right_t1,
-            &t.k,
-            &focal_baseline(&b),
-            Some((&z0, &z1)),
-            if cfg.use_gt_pose {
-                t.pose.as_ref()
-            } else {
-                None
-            },
-            &lc,
-            &photo,
-        );
-        let l = no_grad(|| {
+        // One pass: the objective's own camera motion, rigid stage and residual flow give the
+        // flows (as `predict_with_pose` computed them, without running PoseNet, the rigid
+        // stage and ResFlowNet a second time). With pose refinement the motion is the losses'
+        // `refined + (PoseNet − sg(PoseNet))`, whose value is the refined pose.
+        let (l, pose, rigid_flow, total_flow) = no_grad(|| {
             sys.posenet.eval();
             sys.resflownet.eval();
-            phase_objective(sys, phase, &t, (&z0, &z1), cfg).0.item() as f64
+            let o = phase_objective_parts(sys, phase, &t, (&z0, &z1), cfg);
+            let rigid = match &o.stage {
+                Some(s) => s.fwd_flow.clone(),
+                None => crate::geometry::rigid_flow_from_transform(
+                    &z0,
+                    &crate::geometry::RigidTransform::from_pose_vec(&o.pose),
+                    &t.k,
+                    lc.z_min,
+                ),
+            };
+            let total = match (&o.residual, phase >= 2 && sys.use_residual) {
+                (Some(res), true) => rigid.add(&res[0].narrow(0, 0, b.batch_size)),
+                _ if phase >= 2 => rigid.add(&Tensor::zeros(rigid.shape())),
+                _ => rigid.clone(),
+            };
+            (o.loss.item() as f64, o.pose, rigid, total)
         });
         loss_sum += l;
         n_batches += 1;
         if let Some(gt) = &b.pose {
-            let est = crate::geometry::pose_vecs_to_isometries(&pred.pose);
+            let est = crate::geometry::pose_vecs_to_isometries(&pose);
             for (e, g) in est.iter().zip(gt) {
                 let g = crate::geometry::matrix4_to_isometry(g);
                 pose_t_sum += (e.translation.vector - g.translation.vector).norm();
@@ -377,13 +469,9 @@ pub fn validate(
         if let (Some(gt), Some(valid)) = (&b.flow, &b.flow_valid) {
             let n = h * w;
             for i in 0..b.batch_size {
-                let flow = if phase == 1 {
-                    &pred.rigid_flow
-                } else {
-                    &pred.total_flow
-                };
+                let flow = if phase == 1 { &rigid_flow } else { &total_flow };
                 let f = &flow.data()[i * 2 * n..(i + 1) * 2 * n];
-                let r = &pred.rigid_flow.data()[i * 2 * n..(i + 1) * 2 * n];
+                let r = &rigid_flow.data()[i * 2 * n..(i + 1) * 2 * n];
                 let g = &gt[i * 2 * n..(i + 1) * 2 * n];
                 let vm: Vec<bool> = valid[i * n..(i + 1) * n].iter().map(|v| *v > 0.5).collect();
                 let gv = FlowView {

@@ -23,13 +23,15 @@ pub enum DataSource {
     Folder(PathBuf),
 }
 
-/// The synthetic generator settings a configuration implies (its resolution, its seed).
+/// The synthetic generator settings a configuration implies (its resolution, its seed, its
+/// `synth_speed_profile`).
 pub fn synth_config(cfg: &TrainConfig) -> SynthConfig {
     SynthConfig {
         width: cfg.width,
         height: cfg.height,
         pairs: cfg.synth_sequences * cfg.synth_frames.max(2),
         seed: cfg.seed,
+        speed_profile: cfg.synth_speed_profile,
         ..SynthConfig::default()
     }
 }
@@ -54,8 +56,9 @@ fn detect_source(root: &Path) -> Result<Source, RunError> {
 }
 
 /// Training and validation loaders: groups (sequences, drives, pairs) are split by
-/// `val_fraction` so no scene is in both; validation has no augmentation and carries ground
-/// truth when the source has it.
+/// `val_fraction` so no scene is in both; validation has no augmentation, consecutive frames
+/// only (the training loader skips up to `frame_skip_max` frames) and carries ground truth
+/// when the source has it. A `frame_skip_max` outside 1..=16 is an error.
 pub fn loaders(
     cfg: &TrainConfig,
     source: &DataSource,
@@ -88,6 +91,7 @@ pub fn loaders(
     let train_cfg = LoaderConfig {
         flip_prob: if cfg.flip { 0.5 } else { 0.0 },
         reverse_prob: if cfg.time_reversal { 0.5 } else { 0.0 },
+        frame_skip_max: cfg.frame_skip_max,
         ..base.clone()
     };
     let val_cfg = LoaderConfig {
@@ -96,6 +100,7 @@ pub fn loaders(
         flip_prob: 0.0,
         reverse_prob: 0.0,
         with_gt: true,
+        frame_skip_max: 1,
         ..base
     };
     let train = Loader::new(train, train_cfg).map_err(|e| io(&e))?;
@@ -117,11 +122,16 @@ pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
         ))
     })?;
     sc.posenet.output_scale = cfg.posenet_output_scale;
+    if cfg.stereo_maxdisp > 0 {
+        sc.stereo.maxdisp = cfg.stereo_maxdisp;
+    }
     sc.resflownet.zero_init_heads = cfg.resflownet_zero_init;
     sc.resflownet.input_norm = cfg.resflownet_input_norm;
     sc.resflownet.coarse_to_fine = cfg.resflownet_coarse_to_fine;
     sc.resflownet.in_channels = 12 + cfg.cost_volume().map_or(0, |c| c.channels());
-    Ok(ResidualFlowSystem::new(&sc, cfg.seed))
+    let mut sys = ResidualFlowSystem::new(&sc, cfg.seed);
+    sys.pose_refine = cfg.pose_refinement();
+    Ok(sys)
 }
 
 /// Loads phase `phase`'s best checkpoint into `sys` and sets `sys.use_residual` to what

@@ -251,6 +251,8 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         gt_depth: false,
         inlier_px: 1.0,
         static_residual_px: 1.0,
+        refine_iterations: None,
+        refine_max_depth: None,
     })
     .unwrap();
     let written = read_poses(pred.join("00.txt")).unwrap();

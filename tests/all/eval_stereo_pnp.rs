@@ -231,6 +231,8 @@ fn odom_args(data: &Path, out: &Path, method: OdomMethod, matches: OdomMatches) 
         gt_depth: true,
         inlier_px: 1.0,
         static_residual_px: 1.0,
+        refine_iterations: None,
+        refine_max_depth: None,
     }
 }
 

@@ -7,7 +7,8 @@ use resflow::models::system::ResidualFlowSystem;
 use resflow::nn::{Module, load_module};
 use resflow::tensor::Tensor;
 use resflow::train::phases::{
-    RunOptions, latest_checkpoint, phase_objective, run_phase, set_trainable,
+    RunOptions, batch_depths, batch_pose, latest_checkpoint, phase_objective, run_phase,
+    set_trainable,
 };
 use resflow::train::runner::{DataSource, build_system, loaders};
 use resflow::train::{RunError, TrainConfig};
@@ -26,6 +27,9 @@ fn tiny_config() -> TrainConfig {
     c.synth_frames = 3;
     c.val_fraction = 0.2;
     c.num_scales = 3;
+    // PoseNet's own pose (the paper), unless a test turns the refinement on
+    c.pose_refine_iterations = 0;
+    c.pose_distill = 0.0;
     for p in [&mut c.phase1, &mut c.phase2, &mut c.phase3] {
         p.epochs = 100;
         p.max_steps = 0;
@@ -306,4 +310,54 @@ fn phase2_validates_the_total_flow_after_starting_from_phase1() {
     .unwrap();
     assert!(again[0].already_finished, "resume of a finished phase");
     assert_eq!(again[0].steps, 6);
+}
+
+/// With `pose_refine_iterations > 0` the pose the losses see is the direct photometric
+/// alignment started from PoseNet's output (value), while PoseNet still gets the gradient
+/// (straight-through) and, with `pose_distill`, a term pulling it towards that alignment.
+#[test]
+fn the_refined_pose_enters_the_losses_and_posenet_still_trains() {
+    let mut cfg = tiny_config();
+    cfg.pose_refine_iterations = 3;
+    cfg.pose_distill = 1.0;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    set_trainable(&mut sys, 1);
+    let b = train.batch(0, 0).unwrap();
+    let t = b.to_tensors();
+    let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
+    let (pose, net) = batch_pose(&mut sys, &t, &z0, &cfg);
+    let net = net.expect("PoseNet ran");
+    let refined = resflow::geometry::direct_align(
+        &t.left_t,
+        &t.left_t1,
+        &z0,
+        &t.k,
+        &net.detach(),
+        &cfg.pose_refinement().unwrap(),
+    );
+    for (a, r) in pose.data().iter().zip(refined.pose.data()) {
+        assert!((a - r).abs() < 1e-5, "{a} vs refined {r}");
+    }
+    // the alignment moved the pose (an untrained PoseNet is far from the truth)
+    let moved: f32 = pose
+        .data()
+        .iter()
+        .zip(net.data())
+        .map(|(a, b)| (a - b).abs())
+        .sum();
+    assert!(moved > 1e-3, "alignment did not move the pose ({moved})");
+    let (loss, terms) = phase_objective(&mut sys, 1, &t, (&z0, &z1), &cfg);
+    assert!(
+        terms.iter().any(|(n, v)| n == "pose_distill" && *v > 0.0),
+        "{terms:?}"
+    );
+    loss.backward();
+    let mut grad = 0.0f64;
+    sys.posenet.visit_params(&mut |_, p| {
+        if let Some(g) = p.grad() {
+            grad += g.data().iter().map(|v| v.abs() as f64).sum::<f64>();
+        }
+    });
+    assert!(grad > 0.0, "PoseNet received no gradient");
 }

@@ -41,7 +41,7 @@ use crate::data::kitti::{
 use crate::eval::odometry::{
     LkPyramid, MatchSource, PnpFrame, StereoPnpConfig, estimate_stereo_motion, gray_from_rgb,
 };
-use crate::geometry::pose_vec_to_isometry;
+use crate::geometry::{DirectAlignConfig, pose_vec_to_isometry};
 use crate::models::system::ResidualFlowSystem;
 use crate::train::TrainConfig;
 
@@ -372,6 +372,27 @@ pub(super) fn pnp_sequence_motion(
                 depth_source_note(n.cfg)
             };
             let settings = inference_settings(n.cfg);
+            if method == OdomMethod::Direct {
+                let run_default = match n.cfg.pose_refine_iterations {
+                    0 => 5,
+                    i => i,
+                };
+                let iterations = a.refine_iterations.unwrap_or(run_default);
+                let max_depth = a.refine_max_depth.unwrap_or(n.cfg.pose_refine_max_depth);
+                n.sys.pose_refine = (iterations > 0).then_some(DirectAlignConfig {
+                    levels: n.cfg.num_scales,
+                    iterations,
+                    max_depth: if max_depth > 0.0 {
+                        max_depth
+                    } else {
+                        f64::INFINITY
+                    },
+                    ..Default::default()
+                });
+            } else {
+                // the PnP methods start from PoseNet's own pose
+                n.sys.pose_refine = None;
+            }
             let mut next_img = load(&seq.left_path(0))?;
             let mut next_right = load(&seq.right_path(0))?;
             let mut next_disp = if a.gt_depth {
@@ -394,6 +415,13 @@ pub(super) fn pnp_sequence_motion(
                 let gt_pair = next_disp.as_ref().zip(disp_t1.as_ref());
                 let out: PairOutputs =
                     run_pair(n.sys, &quad, &seq.calib, (w, h), &settings, gt_pair)?;
+                if method == OdomMethod::Direct {
+                    rel.push(pose_vec_to_isometry(&out.pose_vec));
+                    next_img = quad.left_t1;
+                    next_right = quad.right_t1;
+                    next_disp = disp_t1;
+                    continue;
+                }
                 let frame = PnpFrame {
                     width: w,
                     height: h,
