@@ -90,6 +90,21 @@ fn default_phase2_mask() -> TotalMask {
     TotalMask::Rigid
 }
 
+/// What `best.safetensors` of phases 1–3 minimises over the validations of a phase.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CheckpointMetric {
+    /// The end-point error of the flow against ground truth (all pixels, KITTI-pooled).
+    Epe,
+    /// The phase's own objective on the validation pairs: no labels needed, and it does not
+    /// let the background's sub-pixel error outvote the moving objects' gain.
+    Loss,
+}
+
+fn default_checkpoint_metric() -> CheckpointMetric {
+    CheckpointMetric::Epe
+}
+
 /// Everything about a run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -134,6 +149,12 @@ pub struct TrainConfig {
     /// `demo` and `cpu-small` presets therefore use ×1. Omitted in a file: 0.01.
     #[serde(default = "default_posenet_output_scale")]
     pub posenet_output_scale: f64,
+    /// What phases 1–3 keep as `best.safetensors`: `epe` (validation flow EPE against ground
+    /// truth) or `loss` (the validation objective). Measured in the demo: EPE-all picked phase
+    /// 2's first epoch, whose held-out Fl-fg was 27.1 % against the last weights' 14.7 %
+    /// (README). **(choice)** Omitted in a file: `epe`.
+    #[serde(default = "default_checkpoint_metric")]
+    pub checkpoint_metric: CheckpointMetric,
     /// Refine PoseNet's camera motion by direct photometric alignment
     /// (`geometry::direct_align`: robust Gauss–Newton on the rigid warp with the stereo
     /// depth, coarse to fine over `num_scales` levels) with this many iterations per level;
@@ -288,6 +309,7 @@ impl TrainConfig {
             use_gt_depth: false,
             posenet_preset: "full".into(),
             posenet_output_scale: 0.01,
+            checkpoint_metric: CheckpointMetric::Epe,
             pose_refine_iterations: 0,
             pose_refine_max_depth: 0.0,
             pose_distill: 0.0,
@@ -389,6 +411,8 @@ impl TrainConfig {
     /// the network learns to match rather than memorise.
     fn small_scale_residual_flow(&mut self) {
         self.small_scale_camera_motion();
+        // keep the phase's best by its own objective: EPE-all kept phase 2's first epoch
+        self.checkpoint_metric = CheckpointMetric::Loss;
         self.resflownet_zero_init = true;
         self.resflownet_coarse_to_fine = true;
         self.resflownet_cost_radius = 3;
@@ -668,6 +692,7 @@ mod tests {
         assert!(!c.use_gt_pose && c.cost_volume().is_none());
         assert!(c.pose_refinement().is_none() && c.pose_distill == 0.0);
         assert!(c.pose_supervision == 0.0 && c.stereo_maxdisp == 0);
+        assert_eq!(c.checkpoint_metric, CheckpointMetric::Epe);
         // a file written before these keys existed reads as the paper's method
         let mut text = String::new();
         for line in c.to_toml().lines() {
@@ -684,6 +709,7 @@ mod tests {
                 "resflownet_cost_radius",
                 "resflownet_cost_level",
                 "use_gt_pose",
+                "checkpoint_metric",
                 "pose_refine_iterations",
                 "pose_refine_max_depth",
                 "stereo_maxdisp",

@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::config::TrainConfig;
+use super::config::{CheckpointMetric, TrainConfig};
 use super::guard::{self, RunError};
 use super::log::{MetricsLog, PhaseProgress};
 use crate::data::loader::{Batch, BatchTensors, Loader};
@@ -705,16 +705,24 @@ pub fn run_phase(
                 (epoch, bi + 1)
             };
             let out_of_time = opts.deadline.is_some_and(|d| Instant::now() >= d);
-            if guard::interrupted() || out_of_time {
+            if guard::interrupted() {
                 save(sys, &adam, &latest, step, next_epoch, next_batch, best)?;
                 interrupted = true;
                 break 'epochs;
             }
-            if step >= total_steps || bi + 1 == per_epoch {
-                // end of an epoch (or of the capped run): validate, keep the best, checkpoint
+            if step >= total_steps || bi + 1 == per_epoch || out_of_time {
+                // end of an epoch, of the capped run or of the time budget: validate, keep the
+                // best, checkpoint (so a budgeted stage's last weights compete for "best" too)
                 if let (Some(val), false) = (val, opts.no_validation) {
                     let v = validate(sys, phase, val, cfg)?;
-                    let score = if phase == 0 { v.disp_epe } else { v.epe };
+                    let score = if phase == 0 {
+                        v.disp_epe
+                    } else {
+                        match cfg.checkpoint_metric {
+                            CheckpointMetric::Epe => v.epe,
+                            CheckpointMetric::Loss => v.loss,
+                        }
+                    };
                     bar.println(&if phase == 0 {
                         format!("{label} epoch {epoch}: val disparity EPE {:.3} px", v.disp_epe)
                     } else {
@@ -759,6 +767,10 @@ pub fn run_phase(
                     validation = Some(v);
                 }
                 save(sys, &adam, &latest, step, next_epoch, next_batch, best)?;
+                if out_of_time {
+                    interrupted = true;
+                    break 'epochs;
+                }
             }
         }
     }

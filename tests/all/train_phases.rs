@@ -30,6 +30,7 @@ fn tiny_config() -> TrainConfig {
     // PoseNet's own pose (the paper), unless a test turns the refinement on
     c.pose_refine_iterations = 0;
     c.pose_distill = 0.0;
+    c.checkpoint_metric = resflow::train::config::CheckpointMetric::Epe;
     for p in [&mut c.phase1, &mut c.phase2, &mut c.phase3] {
         p.epochs = 100;
         p.max_steps = 0;
@@ -360,4 +361,44 @@ fn the_refined_pose_enters_the_losses_and_posenet_still_trains() {
         }
     });
     assert!(grad > 0.0, "PoseNet received no gradient");
+}
+
+/// With `checkpoint_metric = "loss"` phase 2's `best.safetensors` is the validation with the
+/// lowest objective (`metrics.jsonl`), not the lowest EPE.
+#[test]
+fn the_loss_metric_keeps_the_validation_with_the_lowest_objective() {
+    let mut cfg = tiny_config();
+    cfg.checkpoint_metric = resflow::train::config::CheckpointMetric::Loss;
+    cfg.phase1.max_steps = 2;
+    cfg.phase2.max_steps = 6;
+    cfg.phase2.lr = 1e-2;
+    let dir = tempfile::tempdir().unwrap();
+    let opts = RunOptions {
+        quiet: true,
+        ..RunOptions::default()
+    };
+    resflow::train::runner::run_phases(&cfg, &DataSource::Synthetic, dir.path(), &[1, 2], &opts)
+        .unwrap();
+    let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    let losses: Vec<f64> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["phase"] == 2 && v.get("validation").is_some())
+        .map(|v| v["validation"]["loss"].as_f64().unwrap())
+        .collect();
+    assert!(
+        losses.len() >= 2,
+        "phase 2 validated {} times",
+        losses.len()
+    );
+    let min = losses.iter().cloned().fold(f64::INFINITY, f64::min);
+    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    resflow::train::runner::load_phase_checkpoint(&mut sys, dir.path(), 2).unwrap();
+    let vb = resflow::train::phases::validate(&mut sys, 2, &val, &cfg).unwrap();
+    assert!(
+        (vb.loss - min).abs() < 1e-7,
+        "best re-validates at loss {}; the lowest validation loss was {min} (all: {losses:?})",
+        vb.loss
+    );
 }
