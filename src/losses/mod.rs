@@ -6,6 +6,7 @@
 //! - [`warping`]: total flow (Eq. 1), `L_rig` (Eq. 5), `L_tot` (Eq. 6).
 //! - [`smoothness`]: the depth-aware second-order smoothness of Eq. 7, a first-order
 //!   edge-aware alternative, and the [`SmoothnessFn`] trait.
+//! - [`sparsity`]: a sparsity prior of the residual flow (a departure; not in the paper).
 //! - [`disparity`]: PSMNet's supervised smooth-L1 loss (SPEC §2).
 //! - [`multiscale`]: the 12-channel ResFlowNet input and the multi-scale, bidirectional
 //!   objective of Eq. 8 with the per-phase weights `Λ`.
@@ -18,6 +19,7 @@ pub mod disparity;
 pub mod multiscale;
 pub mod photometric;
 pub mod smoothness;
+pub mod sparsity;
 pub mod ssim;
 pub mod warping;
 
@@ -35,5 +37,6 @@ pub use smoothness::{
     SmoothnessOrder, depth_aware_smoothness, first_difference, first_order_smoothness,
     mean_normalised_depth, second_difference,
 };
+pub use sparsity::{SPARSITY_EPS, residual_sparsity, residual_sparsity_given_mean};
 pub use ssim::{SsimConfig, box_mean3, dssim, reflect_pad1, ssim};
 pub use warping::{rigid_warping_loss, total_flow, total_warping_loss, warp_error, warping_loss};

@@ -7,6 +7,7 @@
 
 use super::photometric::{Photometric, PhotometricFn, masked_mean};
 use super::smoothness::{DepthAwareSmoothness, SmoothnessFn};
+use super::sparsity::residual_sparsity;
 use super::warping::{total_flow, warp_error};
 use crate::geometry::{
     CostVolumeConfig, MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN,
@@ -82,6 +83,9 @@ pub struct LossConfig {
     /// `Î^rig_a` ([`local_cost_volume`]; `(2r+1)²` more channels, constant) — the matching
     /// evidence for the residual displacement. `None`: the paper's 12 channels.
     pub input_cost_volume: Option<CostVolumeConfig>,
+    /// Weight `λ_sp` of the residual flow's sparsity prior ([`residual_sparsity`], added at
+    /// every scale, both directions). 0 = the paper's objective. (choice)
+    pub residual_sparsity: f64,
 }
 
 impl LossConfig {
@@ -112,6 +116,7 @@ impl LossConfig {
             z_min: Z_MIN,
             smoothness_scale_decay: true,
             input_cost_volume: None,
+            residual_sparsity: 0.0,
         }
     }
     /// The settings of training phase `1`, `2` or `3`.
@@ -240,6 +245,9 @@ pub struct ScaleTerms<T: Element> {
     /// `L_das` at this scale (both directions) including the `1/2^s` weight, if residual
     /// flows were given.
     pub das: Option<Tensor<T>>,
+    /// The sparsity prior `L_sp` at this scale (both directions, unweighted), if residual
+    /// flows were given.
+    pub sp: Option<Tensor<T>>,
     /// `F^rig_{t,t+1}` at this scale, `(N,2,H_s,W_s)`.
     pub fwd_rigid_flow: Tensor<T>,
     /// `F^rig_{t+1,t}` at this scale.
@@ -279,6 +287,9 @@ impl<T: Element> MultiScaleLoss<T> {
             if let Some(v) = &t.das {
                 out.push((format!("das{}", t.scale), v.item().as_f64()));
             }
+            if let Some(v) = &t.sp {
+                out.push((format!("sp{}", t.scale), v.item().as_f64()));
+            }
         }
         out.push(("loss".to_string(), self.loss.item().as_f64()));
         out
@@ -308,7 +319,9 @@ fn weighted<R>(lambda: f64, f: impl FnOnce() -> R) -> R {
 ///   `M^tot` (`cfg.total_mask`);
 /// - `L_das = ½(S(R_f, D_t, I_t) + S(R_b, D_{t+1}, I_{t+1})) / 2^s`;
 ///
-/// and `L = Σ_s λ_rig·L_rig + λ_tot·L_tot + λ_das·L_das`. `E` is `photometric` (Eq. 3 with
+/// - `L_sp = ½(residual_sparsity(R_f) + residual_sparsity(R_b))` (0 in the paper);
+///
+/// and `L = Σ_s λ_rig·L_rig + λ_tot·L_tot + λ_das·L_das + λ_sp·L_sp`. `E` is `photometric` (Eq. 3 with
 /// [`Photometric`]) and `S` is `smoothness` (Eq. 7 with [`DepthAwareSmoothness`]).
 /// Without residual flows (phase 1) only `L_rig` is computed (and `λ_tot`, `λ_das` must be 0).
 /// Terms whose weight is 0 are computed for logging without recording gradient.
@@ -391,7 +404,8 @@ where
         });
         add(lam.rig, &rig);
 
-        let (mut tot, mut das, mut mask_tot_fwd, mut mask_tot_bwd) = (None, None, None, None);
+        let (mut tot, mut das, mut sp, mut mask_tot_fwd, mut mask_tot_bwd) =
+            (None, None, None, None, None);
         let mut tot_maps = None;
         if let Some(res) = residual_flows {
             let r = &res[s];
@@ -439,12 +453,17 @@ where
             });
             add(lam.das, &d);
             das = Some(d);
+            let lsp = cfg.residual_sparsity;
+            let p = weighted(lsp, || both(residual_sparsity(&rf), residual_sparsity(&rb)));
+            add(lsp, &p);
+            sp = Some(p);
         }
         scales.push(ScaleTerms {
             scale: s,
             rig,
             tot,
             das,
+            sp,
             fwd_rigid_flow: fr,
             bwd_rigid_flow: br,
             mask_rig_fwd,

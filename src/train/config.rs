@@ -258,6 +258,12 @@ pub struct TrainConfig {
     /// Omitted in a file: 0.
     #[serde(default)]
     pub resflownet_cost_radius: usize,
+    /// Weight `λ_sp` of a sparsity prior on the residual flow in phases 2 and 3
+    /// (`losses::residual_sparsity`, the normalised `L_{1/2}` of Li et al. 2020, at every
+    /// scale): pulls the small, diffuse residual the smoothness spreads over the static scene
+    /// to zero. 0 = the paper's objective. **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub residual_sparsity: f64,
     /// Level of that cost volume: the images are matched at `1/2^level` of the training
     /// resolution, so the window spans `±radius·2^level` pixels. Omitted in a file: 1.
     #[serde(default = "default_cost_level")]
@@ -336,6 +342,7 @@ impl TrainConfig {
             resflownet_input_norm: false,
             resflownet_coarse_to_fine: false,
             resflownet_cost_radius: 0,
+            residual_sparsity: 0.0,
             resflownet_cost_level: 1,
             use_gt_pose: false,
             synth_speed_profile: crate::data::synth::SpeedProfile::Constant,
@@ -561,6 +568,9 @@ impl TrainConfig {
         }
         if !(self.posenet_output_scale > 0.0 && self.posenet_output_scale.is_finite()) {
             return bad("posenet_output_scale", "must be positive");
+        }
+        if self.residual_sparsity < 0.0 || !self.residual_sparsity.is_finite() {
+            return bad("residual_sparsity", "must be a finite number ≥ 0");
         }
         if self.pose_distill < 0.0 || !self.pose_distill.is_finite() {
             return bad("pose_distill", "must be a finite weight ≥ 0");

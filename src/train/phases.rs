@@ -150,6 +150,11 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
             cfg.phase2_mask
         },
         smoothness_scale_decay: cfg.smoothness_scale_decay,
+        residual_sparsity: if phase >= 2 {
+            cfg.residual_sparsity
+        } else {
+            0.0
+        },
         input_cost_volume: cfg.cost_volume(),
         num_scales: cfg.num_scales,
         mask: MaskConfig {

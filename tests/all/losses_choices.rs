@@ -2,7 +2,7 @@
 //! residual-flow experiments: the smoothness prior's order and guide (gradients in f64, and
 //! equal to the paper's Eq. 7 / GeoNet's term where they should be), the pre-smoothed
 //! photometric error, the local cost volume, zero-initialised and coarse-to-fine flow heads,
-//! and `probe-loss` on generated data.
+//! the residual flow's sparsity prior, and `probe-loss` on generated data.
 
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -10,7 +10,8 @@ use rand_chacha::ChaCha8Rng;
 use resflow::geometry::{CostVolumeConfig, local_cost_volume};
 use resflow::losses::{
     Photometric, PhotometricFn, Smoothness, SmoothnessFn, SmoothnessGuide, SmoothnessOrder,
-    depth_aware_smoothness, first_difference, first_order_smoothness, second_difference,
+    SPARSITY_EPS, depth_aware_smoothness, first_difference, first_order_smoothness,
+    residual_sparsity, residual_sparsity_given_mean, second_difference,
 };
 use resflow::models::{ResFlowNet, ResFlowNetConfig};
 use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
@@ -50,6 +51,32 @@ proptest! {
                 gradcheck(|i| s.smoothness(&i[0], &depth, &img), std::slice::from_ref(&flow), &opts)
                     .unwrap_or_else(|e| panic!("{order:?} {guide:?}: {e:?}"));
             }
+        }
+    }
+
+    /// `|R|_ε` is smooth everywhere (ε > 0), so any flow is away from kinks. The image mean
+    /// `m` is a stop-gradient: the check differentiates the prior at a fixed `m`, and
+    /// `residual_sparsity` must have that value and that gradient.
+    #[test]
+    fn the_residual_sparsity_has_the_gradient_of_central_differences(seed in 0u64..10_000) {
+        let flow = rand(&[2, 2, 4, 5], -1.5, 1.5, seed);
+        let m = rand(&[2, 1, 1, 1], 0.2, 2.0, seed + 1);
+        let opts = GradcheckOptions { eps: 1e-6, ..GradcheckOptions::default() };
+        gradcheck(|i| residual_sparsity_given_mean(&i[0], &m), std::slice::from_ref(&flow), &opts)
+            .unwrap_or_else(|e| panic!("{e:?}"));
+        // the same value and gradient as the stop-gradient form at m = mean |R|_ε
+        let mean = flow.square().sum_axes(&[1], true).add_scalar(SPARSITY_EPS * SPARSITY_EPS)
+            .sqrt().mean_axes(&[1, 2, 3], true);
+        let a = flow.detach().requires_grad();
+        let la = residual_sparsity(&a);
+        la.backward();
+        let b = flow.detach().requires_grad();
+        let lb = residual_sparsity_given_mean(&b, &mean);
+        lb.backward();
+        prop_assert!((la.item() - lb.item()).abs() < 1e-12);
+        let (ga, gb) = (a.grad().unwrap(), b.grad().unwrap());
+        for (x, y) in ga.data().iter().zip(gb.data().iter()) {
+            prop_assert!((x - y).abs() < 1e-12, "{x} vs {y}");
         }
     }
 
@@ -197,6 +224,30 @@ fn zero_initialised_heads_predict_no_residual_and_coarse_to_fine_adds_the_coarse
 }
 
 /// The probe's verdict on generated pairs the presets never train on: under the settings the
+/// The sparsity prior prefers a residual concentrated on a few pixels over the same total
+/// displacement spread thinly over the image, and its value at zero is its minimum.
+#[test]
+fn the_residual_sparsity_prefers_a_concentrated_residual_over_a_diffuse_one() {
+    let (h, w) = (8, 8);
+    let mut conc = vec![0.0; 2 * h * w];
+    for i in 0..4 {
+        conc[i] = 4.0; // u = 4 px on 4 pixels: total 16
+    }
+    let diffuse = vec![0.25; 2 * h * w]; // u = v = 0.25 px on all 64: total |R| ≈ 22.6
+    let mut diffuse_u = vec![0.0; 2 * h * w];
+    diffuse_u[..h * w].fill(0.25); // u = 0.25 px on all 64: total 16, as the concentrated one
+    let t = |v: Vec<f64>| Tensor::from_vec(v, &[1, 2, h, w]);
+    let zero = residual_sparsity(&t(vec![0.0; 2 * h * w])).item();
+    let c = residual_sparsity(&t(conc)).item();
+    let d = residual_sparsity(&t(diffuse_u)).item();
+    let dd = residual_sparsity(&t(diffuse)).item();
+    // at zero every |R|_ε = ε = m: the value is 2·ε·√2
+    assert!((zero - 2.0 * SPARSITY_EPS * 2f64.sqrt()).abs() < 1e-12, "{zero}");
+    assert!(zero < c && zero < d, "zero {zero}, concentrated {c}, diffuse {d}");
+    assert!(c < d, "same total displacement: concentrated {c} must cost less than diffuse {d}");
+    assert!(d < dd, "{d} vs {dd}");
+}
+
 /// `demo` and `cpu-small` presets ship, the oracle residual `F_gt − F^rig` scores better than
 /// zero in phase 3 (the phase whose objective the shipped networks end on), the moving cars'
 /// photometric term prefers the oracle in both phases, and `L_rig` is lowest at the true
