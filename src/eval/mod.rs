@@ -42,7 +42,7 @@ pub use motion::{
 pub use odometry::{
     Alignment, KittiOdometryConfig, KittiOdometryMetrics, MeanStd, RelativePoseErrors, Sim3,
     SnippetAte, SnippetAteConfig, TrajectoryAte, chain_relative_poses, kitti_odometry_metrics,
-    relative_pose_errors, relative_poses, snippet_ate, trajectory_ate, umeyama,
+    motion_scale, relative_pose_errors, relative_poses, snippet_ate, trajectory_ate, umeyama,
 };
 pub use resize::ResizeMode;
 pub use segment::{

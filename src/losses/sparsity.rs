@@ -49,7 +49,12 @@ pub fn residual_sparsity_given_mean<T: Element>(flow: &Tensor<T>, m: &Tensor<T>)
 /// `|R|_ε = sqrt(u² + v² + ε²)`, `(N,2,H,W)` → `(N,1,H,W)`.
 fn smoothed_magnitude<T: Element>(flow: &Tensor<T>, op: &str) -> Tensor<T> {
     let [_, c, _, _] = flow.dims::<4>(op);
-    assert_eq!(c, 2, "{op}: the flow {:?} must have 2 channels", flow.shape());
+    assert_eq!(
+        c,
+        2,
+        "{op}: the flow {:?} must have 2 channels",
+        flow.shape()
+    );
     flow.square()
         .sum_axes(&[1], true)
         .add_scalar(SPARSITY_EPS * SPARSITY_EPS)

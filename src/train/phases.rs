@@ -102,6 +102,12 @@ pub struct Validation {
     pub pose_t_err: Option<f64>,
     /// Mean rotation error `angle(R_gtᵀ·R_pred)` in degrees per frame, as `pose_t_err`.
     pub pose_r_err_deg: Option<f64>,
+    /// Per held-out sequence (the loader's `group`), the least-squares scale
+    /// `s* = Σ t_gt·t_pred / Σ ‖t_pred‖²` that would align PoseNet's translations with the
+    /// truth ([`crate::eval::motion_scale`]): 1 is metric, > 1 too slow, < 1 too fast. A
+    /// network that learned one average speed shows a spread around 1 across sequences.
+    /// Empty where the source has no ground-truth motion.
+    pub pose_scale_per_sequence: BTreeMap<String, f64>,
 }
 
 /// One JSONL record per step.
@@ -418,6 +424,8 @@ pub fn validate(
     let mut acc_rig = FlowAccumulator::new("val rigid flow", FlowEvalConfig::default());
     let (mut loss_sum, mut n_batches, mut disp_err, mut disp_n) = (0.0, 0usize, 0.0, 0usize);
     let (mut pose_t_sum, mut pose_r_sum, mut pose_n) = (0.0, 0.0, 0usize);
+    type Translations = (Vec<nalgebra::Vector3<f64>>, Vec<nalgebra::Vector3<f64>>);
+    let mut per_sequence: BTreeMap<String, Translations> = BTreeMap::new();
     let lc = loss_config(cfg, phase.max(1));
     for bi in 0..val.batches_per_epoch() {
         let b = val.batch(0, bi).map_err(|e| RunError::Io(e.to_string()))?;
@@ -464,8 +472,11 @@ pub fn validate(
         n_batches += 1;
         if let Some(gt) = &b.pose {
             let est = crate::geometry::pose_vecs_to_isometries(&pose);
-            for (e, g) in est.iter().zip(gt) {
+            for ((e, g), meta) in est.iter().zip(gt).zip(&b.meta) {
                 let g = crate::geometry::matrix4_to_isometry(g);
+                let seq = per_sequence.entry(meta.group.clone()).or_default();
+                seq.0.push(g.translation.vector);
+                seq.1.push(e.translation.vector);
                 pose_t_sum += (e.translation.vector - g.translation.vector).norm();
                 pose_r_sum += (g.rotation.inverse() * e.rotation).angle().to_degrees();
                 pose_n += 1;
@@ -520,7 +531,23 @@ pub fn validate(
         },
         pose_t_err: (pose_n > 0).then(|| pose_t_sum / pose_n as f64),
         pose_r_err_deg: (pose_n > 0).then(|| pose_r_sum / pose_n as f64),
+        pose_scale_per_sequence: per_sequence
+            .into_iter()
+            .filter_map(|(k, (g, p))| crate::eval::motion_scale(&g, &p).map(|s| (k, s)))
+            .collect(),
     })
+}
+
+/// `", scale ×0.78–×1.31 over 2 sequences"`: the spread of the per-sequence motion scales of a
+/// validation, or nothing when there are none.
+fn scale_range(scales: &BTreeMap<String, f64>) -> String {
+    let lo = scales.values().copied().fold(f64::INFINITY, f64::min);
+    let hi = scales.values().copied().fold(f64::NEG_INFINITY, f64::max);
+    match scales.len() {
+        0 => String::new(),
+        1 => format!(", scale ×{lo:.2}"),
+        n => format!(", scale ×{lo:.2}–×{hi:.2} over {n} sequences"),
+    }
 }
 
 /// Trains phase `phase` (0 = stereo pre-training, 1–3 the paper's phases) of `sys` on `train`,
@@ -740,7 +767,7 @@ pub fn run_phase(
                             match (v.pose_t_err, v.pose_r_err_deg) {
                                 (Some(t), Some(r)) => format!(", pose error {t:.3} m {r:.3}°"),
                                 _ => String::new(),
-                            }
+                            } + &scale_range(&v.pose_scale_per_sequence)
                         )
                     });
                     #[derive(Serialize)]

@@ -388,3 +388,26 @@ fn bad_odometry_inputs_are_typed_errors() {
     let r = umeyama(&[Vector3::zeros()], &[Vector3::zeros()], false);
     assert!(matches!(r, Err(EvalError::Invalid { .. })), "{r:?}");
 }
+
+#[test]
+fn motion_scale_recovers_a_uniformly_slow_prediction_and_is_undefined_without_motion() {
+    let mut rng = ChaCha8Rng::seed_from_u64(14);
+    let gt: Vec<Vector3<f64>> = (0..20)
+        .map(|_| Vector3::new(rng.gen_range(-0.2..0.2), 0.0, rng.gen_range(0.3..1.5)))
+        .collect();
+    let slow: Vec<Vector3<f64>> = gt.iter().map(|g| g / 1.3).collect();
+    let s = resflow::eval::motion_scale(&gt, &slow).unwrap();
+    assert!(close(s, 1.3, 1e-12), "{s}");
+    // the sequence's own average speed, forward: scale 1 (within a sequence the scale sees
+    // only the mean; one average speed over *several* sequences shows as a spread across them)
+    let avg = gt.iter().map(|g| g.z).sum::<f64>() / gt.len() as f64;
+    let constant: Vec<Vector3<f64>> = gt.iter().map(|_| Vector3::new(0.0, 0.0, avg)).collect();
+    let s = resflow::eval::motion_scale(&gt, &constant).unwrap();
+    assert!(close(s, 1.0, 1e-12), "{s}");
+    assert_eq!(
+        resflow::eval::motion_scale(&gt, &vec![Vector3::zeros(); 20]),
+        None
+    );
+    assert_eq!(resflow::eval::motion_scale(&gt, &slow[..3]), None);
+    assert_eq!(resflow::eval::motion_scale(&[], &[]), None);
+}

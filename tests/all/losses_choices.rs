@@ -9,8 +9,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use resflow::geometry::{CostVolumeConfig, local_cost_volume};
 use resflow::losses::{
-    Photometric, PhotometricFn, Smoothness, SmoothnessFn, SmoothnessGuide, SmoothnessOrder,
-    SPARSITY_EPS, depth_aware_smoothness, first_difference, first_order_smoothness,
+    Photometric, PhotometricFn, SPARSITY_EPS, Smoothness, SmoothnessFn, SmoothnessGuide,
+    SmoothnessOrder, depth_aware_smoothness, first_difference, first_order_smoothness,
     residual_sparsity, residual_sparsity_given_mean, second_difference,
 };
 use resflow::models::{ResFlowNet, ResFlowNetConfig};
@@ -242,9 +242,18 @@ fn the_residual_sparsity_prefers_a_concentrated_residual_over_a_diffuse_one() {
     let d = residual_sparsity(&t(diffuse_u)).item();
     let dd = residual_sparsity(&t(diffuse)).item();
     // at zero every |R|_ε = ε = m: the value is 2·ε·√2
-    assert!((zero - 2.0 * SPARSITY_EPS * 2f64.sqrt()).abs() < 1e-12, "{zero}");
-    assert!(zero < c && zero < d, "zero {zero}, concentrated {c}, diffuse {d}");
-    assert!(c < d, "same total displacement: concentrated {c} must cost less than diffuse {d}");
+    assert!(
+        (zero - 2.0 * SPARSITY_EPS * 2f64.sqrt()).abs() < 1e-12,
+        "{zero}"
+    );
+    assert!(
+        zero < c && zero < d,
+        "zero {zero}, concentrated {c}, diffuse {d}"
+    );
+    assert!(
+        c < d,
+        "same total displacement: concentrated {c} must cost less than diffuse {d}"
+    );
     assert!(d < dd, "{d} vs {dd}");
 }
 

@@ -376,6 +376,8 @@ fn validate_two_pass(
     let mut acc_rig = FlowAccumulator::new("val rigid flow", FlowEvalConfig::default());
     let (mut loss_sum, mut n_batches) = (0.0, 0usize);
     let (mut pose_t_sum, mut pose_r_sum, mut pose_n) = (0.0, 0.0, 0usize);
+    // per sequence: (Σ t_gt·t_pred, Σ ‖t_pred‖²)
+    let mut scale_sums: std::collections::BTreeMap<String, (f64, f64)> = Default::default();
     let lc = loss_config(cfg, phase.max(1));
     let photo = photometric(cfg);
     for bi in 0..val.batches_per_epoch() {
@@ -408,8 +410,11 @@ fn validate_two_pass(
         n_batches += 1;
         if let Some(gt) = &b.pose {
             let est = resflow::geometry::pose_vecs_to_isometries(&pred.pose);
-            for (e, g) in est.iter().zip(gt) {
+            for ((e, g), meta) in est.iter().zip(gt).zip(&b.meta) {
                 let g = resflow::geometry::matrix4_to_isometry(g);
+                let s = scale_sums.entry(meta.group.clone()).or_default();
+                s.0 += g.translation.vector.dot(&e.translation.vector);
+                s.1 += e.translation.vector.norm_squared();
                 pose_t_sum += (e.translation.vector - g.translation.vector).norm();
                 pose_r_sum += (g.rotation.inverse() * e.rotation).angle().to_degrees();
                 pose_n += 1;
@@ -456,7 +461,28 @@ fn validate_two_pass(
         disp_epe: 0.0,
         pose_t_err: (pose_n > 0).then(|| pose_t_sum / pose_n as f64),
         pose_r_err_deg: (pose_n > 0).then(|| pose_r_sum / pose_n as f64),
+        pose_scale_per_sequence: scale_sums
+            .into_iter()
+            .map(|(k, (gp, pp))| (k, gp / pp))
+            .collect(),
     })
+}
+
+/// The per-sequence motion scales of two validations: the same sequences, one scale each
+/// (there is ground-truth motion in the synthetic validation split), equal to rounding.
+fn same_scales(new: &Validation, old: &Validation) {
+    assert!(!new.pose_scale_per_sequence.is_empty(), "{new:?}");
+    assert_eq!(
+        new.pose_scale_per_sequence.keys().collect::<Vec<_>>(),
+        old.pose_scale_per_sequence.keys().collect::<Vec<_>>()
+    );
+    for (k, a) in &new.pose_scale_per_sequence {
+        let b = old.pose_scale_per_sequence[k];
+        assert!(
+            a.is_finite() && (a - b).abs() <= 1e-6 * b.abs().max(1.0),
+            "sequence {k}: scale {a} vs {b}"
+        );
+    }
 }
 
 fn figures(v: &Validation) -> [Option<u64>; 7] {
@@ -519,6 +545,7 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
             c.use_gt_pose
         );
         assert!(new.epe.is_finite() && new.loss.is_finite());
+        same_scales(&new, &old);
         if phase >= 2 && use_residual {
             assert!(
                 (new.epe - new.epe_rigid).abs() > 1e-6,
@@ -534,6 +561,7 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
         set_trainable(&mut sys, phase);
         let new = validate(&mut sys, phase, &val, &refined).unwrap();
         assert_eq!(new.loss.to_bits(), old.loss.to_bits(), "phase {phase} loss");
+        same_scales(&new, &old);
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-6 * a.abs().max(1.0);
         for (what, a, b) in [
             ("epe", new.epe, old.epe),

@@ -40,7 +40,7 @@ pub use lk::{
 pub use poses::{
     chain_relative_poses, isometry_from_kitti_row, isometry_from_matrix, relative_poses,
 };
-pub use rpe::{MIN_MOTION_M, RelativePoseErrors, relative_pose_errors};
+pub use rpe::{MIN_MOTION_M, RelativePoseErrors, motion_scale, relative_pose_errors};
 pub use snippet::{
     MeanStd, SnippetAte, SnippetAteConfig, snippet_ate, snippet_ate_positions, snippet_positions,
 };

@@ -87,3 +87,27 @@ pub fn relative_pose_errors(
         translation_percent_frames: defined.len(),
     })
 }
+
+/// The least-squares scale of predicted per-frame translations against the true ones,
+/// s* = argmin_s Σ_k ‖s·t_pred,k − t_gt,k‖² = Σ_k t_gt,k·t_pred,k / Σ_k ‖t_pred,k‖²
+/// (the scale a Sim3 alignment of the motions would apply: s* > 1 means the prediction is too
+/// slow, s* < 1 too fast). A network that learned one average speed shows s* > 1 on fast
+/// sequences and s* < 1 on slow ones.
+///
+/// Returns `None` when the inputs are empty, of different lengths, or every predicted
+/// translation is zero (no scale is defined).
+pub fn motion_scale(
+    gt_translations: &[nalgebra::Vector3<f64>],
+    pred_translations: &[nalgebra::Vector3<f64>],
+) -> Option<f64> {
+    if gt_translations.is_empty() || gt_translations.len() != pred_translations.len() {
+        return None;
+    }
+    let gp: f64 = gt_translations
+        .iter()
+        .zip(pred_translations)
+        .map(|(g, p)| g.dot(p))
+        .sum();
+    let pp: f64 = pred_translations.iter().map(|p| p.norm_squared()).sum();
+    (pp > 0.0 && gp.is_finite()).then(|| gp / pp)
+}
