@@ -37,6 +37,8 @@ pub use smoothness::{
     SmoothnessOrder, depth_aware_smoothness, first_difference, first_order_smoothness,
     mean_normalised_depth, second_difference,
 };
-pub use sparsity::{SPARSITY_EPS, residual_sparsity, residual_sparsity_given_mean};
+pub use sparsity::{
+    SPARSITY_EPS, residual_sparsity, residual_sparsity_given_mean, unobserved_residual,
+};
 pub use ssim::{SsimConfig, box_mean3, dssim, reflect_pad1, ssim};
 pub use warping::{rigid_warping_loss, total_flow, total_warping_loss, warp_error, warping_loss};

@@ -7,7 +7,7 @@
 
 use super::photometric::{Photometric, PhotometricFn, masked_mean};
 use super::smoothness::{DepthAwareSmoothness, SmoothnessFn};
-use super::sparsity::residual_sparsity;
+use super::sparsity::{residual_sparsity, unobserved_residual};
 use super::warping::{total_flow, warp_error};
 use crate::geometry::{
     CostVolumeConfig, MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN,
@@ -86,6 +86,10 @@ pub struct LossConfig {
     /// Weight `λ_sp` of the residual flow's sparsity prior ([`residual_sparsity`], added at
     /// every scale, both directions). 0 = the paper's objective. (choice)
     pub residual_sparsity: f64,
+    /// Weight `λ_uo` of the zero prior on the residual flow where `L_tot`'s mask is 0
+    /// ([`unobserved_residual`], every scale, both directions). 0 = the paper's objective.
+    /// (choice)
+    pub residual_unobserved_prior: f64,
 }
 
 impl LossConfig {
@@ -117,6 +121,7 @@ impl LossConfig {
             smoothness_scale_decay: true,
             input_cost_volume: None,
             residual_sparsity: 0.0,
+            residual_unobserved_prior: 0.0,
         }
     }
     /// The settings of training phase `1`, `2` or `3`.
@@ -248,6 +253,9 @@ pub struct ScaleTerms<T: Element> {
     /// The sparsity prior `L_sp` at this scale (both directions, unweighted), if residual
     /// flows were given.
     pub sp: Option<Tensor<T>>,
+    /// The zero prior where `L_tot`'s mask is 0, `L_uo` at this scale (both directions,
+    /// unweighted), if residual flows were given.
+    pub uo: Option<Tensor<T>>,
     /// `F^rig_{t,t+1}` at this scale, `(N,2,H_s,W_s)`.
     pub fwd_rigid_flow: Tensor<T>,
     /// `F^rig_{t+1,t}` at this scale.
@@ -289,6 +297,9 @@ impl<T: Element> MultiScaleLoss<T> {
             }
             if let Some(v) = &t.sp {
                 out.push((format!("sp{}", t.scale), v.item().as_f64()));
+            }
+            if let Some(v) = &t.uo {
+                out.push((format!("uo{}", t.scale), v.item().as_f64()));
             }
         }
         out.push(("loss".to_string(), self.loss.item().as_f64()));
@@ -404,8 +415,8 @@ where
         });
         add(lam.rig, &rig);
 
-        let (mut tot, mut das, mut sp, mut mask_tot_fwd, mut mask_tot_bwd) =
-            (None, None, None, None, None);
+        let (mut tot, mut das, mut sp, mut uo, mut mask_tot_fwd, mut mask_tot_bwd) =
+            (None, None, None, None, None, None);
         let mut tot_maps = None;
         if let Some(res) = residual_flows {
             let r = &res[s];
@@ -431,6 +442,12 @@ where
                     forward_backward_check(&bf, &ff, &cfg.mask).inside,
                 ),
             };
+            let luo = cfg.residual_unobserved_prior;
+            let u = weighted(luo, || {
+                both(unobserved_residual(&rf, &mf), unobserved_residual(&rb, &mb))
+            });
+            add(luo, &u);
+            uo = Some(u);
             let (t, maps) = weighted(lam.tot, || {
                 let ef = warp_error(tgt, src, &ff, photometric, cfg.padding).1;
                 let eb = warp_error(src, tgt, &bf, photometric, cfg.padding).1;
@@ -464,6 +481,7 @@ where
             tot,
             das,
             sp,
+            uo,
             fwd_rigid_flow: fr,
             bwd_rigid_flow: br,
             mask_rig_fwd,

@@ -60,3 +60,28 @@ fn smoothed_magnitude<T: Element>(flow: &Tensor<T>, op: &str) -> Tensor<T> {
         .add_scalar(SPARSITY_EPS * SPARSITY_EPS)
         .sqrt()
 }
+
+/// The zero prior of the residual flow where the photometric loss does not see it:
+///
+/// `L_uo = mean_{n,x} (1 − M_n(x))·|R_n(x)|_ε`,
+///
+/// with `M` the validity mask `L_tot` uses at this scale (`M^rig` in phase 2, `M^tot` in
+/// phase 3; constant, no gradient) and `|R|_ε = sqrt(u² + v² + ε²)` ([`SPARSITY_EPS`]).
+/// Where `M = 0` — pixels whose flow leaves the image, occlusions — nothing in the paper's
+/// objective but the smoothness constrains the residual, so the network's output drifts there
+/// (the rigid flow is the best estimate of a static pixel nobody sees). With `M^tot` it also
+/// makes dropping a pixel from the photometric loss cost what its residual is.
+/// `flow (N,2,H,W)`, `mask (N,1,H,W)` → scalar. The combiner weights it by
+/// `residual_unobserved_prior` (0 in the paper).
+pub fn unobserved_residual<T: Element>(flow: &Tensor<T>, mask: &Tensor<T>) -> Tensor<T> {
+    let mag = smoothed_magnitude(flow, "unobserved_residual");
+    assert_eq!(
+        mask.shape(),
+        mag.shape(),
+        "unobserved_residual: the mask {:?} must be (N,1,H,W) for the flow {:?}",
+        mask.shape(),
+        flow.shape()
+    );
+    let unseen = mask.detach().neg().add_scalar(1.0);
+    mag.mul(&unseen).mean()
+}

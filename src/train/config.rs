@@ -264,6 +264,12 @@ pub struct TrainConfig {
     /// to zero. 0 = the paper's objective. **(choice)** Omitted in a file: 0.
     #[serde(default)]
     pub residual_sparsity: f64,
+    /// Weight `λ_uo` of a zero prior on the residual flow where the photometric loss does not
+    /// see it (`losses::unobserved_residual`: `mean (1 − M)·|R|`, `M` the mask of `L_tot`) in
+    /// phases 2 and 3: out-of-view and occluded pixels keep the rigid flow instead of whatever
+    /// the network drifts to. 0 = the paper's objective. **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub residual_unobserved_prior: f64,
     /// Level of that cost volume: the images are matched at `1/2^level` of the training
     /// resolution, so the window spans `±radius·2^level` pixels. Omitted in a file: 1.
     #[serde(default = "default_cost_level")]
@@ -343,6 +349,7 @@ impl TrainConfig {
             resflownet_coarse_to_fine: false,
             resflownet_cost_radius: 0,
             residual_sparsity: 0.0,
+            residual_unobserved_prior: 0.0,
             resflownet_cost_level: 1,
             use_gt_pose: false,
             synth_speed_profile: crate::data::synth::SpeedProfile::Constant,
@@ -571,6 +578,9 @@ impl TrainConfig {
         }
         if self.residual_sparsity < 0.0 || !self.residual_sparsity.is_finite() {
             return bad("residual_sparsity", "must be a finite number ≥ 0");
+        }
+        if self.residual_unobserved_prior < 0.0 || !self.residual_unobserved_prior.is_finite() {
+            return bad("residual_unobserved_prior", "must be a finite number ≥ 0");
         }
         if self.pose_distill < 0.0 || !self.pose_distill.is_finite() {
             return bad("pose_distill", "must be a finite weight ≥ 0");

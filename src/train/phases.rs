@@ -161,6 +161,11 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
         } else {
             0.0
         },
+        residual_unobserved_prior: if phase >= 2 {
+            cfg.residual_unobserved_prior
+        } else {
+            0.0
+        },
         input_cost_volume: cfg.cost_volume(),
         num_scales: cfg.num_scales,
         mask: MaskConfig {

@@ -11,7 +11,7 @@ use resflow::geometry::{CostVolumeConfig, local_cost_volume};
 use resflow::losses::{
     Photometric, PhotometricFn, SPARSITY_EPS, Smoothness, SmoothnessFn, SmoothnessGuide,
     SmoothnessOrder, depth_aware_smoothness, first_difference, first_order_smoothness,
-    residual_sparsity, residual_sparsity_given_mean, second_difference,
+    residual_sparsity, residual_sparsity_given_mean, second_difference, unobserved_residual,
 };
 use resflow::models::{ResFlowNet, ResFlowNetConfig};
 use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
@@ -50,6 +50,32 @@ proptest! {
                 let s = Smoothness { order, guide };
                 gradcheck(|i| s.smoothness(&i[0], &depth, &img), std::slice::from_ref(&flow), &opts)
                     .unwrap_or_else(|e| panic!("{order:?} {guide:?}: {e:?}"));
+            }
+        }
+    }
+
+    /// The zero prior where the photometric loss does not see the residual: smooth (ε > 0),
+    /// so any flow is away from kinks; the mask is a constant (a random 0/1 map).
+    #[test]
+    fn the_unobserved_residual_prior_has_the_gradient_of_central_differences(seed in 0u64..10_000) {
+        let flow = rand(&[2, 2, 4, 5], -1.5, 1.5, seed);
+        let coin = rand(&[2, 1, 4, 5], 0.0, 1.0, seed + 1);
+        let mask = Tensor::from_vec(
+            coin.data().iter().map(|v| if *v > 0.5 { 1.0 } else { 0.0 }).collect(),
+            &[2, 1, 4, 5],
+        );
+        let opts = GradcheckOptions { eps: 1e-6, ..GradcheckOptions::default() };
+        gradcheck(|i| unobserved_residual(&i[0], &mask), std::slice::from_ref(&flow), &opts)
+            .unwrap_or_else(|e| panic!("{e:?}"));
+        // no gradient where the photometric loss sees the pixel
+        let a = flow.detach().requires_grad();
+        unobserved_residual(&a, &mask).backward();
+        let g = a.grad().unwrap();
+        let (hw, m) = (20, mask.data());
+        for (k, gk) in g.data().iter().enumerate() {
+            let (n, pix) = (k / (2 * hw), k % hw);
+            if m[n * hw + pix] > 0.5 {
+                prop_assert!(*gk == 0.0, "observed pixel {k} has gradient {gk}");
             }
         }
     }

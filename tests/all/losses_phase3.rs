@@ -503,3 +503,54 @@ fn terms_can_be_swapped() {
     let direct = masked_mean(&e, t0.mask_tot_fwd.as_ref().unwrap()).item();
     assert!(direct > 0.0);
 }
+
+/// The two residual priors (departures, 0 in the paper) enter the objective as
+/// `λ_sp·Σ_s L_sp,s + λ_uo·Σ_s L_uo,s` on top of the paper's terms, each the average of the
+/// two directions, `L_uo` with the mask `L_tot` uses (`M^rig` in phase 2, `M^tot` in 3).
+#[test]
+fn the_residual_priors_add_their_weighted_terms_with_the_mask_of_l_tot() {
+    use resflow::losses::{residual_sparsity, unobserved_residual};
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let pose = inp.pose.detach();
+    let pair = inp.pair(&pose);
+    for base in [LossConfig::phase2(), LossConfig::phase3()] {
+        let ms = |cfg: &LossConfig| {
+            multi_scale_loss(
+                &pair,
+                Some(&inp.res),
+                None,
+                cfg,
+                &Photometric::default(),
+                &DepthAwareSmoothness,
+            )
+        };
+        let plain = ms(&base);
+        let with = ms(&LossConfig {
+            residual_sparsity: 0.3,
+            residual_unobserved_prior: 0.7,
+            ..base.clone()
+        });
+        let mut extra = 0.0;
+        for (t, r) in with.scales.iter().zip(&inp.res) {
+            let (rf, rb) = (r.narrow(0, 0, 1), r.narrow(0, 1, 1));
+            let (mf, mb) = match (&t.mask_tot_fwd, &t.mask_tot_bwd) {
+                (Some(f), Some(b)) => (f.clone(), b.clone()),
+                _ => (t.mask_rig_fwd.clone(), t.mask_rig_bwd.clone()),
+            };
+            let sp = 0.5 * (residual_sparsity(&rf).item() + residual_sparsity(&rb).item());
+            let uo =
+                0.5 * (unobserved_residual(&rf, &mf).item() + unobserved_residual(&rb, &mb).item());
+            assert!((t.sp.as_ref().unwrap().item() - sp).abs() < 1e-12);
+            assert!((t.uo.as_ref().unwrap().item() - uo).abs() < 1e-12);
+            assert!(
+                uo > 0.0,
+                "the fixture has unobserved pixels at scale {}",
+                t.scale
+            );
+            extra += 0.3 * sp + 0.7 * uo;
+        }
+        let got = with.loss.item() - plain.loss.item();
+        assert!((got - extra).abs() < 1e-10, "{got} vs {extra}");
+    }
+}
