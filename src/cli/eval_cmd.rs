@@ -73,7 +73,6 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Isometry3, Matrix4, Point3, Vector3};
@@ -248,37 +247,24 @@ fn run_err(e: RunError) -> CliError {
     CliError::Failed(e.to_string())
 }
 
-/// Writes `value` as pretty JSON to `path` atomically: the text goes to a hidden temporary
-/// sibling, is synced, and is renamed over `path`, so a reader sees the old file or the new one,
-/// never a torn one. Parent folders are created.
+/// Writes `value` as pretty JSON to `path` atomically with [`crate::train::atomic::atomic_write`]
+/// (a temporary sibling, synced, renamed over `path`), so a reader sees the old file or the
+/// new one, never a torn one. Parent folders are created. Errors name the path.
 pub fn write_json_atomic<T: Serialize + ?Sized>(path: &Path, value: &T) -> Result<(), CliError> {
     let text = serde_json::to_string_pretty(value)
         .map_err(|e| failed(format!("{}: JSON: {e}", path.display())))?;
-    write_atomic(path, format!("{text}\n").as_bytes())
-}
-
-fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CliError> {
+    if path.file_name().is_none() {
+        return Err(CliError::Usage(format!(
+            "{}: not a file name",
+            path.display()
+        )));
+    }
     let io = |p: &Path, e: std::io::Error| failed(format!("{}: {e}", p.display()));
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
     }
-    let name = path
-        .file_name()
-        .ok_or_else(|| CliError::Usage(format!("{}: not a file name", path.display())))?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".tmp{}", std::process::id()));
-    let tmp = path.with_file_name(tmp_name);
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    result.map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        io(path, e)
-    })
+    crate::train::atomic::atomic_write(path, format!("{text}\n").as_bytes())
+        .map_err(|e| io(path, e))
 }
 
 /// The KITTI-2015 split folder holding `folder`: `gt` itself, or `gt/training`.

@@ -23,7 +23,10 @@ pub mod sparsity;
 pub mod ssim;
 pub mod warping;
 
-pub use disparity::{DisparityLossConfig, disparity_loss, valid_disparity_mask};
+pub use disparity::{
+    DisparityLossConfig, PSMNET_LOSS_WEIGHTS, disparity_loss, disparity_loss_terms,
+    valid_disparity_mask,
+};
 pub use multiscale::{
     FramePair, Lambda, LossConfig, MultiScaleLoss, RigidStage, ScaleTerms, TotalMask,
     multi_scale_loss, phase3_loss, resflownet_input,

@@ -19,14 +19,12 @@
 
 use rand::Rng;
 
+use crate::losses::{DisparityLossConfig, PSMNET_LOSS_WEIGHTS, disparity_loss_terms};
 use crate::nn::{
     BatchNorm, Conv2d, Conv3d, ConvOptions, ConvTranspose3d, Layer, Module, Relu, Sequential,
     Visitor, WeightInit, avg_pool2d_rect, child,
 };
 use crate::tensor::{CustomOp, Element, Tensor};
-
-/// The loss weights of the released network for its three outputs, first to last.
-pub const RELEASED_LOSS_WEIGHTS: [f64; 3] = [0.5, 0.7, 1.0];
 
 /// Which `pre` the hourglasses after the first receive.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -75,7 +73,8 @@ pub struct PsmNetConfig {
     pub bn_eps: f64,
     /// BatchNorm momentum.
     pub bn_momentum: f64,
-    /// Loss weight per output, first to last; `None` = the last n of (0.5, 0.7, 1.0).
+    /// Loss weight per output, first to last; `None` = the last n of
+    /// [`PSMNET_LOSS_WEIGHTS`] (0.5, 0.7, 1.0).
     pub loss_weights: Option<Vec<f64>>,
 }
 
@@ -154,7 +153,7 @@ impl PsmNetConfig {
     pub fn weights(&self) -> Vec<f64> {
         match &self.loss_weights {
             Some(w) => w.clone(),
-            None => RELEASED_LOSS_WEIGHTS[3 - self.num_hourglasses..].to_vec(),
+            None => PSMNET_LOSS_WEIGHTS[3 - self.num_hourglasses..].to_vec(),
         }
     }
 
@@ -787,69 +786,21 @@ impl<T: Element> Module<T> for PsmNet<T> {
     }
 }
 
-/// The stereo training loss (SPEC §2): Σ_k w_k · SmoothL1(d̂_k − gt) (β = 1), each a mean over
-/// the pixels with 0 < gt < maxdisp (`valid` overrides `gt > 0`). `preds` (N, 1, H, W) each,
-/// `gt` (N, H, W) or (N, 1, H, W). An empty mask gives 0, still attached to the graph.
-/// Returns `(total, unweighted terms)`.
+/// The stereo training loss (SPEC §2) with this network's loss weights
+/// ([`PsmNetConfig::weights`]) and `maxdisp`, β = 1: [`disparity_loss_terms`], which holds the
+/// formula — Σ_k w_k · SmoothL1(d̂_k − gt), each a mean over the pixels with 0 < gt < maxdisp
+/// (`valid` overrides `gt > 0`). `preds` (N, 1, H, W) each, `gt` (N, H, W) or (N, 1, H, W).
+/// An empty mask gives 0, still attached to the graph. Returns `(total, unweighted terms)`.
 pub fn psmnet_loss<T: Element>(
     preds: &[Tensor<T>],
     gt: &Tensor<T>,
     config: &PsmNetConfig,
     valid: Option<&Tensor<T>>,
 ) -> (Tensor<T>, Vec<Tensor<T>>) {
-    let weights = config.weights();
-    assert_eq!(
-        preds.len(),
-        weights.len(),
-        "psmnet_loss: {} predictions for {} loss weights",
-        preds.len(),
-        weights.len()
-    );
-    let n = gt.shape()[0];
-    let (h, w) = (gt.shape()[gt.rank() - 2], gt.shape()[gt.rank() - 1]);
-    let gt4 = gt.detach().reshape(&[n, 1, h, w]);
-    let maxd = config.maxdisp as f64;
-    let mask: Vec<T> = match valid {
-        None => gt4
-            .data()
-            .iter()
-            .map(|&g| {
-                let g = g.as_f64();
-                T::of(if g > 0.0 && g < maxd { 1.0 } else { 0.0 })
-            })
-            .collect(),
-        Some(v) => gt4
-            .data()
-            .iter()
-            .zip(v.data())
-            .map(|(&g, &m)| {
-                T::of(if m != T::zero() && g.as_f64() < maxd {
-                    1.0
-                } else {
-                    0.0
-                })
-            })
-            .collect(),
+    let cfg = DisparityLossConfig {
+        weights: config.weights(),
+        maxdisp: config.maxdisp as f64,
+        beta: 1.0,
     };
-    let count = mask.iter().filter(|m| **m != T::zero()).count();
-    let mask = Tensor::from_vec(mask, &[n, 1, h, w]);
-    let mut terms = Vec::new();
-    for p in preds {
-        let p4 = p.reshape(&[n, 1, h, w]);
-        let t = if count > 0 {
-            p4.sub(&gt4)
-                .smooth_l1(1.0)
-                .mask(&mask)
-                .sum()
-                .mul_scalar(1.0 / count as f64)
-        } else {
-            p4.sum().mul_scalar(0.0)
-        };
-        terms.push(t);
-    }
-    let mut total = terms[0].mul_scalar(weights[0]);
-    for (t, &wk) in terms.iter().zip(&weights).skip(1) {
-        total = total.add(&t.mul_scalar(wk));
-    }
-    (total, terms)
+    disparity_loss_terms(preds, gt, &cfg, valid)
 }

@@ -1,5 +1,31 @@
 //! The tensor engine: storage, the tape, the ops, and `gradcheck`.
 //!
+//! ## Reading order
+//!
+//! 1. **The tensor and the tape.** [`Tensor`] (`tensor.rs`) is a shape, shared row-major
+//!    storage and its place in the graph; every op makes its output with `Tensor::from_op`,
+//!    which calls `autograd::record`. The tape is [`autograd`] (`autograd.rs`): one
+//!    [`autograd::Tape`] per element type and thread ([`Element::with_tape`]), a Wengert list
+//!    walked once in reverse by [`Tensor::backward`] and then emptied.
+//! 2. **The op families.** [`ops`] (`ops/mod.rs`) holds the recorded-op enum `Op`, one variant
+//!    per family, and its exhaustive dispatch `Op::backward`. Each family is one file with its
+//!    forwards and its backward side by side: [`ops::elementwise`], [`ops::reduce`],
+//!    [`ops::shape_ops`], [`ops::matmul`], [`ops::conv`], [`ops::pool`], [`ops::norm`],
+//!    [`ops::resize`], [`ops::softmax`], [`ops::sample`], [`ops::pad`], and [`ops::custom`]
+//!    for ops of your own ([`CustomOp`]).
+//! 3. **One op end to end: [`Tensor::conv2d`]** (`ops/conv.rs`). Forward: check the shapes,
+//!    build a [`kernels::conv::ConvGeom`], run [`kernels::conv::conv_forward`], and record
+//!    `ConvOp::Conv` (detached `x` and `w`, the geometry) through `Tensor::from_op`.
+//!    Backward: the `ConvOp::Conv` arm of `ConvOp::backward`, in the same file:
+//!    [`kernels::conv::conv_backward_input`], [`kernels::conv::conv_backward_weight`],
+//!    [`kernels::conv::bias_backward`]. Tests: `conv2d_gradcheck` in
+//!    `tests/all/tensor_conv_ops.rs` ([`gradcheck`](gradcheck()) against central differences
+//!    in `f64`) and `conv2d_matches_pytorch` in `tests/all/tensor_conv_torch.rs`.
+//! 4. **The kernels.** [`kernels`]: plain-slice code with no tape. [`kernels::conv`] lowers
+//!    every convolution to im2col + [`gemm`] (the one place that calls faer),
+//!    [`kernels::direct_conv`] is the AVX-512 `f32` path, and [`kernels::reference`] holds the
+//!    naive loops both are tested against (`tests/all/tensor_conv.rs`).
+//!
 //! ```
 //! use resflow::tensor::Tensor;
 //! let x = Tensor::<f64>::from_vec(vec![1.0, 2.0, 3.0], &[3]).requires_grad();

@@ -1,10 +1,12 @@
-//! The slice-level convolution kernels (`resflow::tensor::kernels::conv`) against naive
-//! nested loops written here, over awkward geometries (odd sizes, strides that do not divide,
-//! C == H == W, batch 1, dilation, rectangular kernels, 2-D and 3-D, 1×1 fast path) and
-//! awkward tilings (tiles of a few columns, tiles cut mid-row, serial / parallel / nested in
-//! a rayon pool of 1, 2 or 3 threads); plus adjointness in f64:
+//! The slice-level convolution kernels (`resflow::tensor::kernels::conv`, `direct_conv`)
+//! against the crate's naive nested loops (`resflow::tensor::kernels::reference`), over
+//! awkward geometries (odd sizes, strides that do not divide, C == H == W, batch 1,
+//! dilation, rectangular kernels, 2-D and 3-D, 1×1 fast path) and awkward tilings (tiles of
+//! a few columns, tiles cut mid-row, serial / parallel / nested in a rayon pool of 1, 2 or 3
+//! threads); plus adjointness in f64:
 //! ⟨conv(x), y⟩ = ⟨x, convᵀ(y)⟩, ⟨conv(x; w), y⟩ = ⟨w, dW(x, y)⟩, ⟨im2col x, c⟩ = ⟨x, col2im c⟩,
-//! and the transposed convolution against its own naive scatter formula (PyTorch's).
+//! and the transposed convolution against its own naive scatter formula (PyTorch's,
+//! `reference::TransposedGeom`).
 
 use proptest::prelude::*;
 use resflow::tensor::kernels::conv::{
@@ -12,162 +14,7 @@ use resflow::tensor::kernels::conv::{
     conv_forward, conv_transpose_forward, im2col,
 };
 use resflow::tensor::kernels::direct_conv;
-
-// ---------------------------------------------------------------------------------------------
-// naive references (f64)
-
-/// Index of input element (c, id, ih, iw) read by output (od, oh, ow) and tap (a, b, e), or None in the padding.
-fn tap(g: &ConvGeom, o: [usize; 3], k: [usize; 3]) -> Option<usize> {
-    let mut idx = 0usize;
-    for ax in 0..3 {
-        let i = (o[ax] * g.stride[ax] + k[ax] * g.dilation[ax]) as isize - g.padding[ax] as isize;
-        if i < 0 || i >= g.input[ax] as isize {
-            return None;
-        }
-        idx = idx * g.input[ax] + i as usize;
-    }
-    Some(idx)
-}
-
-/// Calls f(n, o_channel, c_channel, out_pos_index, w_index, x_index) for every non-padding term.
-fn for_each_term(g: &ConvGeom, mut f: impl FnMut(usize, usize, usize, usize, usize, usize)) {
-    let [dout, hout, wout] = g.output;
-    let [kd, kh, kw] = g.kernel;
-    let (s_in, p, ks) = (
-        g.input.iter().product::<usize>(),
-        g.output.iter().product::<usize>(),
-        kd * kh * kw,
-    );
-    for n in 0..g.batch {
-        for o in 0..g.c_out {
-            for od in 0..dout {
-                for oh in 0..hout {
-                    for ow in 0..wout {
-                        let q = (od * hout + oh) * wout + ow;
-                        for c in 0..g.c_in {
-                            for a in 0..kd {
-                                for b in 0..kh {
-                                    for e in 0..kw {
-                                        if let Some(i) = tap(g, [od, oh, ow], [a, b, e]) {
-                                            let wi =
-                                                ((o * g.c_in + c) * kd + a) * kh * kw + b * kw + e;
-                                            debug_assert!(wi < g.c_out * g.c_in * ks);
-                                            f(
-                                                n,
-                                                o,
-                                                c,
-                                                (n * g.c_out + o) * p + q,
-                                                wi,
-                                                (n * g.c_in + c) * s_in + i,
-                                            );
-                                        }
-                                    }
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-fn naive_forward(x: &[f64], w: &[f64], bias: Option<&[f64]>, g: &ConvGeom) -> Vec<f64> {
-    let p = g.out_spatial();
-    let mut y = vec![0.0; g.y_len()];
-    if let Some(b) = bias {
-        for (i, v) in y.iter_mut().enumerate() {
-            *v = b[(i / p) % g.c_out];
-        }
-    }
-    for_each_term(g, |_, _, _, yi, wi, xi| y[yi] += w[wi] * x[xi]);
-    y
-}
-
-fn naive_backward_input(dy: &[f64], w: &[f64], g: &ConvGeom) -> Vec<f64> {
-    let mut dx = vec![0.0; g.x_len()];
-    for_each_term(g, |_, _, _, yi, wi, xi| dx[xi] += w[wi] * dy[yi]);
-    dx
-}
-
-fn naive_backward_weight(x: &[f64], dy: &[f64], g: &ConvGeom) -> Vec<f64> {
-    let mut dw = vec![0.0; g.w_len()];
-    for_each_term(g, |_, _, _, yi, wi, xi| dw[wi] += dy[yi] * x[xi]);
-    dw
-}
-
-/// PyTorch's transposed convolution written directly (not through the adjoint):
-/// `y[n, co, i·s − p + k·d] += x[n, ci, i] · w[ci, co, k]`, output size
-/// `(in − 1)s − 2p + d(k − 1) + op + 1`, weight `(Cin_t, Cout_t, k..)`. Calls
-/// `f(x_index, w_index, y_index)` for every term and returns the output size.
-#[derive(Clone, Copy, Debug)]
-struct TGeom {
-    n: usize,
-    cin: usize,
-    cout: usize,
-    inp: [usize; 3],
-    k: [usize; 3],
-    s: [usize; 3],
-    p: [usize; 3],
-    op: [usize; 3],
-    d: [usize; 3],
-}
-
-impl TGeom {
-    fn out(&self) -> [usize; 3] {
-        std::array::from_fn(|a| {
-            (self.inp[a] - 1) * self.s[a] + self.d[a] * (self.k[a] - 1) + self.op[a] + 1
-                - 2 * self.p[a]
-        })
-    }
-    fn for_each_term(&self, mut f: impl FnMut(usize, usize, usize)) {
-        let t = *self;
-        let out = t.out();
-        let so: usize = out.iter().product();
-        let si: usize = t.inp.iter().product();
-        let ks: usize = t.k.iter().product();
-        for b_ in 0..t.n {
-            for ci in 0..t.cin {
-                for id in 0..t.inp[0] {
-                    for ih in 0..t.inp[1] {
-                        for iw in 0..t.inp[2] {
-                            let xi = (b_ * t.cin + ci) * si + (id * t.inp[1] + ih) * t.inp[2] + iw;
-                            for co in 0..t.cout {
-                                for a in 0..t.k[0] {
-                                    for bb in 0..t.k[1] {
-                                        for e in 0..t.k[2] {
-                                            let pos = [
-                                                id * t.s[0] + a * t.d[0],
-                                                ih * t.s[1] + bb * t.d[1],
-                                                iw * t.s[2] + e * t.d[2],
-                                            ];
-                                            let mut ok = true;
-                                            let mut idx = 0usize;
-                                            for ax in 0..3 {
-                                                let v = pos[ax] as isize - t.p[ax] as isize;
-                                                if v < 0 || v >= out[ax] as isize {
-                                                    ok = false;
-                                                } else {
-                                                    idx = idx * out[ax] + v as usize;
-                                                }
-                                            }
-                                            if ok {
-                                                let wi = (ci * t.cout + co) * ks
-                                                    + (a * t.k[1] + bb) * t.k[2]
-                                                    + e;
-                                                f(xi, wi, (b_ * t.cout + co) * so + idx);
-                                            }
-                                        }
-                                    }
-                                }
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
+use resflow::tensor::kernels::reference::{self, TransposedGeom};
 
 // ---------------------------------------------------------------------------------------------
 // helpers
@@ -382,9 +229,9 @@ proptest! {
             (y, dx, dw)
         });
 
-        let y_ref = naive_forward(&x, &w, bias, &g);
-        let mut dx_ref = naive_backward_input(&dy, &w, &g);
-        let mut dw_ref = naive_backward_weight(&x, &dy, &g);
+        let y_ref = reference::conv_forward(&x, &w, bias, &g);
+        let mut dx_ref = reference::conv_backward_input(&dy, &w, &g);
+        let mut dw_ref = reference::conv_backward_weight(&x, &dy, &g);
         if acc {
             dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
             dw_ref.iter_mut().zip(&dw0).for_each(|(a, b)| *a += b);
@@ -414,9 +261,9 @@ proptest! {
             (to64(&y), to64(&dx), to64(&dw))
         });
         let e = [
-            rel_err(&y, &naive_forward(&x, &w, bias, &g)),
-            rel_err(&dx, &naive_backward_input(&dy, &w, &g)),
-            rel_err(&dw, &naive_backward_weight(&x, &dy, &g)),
+            rel_err(&y, &reference::conv_forward(&x, &w, bias, &g)),
+            rel_err(&dx, &reference::conv_backward_input(&dy, &w, &g)),
+            rel_err(&dw, &reference::conv_backward_weight(&x, &dy, &g)),
         ];
         prop_assert!(e.iter().all(|&v| v <= 1e-4), "f32 rel errors (y, dx, dw) {e:?} for {g:?} {o:?}");
     }
@@ -460,8 +307,8 @@ proptest! {
         };
         let (y, dx) = run(true);
         let (y_gemm, dx_gemm) = run(false);
-        let y_ref = naive_forward(&x, &w, bias, &g);
-        let mut dx_ref = naive_backward_input(&dy, &w, &g);
+        let y_ref = reference::conv_forward(&x, &w, bias, &g);
+        let mut dx_ref = reference::conv_backward_input(&dy, &w, &g);
         if acc {
             dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
         }
@@ -499,7 +346,7 @@ proptest! {
             to64(&dx)
         };
         let (dx, dx_col2im) = (run(true), run(false));
-        let mut dx_ref = naive_backward_input(&dy, &w, &g);
+        let mut dx_ref = reference::conv_backward_input(&dy, &w, &g);
         if acc {
             dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
         }
@@ -522,25 +369,22 @@ proptest! {
         }
         let op = [opr[0] % s[0].max(d[0]), opr[1] % s[1].max(d[1]), opr[2] % s[2].max(d[2])];
         let Ok(g) = ConvGeom::transposed(n, cin, cout, inp, k, s, p, op, d) else { return Ok(()) };
-        let t = TGeom { n, cin, cout, inp, k, s, p, op, d };
+        let t = TransposedGeom {
+            batch: n, c_in: cin, c_out: cout, input: inp, kernel: k, stride: s, padding: p,
+            output_padding: op, dilation: d,
+        };
         prop_assert_eq!(g.output, inp);
-        prop_assert_eq!(g.input, t.out());
+        prop_assert_eq!(g.input, t.output());
         let mut sd = seed;
-        let x = lcg_vec(&mut sd, n * cin * inp.iter().product::<usize>());
-        let w = lcg_vec(&mut sd, cin * cout * k.iter().product::<usize>());
+        let (xlen, wlen, ylen) = t.lens();
+        let x = lcg_vec(&mut sd, xlen);
+        let w = lcg_vec(&mut sd, wlen);
         let b = lcg_vec(&mut sd, cout);
-        let ylen = n * cout * t.out().iter().product::<usize>();
         let gy = lcg_vec(&mut sd, ylen);
         let bias = with_bias.then_some(&b[..]);
-        let so: usize = t.out().iter().product();
-        let mut y_ref: Vec<f64> = (0..ylen).map(|i| if with_bias { b[(i / so) % cout] } else { 0.0 }).collect();
-        let mut gx_ref = vec![0.0; x.len()];
-        let mut gw_ref = vec![0.0; w.len()];
-        t.for_each_term(|xi, wi, yi| {
-            y_ref[yi] += x[xi] * w[wi];
-            gx_ref[xi] += gy[yi] * w[wi];
-            gw_ref[wi] += gy[yi] * x[xi];
-        });
+        let y_ref = reference::conv_transpose_forward(&x, &w, bias, &t);
+        let gx_ref = reference::conv_transpose_backward_input(&gy, &w, &t);
+        let gw_ref = reference::conv_transpose_backward_weight(&x, &gy, &t);
         let (y, gx, gw) = in_pool(pl, || {
             let mut y = vec![f64::NAN; ylen];
             conv_transpose_forward(&x, &w, bias, &mut y, &g, &o);
@@ -616,7 +460,7 @@ proptest! {
             let kidx = [kk / (g.kernel[1] * g.kernel[2]), (kk / g.kernel[2]) % g.kernel[1], kk % g.kernel[2]];
             for q in 0..p {
                 let o = [q / (g.output[1] * g.output[2]), (q / g.output[2]) % g.output[1], q % g.output[2]];
-                let want = tap(&single, o, kidx).map_or(0.0, |i| xn[ch * g.in_spatial() + i]);
+                let want = reference::tap(&single, o, kidx).map_or(0.0, |i| xn[ch * g.in_spatial() + i]);
                 prop_assert_eq!(col[r_ * p + q], want);
             }
         }
@@ -747,9 +591,9 @@ fn realistic_sizes_all_pools() {
         let x = lcg_vec(&mut s, g.x_len());
         let wt = lcg_vec(&mut s, g.w_len());
         let dy = lcg_vec(&mut s, g.y_len());
-        let y_ref = naive_forward(&x, &wt, None, &g);
-        let dx_ref = naive_backward_input(&dy, &wt, &g);
-        let dw_ref = naive_backward_weight(&x, &dy, &g);
+        let y_ref = reference::conv_forward(&x, &wt, None, &g);
+        let dx_ref = reference::conv_backward_input(&dy, &wt, &g);
+        let dw_ref = reference::conv_backward_weight(&x, &dy, &g);
         for pl in [
             Pool::Global,
             Pool::Threads(1),

@@ -1,7 +1,9 @@
-//! Slice-level compute kernels shared by the ops (convolution lowering, pooling, sampling, …).
+//! Slice-level compute kernels shared by the ops (convolution lowering, pooling, sampling, …),
+//! and [`reference`](mod@reference), the naive convolution loops the fast ones are tested against.
 pub mod conv;
 pub mod direct_conv;
 pub mod norm;
 pub mod pool;
+pub mod reference;
 pub mod resize;
 pub mod sample;
