@@ -421,8 +421,9 @@ impl TrainConfig {
     /// The departures that let ResFlowNet learn the moving cars in a CPU budget (measured in
     /// the README's "Making the residual flow learn"): zero-initialised, coarse-to-fine flow
     /// heads; a local cost volume of `I_t` against `Î^rig_t` (radius 3 at 1/2 resolution) as
-    /// extra input channels; and a thousand generated scenes rather than about a hundred, so
-    /// the network learns to match rather than memorise.
+    /// extra input channels; a zero prior on the residual where `L_tot`'s mask is 0
+    /// (`residual_unobserved_prior = 0.1`); and a thousand generated scenes rather than about a
+    /// hundred, so the network learns to match rather than memorise.
     fn small_scale_residual_flow(&mut self) {
         self.small_scale_camera_motion();
         // keep the phase's best by its own objective: EPE-all kept phase 2's first epoch
@@ -431,6 +432,9 @@ impl TrainConfig {
         self.resflownet_coarse_to_fine = true;
         self.resflownet_cost_radius = 3;
         self.resflownet_cost_level = 1;
+        // the residual drifted where the photometric loss does not see it (out of view,
+        // occluded): held-out Fl-bg 2.0 → 5.7 % without this prior, 2.1 % with it (README)
+        self.residual_unobserved_prior = 0.1;
         self.synth_sequences = 50;
         self.synth_frames = 20;
     }
@@ -713,6 +717,11 @@ mod tests {
         assert!(c.pose_refinement().is_none() && c.pose_distill == 0.0);
         assert!(c.pose_supervision == 0.0 && c.stereo_maxdisp == 0);
         assert_eq!(c.checkpoint_metric, CheckpointMetric::Epe);
+        assert!(c.residual_sparsity == 0.0 && c.residual_unobserved_prior == 0.0);
+        // the small-scale presets carry the unobserved-residual prior
+        for p in [TrainConfig::demo(), TrainConfig::cpu_small()] {
+            assert_eq!((p.residual_unobserved_prior, p.residual_sparsity), (0.1, 0.0));
+        }
         // a file written before these keys existed reads as the paper's method
         let mut text = String::new();
         for line in c.to_toml().lines() {
@@ -735,6 +744,8 @@ mod tests {
                 "stereo_maxdisp",
                 "pose_distill",
                 "pose_supervision",
+                "residual_sparsity",
+                "residual_unobserved_prior",
             ];
             if !new.contains(&key) {
                 text += line;
