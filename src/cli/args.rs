@@ -198,7 +198,7 @@ pub enum EvalCommand {
     /// Stereo disparity on a KITTI-2015-layout folder: writes PRED/disp_0/, prints EPE/D1.
     Stereo(EvalArgs),
     /// 3D motion of moving objects on generator output with known object motion.
-    Motion(EvalArgs),
+    Motion(EvalMotionArgs),
 }
 
 /// `resflow eval flow|stereo|motion`.
@@ -220,6 +220,18 @@ pub struct EvalArgs {
     /// the run has.
     #[arg(long)]
     pub phase: Option<u8>,
+}
+
+/// `resflow eval motion`.
+#[derive(Args, Debug, Clone)]
+pub struct EvalMotionArgs {
+    #[command(flatten)]
+    pub eval: EvalArgs,
+    /// Use the ground-truth depth (`disp_occ_0`, and `disp_occ_1` as D_t+1) instead of the
+    /// stereo network, with the run's PoseNet and ResFlowNet: isolates the flow's share of the
+    /// 3D-motion error from the depth's.
+    #[arg(long)]
+    pub gt_depth: bool,
 }
 
 /// `resflow eval odom`.

@@ -80,7 +80,7 @@ use serde::Serialize;
 
 use super::CliError;
 use super::args::{
-    EvalArgs, EvalCommand, EvalOdomArgs, InferArgs, OdomMatches, OdomMethod, ScoreCommand,
+    EvalCommand, EvalMotionArgs, EvalOdomArgs, InferArgs, OdomMatches, OdomMethod, ScoreCommand,
 };
 use crate::data::DataError;
 use crate::data::image::ImageF32;
@@ -131,7 +131,7 @@ pub fn eval(c: EvalCommand) -> Result<(), CliError> {
         EvalCommand::Motion(a) => {
             let report = eval_motion(&a)?;
             println!("{report}");
-            if let Some(path) = &a.json {
+            if let Some(path) = &a.eval.json {
                 write_json_atomic(path, &report)?;
             }
             Ok(())
@@ -1717,7 +1717,11 @@ fn score_objects(
 /// and from ground truth, against the true motion; and the residual-flow segmentation against
 /// `obj_map`. With `--out DIR`: `DIR/NNNNNN.json` (the per-image report) and
 /// `DIR/segmentation/NNNNNN_10.png` (instance labels, obj_map format, network resolution).
-pub fn eval_motion(a: &EvalArgs) -> Result<MotionEval, CliError> {
+///
+/// With `--gt-depth` (or a run trained on true depth) the depth at t and t+1 is the ground
+/// truth: the remaining error is the flow's and the camera motion's.
+pub fn eval_motion(m: &EvalMotionArgs) -> Result<MotionEval, CliError> {
+    let a = &m.eval;
     let ds = SceneFlowDataset::open(&a.data).map_err(data_err)?;
     let motion_dir = ds.dir.join("motion");
     if !motion_dir.is_dir() {
@@ -1727,8 +1731,11 @@ pub fn eval_motion(a: &EvalArgs) -> Result<MotionEval, CliError> {
         )));
     }
     let (cfg, mut sys, checkpoint) = load_trained_phase(&a.run, a.phase).map_err(run_err)?;
+    let use_gt_depth = cfg.use_gt_depth || m.gt_depth;
     let depth_source = if cfg.use_gt_depth {
         "ground truth (disp_occ_0, and disp_occ_1 as D_t+1), as the run was trained".to_string()
+    } else if m.gt_depth {
+        "ground truth (disp_occ_0, and disp_occ_1 as D_t+1), --gt-depth".to_string()
     } else {
         "stereo network".to_string()
     };
@@ -1750,10 +1757,10 @@ pub fn eval_motion(a: &EvalArgs) -> Result<MotionEval, CliError> {
             frame_interval_s: motion.frame_interval_s,
             ..MotionConfig::default()
         };
-        let gt_disp = if cfg.use_gt_depth {
+        let gt_disp = if use_gt_depth {
             let need = |what: &str| {
                 failed(format!(
-                    "{}: missing (the run uses ground-truth depth)",
+                    "{}: missing (ground-truth depth was asked for)",
                     ds.gt_path(what, index).display()
                 ))
             };

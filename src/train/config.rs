@@ -720,7 +720,10 @@ mod tests {
         assert!(c.residual_sparsity == 0.0 && c.residual_unobserved_prior == 0.0);
         // the small-scale presets carry the unobserved-residual prior
         for p in [TrainConfig::demo(), TrainConfig::cpu_small()] {
-            assert_eq!((p.residual_unobserved_prior, p.residual_sparsity), (0.1, 0.0));
+            assert_eq!(
+                (p.residual_unobserved_prior, p.residual_sparsity),
+                (0.1, 0.0)
+            );
         }
         // a file written before these keys existed reads as the paper's method
         let mut text = String::new();

@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix4, Vector3};
 use resflow::cli::CliError;
-use resflow::cli::args::{EvalArgs, EvalOdomArgs, InferArgs, OdomMatches, OdomMethod};
+use resflow::cli::args::{
+    EvalArgs, EvalMotionArgs, EvalOdomArgs, InferArgs, OdomMatches, OdomMethod,
+};
 use resflow::cli::eval_cmd::{
     draw_arrow, draw_line, eval_motion, eval_odom, ground_truth_instance_motions, infer_files,
     infer_folder, read_calib_any,
@@ -220,14 +222,34 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
 
     let out = tmp.path().join("motion");
     let json = tmp.path().join("motion.json");
-    let report = eval_motion(&EvalArgs {
-        data: data.clone(),
-        run: run.clone(),
-        out: Some(out.clone()),
-        json: Some(json.clone()),
-        phase: None,
-    })
-    .unwrap();
+    let args = |gt_depth| EvalMotionArgs {
+        eval: EvalArgs {
+            data: data.clone(),
+            run: run.clone(),
+            out: Some(out.clone()),
+            json: Some(json.clone()),
+            phase: None,
+        },
+        gt_depth,
+    };
+    let report = eval_motion(&args(false)).unwrap();
+    // --gt-depth: the same networks' flow with the true depth — another depth source, other
+    // predicted motions, the same ground-truth-input row
+    let with_gt = eval_motion(&args(true)).unwrap();
+    assert!(
+        with_gt.depth_source.contains("--gt-depth"),
+        "{}",
+        with_gt.depth_source
+    );
+    assert!(!report.depth_source.contains("ground truth"));
+    assert_eq!(
+        format!("{:?}", with_gt.ground_truth_inputs),
+        format!("{:?}", report.ground_truth_inputs)
+    );
+    assert_ne!(
+        format!("{:?}", with_gt.predicted),
+        format!("{:?}", report.predicted)
+    );
     assert_eq!(report.images, 2);
     assert!(report.ground_truth_inputs.objects > 0);
     assert_eq!(report.predicted.objects, report.ground_truth_inputs.objects);
