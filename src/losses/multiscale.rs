@@ -251,10 +251,10 @@ pub struct ScaleTerms<T: Element> {
     /// flows were given.
     pub das: Option<Tensor<T>>,
     /// The sparsity prior `L_sp` at this scale (both directions, unweighted), if residual
-    /// flows were given.
+    /// flows were given and its weight is not 0.
     pub sp: Option<Tensor<T>>,
     /// The zero prior where `L_tot`'s mask is 0, `L_uo` at this scale (both directions,
-    /// unweighted), if residual flows were given.
+    /// unweighted), if residual flows were given and its weight is not 0.
     pub uo: Option<Tensor<T>>,
     /// `F^rig_{t,t+1}` at this scale, `(N,2,H_s,W_s)`.
     pub fwd_rigid_flow: Tensor<T>,
@@ -442,12 +442,13 @@ where
                     forward_backward_check(&bf, &ff, &cfg.mask).inside,
                 ),
             };
+            // the departures' priors are computed (and logged) only when they are on
             let luo = cfg.residual_unobserved_prior;
-            let u = weighted(luo, || {
-                both(unobserved_residual(&rf, &mf), unobserved_residual(&rb, &mb))
-            });
-            add(luo, &u);
-            uo = Some(u);
+            if luo != 0.0 {
+                let u = both(unobserved_residual(&rf, &mf), unobserved_residual(&rb, &mb));
+                add(luo, &u);
+                uo = Some(u);
+            }
             let (t, maps) = weighted(lam.tot, || {
                 let ef = warp_error(tgt, src, &ff, photometric, cfg.padding).1;
                 let eb = warp_error(src, tgt, &bf, photometric, cfg.padding).1;
@@ -471,9 +472,11 @@ where
             add(lam.das, &d);
             das = Some(d);
             let lsp = cfg.residual_sparsity;
-            let p = weighted(lsp, || both(residual_sparsity(&rf), residual_sparsity(&rb)));
-            add(lsp, &p);
-            sp = Some(p);
+            if lsp != 0.0 {
+                let p = both(residual_sparsity(&rf), residual_sparsity(&rb));
+                add(lsp, &p);
+                sp = Some(p);
+            }
         }
         scales.push(ScaleTerms {
             scale: s,
