@@ -156,16 +156,9 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
             cfg.phase2_mask
         },
         smoothness_scale_decay: cfg.smoothness_scale_decay,
-        residual_sparsity: if phase >= 2 {
-            cfg.residual_sparsity
-        } else {
-            0.0
-        },
-        residual_unobserved_prior: if phase >= 2 {
-            cfg.residual_unobserved_prior
-        } else {
-            0.0
-        },
+        // the residual priors act only where there are residual flows (phases 2 and 3)
+        residual_sparsity: cfg.residual_sparsity,
+        residual_unobserved_prior: cfg.residual_unobserved_prior,
         input_cost_volume: cfg.cost_volume(),
         num_scales: cfg.num_scales,
         mask: MaskConfig {

@@ -22,7 +22,7 @@
 //! adjoint of a convolution (which is how [`super::conv`] computes it), so the test of one
 //! against the other means something.
 
-use super::conv::ConvGeom;
+use super::conv::{ConvGeom, conv_transpose_out_size};
 
 /// Flat index `(d·H + h)·W + w` (within one image and channel) of the input read by output
 /// position `o = [od, oh, ow]` through kernel tap `k = [a, b, e]`: per axis
@@ -124,7 +124,7 @@ pub fn conv_backward_weight(x: &[f64], dy: &[f64], g: &ConvGeom) -> Vec<f64> {
 /// ```
 ///
 /// Spatial arrays are `[depth, height, width]`; 2-D is depth 1, kernel depth 1, stride 1,
-/// padding 0. Nothing is validated: the caller picks a geometry with a positive output size.
+/// padding 0. The caller picks a geometry with a positive output size.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TransposedGeom {
     /// Batch size `N`.
@@ -148,14 +148,20 @@ pub struct TransposedGeom {
 }
 
 impl TransposedGeom {
-    /// Output size `(in − 1)·s − 2p + d·(k − 1) + output_padding + 1` per axis.
+    /// Output size `(in − 1)·s − 2p + d·(k − 1) + output_padding + 1` per axis (the kernels'
+    /// own [`conv_transpose_out_size`]; the oracle is independent of the fast paths in its
+    /// loops, not in PyTorch's size formula). Panics on a geometry with no valid output.
     pub fn output(&self) -> [usize; 3] {
         std::array::from_fn(|a| {
-            (self.input[a] - 1) * self.stride[a]
-                + self.dilation[a] * (self.kernel[a] - 1)
-                + self.output_padding[a]
-                + 1
-                - 2 * self.padding[a]
+            conv_transpose_out_size(
+                self.input[a],
+                self.kernel[a],
+                self.stride[a],
+                self.padding[a],
+                self.output_padding[a],
+                self.dilation[a],
+            )
+            .unwrap_or_else(|| panic!("reference conv_transpose: no valid output for {self:?}"))
         })
     }
 
