@@ -70,6 +70,10 @@ fn default_posenet_output_scale() -> f64 {
     0.01
 }
 
+fn default_pose_replay_capacity() -> usize {
+    512
+}
+
 fn default_true() -> bool {
     true
 }
@@ -180,6 +184,24 @@ pub struct TrainConfig {
     /// objective. Omitted in a file: 0.
     #[serde(default)]
     pub pose_supervision: f64,
+    /// PoseNet-only replay steps after each optimiser step of the phases that train PoseNet
+    /// (1 and 3): each draws `batch_size` pairs from the ones earlier steps saw (a ring buffer
+    /// of `pose_replay_capacity`) and takes one Adam step on `|PoseNet − sg(refined)|₁` alone
+    /// (the L1 of `pose_distill`'s term, with its component weights), the refined motion being
+    /// the direct alignment that step computed for the pair. It amortises the per-pair alignment into PoseNet for the
+    /// cost of PoseNet's forward and backward (the warps, the stereo depths and the alignment are
+    /// not recomputed); needs `pose_refine_iterations > 0`. No labels. The buffer is not part of
+    /// a checkpoint: a resumed phase starts it empty. **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub pose_replay_steps: usize,
+    /// Pairs the replay remembers (6·H·W floats each). Omitted in a file: 512.
+    #[serde(default = "default_pose_replay_capacity")]
+    pub pose_replay_capacity: usize,
+    /// Whether the replay also shows pairs reversed (frames swapped, the target the inverse
+    /// motion — exact for the rigid motion, unlike the loader's `time_reversal`, whose target
+    /// PoseNet must infer from the photometric loss). **(choice)** Omitted in a file: false.
+    #[serde(default)]
+    pub pose_replay_reverse: bool,
     /// ResFlowNet preset: `full` (58.5 M, GeoNet-style ResNet-50), `small` (widths / 4) or `tiny`.
     pub resflownet_preset: String,
     /// Whether every ResFlowNet block has a 1×1 projection shortcut (GeoNet; the reference).
@@ -326,6 +348,9 @@ impl TrainConfig {
             pose_refine_max_depth: 0.0,
             pose_distill: 0.0,
             pose_supervision: 0.0,
+            pose_replay_steps: 0,
+            pose_replay_capacity: 512,
+            pose_replay_reverse: false,
             resflownet_preset: "full".into(),
             always_project: true,
             stereo_preset: "full".into(),
@@ -613,6 +638,15 @@ impl TrainConfig {
         if self.pose_supervision < 0.0 || !self.pose_supervision.is_finite() {
             return bad("pose_supervision", "must be a finite weight ≥ 0");
         }
+        if self.pose_replay_steps > 0 && self.pose_refine_iterations == 0 {
+            return bad(
+                "pose_replay_steps",
+                "needs pose_refine_iterations > 0 (the replay's targets are the refined motion)",
+            );
+        }
+        if self.pose_replay_steps > 0 && self.pose_replay_capacity < self.batch_size {
+            return bad("pose_replay_capacity", "must hold at least one batch");
+        }
         if self.resflownet_cost_radius > 6 {
             return bad("resflownet_cost_radius", "must be at most 6 (169 channels)");
         }
@@ -747,6 +781,9 @@ mod tests {
                 "stereo_maxdisp",
                 "pose_distill",
                 "pose_supervision",
+                "pose_replay_steps",
+                "pose_replay_capacity",
+                "pose_replay_reverse",
                 "residual_sparsity",
                 "residual_unobserved_prior",
             ];

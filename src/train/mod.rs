@@ -9,6 +9,7 @@ pub mod evaluate;
 pub mod guard;
 pub mod log;
 pub mod phases;
+pub mod pose_replay;
 pub mod probe;
 pub mod runner;
 

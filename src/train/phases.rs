@@ -21,6 +21,7 @@ use serde::Serialize;
 use super::config::{CheckpointMetric, TrainConfig};
 use super::guard::{self, RunError};
 use super::log::{MetricsLog, PhaseProgress};
+use super::pose_replay::PoseReplay;
 use crate::data::loader::{Batch, BatchTensors, Loader};
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowView};
 use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth};
@@ -369,6 +370,31 @@ pub fn phase_objective_parts(
     }
 }
 
+/// `steps` PoseNet-only Adam steps, each on `n` pairs drawn from the replay buffer, on
+/// `|PoseNet − target|₁` with the pose terms' weights ([`pose_term_weights`]); returns the
+/// mean of their losses. Only PoseNet receives gradients (the other networks' parameters have
+/// none, so Adam leaves them and their moments untouched).
+fn replay_steps(
+    sys: &mut ResidualFlowSystem,
+    adam: &mut Adam<f32>,
+    replay: &mut PoseReplay,
+    steps: usize,
+    n: usize,
+) -> f64 {
+    let mut sum = 0.0;
+    for _ in 0..steps {
+        let (x, target) = replay.sample(n);
+        adam.zero_grad(sys);
+        let net = sys.posenet.forward(&x);
+        let d = net.sub(&target).mul(&pose_term_weights(n)).abs().mean();
+        sum += d.item() as f64;
+        d.backward();
+        adam.step(sys);
+    }
+    adam.zero_grad(sys);
+    sum / steps.max(1) as f64
+}
+
 /// Weights of the pose terms' components `[tx, ty, tz, rx, ry, rz]`: 1 per metre, 10 per
 /// radian (0.1° then weighs as 1.7 cm, so the rotation is not left to drift), `(N,6)`.
 fn pose_term_weights(n: usize) -> Tensor<f32> {
@@ -638,6 +664,18 @@ pub fn run_phase(
             already_finished: true,
         });
     }
+    // PoseNet-only replay steps towards the refined motion of pairs seen before
+    let mut replay = (cfg.pose_replay_steps > 0
+        && (phase == 1 || phase == 3)
+        && cfg.pose_refinement().is_some()
+        && !cfg.use_gt_pose)
+        .then(|| {
+            PoseReplay::new(
+                cfg.pose_replay_capacity,
+                cfg.pose_replay_reverse,
+                cfg.seed ^ (0x5eed_0000 + u64::from(phase)) ^ step as u64,
+            )
+        });
     let start = Instant::now();
     let mut losses = Vec::new();
     let mut interrupted = false;
@@ -686,7 +724,14 @@ pub fn run_phase(
                 (l, terms)
             } else {
                 let (z0, z1) = batch_depths(sys, &b, &t, cfg);
-                phase_objective(sys, phase, &t, (&z0, &z1), cfg)
+                let parts = phase_objective_parts(sys, phase, &t, (&z0, &z1), cfg);
+                if let Some(r) = replay.as_mut() {
+                    r.push(
+                        &Tensor::cat(&[&t.left_t, &t.left_t1], 1),
+                        &parts.pose.detach(),
+                    );
+                }
+                (parts.loss, parts.terms)
             };
             let lv = loss.item() as f64;
             if !lv.is_finite() {
@@ -715,6 +760,11 @@ pub fn run_phase(
                 });
             }
             adam.step(sys);
+            let mut terms = terms;
+            if let Some(r) = replay.as_mut() {
+                let mean = replay_steps(sys, &mut adam, r, cfg.pose_replay_steps, b.batch_size);
+                terms.push(("pose_replay".into(), mean));
+            }
             step += 1;
             losses.push(lv);
             let short: String = format!("loss {lv:.4}");

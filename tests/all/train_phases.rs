@@ -402,3 +402,41 @@ fn the_loss_metric_keeps_the_validation_with_the_lowest_objective() {
         vb.loss
     );
 }
+
+/// `pose_replay_steps`: after each phase-1 step PoseNet takes that many extra steps on pairs
+/// remembered with their refined motion; the log has their mean loss, the run is repeatable,
+/// and the replay changes PoseNet beyond what the phase's own steps do. Phase 2 (PoseNet
+/// frozen) never replays.
+#[test]
+fn pose_replay_adds_posenet_steps_towards_the_refined_motion() {
+    let mut cfg = tiny_config();
+    cfg.pose_refine_iterations = 2;
+    cfg.pose_distill = 1.0;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let run = |cfg: &TrainConfig, phase| {
+        let mut sys = build_system(cfg).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        run_phase(&mut sys, phase, cfg, &train, None, dir.path(), &quiet(3)).unwrap();
+        let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+        (params(&mut sys.posenet), log)
+    };
+    let (plain, plain_log) = run(&cfg, 1);
+    assert!(!plain_log.contains("pose_replay"));
+    cfg.pose_replay_steps = 2;
+    cfg.pose_replay_capacity = 4;
+    cfg.pose_replay_reverse = true;
+    let (replayed, log) = run(&cfg, 1);
+    let records: Vec<&str> = log.lines().filter(|l| l.contains("\"phase\":1")).collect();
+    assert_eq!(records.len(), 3);
+    assert!(
+        records.iter().all(|l| l.contains("\"pose_replay\"")),
+        "{log}"
+    );
+    assert_ne!(replayed, plain, "the replay steps changed PoseNet");
+    assert_eq!(run(&cfg, 1).0, replayed, "same seed, same run");
+    let (_, log2) = run(&cfg, 2);
+    assert!(
+        !log2.contains("pose_replay"),
+        "phase 2 does not train PoseNet"
+    );
+}
