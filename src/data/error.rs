@@ -94,7 +94,8 @@ pub enum DataError {
         /// Which value and why.
         message: String,
     },
-    /// A folder does not have the expected layout (e.g. no frames).
+    /// A folder or file does not have the expected layout (e.g. no frames, or a calibration
+    /// file with neither kind's keys).
     #[error("{path}: {message}")]
     Layout {
         /// The folder.

@@ -647,13 +647,6 @@ pub struct Sample {
     pub meta: SampleMeta,
 }
 
-/// Source pixel holding the output pixel centre, per output index.
-fn nearest_index(n: usize, m: usize) -> Vec<usize> {
-    (0..m)
-        .map(|o| (((o as f64 + 0.5) * n as f64 / m as f64).floor() as usize).min(n - 1))
-        .collect()
-}
-
 fn resize_image(img: &ImageF32, w: usize, h: usize) -> ImageF32 {
     if img.width == w && img.height == h {
         img.clone()
@@ -662,41 +655,6 @@ fn resize_image(img: &ImageF32, w: usize, h: usize) -> ImageF32 {
     } else {
         img.resize_bilinear(w, h)
     }
-}
-
-/// Nearest-neighbour resize of a disparity map, values scaled by `w / W` (optionally mirrored).
-fn resize_disp(d: &DispMap, w: usize, h: usize, flip: bool) -> DispMap {
-    let (xs, ys) = (nearest_index(d.width, w), nearest_index(d.height, h));
-    let s = w as f32 / d.width as f32;
-    let mut out = DispMap::new(w, h);
-    for (y, &sy) in ys.iter().enumerate() {
-        for x in 0..w {
-            let sx = xs[if flip { w - 1 - x } else { x }];
-            let i = sy * d.width + sx;
-            out.disp[y * w + x] = d.disp[i] * s;
-            out.valid[y * w + x] = d.valid[i];
-        }
-    }
-    out
-}
-
-/// Nearest-neighbour resize of a flow map, `u` scaled by `w / W`, `v` by `h / H`; mirrored
-/// (with `u → −u`) when `flip`.
-fn resize_flow(f: &FlowMap, w: usize, h: usize, flip: bool) -> FlowMap {
-    let (xs, ys) = (nearest_index(f.width, w), nearest_index(f.height, h));
-    let (su, sv) = (w as f32 / f.width as f32, h as f32 / f.height as f32);
-    let mut out = FlowMap::new(w, h);
-    for (y, &sy) in ys.iter().enumerate() {
-        for x in 0..w {
-            let sx = xs[if flip { w - 1 - x } else { x }];
-            let i = sy * f.width + sx;
-            let o = y * w + x;
-            out.u[o] = if flip { -f.u[i] * su } else { f.u[i] * su };
-            out.v[o] = f.v[i] * sv;
-            out.valid[o] = f.valid[i];
-        }
-    }
-    out
 }
 
 fn apply_jitter(img: &mut ImageF32, j: &JitterParams, mean: f32) {
@@ -756,13 +714,13 @@ pub fn augment_and_resize(
     }
     let disp = raw.disp[eye_l][t0]
         .as_ref()
-        .map(|d| resize_disp(d, w, h, a.flip));
+        .map(|d| d.resize_nearest(w, h, a.flip));
     let disp_t1 = raw.disp[eye_l][t1]
         .as_ref()
-        .map(|d| resize_disp(d, w, h, a.flip));
+        .map(|d| d.resize_nearest(w, h, a.flip));
     let flow = raw.flow[eye_l][t0]
         .as_ref()
-        .map(|f| resize_flow(f, w, h, a.flip));
+        .map(|f| f.resize_nearest(w, h, a.flip));
     let [left_t, right_t, left_t1, right_t1] = imgs;
     let pose = raw
         .pose

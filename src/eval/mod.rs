@@ -49,7 +49,9 @@ pub use segment::{
     Connectivity, PrecisionRecall, SegmentConfig, SegmentInstance, Segmentation, precision_recall,
     segment_residual_flow,
 };
-pub use stats::{ErrorCounts, ImageErrors, OutlierMetrics, OutlierRule, RegionMetrics};
+pub use stats::{
+    ErrorCounts, ImageErrors, OutlierMetrics, OutlierRule, RegionMetrics, mean, median,
+};
 
 /// Why a metric could not be computed from the inputs it was given.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

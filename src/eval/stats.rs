@@ -310,3 +310,23 @@ pub(crate) fn require_dense(what: &'static str, valid: Option<&[bool]>) -> Resul
         None => Ok(()),
     }
 }
+
+/// The arithmetic mean; `None` for no values.
+pub fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+/// The median (the mean of the two middle values for an even count); `None` for no values.
+pub fn median(v: &[f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let m = s.len() / 2;
+    Some(if s.len() % 2 == 1 {
+        s[m]
+    } else {
+        0.5 * (s[m - 1] + s[m])
+    })
+}

@@ -1,11 +1,12 @@
 //! Pictures: optical flow in the Middlebury colour-wheel coding, disparity and depth through
 //! perceptual colour maps, KITTI-style flow error maps, masks over images, side-by-side
-//! panels, and line plots (loss curves) with axes and a tiny built-in bitmap font.
+//! panels, lines and arrows, and line plots (loss curves) with axes and a tiny built-in bitmap font.
 //!
 //! Everything renders into [`crate::data::ImageF32`] (planar RGB in [0, 1]) and saves as an
 //! 8-bit PNG with [`crate::data::ImageF32::save_png`].
 
 pub mod colormap;
+pub mod draw;
 pub mod error_map;
 pub mod flow_color;
 pub mod font;
@@ -13,6 +14,7 @@ pub mod panel;
 pub mod plot;
 
 pub use colormap::{Colormap, colorize, depth_to_image, disparity_to_image};
+pub use draw::{INSTANCE_COLOURS, draw_arrow, draw_line};
 pub use error_map::{abs_error_image, flow_error_image};
 pub use flow_color::{flow_to_image, flow_uv_to_image, save_flow_png};
 pub use panel::{grid, hstack, overlay_mask, vstack};

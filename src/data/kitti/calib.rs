@@ -377,3 +377,22 @@ mod tests {
         assert_eq!(c.flipped(30).cx, 19.5);
     }
 }
+
+/// Reads a calibration file of either KITTI kind, recognised by its keys: `P_rect_02` (a raw or
+/// scene-flow `calib_cam_to_cam` file) or `P2` (an odometry `calib.txt`).
+pub fn read_calib_any(path: impl AsRef<Path>) -> Result<Calib> {
+    let path = path.as_ref();
+    let kv = KeyValueFile::read(path)?;
+    if kv.contains("P_rect_02") {
+        read_cam_to_cam(path)
+    } else if kv.contains("P2") {
+        read_odometry_calib(path)
+    } else {
+        Err(DataError::Layout {
+            path: path.to_path_buf(),
+            message: "not a KITTI calibration file: neither `P_rect_02` (calib_cam_to_cam) nor \
+                      `P2` (odometry calib.txt) is there"
+                .into(),
+        })
+    }
+}

@@ -8,6 +8,7 @@
 use std::path::Path;
 
 use crate::data::error::{DataError, Result};
+use crate::data::image::nearest_index;
 use crate::data::png_io::{read_png, write_png_u16};
 
 /// A disparity map in pixels (left image x minus right image x, ≥ 0), row-major `H·W`.
@@ -24,6 +25,23 @@ pub struct DispMap {
 }
 
 impl DispMap {
+    /// Nearest-neighbour resize ([`nearest_index`]) to `w × h`, values scaled by `w / W`;
+    /// mirrored left–right when `flip`.
+    pub fn resize_nearest(&self, w: usize, h: usize, flip: bool) -> DispMap {
+        let (xs, ys) = (nearest_index(self.width, w), nearest_index(self.height, h));
+        let s = w as f32 / self.width as f32;
+        let mut out = DispMap::new(w, h);
+        for (y, &sy) in ys.iter().enumerate() {
+            for x in 0..w {
+                let sx = xs[if flip { w - 1 - x } else { x }];
+                let i = sy * self.width + sx;
+                out.disp[y * w + x] = self.disp[i] * s;
+                out.valid[y * w + x] = self.valid[i];
+            }
+        }
+        out
+    }
+
     /// An all-invalid map.
     pub fn new(width: usize, height: usize) -> Self {
         DispMap {

@@ -10,6 +10,7 @@
 use std::path::Path;
 
 use crate::data::error::{DataError, Result};
+use crate::data::image::nearest_index;
 use crate::data::png_io::{read_png, write_png_u16};
 
 /// A dense flow field with a validity mask, row-major `H·W` per array.
@@ -31,6 +32,29 @@ pub struct FlowMap {
 }
 
 impl FlowMap {
+    /// Nearest-neighbour resize ([`nearest_index`]) to `w × h`, `u` scaled by `w / W`, `v` by
+    /// `h / H`; mirrored (with `u → −u`) when `flip`.
+    pub fn resize_nearest(&self, w: usize, h: usize, flip: bool) -> FlowMap {
+        let (xs, ys) = (nearest_index(self.width, w), nearest_index(self.height, h));
+        let (su, sv) = (w as f32 / self.width as f32, h as f32 / self.height as f32);
+        let mut out = FlowMap::new(w, h);
+        for (y, &sy) in ys.iter().enumerate() {
+            for x in 0..w {
+                let sx = xs[if flip { w - 1 - x } else { x }];
+                let i = sy * self.width + sx;
+                let o = y * w + x;
+                out.u[o] = if flip {
+                    -self.u[i] * su
+                } else {
+                    self.u[i] * su
+                };
+                out.v[o] = self.v[i] * sv;
+                out.valid[o] = self.valid[i];
+            }
+        }
+        out
+    }
+
     /// An all-invalid zero flow of the given size.
     pub fn new(width: usize, height: usize) -> Self {
         let n = width * height;

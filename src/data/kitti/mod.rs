@@ -14,14 +14,16 @@ pub mod scene_flow;
 use std::path::{Path, PathBuf};
 
 pub use calib::{
-    Calib, CxRule, KeyValueFile, read_cam_to_cam, read_odometry_calib, read_raw_calib,
-    write_cam_to_cam, write_odometry_calib,
+    Calib, CxRule, KeyValueFile, read_calib_any, read_cam_to_cam, read_odometry_calib,
+    read_raw_calib, write_cam_to_cam, write_odometry_calib,
 };
 pub use disp::{DispMap, read_disp_png, write_disp_png};
 pub use flow::{FlowMap, read_flow_png, write_flow_png};
 pub use obj_map::{ObjMap, read_obj_map_png, write_obj_map_png};
 pub use odometry::{OdometrySequence, list_sequences};
-pub use pose::{Pose, read_poses, read_times, relative_pose, write_poses, write_times};
+pub use pose::{
+    Pose, read_poses, read_poses_with_lines, read_times, relative_pose, write_poses, write_times,
+};
 pub use raw::{RawDrive, list_raw_drives};
 pub use scene_flow::{DispKind, SceneFlowDataset, SceneFlowSample};
 

@@ -17,6 +17,25 @@ pub struct ObjMap {
 }
 
 impl ObjMap {
+    /// A `w × h` map of `u32` labels (a segmentation), each clamped to the PNG's 16 bits.
+    pub fn from_labels(labels: &[u32], w: usize, h: usize) -> ObjMap {
+        ObjMap {
+            width: w,
+            height: h,
+            ids: labels
+                .iter()
+                .map(|&l| l.min(u32::from(u16::MAX)) as u16)
+                .collect(),
+        }
+    }
+
+    /// The ids resized to `w × h` by nearest neighbour ([`crate::data::image::resize_nearest`]),
+    /// as `u32`.
+    pub fn resize_ids_nearest(&self, w: usize, h: usize) -> Vec<u32> {
+        let ids: Vec<u32> = self.ids.iter().map(|&i| u32::from(i)).collect();
+        crate::data::image::resize_nearest(&ids, self.width, self.height, w, h)
+    }
+
     /// The distinct non-zero ids, ascending.
     pub fn instance_ids(&self) -> Vec<u16> {
         let mut ids: Vec<u16> = self.ids.iter().copied().filter(|&i| i > 0).collect();

@@ -19,9 +19,15 @@ pub type Pose = Matrix4<f64>;
 
 /// Reads a pose file: one 3×4 row-major matrix per non-empty line.
 pub fn read_poses(path: impl AsRef<Path>) -> Result<Vec<Pose>> {
+    Ok(read_poses_with_lines(path)?.0)
+}
+
+/// [`read_poses`], with the 1-based line number of each pose (blank lines are skipped), for
+/// errors that name the line of a pose.
+pub fn read_poses_with_lines(path: impl AsRef<Path>) -> Result<(Vec<Pose>, Vec<usize>)> {
     let path = path.as_ref();
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, "pose file", e))?;
-    let mut out = Vec::new();
+    let (mut out, mut lines) = (Vec::new(), Vec::new());
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
             continue;
@@ -31,8 +37,9 @@ pub fn read_poses(path: impl AsRef<Path>) -> Result<Vec<Pose>> {
             v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9], v[10], v[11], 0.0, 0.0,
             0.0, 1.0,
         ));
+        lines.push(i + 1);
     }
-    Ok(out)
+    Ok((out, lines))
 }
 
 /// Writes a pose file (shortest round-trip float text, so reading gives the same bits).

@@ -148,13 +148,8 @@ pub fn trajectory_ate(
     let n = errors.len() as f64;
     let rmse = (errors.iter().map(|e| e * e).sum::<f64>() / n).sqrt();
     let mean = errors.iter().sum::<f64>() / n;
+    let median = crate::eval::stats::median(&errors).expect("at least one pose");
     errors.sort_by(f64::total_cmp);
-    let mid = errors.len() / 2;
-    let median = if errors.len() % 2 == 1 {
-        errors[mid]
-    } else {
-        0.5 * (errors[mid - 1] + errors[mid])
-    };
     Ok(TrajectoryAte {
         alignment,
         frames: errors.len(),
