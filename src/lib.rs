@@ -10,6 +10,8 @@
 //! - [`models`]: PoseNet, ResFlowNet, StereoNet (PSMNet).
 //! - [`data`], [`train`], [`eval`], [`vis`]: KITTI I/O and the synthetic generator, the three
 //!   training phases, KITTI metrics, pictures.
+//! - [`pipeline`]: the inference path — evaluation, scoring, inference and the demo — above
+//!   `models` and beside `train` (whose run loading it uses).
 //! - [`cli`]: the `resflow` command line.
 
 pub mod cli;
@@ -19,6 +21,7 @@ pub mod geometry;
 pub mod losses;
 pub mod models;
 pub mod nn;
+pub mod pipeline;
 pub mod tensor;
 pub mod train;
 pub mod vis;

@@ -302,31 +302,7 @@ pub struct EvalOdomArgs {
     pub refine_max_depth: Option<f64>,
 }
 
-/// `eval odom --method`.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum OdomMethod {
-    /// The run's PoseNet.
-    Posenet,
-    /// Classical stereo visual odometry (no PoseNet).
-    StereoPnp,
-    /// PoseNet's pose re-estimated from the static pixels.
-    Refined,
-    /// PoseNet's pose refined by direct photometric alignment with the depth at t.
-    Direct,
-}
-
-/// `eval odom --matches`.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum OdomMatches {
-    /// Lucas–Kanade tracks.
-    Lk,
-    /// The trained system's total flow.
-    Flow,
-    /// The ground-truth flow of a generated sequence.
-    GtFlow,
-}
+pub use crate::pipeline::{OdomMatches, OdomMethod};
 
 /// `resflow score …`.
 #[derive(Subcommand, Debug, Clone)]

@@ -8,7 +8,8 @@ use std::path::Path;
 use args::*;
 pub use args::{Cli, Command};
 
-use crate::train::demo::{DemoOptions, run_demo};
+use crate::pipeline::PipelineError;
+use crate::pipeline::demo::{DemoOptions, report_table, run_demo};
 use crate::train::phases::RunOptions;
 use crate::train::runner::{DataSource, run_phases};
 use crate::train::{TrainConfig, guard};
@@ -27,6 +28,16 @@ pub enum CliError {
 impl From<crate::train::RunError> for CliError {
     fn from(e: crate::train::RunError) -> Self {
         CliError::Failed(e.to_string())
+    }
+}
+
+/// A pipeline error keeps its message; a bad option found by the pipeline stays a usage error.
+impl From<PipelineError> for CliError {
+    fn from(e: PipelineError) -> Self {
+        match e {
+            PipelineError::Usage(m) => CliError::Usage(m),
+            other => CliError::Failed(other.to_string()),
+        }
     }
 }
 
@@ -203,12 +214,14 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     a.minutes
                 )));
             }
-            run_demo(&DemoOptions {
+            let r = run_demo(&DemoOptions {
                 out: a.out,
                 minutes: a.minutes,
                 seed: a.seed,
                 quiet: false,
             })?;
+            println!("{}", report_table(&r.rows));
+            println!("report: {}", r.report.display());
             Ok(())
         }
         Command::Eval(EvalCommand::Flow(a)) => eval_kitti(&a, false),
@@ -226,7 +239,7 @@ fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
     let (cfg, mut sys, ckpt) = crate::train::runner::load_trained_phase(&a.run, a.phase)?;
     eprintln!("evaluating {} on {}", ckpt.display(), a.data.display());
     let (report, _) =
-        crate::train::evaluate::evaluate_kitti2015(&mut sys, &a.data, &cfg, a.out.as_deref(), 0)?;
+        crate::pipeline::evaluate_kitti2015(&mut sys, &a.data, &cfg, a.out.as_deref(), 0)?;
     if stereo {
         match &report.disparity {
             Some(d) => println!("{d}"),

@@ -1,11 +1,10 @@
-//! Training: stereo pre-training, the three phases, checkpoints, logging, evaluation, the demo.
+//! Training: stereo pre-training, the three phases with validation, checkpoints, logging.
+//! (Evaluation of a trained run and the demo are in [`crate::pipeline`].)
 
 pub mod atomic;
 pub mod bench;
 pub mod config;
-pub mod demo;
 pub mod depth_cache;
-pub mod evaluate;
 pub mod guard;
 pub mod log;
 pub mod phases;

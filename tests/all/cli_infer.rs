@@ -9,10 +9,7 @@ use resflow::cli::CliError;
 use resflow::cli::args::{
     EvalArgs, EvalMotionArgs, EvalOdomArgs, InferArgs, OdomMatches, OdomMethod,
 };
-use resflow::cli::eval_cmd::{
-    draw_arrow, draw_line, eval_motion, eval_odom, ground_truth_instance_motions, infer_files,
-    infer_folder, read_calib_any,
-};
+use resflow::cli::eval_cmd::{eval_motion, eval_odom, infer_files, infer_folder, read_calib_any};
 use resflow::data::image::ImageF32;
 use resflow::data::kitti::{
     SceneFlowDataset, read_cam_to_cam, read_disp_png, read_flow_png, read_obj_map_png, read_poses,
@@ -20,7 +17,9 @@ use resflow::data::kitti::{
 };
 use resflow::data::synth::{SynthConfig, generate, read_motion_json};
 use resflow::eval::{MotionConfig, motion_error};
+use resflow::pipeline::ground_truth_instance_motions;
 use resflow::train::TrainConfig;
+use resflow::vis::{draw_arrow, draw_line};
 
 fn message(e: CliError) -> String {
     match e {
@@ -382,7 +381,7 @@ fn infer_then_score_gives_the_numbers_of_eval() {
     let (cfg, mut sys, _) = resflow::train::runner::load_trained(&run).unwrap();
     let eval_pred = tmp.path().join("eval_pred");
     let (report, _) =
-        resflow::train::evaluate::evaluate_kitti2015(&mut sys, &data, &cfg, Some(&eval_pred), 0)
+        resflow::pipeline::evaluate::evaluate_kitti2015(&mut sys, &data, &cfg, Some(&eval_pred), 0)
             .unwrap();
     assert_eq!(report.pairs, 3);
 
@@ -409,10 +408,8 @@ fn infer_then_score_gives_the_numbers_of_eval() {
     let infer_pred = infer_out;
 
     // 3. score both folders like the devkit
-    let scored_eval =
-        resflow::cli::eval_cmd::score_flow_dirs(&eval_pred.join("flow"), &data).unwrap();
-    let scored_infer =
-        resflow::cli::eval_cmd::score_flow_dirs(&infer_pred.join("flow"), &data).unwrap();
+    let scored_eval = resflow::pipeline::score_flow_dirs(&eval_pred.join("flow"), &data).unwrap();
+    let scored_infer = resflow::pipeline::score_flow_dirs(&infer_pred.join("flow"), &data).unwrap();
     assert_eq!(scored_infer.images, 3);
     assert_eq!(scored_infer.filled_pixels, 0, "dense predictions");
     // eval scores exactly what it writes (flow quantised to 1/64 px as the PNG stores it)
@@ -447,9 +444,9 @@ fn infer_then_score_gives_the_numbers_of_eval() {
         .as_ref()
         .expect("the generator writes disp_occ_0");
     let stereo_eval =
-        resflow::cli::eval_cmd::score_stereo_dirs(&eval_pred.join("disp_0"), &data).unwrap();
+        resflow::pipeline::score_stereo_dirs(&eval_pred.join("disp_0"), &data).unwrap();
     let stereo_infer =
-        resflow::cli::eval_cmd::score_stereo_dirs(&infer_pred.join("disp_0"), &data).unwrap();
+        resflow::pipeline::score_stereo_dirs(&infer_pred.join("disp_0"), &data).unwrap();
     assert_same_metrics(
         disp,
         &stereo_eval.occ,

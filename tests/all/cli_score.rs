@@ -5,13 +5,12 @@ use std::path::{Path, PathBuf};
 
 use resflow::cli::CliError;
 use resflow::cli::args::{ScoreCommand, ScoreDirArgs};
-use resflow::cli::eval_cmd::{
-    fill_invalid_like_devkit, score, score_flow_dirs, score_odom_files, score_stereo_dirs,
-};
+use resflow::cli::eval_cmd::{score, score_flow_dirs, score_odom_files, score_stereo_dirs};
 use resflow::data::kitti::{
     DispMap, FlowMap, ObjMap, write_disp_png, write_flow_png, write_obj_map_png,
 };
 use resflow::data::png_io::write_png_u8;
+use resflow::pipeline::fill_invalid_like_devkit;
 
 const W: usize = 16;
 const H: usize = 8;

@@ -2,7 +2,7 @@
 //! ground-truth depth, as the demo does when the budget is under 4 minutes), held-out
 //! evaluation, pictures and the report.
 
-use resflow::train::demo::{DemoOptions, run_demo};
+use resflow::pipeline::demo::{DemoOptions, run_demo};
 
 #[test]
 fn demo_writes_a_report_with_every_phase_evaluated() {

@@ -15,14 +15,16 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::config::TrainConfig;
 use super::evaluate::{EvalReport, PairOutput, evaluate_kitti2015, flow_map};
-use super::guard::RunError;
-use super::phases::{Phase, RunOptions, run_phase};
-use super::runner::{DataSource, build_system, load_phase_checkpoint, load_previous, loaders};
+use super::{PipelineError, Result};
 use crate::data::kitti::FlowMap;
 use crate::data::synth::{SynthConfig, generate};
 use crate::geometry::validity_mask;
+use crate::train::config::TrainConfig;
+use crate::train::phases::{Phase, RunOptions, run_phase};
+use crate::train::runner::{
+    DataSource, build_system, load_phase_checkpoint, load_previous, loaders,
+};
 use crate::vis;
 
 /// Settings of the demo.
@@ -34,7 +36,7 @@ pub struct DemoOptions {
     pub minutes: f64,
     /// Seed of data and training.
     pub seed: u64,
-    /// Hide progress bars.
+    /// Hide the progress (bars and messages on stderr). The caller prints the table.
     pub quiet: bool,
 }
 
@@ -131,8 +133,8 @@ fn gt_residual(
     Some(r)
 }
 
-fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result<(), RunError> {
-    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result<()> {
+    let io = |e: &dyn std::fmt::Display| PipelineError::Failed(e.to_string());
     std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
     let ds = crate::data::kitti::SceneFlowDataset::open(data).ok();
     for o in outs {
@@ -202,8 +204,8 @@ fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result
 }
 
 /// Runs the demo (see the module docs).
-pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
-    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
+    let io = |e: &dyn std::fmt::Display| PipelineError::Failed(e.to_string());
     let start = Instant::now();
     let budget = Duration::from_secs_f64((opts.minutes * 60.0).max(30.0));
     let mut cfg = TrainConfig::demo();
@@ -240,7 +242,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
     }
     // the run folder is a normal one: `resflow eval|infer --run DIR/run` work on it
     std::fs::create_dir_all(&run).map_err(|e| io(&format!("{}: {e}", run.display())))?;
-    super::atomic::atomic_write(&run.join("config.toml"), cfg.to_toml().as_bytes())
+    crate::train::atomic::atomic_write(&run.join("config.toml"), cfg.to_toml().as_bytes())
         .map_err(|e| io(&format!("{}: {e}", run.join("config.toml").display())))?;
     let (train, val) = loaders(&cfg, &DataSource::Synthetic, true)?;
     let mut sys = build_system(&cfg)?;
@@ -287,7 +289,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
             None
         };
         if let Ok(bytes) =
-            std::fs::read(super::phases::phase_dir(&run, phase).join("loss_curve.png"))
+            std::fs::read(crate::train::phases::phase_dir(&run, phase).join("loss_curve.png"))
         {
             let _ = std::fs::write(
                 opts.out
@@ -336,7 +338,8 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
         run.display()
     );
     md += "\nPictures: `pictures/`, one panel per pair and phase, two tiles a row: the image and its depth; the rigid and the total flow; the learned residual flow F^res and the ground-truth residual F_gt − F^rig (the same colour scale); M^tot over the image in red where it rejects. Loss curves: `loss_curve_*.png`.\n";
-    super::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes()).map_err(|e| io(&e))?;
+    crate::train::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes())
+        .map_err(|e| io(&e))?;
     let report = DemoReport {
         gt_depth,
         rows,
@@ -345,11 +348,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport, RunError> {
         report: opts.out.join("report.md"),
     };
     let json = serde_json::to_string_pretty(&report).map_err(|e| io(&e))?;
-    super::atomic::atomic_write(&opts.out.join("report.json"), json.as_bytes())
+    crate::train::atomic::atomic_write(&opts.out.join("report.json"), json.as_bytes())
         .map_err(|e| io(&e))?;
-    if !opts.quiet {
-        println!("{table}");
-        println!("report: {}", opts.out.join("report.md").display());
-    }
     Ok(report)
 }

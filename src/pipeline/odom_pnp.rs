@@ -29,12 +29,11 @@ use std::path::Path;
 use nalgebra::Isometry3;
 use serde::Serialize;
 
-use super::{
-    CliError, PairOutputs, data_err, depth_source_note, failed, images_tensor, inference_settings,
-    run_pair, to_network_size,
-};
-use crate::cli::args::{EvalOdomArgs, OdomMatches, OdomMethod};
-use crate::data::image::ImageF32;
+use super::input::{images_tensor, to_network_size};
+use super::odometry::{OdomMatches, OdomMethod, OdomOptions};
+use super::pair::{PairOutputs, depth_source_note, inference_settings, run_pair};
+use super::{PipelineError, Result, failed};
+use crate::data::image::{ImageF32, nearest_index};
 use crate::data::kitti::{
     Calib, CxRule, DispMap, FlowMap, OdometrySequence, StereoQuad, read_disp_png, read_flow_png,
 };
@@ -107,8 +106,10 @@ pub struct PnpSummary {
 }
 
 /// The network (when a run is given) and the size everything runs at.
-pub(super) struct Networks<'a> {
+pub struct Networks<'a> {
+    /// The run's configuration.
     pub cfg: &'a TrainConfig,
+    /// Its networks.
     pub sys: &'a mut ResidualFlowSystem,
 }
 
@@ -116,11 +117,11 @@ pub(super) struct Networks<'a> {
 /// neighbour, disparity rescaled by `w / W`); 0 (no depth) where the disparity is invalid.
 fn gt_depth_plain(d: &DispMap, calib: &Calib, w: usize, h: usize) -> Vec<f32> {
     let sx = w as f64 / d.width as f64;
+    let (xs, ys) = (nearest_index(d.width, w), nearest_index(d.height, h));
     let mut v = vec![0.0f32; w * h];
-    for y in 0..h {
-        let sy = nearest(y, h, d.height);
-        for x in 0..w {
-            let i = sy * d.width + nearest(x, w, d.width);
+    for (y, &sy) in ys.iter().enumerate() {
+        for (x, &sxi) in xs.iter().enumerate() {
+            let i = sy * d.width + sxi;
             if d.valid[i] && d.disp[i] > 0.0 {
                 v[y * w + x] = (calib.fx * calib.baseline / (f64::from(d.disp[i]) * sx)) as f32;
             }
@@ -129,34 +130,17 @@ fn gt_depth_plain(d: &DispMap, calib: &Calib, w: usize, h: usize) -> Vec<f32> {
     v
 }
 
-/// Nearest source index of destination index `dst` (pixel-centre rule).
-fn nearest(dst: usize, n_dst: usize, n_src: usize) -> usize {
-    let x = ((dst as f64 + 0.5) * n_src as f64 / n_dst as f64 - 0.5).round();
-    (x.max(0.0) as usize).min(n_src - 1)
-}
-
 /// A KITTI flow map at `w × h` (nearest neighbour, u·w/W, v·h/H), as `(u, v, valid)`.
 fn flow_plain(f: &FlowMap, w: usize, h: usize) -> (Vec<f32>, Vec<f32>, Vec<bool>) {
-    let (sx, sy) = (w as f32 / f.width as f32, h as f32 / f.height as f32);
-    let mut out = (vec![0.0f32; w * h], vec![0.0f32; w * h], vec![false; w * h]);
-    for y in 0..h {
-        let yy = nearest(y, h, f.height);
-        for x in 0..w {
-            let i = yy * f.width + nearest(x, w, f.width);
-            let o = y * w + x;
-            out.0[o] = f.u[i] * sx;
-            out.1[o] = f.v[i] * sy;
-            out.2[o] = f.valid[i];
-        }
-    }
-    out
+    let r = f.resize_nearest(w, h, false);
+    (r.u, r.v, r.valid)
 }
 
 fn gt_file(seq: &OdometrySequence, folder: &str, k: usize) -> std::path::PathBuf {
     seq.dir.join(folder).join(format!("{}.png", seq.frames[k]))
 }
 
-fn read_gt_disp(seq: &OdometrySequence, k: usize) -> Result<DispMap, CliError> {
+fn read_gt_disp(seq: &OdometrySequence, k: usize) -> Result<DispMap> {
     let path = gt_file(seq, "disp_occ_0", k);
     if !path.is_file() {
         return Err(failed(format!(
@@ -165,10 +149,10 @@ fn read_gt_disp(seq: &OdometrySequence, k: usize) -> Result<DispMap, CliError> {
             path.display()
         )));
     }
-    read_disp_png(&path).map_err(data_err)
+    read_disp_png(&path).map_err(PipelineError::from)
 }
 
-fn read_gt_flow(seq: &OdometrySequence, k: usize) -> Result<FlowMap, CliError> {
+fn read_gt_flow(seq: &OdometrySequence, k: usize) -> Result<FlowMap> {
     let path = gt_file(seq, "flow_occ", k);
     if !path.is_file() {
         return Err(failed(format!(
@@ -177,13 +161,13 @@ fn read_gt_flow(seq: &OdometrySequence, k: usize) -> Result<FlowMap, CliError> {
             path.display()
         )));
     }
-    read_flow_png(&path).map_err(data_err)
+    read_flow_png(&path).map_err(PipelineError::from)
 }
 
 /// Settings from the command line.
-fn pnp_config(a: &EvalOdomArgs) -> Result<StereoPnpConfig, CliError> {
+fn pnp_config(a: &OdomOptions) -> Result<StereoPnpConfig> {
     if !(a.inlier_px.is_finite() && a.inlier_px > 0.0) {
-        return Err(CliError::Usage(format!(
+        return Err(PipelineError::Usage(format!(
             "--inlier-px {}: must be a positive number of pixels",
             a.inlier_px
         )));
@@ -264,19 +248,18 @@ struct FrameData {
 /// `eval odom --method stereo-pnp|refined`: the relative motions `[R|T]_{k,k+1}` of every
 /// pair of `seq` and the summary of the fits. `nets` is `None` only for stereo-pnp with
 /// ground-truth depth and LK or ground-truth-flow matches; `size` is the working size.
-pub(super) fn pnp_sequence_motion(
-    a: &EvalOdomArgs,
+pub fn pnp_sequence_motion(
+    a: &OdomOptions,
     seq: &OdometrySequence,
     mut nets: Option<Networks<'_>>,
     (w, h): (usize, usize),
-) -> Result<(Vec<Isometry3<f64>>, PnpSummary), CliError> {
+) -> Result<(Vec<Isometry3<f64>>, PnpSummary)> {
     let mut fits = Fits {
         cfg: pnp_config(a)?,
         stats: Vec::new(),
         fallbacks: Vec::new(),
     };
-    let load =
-        |path: &Path| -> Result<ImageF32, CliError> { ImageF32::load_png(path).map_err(data_err) };
+    let load = |path: &Path| -> Result<ImageF32> { Ok(ImageF32::load_png(path)?) };
     let (w0, h0) = {
         let img = load(&seq.left_path(0))?;
         (img.width, img.height)
@@ -294,9 +277,11 @@ pub(super) fn pnp_sequence_motion(
             depth_source = match (&nets, a.gt_depth) {
                 (_, true) => "ground truth (disp_occ_0)".to_string(),
                 (Some(n), false) => depth_source_note(n.cfg),
-                (None, false) => return Err(CliError::Usage("network depth needs --run".into())),
+                (None, false) => {
+                    return Err(PipelineError::Usage("network depth needs --run".into()));
+                }
             };
-            let mut frame_data = |k: usize| -> Result<FrameData, CliError> {
+            let mut frame_data = |k: usize| -> Result<FrameData> {
                 let left = to_network_size(&load(&seq.left_path(k))?, w, h);
                 let depth = if a.gt_depth {
                     gt_depth_plain(&read_gt_disp(seq, k)?, &calib, w, h)
@@ -365,7 +350,7 @@ pub(super) fn pnp_sequence_motion(
             // The whole system on each pair (refined; or stereo-pnp with the system's flow).
             let n = nets
                 .as_mut()
-                .ok_or_else(|| CliError::Usage("this method needs --run".into()))?;
+                .ok_or_else(|| PipelineError::Usage("this method needs --run".into()))?;
             depth_source = if a.gt_depth {
                 "ground truth (disp_occ_0)".to_string()
             } else {

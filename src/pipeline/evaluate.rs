@@ -7,17 +7,18 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::config::TrainConfig;
-use super::guard::RunError;
-use super::phases::{loss_config, photometric};
+use super::input::to_network_size;
+use super::pair::{inference_settings, predict_pair};
+use super::{PipelineError, Result};
 use crate::data::image::ImageF32;
 use crate::data::kitti::scene_flow::SceneFlowDataset;
-use crate::data::kitti::{Calib, CxRule, DispMap, FlowMap, write_disp_png, write_flow_png};
+use crate::data::kitti::{Calib, DispMap, FlowMap, write_disp_png, write_flow_png};
 use crate::data::synth::MotionFile;
 use crate::eval::disparity::DispAccumulator;
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowMetrics, FlowView};
 use crate::models::system::{Prediction, ResidualFlowSystem};
 use crate::tensor::Tensor;
+use crate::train::TrainConfig;
 
 /// Everything [`evaluate_kitti2015`] measures.
 #[derive(Clone, Debug, Serialize)]
@@ -51,11 +52,6 @@ pub struct PairOutput {
     pub calib: Calib,
 }
 
-/// Planar CHW image to a `(1,3,H,W)` tensor.
-pub fn image_tensor(img: &ImageF32) -> Tensor<f32> {
-    Tensor::from_vec(img.data.clone(), &[1, 3, img.height, img.width])
-}
-
 /// Row `i` of an `(N,2,H,W)` flow tensor as a KITTI flow map (all valid).
 pub fn flow_map(flow: &Tensor<f32>, i: usize) -> FlowMap {
     let [_, _, h, w] = flow.dims::<4>("flow_map");
@@ -72,13 +68,13 @@ pub fn flow_map(flow: &Tensor<f32>, i: usize) -> FlowMap {
 
 /// Resizes a flow map's field to `w × h` (bilinear through the metric code's resize) —
 /// used to write predictions at the ground truth's size, as KITTI's devkit expects.
-fn upscale_flow(f: &FlowMap, w: usize, h: usize) -> Result<FlowMap, RunError> {
+fn upscale_flow(f: &FlowMap, w: usize, h: usize) -> Result<FlowMap> {
     if (f.width, f.height) == (w, h) {
         return Ok(f.clone());
     }
     let view = FlowView::dense(f.width, f.height, &f.u, &f.v);
     let r = crate::eval::flow::resize_flow(&view, w, h, Default::default())
-        .map_err(|e| RunError::Io(e.to_string()))?;
+        .map_err(|e| PipelineError::Failed(e.to_string()))?;
     Ok(FlowMap {
         width: w,
         height: h,
@@ -98,8 +94,8 @@ pub fn evaluate_kitti2015(
     cfg: &TrainConfig,
     out: Option<&Path>,
     keep: usize,
-) -> Result<(EvalReport, Vec<PairOutput>), RunError> {
-    let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
+) -> Result<(EvalReport, Vec<PairOutput>)> {
+    let io = |e: &dyn std::fmt::Display| PipelineError::Failed(e.to_string());
     let ds = SceneFlowDataset::open(root).map_err(|e| io(&e))?;
     let fcfg = FlowEvalConfig::default();
     let (mut noc, mut occ, mut rig) = (
@@ -117,31 +113,12 @@ pub fn evaluate_kitti2015(
                 .map_err(|e| io(&format!("{}: {e}", o.join(sub).display())))?;
         }
     }
-    let lc = loss_config(cfg, 3);
-    let photo = photometric(cfg);
+    let settings = inference_settings(cfg);
     let (w, h) = (cfg.width, cfg.height);
     for &index in &ds.indices {
         let s = ds.load_sample(index).map_err(|e| io(&e))?;
         let (gw, gh) = s.images.size();
-        let calib = s
-            .calib
-            .scaled(w as f64 / gw as f64, h as f64 / gh as f64, CxRule::Exact);
-        let prep = |img: &ImageF32| {
-            image_tensor(&if (img.width, img.height) == (w, h) {
-                img.clone()
-            } else {
-                img.resize_area(w, h)
-            })
-        };
-        let (lt, rt, lt1, rt1) = (
-            prep(&s.images.left_t),
-            prep(&s.images.right_t),
-            prep(&s.images.left_t1),
-            prep(&s.images.right_t1),
-        );
-        let k = Tensor::from_vec(calib.k_row_major_f32().to_vec(), &[1, 3, 3]);
-        let fb = [calib.fx * calib.baseline];
-        let gt_depth = if cfg.use_gt_depth {
+        let gt_disp = if cfg.use_gt_depth {
             let d0 = s
                 .disp_occ_0
                 .as_ref()
@@ -150,7 +127,7 @@ pub fn evaluate_kitti2015(
                 .disp_occ_1
                 .as_ref()
                 .ok_or_else(|| io(&format!("pair {index}: use_gt_depth needs disp_occ_1")))?;
-            Some((depth_of(d0, &calib, w, h), depth_of(d1, &calib, w, h)))
+            Some((d0, d1))
         } else {
             None
         };
@@ -172,17 +149,14 @@ pub fn evaluate_kitti2015(
         } else {
             None
         };
-        let pred = sys.predict_with_pose(
-            &lt,
-            &rt,
-            &lt1,
-            &rt1,
-            &k,
-            &fb,
-            gt_depth.as_ref().map(|(a, b)| (a, b)),
+        let (pred, calib) = predict_pair(
+            sys,
+            &s.images,
+            &s.calib,
+            (w, h),
+            &settings,
+            gt_disp,
             gt_pose.as_ref(),
-            &lc,
-            &photo,
         );
         let obj = s
             .obj_map
@@ -264,11 +238,7 @@ pub fn evaluate_kitti2015(
             npose += 1;
         }
         if kept.len() < keep {
-            let img = if (s.images.left_t.width, s.images.left_t.height) == (w, h) {
-                s.images.left_t.clone()
-            } else {
-                s.images.left_t.resize_area(w, h)
-            };
+            let img = to_network_size(&s.images.left_t, w, h);
             kept.push(PairOutput {
                 index,
                 prediction: pred,
@@ -293,23 +263,4 @@ pub fn evaluate_kitti2015(
 pub fn root_split(root: &Path) -> PathBuf {
     let t = root.join("training");
     if t.is_dir() { t } else { root.to_path_buf() }
-}
-
-/// A ground-truth disparity map at the evaluation size as depth `(1,1,h,w)` (nearest resize,
-/// invalid pixels at the maximum depth).
-fn depth_of(d: &DispMap, calib: &Calib, w: usize, h: usize) -> Tensor<f32> {
-    let sx = w as f32 / d.width as f32;
-    let fb = calib.fx * calib.baseline;
-    let mut v = vec![0.0f32; w * h];
-    for y in 0..h {
-        for x in 0..w {
-            let sxp = (((x as f32 + 0.5) * d.width as f32 / w as f32) as usize).min(d.width - 1);
-            let syp = (((y as f32 + 0.5) * d.height as f32 / h as f32) as usize).min(d.height - 1);
-            let i = syp * d.width + sxp;
-            let disp = if d.valid[i] { d.disp[i] * sx } else { 0.0 };
-            v[y * w + x] = disp;
-        }
-    }
-    let t = Tensor::from_vec(v, &[1, 1, h, w]);
-    crate::geometry::disparity_to_depth(&t, &[fb], crate::geometry::DEFAULT_MAX_DEPTH)
 }
