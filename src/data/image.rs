@@ -283,6 +283,25 @@ pub fn resize_bilinear_planar(
     out
 }
 
+/// For each of `m` output pixels, the index of the source pixel (of `n`) holding its centre:
+/// `⌊(o + ½)·n / m⌋`, at most `n − 1`. The one nearest-neighbour rule of the crate (the
+/// loader's ground-truth resizes, the inference path's depth, flow and label resizes).
+pub fn nearest_index(n: usize, m: usize) -> Vec<usize> {
+    (0..m)
+        .map(|o| (((o as f64 + 0.5) * n as f64 / m as f64).floor() as usize).min(n - 1))
+        .collect()
+}
+
+/// A row-major `w × h` plane resized to `nw × nh` by nearest neighbour ([`nearest_index`]).
+pub fn resize_nearest<T: Copy>(plane: &[T], w: usize, h: usize, nw: usize, nh: usize) -> Vec<T> {
+    let (xs, ys) = (nearest_index(w, nw), nearest_index(h, nh));
+    let mut out = Vec::with_capacity(nw * nh);
+    for &sy in &ys {
+        out.extend(xs.iter().map(|&sx| plane[sy * w + sx]));
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -324,23 +343,4 @@ mod tests {
         assert_eq!(f.pixel(0, 1), img.pixel(4, 1));
         assert_eq!(f.flip_horizontal(), img);
     }
-}
-
-/// For each of `m` output pixels, the index of the source pixel (of `n`) holding its centre:
-/// `⌊(o + ½)·n / m⌋`, at most `n − 1`. The one nearest-neighbour rule of the crate (the
-/// loader's ground-truth resizes, the inference path's depth, flow and label resizes).
-pub fn nearest_index(n: usize, m: usize) -> Vec<usize> {
-    (0..m)
-        .map(|o| (((o as f64 + 0.5) * n as f64 / m as f64).floor() as usize).min(n - 1))
-        .collect()
-}
-
-/// A row-major `w × h` plane resized to `nw × nh` by nearest neighbour ([`nearest_index`]).
-pub fn resize_nearest<T: Copy>(plane: &[T], w: usize, h: usize, nw: usize, nh: usize) -> Vec<T> {
-    let (xs, ys) = (nearest_index(w, nw), nearest_index(h, nh));
-    let mut out = Vec::with_capacity(nw * nh);
-    for &sy in &ys {
-        out.extend(xs.iter().map(|&sx| plane[sy * w + sx]));
-    }
-    out
 }

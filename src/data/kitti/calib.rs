@@ -338,6 +338,25 @@ pub(crate) fn write_text(path: &Path, text: &str) -> Result<()> {
     std::fs::write(path, text).map_err(|e| DataError::io(path, "output file", e))
 }
 
+/// Reads a calibration file of either KITTI kind, recognised by its keys: `P_rect_02` (a raw or
+/// scene-flow `calib_cam_to_cam` file) or `P2` (an odometry `calib.txt`).
+pub fn read_calib_any(path: impl AsRef<Path>) -> Result<Calib> {
+    let path = path.as_ref();
+    let kv = KeyValueFile::read(path)?;
+    if kv.contains("P_rect_02") {
+        read_cam_to_cam(path)
+    } else if kv.contains("P2") {
+        read_odometry_calib(path)
+    } else {
+        Err(DataError::Layout {
+            path: path.to_path_buf(),
+            message: "not a KITTI calibration file: neither `P_rect_02` (calib_cam_to_cam) nor \
+                      `P2` (odometry calib.txt) is there"
+                .into(),
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -375,24 +394,5 @@ mod tests {
         assert_eq!((s.cx, s.cy), (4.75, 1.75));
         assert_eq!(c.flipped(20).cx, 9.5);
         assert_eq!(c.flipped(30).cx, 19.5);
-    }
-}
-
-/// Reads a calibration file of either KITTI kind, recognised by its keys: `P_rect_02` (a raw or
-/// scene-flow `calib_cam_to_cam` file) or `P2` (an odometry `calib.txt`).
-pub fn read_calib_any(path: impl AsRef<Path>) -> Result<Calib> {
-    let path = path.as_ref();
-    let kv = KeyValueFile::read(path)?;
-    if kv.contains("P_rect_02") {
-        read_cam_to_cam(path)
-    } else if kv.contains("P2") {
-        read_odometry_calib(path)
-    } else {
-        Err(DataError::Layout {
-            path: path.to_path_buf(),
-            message: "not a KITTI calibration file: neither `P_rect_02` (calib_cam_to_cam) nor \
-                      `P2` (odometry calib.txt) is there"
-                .into(),
-        })
     }
 }
