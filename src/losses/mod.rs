@@ -29,7 +29,7 @@ pub use disparity::{
 };
 pub use multiscale::{
     FramePair, Lambda, LossConfig, MultiScaleLoss, RigidStage, ScaleTerms, TotalMask,
-    multi_scale_loss, phase3_loss, resflownet_input,
+    UnobservedMask, multi_scale_loss, phase3_loss, resflownet_input,
 };
 pub use photometric::{
     DEFAULT_ALPHA, Photometric, PhotometricFn, masked_mean, photometric_error,

@@ -62,6 +62,20 @@ pub enum TotalMask {
     InImage,
 }
 
+/// Where the unobserved-residual prior (`residual_unobserved_prior`) pulls the residual to 0.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum UnobservedMask {
+    /// `1 − M`, `M` the mask `L_tot` uses: every pixel the total warping loss does not see,
+    /// which with `M^rig` includes a fast-moving object's own pixels (their rigid flow fails the
+    /// forward–backward test). The default.
+    #[default]
+    Loss,
+    /// Only the pixels whose *rigid* flow leaves the image (`1 − inside(F^rig)`): the part of the
+    /// background that no frame shows, and nothing a moving object covers.
+    OutOfView,
+}
+
 /// Settings of the multi-scale objective. Defaults are the phase-3 settings of the SPEC.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LossConfig {
@@ -90,6 +104,8 @@ pub struct LossConfig {
     /// ([`unobserved_residual`], every scale, both directions). 0 = the paper's objective.
     /// (choice)
     pub residual_unobserved_prior: f64,
+    /// Where that prior applies ([`UnobservedMask`]).
+    pub residual_unobserved_mask: UnobservedMask,
 }
 
 impl LossConfig {
@@ -122,6 +138,7 @@ impl LossConfig {
             input_cost_volume: None,
             residual_sparsity: 0.0,
             residual_unobserved_prior: 0.0,
+            residual_unobserved_mask: UnobservedMask::Loss,
         }
     }
     /// The settings of training phase `1`, `2` or `3`.
@@ -445,7 +462,21 @@ where
             // the departures' priors are computed (and logged) only when they are on
             let luo = cfg.residual_unobserved_prior;
             if luo != 0.0 {
-                let u = both(unobserved_residual(&rf, &mf), unobserved_residual(&rb, &mb));
+                let u = match cfg.residual_unobserved_mask {
+                    UnobservedMask::Loss => {
+                        both(unobserved_residual(&rf, &mf), unobserved_residual(&rb, &mb))
+                    }
+                    UnobservedMask::OutOfView => both(
+                        unobserved_residual(
+                            &rf,
+                            &forward_backward_check(&fr, &br, &cfg.mask).inside,
+                        ),
+                        unobserved_residual(
+                            &rb,
+                            &forward_backward_check(&br, &fr, &cfg.mask).inside,
+                        ),
+                    ),
+                };
                 add(luo, &u);
                 uo = Some(u);
             }

@@ -195,6 +195,9 @@ pub struct MotionEval {
     pub ground_truth_inputs: MotionSummary,
     /// Residual-flow segmentation against `obj_map`.
     pub segmentation: SegmentationSummary,
+    /// The same rule on the true residual flow F_gt − F^rig (true depth and camera motion, at
+    /// the data's resolution): what the segmentation rule gives when the residual is perfect.
+    pub oracle_segmentation: SegmentationSummary,
     /// Per image.
     pub per_image: Vec<MotionImageReport>,
 }
@@ -255,8 +258,68 @@ impl fmt::Display for MotionEval {
             s.matched_instances,
             fmt_opt(s.instance_precision, 3),
             fmt_opt(s.instance_recall, 3)
+        )?;
+        let s = &self.oracle_segmentation;
+        write!(
+            f,
+            "\nthe same rule on the true residual (F_gt − F^rig, true depth and motion): pixels \
+             precision {} recall {}; instances {} predicted, {} matched: precision {} recall {}",
+            fmt_opt(s.pixel_precision, 3),
+            fmt_opt(s.pixel_recall, 3),
+            s.predicted_instances,
+            s.matched_instances,
+            fmt_opt(s.instance_precision, 3),
+            fmt_opt(s.instance_recall, 3)
         )
     }
+}
+
+/// The true residual flow of a KITTI-2015 sample, F_gt − F^rig with F^rig from `disp_occ_0`
+/// and the camera motion `pose` = [R|T]_{t,t+1} (x̂ = π(K·[R|T]·D_t(p)·K⁻¹·p̃)), and the true
+/// depth D_t, at the data's resolution: `(u, v, valid, depth)`; valid where `flow_occ` and
+/// `disp_occ_0` are.
+pub fn ground_truth_residual(
+    sample: &SceneFlowSample,
+    pose: &Isometry3<f64>,
+) -> Result<(Vec<f32>, Vec<f32>, Vec<bool>, Vec<f32>)> {
+    let need = |what: &str| {
+        failed(format!(
+            "pair {:06}: no `{what}/` ground truth",
+            sample.index
+        ))
+    };
+    let d0 = sample
+        .disp_occ_0
+        .as_ref()
+        .ok_or_else(|| need("disp_occ_0"))?;
+    let flow = sample.flow_occ.as_ref().ok_or_else(|| need("flow_occ"))?;
+    let k = sample.calib.k();
+    let k_inv = k
+        .try_inverse()
+        .ok_or_else(|| failed("singular intrinsics"))?;
+    let fb = sample.calib.fx * sample.calib.baseline;
+    let (w, n) = (flow.width, flow.u.len());
+    let (mut u, mut v, mut valid, mut depth) =
+        (vec![0f32; n], vec![0f32; n], vec![false; n], vec![0f32; n]);
+    for i in 0..n {
+        if !(flow.valid[i] && d0.valid[i] && d0.disp[i] > 0.0) {
+            continue;
+        }
+        let (x, y) = ((i % w) as f64, (i / w) as f64);
+        let z = fb / f64::from(d0.disp[i]);
+        let moved = k * pose
+            .transform_point(&Point3::from(z * (k_inv * Vector3::new(x, y, 1.0))))
+            .coords;
+        if moved.z <= 1e-9 {
+            continue;
+        }
+        let (xr, yr) = (moved.x / moved.z - x, moved.y / moved.z - y);
+        u[i] = (f64::from(flow.u[i]) - xr) as f32;
+        v[i] = (f64::from(flow.v[i]) - yr) as f32;
+        valid[i] = true;
+        depth[i] = z as f32;
+    }
+    Ok((u, v, valid, depth))
 }
 
 /// The 3D motion of every `obj_map` instance of a KITTI-2015 sample from ground truth:
@@ -394,6 +457,7 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
     let (w, h) = (cfg.width, cfg.height);
     let mut per_image = Vec::with_capacity(ds.indices.len());
     let mut segmentation = SegmentationSummary::default();
+    let mut oracle_segmentation = SegmentationSummary::default();
     for &index in &ds.indices {
         let motion_path = motion_dir.join(format!("{index:06}.json"));
         let motion = read_motion_json(&motion_path)?;
@@ -442,6 +506,23 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
             .map_err(PipelineError::eval_at(&image_path))?;
         let gt_pose = isometry_of_rows(&motion.pose_t_to_t1, &motion_path)?;
         let from_gt = ground_truth_instance_motions(&sample, &gt_pose, &config)?;
+        {
+            let (u, v, valid, depth) = ground_truth_residual(&sample, &gt_pose)?;
+            let view = FlowView {
+                width: obj.width,
+                height: obj.height,
+                u: &u,
+                v: &v,
+                valid: Some(&valid),
+            };
+            let seg =
+                segment_residual_flow(&view, &depth, &sample.calib.k(), &SegmentConfig::default())
+                    .map_err(PipelineError::eval_at(&image_path))?;
+            let ids: Vec<u32> = obj.ids.iter().map(|&i| u32::from(i)).collect();
+            let pr = precision_recall(&seg.labels, &ids, obj.width, obj.height, None, 0.5)
+                .map_err(PipelineError::eval_at(&image_path))?;
+            oracle_segmentation.add(&pr);
+        }
         let residual = FlowView::dense(w, h, &out.residual[0], &out.residual[1]);
         let seg = segment_residual_flow(
             &residual,
@@ -484,6 +565,7 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
             objects().map(|o| (o, o.ground_truth_inputs_error.as_ref())),
         ),
         segmentation,
+        oracle_segmentation,
         per_image,
     })
 }

@@ -292,6 +292,11 @@ pub struct TrainConfig {
     /// the network drifts to. 0 = the paper's objective. **(choice)** Omitted in a file: 0.
     #[serde(default)]
     pub residual_unobserved_prior: f64,
+    /// Where that prior applies: `loss` (every pixel `L_tot`'s mask leaves out) or
+    /// `out-of-view` (only where the rigid flow leaves the image; `losses::UnobservedMask`).
+    /// **(choice)** Omitted in a file: `loss`.
+    #[serde(default)]
+    pub residual_unobserved_mask: crate::losses::UnobservedMask,
     /// Level of that cost volume: the images are matched at `1/2^level` of the training
     /// resolution, so the window spans `±radius·2^level` pixels. Omitted in a file: 1.
     #[serde(default = "default_cost_level")]
@@ -375,6 +380,7 @@ impl TrainConfig {
             resflownet_cost_radius: 0,
             residual_sparsity: 0.0,
             residual_unobserved_prior: 0.0,
+            residual_unobserved_mask: crate::losses::UnobservedMask::Loss,
             resflownet_cost_level: 1,
             use_gt_pose: false,
             synth_speed_profile: crate::data::synth::SpeedProfile::Constant,
@@ -786,6 +792,7 @@ mod tests {
                 "pose_replay_reverse",
                 "residual_sparsity",
                 "residual_unobserved_prior",
+                "residual_unobserved_mask",
             ];
             if !new.contains(&key) {
                 text += line;
