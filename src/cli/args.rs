@@ -232,6 +232,15 @@ pub struct EvalMotionArgs {
     /// 3D-motion error from the depth's.
     #[arg(long)]
     pub gt_depth: bool,
+    /// Segmentation rule: smallest lateral 3D motion of a moving pixel, metres per frame.
+    #[arg(long, default_value_t = crate::eval::SegmentConfig::default().min_motion_m)]
+    pub seg_min_motion: f64,
+    /// Segmentation rule: smallest residual flow of a moving pixel, pixels.
+    #[arg(long, default_value_t = crate::eval::SegmentConfig::default().min_flow_px)]
+    pub seg_min_flow: f64,
+    /// Segmentation rule: smallest region kept, pixels.
+    #[arg(long, default_value_t = crate::eval::SegmentConfig::default().min_region_px)]
+    pub seg_min_region: usize,
 }
 
 /// `resflow eval odom`.

@@ -144,6 +144,12 @@ pub fn eval_motion(m: &EvalMotionArgs) -> Result<MotionEval, CliError> {
         phase: m.eval.phase,
         out: m.eval.out.clone(),
         gt_depth: m.gt_depth,
+        segment: crate::eval::SegmentConfig {
+            min_motion_m: m.seg_min_motion,
+            min_flow_px: m.seg_min_flow,
+            min_region_px: m.seg_min_region,
+            ..crate::eval::SegmentConfig::default()
+        },
     })?)
 }
 

@@ -41,8 +41,12 @@ pub enum Connectivity {
 /// Settings of [`segment_residual_flow`] (see the module doc for the rule).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SegmentConfig {
-    /// Smallest 3D motion ‖m(p)‖ of a moving pixel, metres per frame (default 0.1, i.e. 1 m/s
-    /// at KITTI's 10 Hz).
+    /// Smallest 3D motion ‖m(p)‖ of a moving pixel, metres per frame (default 0.05, i.e.
+    /// 0.5 m/s at KITTI's 10 Hz). m(p) is the lateral part only, so a car driving along the
+    /// viewing ray shows a fraction of its speed: on 24 generated pairs at 208×64, the rule on
+    /// the true residual found 24 of 43 cars at IoU 0.5 with 0.1 and 27 with 0.05, and on a
+    /// trained run's residual pixel precision / recall went from 0.17 / 0.10 to 0.24 / 0.24
+    /// (README, "Segmentation").
     pub min_motion_m: f64,
     /// Smallest residual flow ‖F^res(p)‖ of a moving pixel, pixels (default 0.5).
     pub min_flow_px: f64,
@@ -62,7 +66,7 @@ pub struct SegmentConfig {
 impl Default for SegmentConfig {
     fn default() -> Self {
         Self {
-            min_motion_m: 0.1,
+            min_motion_m: 0.05,
             min_flow_px: 0.5,
             connectivity: Connectivity::Eight,
             min_region_px: 30,

@@ -34,6 +34,8 @@ pub struct MotionOptions {
     pub out: Option<PathBuf>,
     /// Ground-truth depth instead of the stereo network.
     pub gt_depth: bool,
+    /// The residual-flow segmentation rule's settings (both the run's and the oracle's).
+    pub segment: SegmentConfig,
 }
 
 /// One moving car of one image: its true motion and the two estimates.
@@ -515,22 +517,16 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
                 v: &v,
                 valid: Some(&valid),
             };
-            let seg =
-                segment_residual_flow(&view, &depth, &sample.calib.k(), &SegmentConfig::default())
-                    .map_err(PipelineError::eval_at(&image_path))?;
+            let seg = segment_residual_flow(&view, &depth, &sample.calib.k(), &m.segment)
+                .map_err(PipelineError::eval_at(&image_path))?;
             let ids: Vec<u32> = obj.ids.iter().map(|&i| u32::from(i)).collect();
             let pr = precision_recall(&seg.labels, &ids, obj.width, obj.height, None, 0.5)
                 .map_err(PipelineError::eval_at(&image_path))?;
             oracle_segmentation.add(&pr);
         }
         let residual = FlowView::dense(w, h, &out.residual[0], &out.residual[1]);
-        let seg = segment_residual_flow(
-            &residual,
-            &out.depth_t,
-            &out.calib.k(),
-            &SegmentConfig::default(),
-        )
-        .map_err(PipelineError::eval_at(&image_path))?;
+        let seg = segment_residual_flow(&residual, &out.depth_t, &out.calib.k(), &m.segment)
+            .map_err(PipelineError::eval_at(&image_path))?;
         let pr = precision_recall(&seg.labels, &ids, w, h, None, 0.5)
             .map_err(PipelineError::eval_at(&image_path))?;
         segmentation.add(&pr);

@@ -427,8 +427,10 @@ impl TrainConfig {
         c.height = 64;
         c.resflownet_preset = "small".into();
         c.stereo_preset = "small".into();
-        c.stereo_epochs = 10;
-        c.stereo_max_steps = 600;
+        c.stereo_epochs = 20;
+        // (choice) a longer stereo pre-training: the cars' 3D motion and the refined camera
+        // motion are limited by the depth (README, "The `cpu-small` run")
+        c.stereo_max_steps = 1600;
         c.synth_sequences = 8;
         c.synth_frames = 24;
         c.lr_halve_every = 10;
@@ -440,12 +442,22 @@ impl TrainConfig {
         c.phase1.epochs = 15;
         c.phase2.epochs = 10;
         c.phase3.epochs = 10;
-        // (choice) step caps that fit the hour on 2 cores with the refinement's cost
-        // (README: the measured minutes per stage)
-        c.phase1.max_steps = 600;
-        c.phase2.max_steps = 800;
-        c.phase3.max_steps = 400;
+        // (choice) step caps that fit the hour on 2 cores with the refinement's and the pose
+        // replay's cost (README: the measured minutes per stage)
+        c.phase1.max_steps = 700;
+        c.phase2.max_steps = 1400;
+        c.phase3.max_steps = 500;
         c.small_scale_residual_flow();
+        // (choices) at 208×64 the cars move up to ~12 px: the cost volume at 1/4 (±12 px), and
+        // phase 2's and 3's learning rates of the demo (README, "Making the residual flow learn")
+        c.resflownet_cost_level = 2;
+        c.phase2.lr = 5e-4;
+        c.phase3.lr = 2.5e-4;
+        // (choice) the unobserved-residual prior only where the rigid flow leaves the image: with
+        // `M^rig`'s complement it also held the fast cars' residual at 0 (their rigid flow fails
+        // the forward–backward test); held-out Fl-fg after 900 phase-2 steps 40.6 → 33.3 %,
+        // Fl-bg 1.87 → 2.09 % (README)
+        c.residual_unobserved_mask = crate::losses::UnobservedMask::OutOfView;
         c
     }
 
@@ -473,10 +485,16 @@ impl TrainConfig {
     /// The departures that get the camera motion right in a CPU budget (README, "Getting the
     /// camera motion right"): PoseNet's output refined by direct photometric alignment with
     /// the stereo depth (5 Gauss–Newton iterations per level), and PoseNet trained towards
-    /// that refinement (self-distillation, weight 1) beside the paper's `L_rig`.
+    /// that refinement (self-distillation, weight 1, and 8 replay steps per step on the last
+    /// 1 024 pairs) beside the paper's `L_rig`.
     fn small_scale_camera_motion(&mut self) {
         self.pose_refine_iterations = 5;
         self.pose_distill = 1.0;
+        // PoseNet-only steps towards remembered pairs' refined motion: on held-out
+        // constant-speed sequences PoseNet's own error 20 / 2.7 / 21 % → 4.9 / 5.9 / 4.9 %
+        // after 800 phase-1 steps of `cpu-small` (README, "the pose replay")
+        self.pose_replay_steps = 8;
+        self.pose_replay_capacity = 1024;
     }
 
     /// Minutes on 2 cores: 128×64, small PoseNet, tiny ResFlowNet and StereoNet, few steps
@@ -764,7 +782,15 @@ mod tests {
                 (p.residual_unobserved_prior, p.residual_sparsity),
                 (0.1, 0.0)
             );
+            // and the pose replay (the paper has none)
+            assert_eq!((p.pose_replay_steps, p.pose_replay_reverse), (8, false));
+            p.validate("preset").unwrap();
         }
+        assert_eq!(c.pose_replay_steps, 0);
+        assert_eq!(
+            c.residual_unobserved_mask,
+            crate::losses::UnobservedMask::Loss
+        );
         // a file written before these keys existed reads as the paper's method
         let mut text = String::new();
         for line in c.to_toml().lines() {

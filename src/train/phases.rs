@@ -764,6 +764,15 @@ pub fn run_phase(
             let mut terms = terms;
             if let Some(r) = replay.as_mut() {
                 let mean = replay_steps(sys, &mut adam, r, cfg.pose_replay_steps, b.batch_size);
+                if !mean.is_finite() {
+                    return Err(RunError::NonFinite {
+                        phase,
+                        step,
+                        what: "loss term pose_replay".into(),
+                        value: mean,
+                        checkpoint: latest.display().to_string(),
+                    });
+                }
                 terms.push(("pose_replay".into(), mean));
             }
             step += 1;

@@ -230,8 +230,14 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
             phase: None,
         },
         gt_depth,
+        seg_min_motion: 0.05,
+        seg_min_flow: 0.5,
+        seg_min_region: 30,
     };
     let report = eval_motion(&args(false)).unwrap();
+    // the rule on the true residual marks no static pixel (the true residual is 0 there, up to
+    // the PNGs' quantisation)
+    assert_eq!(report.oracle_segmentation.false_positives, 0);
     // --gt-depth: the same networks' flow with the true depth — another depth source, other
     // predicted motions, the same ground-truth-input row
     let with_gt = eval_motion(&args(true)).unwrap();
