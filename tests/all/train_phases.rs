@@ -30,6 +30,7 @@ fn tiny_config() -> TrainConfig {
     // PoseNet's own pose (the paper), unless a test turns the refinement on
     c.pose_refine_iterations = 0;
     c.pose_distill = 0.0;
+    c.pose_replay_steps = 0;
     c.checkpoint_metric = resflow::train::config::CheckpointMetric::Epe;
     for p in [&mut c.phase1, &mut c.phase2, &mut c.phase3] {
         p.epochs = 100;
