@@ -430,7 +430,7 @@ impl TrainConfig {
         c.stereo_epochs = 20;
         // (choice) a longer stereo pre-training: the cars' 3D motion and the refined camera
         // motion are limited by the depth (README, "The `cpu-small` run")
-        c.stereo_max_steps = 1600;
+        c.stereo_max_steps = 1400;
         c.synth_sequences = 8;
         c.synth_frames = 24;
         c.lr_halve_every = 10;
@@ -445,8 +445,8 @@ impl TrainConfig {
         // (choice) step caps that fit the hour on 2 cores with the refinement's and the pose
         // replay's cost (README: the measured minutes per stage)
         c.phase1.max_steps = 700;
-        c.phase2.max_steps = 1400;
-        c.phase3.max_steps = 500;
+        c.phase2.max_steps = 1200;
+        c.phase3.max_steps = 400;
         c.small_scale_residual_flow();
         // (choices) at 208×64 the cars move up to ~12 px: the cost volume at 1/4 (±12 px), and
         // phase 2's and 3's learning rates of the demo (README, "Making the residual flow learn")
