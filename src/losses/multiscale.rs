@@ -420,8 +420,11 @@ where
                 )
             }
         };
-        let mask_rig_fwd = validity_mask(&fr, &br, &cfg.mask);
-        let mask_rig_bwd = validity_mask(&br, &fr, &cfg.mask);
+        // one forward–backward test per direction: its mask is M^rig, its in-image map the
+        // out-of-view prior's
+        let fb_rig_fwd = forward_backward_check(&fr, &br, &cfg.mask);
+        let fb_rig_bwd = forward_backward_check(&br, &fr, &cfg.mask);
+        let (mask_rig_fwd, mask_rig_bwd) = (fb_rig_fwd.mask.clone(), fb_rig_bwd.mask.clone());
         let rig = weighted(lam.rig, || {
             let fe = fe.unwrap_or_else(|| warp_error(tgt, src, &fr, photometric, cfg.padding).1);
             let be = be.unwrap_or_else(|| warp_error(src, tgt, &br, photometric, cfg.padding).1);
@@ -467,14 +470,8 @@ where
                         both(unobserved_residual(&rf, &mf), unobserved_residual(&rb, &mb))
                     }
                     UnobservedMask::OutOfView => both(
-                        unobserved_residual(
-                            &rf,
-                            &forward_backward_check(&fr, &br, &cfg.mask).inside,
-                        ),
-                        unobserved_residual(
-                            &rb,
-                            &forward_backward_check(&br, &fr, &cfg.mask).inside,
-                        ),
+                        unobserved_residual(&rf, &fb_rig_fwd.inside),
+                        unobserved_residual(&rb, &fb_rig_bwd.inside),
                     ),
                 };
                 add(luo, &u);

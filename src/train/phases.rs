@@ -727,10 +727,7 @@ pub fn run_phase(
                 let (z0, z1) = batch_depths(sys, &b, &t, cfg);
                 let parts = phase_objective_parts(sys, phase, &t, (&z0, &z1), cfg);
                 if let Some(r) = replay.as_mut() {
-                    r.push(
-                        &Tensor::cat(&[&t.left_t, &t.left_t1], 1),
-                        &parts.pose.detach(),
-                    );
+                    r.push(&t.left_t, &t.left_t1, &parts.pose);
                 }
                 (parts.loss, parts.terms)
             };

@@ -60,13 +60,15 @@ impl PoseReplay {
         self.inputs.is_empty()
     }
 
-    /// Remembers a batch: `input` `(N, 6, H, W)` = cat(I_t, I_{t+1}), `pose` `(N, 6)` (its
-    /// value is stored; no graph is kept).
-    pub fn push(&mut self, input: &Tensor<f32>, pose: &Tensor<f32>) {
-        let [n, c, h, w] = input.dims::<4>("PoseReplay::push");
-        assert_eq!(
-            c, 6,
-            "PoseReplay::push: input must be (N, 6, H, W), got {c} channels"
+    /// Remembers a batch: the frames `left_t`, `left_t1` `(N, 3, H, W)` (PoseNet's input is
+    /// their concatenation) and `pose` `(N, 6)` (its value is stored; no graph is kept).
+    pub fn push(&mut self, left_t: &Tensor<f32>, left_t1: &Tensor<f32>, pose: &Tensor<f32>) {
+        let [n, c, h, w] = left_t.dims::<4>("PoseReplay::push");
+        assert!(
+            c == 3 && left_t1.shape() == left_t.shape(),
+            "PoseReplay::push: frames must be two (N, 3, H, W) tensors, got {:?} and {:?}",
+            left_t.shape(),
+            left_t1.shape()
         );
         assert_eq!(
             pose.shape(),
@@ -84,11 +86,12 @@ impl PoseReplay {
             );
         }
         self.hw = Some((h, w));
-        let x = input.to_vec();
-        let p = pose.to_vec();
-        let per = 6 * h * w;
+        let (a, b, p) = (left_t.data(), left_t1.data(), pose.data());
+        let per = 3 * h * w;
         for i in 0..n {
-            let entry = x[i * per..(i + 1) * per].to_vec();
+            let mut entry = Vec::with_capacity(2 * per);
+            entry.extend_from_slice(&a[i * per..(i + 1) * per]);
+            entry.extend_from_slice(&b[i * per..(i + 1) * per]);
             let mut target = [0f32; 6];
             target.copy_from_slice(&p[i * 6..i * 6 + 6]);
             if self.inputs.len() < self.capacity {
@@ -151,13 +154,26 @@ mod tests {
         )
     }
 
+    /// Pushes a `(N, 6, H, W)` pair tensor as its two frames.
+    fn push6(r: &mut PoseReplay, x: &Tensor<f32>, p: &Tensor<f32>) {
+        let [n, _, h, w] = x.dims::<4>("push6");
+        let (d, per) = (x.data(), 3 * h * w);
+        let frame = |k: usize| {
+            let v: Vec<f32> = (0..n)
+                .flat_map(|i| d[(2 * i + k) * per..(2 * i + k + 1) * per].iter().copied())
+                .collect();
+            Tensor::from_vec(v, &[n, 3, h, w])
+        };
+        r.push(&frame(0), &frame(1), p);
+    }
+
     #[test]
     fn the_ring_keeps_the_newest_pairs() {
         let mut r = PoseReplay::new(3, false, 1);
         let (x, p) = batch(2, 0.0);
-        r.push(&x, &p);
+        push6(&mut r, &x, &p);
         let (x, p) = batch(2, 1000.0);
-        r.push(&x, &p);
+        push6(&mut r, &x, &p);
         assert_eq!(r.len(), 3);
         // slot 0 was overwritten by the second batch's second pair
         let firsts: Vec<f32> = r.inputs.iter().map(|e| e[0]).collect();
@@ -170,7 +186,7 @@ mod tests {
         let mut r = PoseReplay::new(4, true, 7);
         let x = Tensor::from_vec((0..6).map(|c| c as f32).collect(), &[1, 6, 1, 1]);
         let p = Tensor::from_vec(vec![0.1, -0.2, 1.3, 0.01, -0.02, 0.005], &[1, 6]);
-        r.push(&x, &p);
+        push6(&mut r, &x, &p);
         let (mut saw_fwd, mut saw_rev) = (false, false);
         for _ in 0..20 {
             let (xs, ys) = r.sample(1);
@@ -199,7 +215,7 @@ mod tests {
         let (x, p) = batch(5, 0.0);
         let draw = |seed| {
             let mut r = PoseReplay::new(8, true, seed);
-            r.push(&x, &p);
+            push6(&mut r, &x, &p);
             r.sample(4).0.to_vec()
         };
         assert_eq!(draw(3), draw(3));
