@@ -232,7 +232,7 @@ pub fn phase_step_rows(opts: &BenchOptions) -> Vec<BenchRow> {
             if !cached {
                 c.stereo_cache_mb = 0;
             }
-            set_trainable(&mut sys, phase);
+            set_trainable(&mut sys, phase, &c);
             let mut adam = Adam::<f32>::new(AdamConfig {
                 beta1: c.beta1,
                 beta2: c.beta2,

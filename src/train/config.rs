@@ -94,6 +94,20 @@ fn default_phase2_mask() -> TotalMask {
     TotalMask::Rigid
 }
 
+/// Where the direct alignment of the camera motion starts (`pose_refine_from`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseRefineFrom {
+    /// From PoseNet's output alone. The default.
+    #[default]
+    Posenet,
+    /// From PoseNet's output and from a stereo-PnP estimate (Lucas–Kanade tracks, the stereo
+    /// depths, RANSAC; `train::pnp_start`), keeping per sample the alignment of lower
+    /// photometric cost. Training only: the target PoseNet is taught no longer depends on
+    /// PoseNet's own guess.
+    PosenetAndStereoPnp,
+}
+
 /// What `best.safetensors` of phases 1–3 minimises over the validations of a phase.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -202,6 +216,17 @@ pub struct TrainConfig {
     /// PoseNet must infer from the photometric loss). **(choice)** Omitted in a file: false.
     #[serde(default)]
     pub pose_replay_reverse: bool,
+    /// Whether phase 3 trains PoseNet (the paper: PoseNet and ResFlowNet jointly on
+    /// `λ_rig·L_rig + L_tot`). `false` keeps phase 1's PoseNet (and skips the pose replay) so
+    /// that phase 3 trains ResFlowNet alone under `M^tot`. **(choice)** Omitted in a file: true.
+    #[serde(default = "default_true")]
+    pub phase3_train_posenet: bool,
+    /// Where the direct alignment (`pose_refine_iterations > 0`) starts during training:
+    /// `posenet`, or `posenet-and-stereo-pnp` (also from a classical stereo-PnP estimate, the
+    /// lower-cost result kept per sample; [`PoseRefineFrom`]). **(choice)** Omitted in a file:
+    /// `posenet`.
+    #[serde(default)]
+    pub pose_refine_from: PoseRefineFrom,
     /// ResFlowNet preset: `full` (58.5 M, GeoNet-style ResNet-50), `small` (widths / 4) or `tiny`.
     pub resflownet_preset: String,
     /// Whether every ResFlowNet block has a 1×1 projection shortcut (GeoNet; the reference).
@@ -356,6 +381,8 @@ impl TrainConfig {
             pose_replay_steps: 0,
             pose_replay_capacity: 512,
             pose_replay_reverse: false,
+            phase3_train_posenet: true,
+            pose_refine_from: PoseRefineFrom::Posenet,
             resflownet_preset: "full".into(),
             always_project: true,
             stereo_preset: "full".into(),
@@ -458,6 +485,16 @@ impl TrainConfig {
         // the forward–backward test); held-out Fl-fg after 900 phase-2 steps 40.6 → 33.3 %,
         // Fl-bg 1.87 → 2.09 % (README)
         c.residual_unobserved_mask = crate::losses::UnobservedMask::OutOfView;
+        // (choice) L_das at 0.05 in phases 2 and 3 (the paper: 0.2): at 208×64 `probe-loss`
+        // finds that the paper's weight prefers F^res = 0 to the true residual (smoothness cost /
+        // the cars' photometric gain 1.50; 0.37 at 0.05), and after 900 phase-2 steps the
+        // held-out Fl-fg is 33.3 → 22.6 % (README, "The smoothness weight at 208×64")
+        c.phase2.lambda.das = 0.05;
+        c.phase3.lambda.das = 0.05;
+        // (choice) phase 3 keeps phase 1's PoseNet: trained jointly on L_tot it moved the rigid
+        // flow's held-out background Fl from 1.87 to 2.47 %, and phase 3's Fl-all above phase
+        // 2's; frozen, phase 3 lowers Fl-all 3.54 → 3.40 % (README)
+        c.phase3_train_posenet = false;
         c
     }
 
@@ -593,6 +630,12 @@ impl TrainConfig {
         })
     }
 
+    /// Whether `phase` (0–3) trains PoseNet: phase 1, and phase 3 unless
+    /// `phase3_train_posenet = false`.
+    pub fn trains_posenet(&self, phase: u8) -> bool {
+        phase == 1 || (phase == 3 && self.phase3_train_posenet)
+    }
+
     /// The direct photometric refinement of PoseNet's motion, if enabled
     /// (`pose_refine_iterations > 0`): that many iterations on each of `num_scales` levels.
     pub fn pose_refinement(&self) -> Option<crate::geometry::DirectAlignConfig> {
@@ -666,6 +709,12 @@ impl TrainConfig {
             return bad(
                 "pose_replay_steps",
                 "needs pose_refine_iterations > 0 (the replay's targets are the refined motion)",
+            );
+        }
+        if self.pose_refine_from != PoseRefineFrom::Posenet && self.pose_refine_iterations == 0 {
+            return bad(
+                "pose_refine_from",
+                "needs pose_refine_iterations > 0 (it chooses where the alignment starts)",
             );
         }
         if self.pose_replay_steps > 0 && self.pose_replay_capacity < self.batch_size {
@@ -787,6 +836,12 @@ mod tests {
             p.validate("preset").unwrap();
         }
         assert_eq!(c.pose_replay_steps, 0);
+        assert!(c.phase3_train_posenet && c.trains_posenet(3) && !c.trains_posenet(2));
+        assert_eq!(c.pose_refine_from, PoseRefineFrom::Posenet);
+        assert_eq!((c.phase2.lambda.das, c.phase3.lambda.das), (0.2, 0.2));
+        let cs = TrainConfig::cpu_small();
+        assert_eq!((cs.phase2.lambda.das, cs.phase3.lambda.das), (0.05, 0.05));
+        assert!(!cs.trains_posenet(3) && cs.trains_posenet(1));
         assert_eq!(
             c.residual_unobserved_mask,
             crate::losses::UnobservedMask::Loss
@@ -816,6 +871,8 @@ mod tests {
                 "pose_replay_steps",
                 "pose_replay_capacity",
                 "pose_replay_reverse",
+                "phase3_train_posenet",
+                "pose_refine_from",
                 "residual_sparsity",
                 "residual_unobserved_prior",
                 "residual_unobserved_mask",

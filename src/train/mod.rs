@@ -8,6 +8,7 @@ pub mod depth_cache;
 pub mod guard;
 pub mod log;
 pub mod phases;
+pub mod pnp_start;
 pub mod pose_replay;
 pub mod probe;
 pub mod runner;

@@ -18,7 +18,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use super::config::{CheckpointMetric, TrainConfig};
+use super::config::{CheckpointMetric, PoseRefineFrom, TrainConfig};
 use super::guard::{self, RunError};
 use super::log::{MetricsLog, PhaseProgress};
 use super::pose_replay::PoseReplay;
@@ -190,9 +190,10 @@ pub fn smoothness(cfg: &TrainConfig) -> Smoothness {
 pub fn batch_pose(
     sys: &mut ResidualFlowSystem,
     t: &BatchTensors,
-    depth_t: &Tensor<f32>,
+    depth: (&Tensor<f32>, &Tensor<f32>),
     cfg: &TrainConfig,
 ) -> (Tensor<f32>, Option<Tensor<f32>>) {
+    let depth_t = depth.0;
     if cfg.use_gt_pose {
         let gt = t
             .pose
@@ -205,14 +206,65 @@ pub fn batch_pose(
         .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1));
     match cfg.pose_refinement() {
         Some(rc) => {
-            let refined =
-                crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, &net, &rc).pose;
+            let align = |start: &Tensor<f32>| {
+                crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, start, &rc)
+            };
+            let refined = match cfg.pose_refine_from {
+                PoseRefineFrom::Posenet => align(&net).pose,
+                PoseRefineFrom::PosenetAndStereoPnp => {
+                    let pnp = super::pnp_start::stereo_pnp_poses(
+                        &t.left_t, &t.left_t1, depth.0, depth.1, &t.k, cfg.seed,
+                    );
+                    better_of_two_starts(t, depth_t, &net, &pnp, &rc)
+                }
+            };
             // value exactly `refined`, gradient that of PoseNet's output (straight-through)
             let through = refined.add(&net.sub(&net.detach()));
             (through, Some(net))
         }
         None => (net.clone(), Some(net)),
     }
+}
+
+/// Per sample, the direct alignment of lower final cost: started from PoseNet's `net`
+/// (`(N,6)`) or from the stereo-PnP pose where that fit succeeded. Both alignments run as one
+/// batch of `2N` (each sample's alignment is independent of the others'; one call costs far
+/// less than two at these sizes).
+fn better_of_two_starts(
+    t: &BatchTensors,
+    depth_t: &Tensor<f32>,
+    net: &Tensor<f32>,
+    pnp: &[Option<[f32; 6]>],
+    rc: &crate::geometry::DirectAlignConfig,
+) -> Tensor<f32> {
+    let n = net.shape()[0];
+    let mut start = net.to_vec();
+    start.extend_from_within(..);
+    for (i, p) in pnp.iter().enumerate() {
+        if let Some(p) = p {
+            start[6 * (n + i)..6 * (n + i) + 6].copy_from_slice(p);
+        }
+    }
+    if pnp.iter().all(Option::is_none) {
+        return crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, net, rc).pose;
+    }
+    let twice = |x: &Tensor<f32>| Tensor::cat(&[x, x], 0);
+    let both = crate::geometry::direct_align(
+        &twice(&t.left_t),
+        &twice(&t.left_t1),
+        &twice(depth_t),
+        &twice(&t.k),
+        &Tensor::from_vec(start, &[2 * n, 6]),
+        rc,
+    );
+    let all = both.pose.to_vec();
+    let mut out = all[..6 * n].to_vec();
+    for (i, p) in pnp.iter().enumerate() {
+        if p.is_some() && both.cost_final[n + i] < both.cost_final[i] {
+            out[6 * i..6 * i + 6].copy_from_slice(&all[6 * (n + i)..6 * (n + i) + 6]);
+        }
+    }
+    Tensor::from_vec(out, net.shape())
 }
 
 /// The photometric error of the configuration (Eq. 3 with α).
@@ -259,20 +311,22 @@ pub fn batch_depths(
     }
 }
 
-/// Freezes and unfreezes the networks for `phase`, sets train/eval modes, and sets
+/// Freezes and unfreezes the networks for `phase` (PoseNet by [`TrainConfig::trains_posenet`]),
+/// sets train/eval modes, and sets
 /// `sys.use_residual` to what the phase trains: from phase 2 on, the system's flow (and so
 /// validation and the best checkpoint) is the total flow `F^rig + F^res`. (Loading phase 1's
 /// checkpoint to start phase 2 clears `use_residual`; without this, phase 2 validated the
 /// rigid flow alone and kept its first epoch as "best".)
-pub fn set_trainable(sys: &mut ResidualFlowSystem, phase: Phase) {
+pub fn set_trainable(sys: &mut ResidualFlowSystem, phase: Phase, cfg: &TrainConfig) {
     if phase > 0 {
         sys.use_residual = phase >= 2;
     }
+    let pose = cfg.trains_posenet(phase);
     sys.stereo.set_requires_grad(phase == 0);
-    sys.posenet.set_requires_grad(phase == 1 || phase == 3);
+    sys.posenet.set_requires_grad(pose);
     sys.resflownet.set_requires_grad(phase == 2 || phase == 3);
     sys.stereo.set_training(phase == 0);
-    sys.posenet.set_training(phase == 1 || phase == 3);
+    sys.posenet.set_training(pose);
     sys.resflownet.set_training(phase == 2 || phase == 3);
 }
 
@@ -316,7 +370,7 @@ pub fn phase_objective_parts(
     let lc = loss_config(cfg, phase);
     let photo = photometric(cfg);
     let smooth = smoothness(cfg);
-    let (pose, net) = batch_pose(sys, t, depth.0, cfg);
+    let (pose, net) = batch_pose(sys, t, depth, cfg);
     let pair = FramePair {
         tgt: &t.left_t,
         src: &t.left_t1,
@@ -335,7 +389,7 @@ pub fn phase_objective_parts(
     let out = multi_scale_loss(&pair, res.as_deref(), stage.as_ref(), &lc, &photo, &smooth);
     let mut terms = out.values();
     let mut loss = out.loss;
-    let trains_pose = phase == 1 || phase == 3;
+    let trains_pose = cfg.trains_posenet(phase);
     if let (true, Some(net)) = (trains_pose, &net) {
         // the two pose terms: self-distillation towards the refined pose (no labels) and the
         // supervised experiment switch (ground truth)
@@ -530,7 +584,7 @@ pub fn validate(
             }
         }
     }
-    set_trainable(sys, phase);
+    set_trainable(sys, phase, cfg);
     let m = acc.metrics();
     let mr = acc_rig.metrics();
     let pooled = |m: &crate::eval::flow::FlowMetrics| {
@@ -627,7 +681,7 @@ pub fn run_phase(
             .and_then(|v| v.parse().ok())
             .unwrap_or(f64::INFINITY);
     }
-    set_trainable(sys, phase);
+    set_trainable(sys, phase, cfg);
     let per_epoch = train.batches_per_epoch();
     let total_steps = {
         let planned = epochs.saturating_mul(per_epoch);
@@ -667,7 +721,7 @@ pub fn run_phase(
     }
     // PoseNet-only replay steps towards the refined motion of pairs seen before
     let mut replay = (cfg.pose_replay_steps > 0
-        && (phase == 1 || phase == 3)
+        && cfg.trains_posenet(phase)
         && cfg.pose_refinement().is_some()
         && !cfg.use_gt_pose)
         .then(|| {

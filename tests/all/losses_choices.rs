@@ -249,7 +249,6 @@ fn zero_initialised_heads_predict_no_residual_and_coarse_to_fine_adds_the_coarse
     }
 }
 
-/// The probe's verdict on generated pairs the presets never train on: under the settings the
 /// The sparsity prior prefers a residual concentrated on a few pixels over the same total
 /// displacement spread thinly over the image, and its value at zero is its minimum.
 #[test]
@@ -283,16 +282,21 @@ fn the_residual_sparsity_prefers_a_concentrated_residual_over_a_diffuse_one() {
     assert!(d < dd, "{d} vs {dd}");
 }
 
+/// The probe's verdict on generated pairs the presets never train on: under the settings the
 /// `demo` and `cpu-small` presets ship, the oracle residual `F_gt − F^rig` scores better than
-/// zero in phase 3 (the phase whose objective the shipped networks end on), the moving cars'
-/// photometric term prefers the oracle in both phases, and `L_rig` is lowest at the true
-/// translation (not at ×0.8 or ×1.2).
+/// zero in phase 3 (the phase whose objective the shipped networks end on) — and for
+/// `cpu-small`, at its own 208×64, in phase 2 as well (its `L_das` weight of 0.05 exists for
+/// that: at the paper's 0.2 phase 2 prefers zero) — the moving cars' photometric term prefers
+/// the oracle in both phases, and `L_rig` is lowest at the true translation (not at ×0.8 or
+/// ×1.2).
 #[test]
 fn the_objective_prefers_the_oracle_residual_under_the_shipped_presets() {
     for name in ["demo", "cpu-small"] {
         let mut cfg = TrainConfig::preset(name).unwrap();
-        cfg.width = 128;
-        cfg.height = 64;
+        if name == "demo" {
+            cfg.width = 128;
+            cfg.height = 64;
+        }
         let opts = ProbeOptions {
             pairs: 4,
             ..ProbeOptions::default()
@@ -305,12 +309,15 @@ fn the_objective_prefers_the_oracle_residual_under_the_shipped_presets() {
                 v.phase
             );
         }
-        let p3 = r.verdicts.iter().find(|v| v.phase == 3).unwrap();
-        assert!(
-            p3.prefers_oracle,
-            "{name}: phase 3 prefers zero ({} vs oracle {})",
-            p3.loss_zero, p3.loss_oracle
-        );
+        let phases: &[u8] = if name == "cpu-small" { &[2, 3] } else { &[3] };
+        for &phase in phases {
+            let v = r.verdicts.iter().find(|v| v.phase == phase).unwrap();
+            assert!(
+                v.prefers_oracle,
+                "{name}: phase {phase} prefers zero ({} vs oracle {})",
+                v.loss_zero, v.loss_oracle
+            );
+        }
         let l = &r.pose_scale.loss;
         let at_one = l[2];
         assert!(

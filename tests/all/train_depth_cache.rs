@@ -446,7 +446,7 @@ fn validate_two_pass(
                 .unwrap();
         }
     }
-    set_trainable(sys, phase);
+    set_trainable(sys, phase, cfg);
     let pooled = |m: &resflow::eval::flow::FlowMetrics| {
         let r = m.all.as_ref().unwrap();
         (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent)
@@ -532,10 +532,10 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
         (3, true, &cfg),
         (3, true, &gt_pose),
     ] {
-        set_trainable(&mut sys, phase);
+        set_trainable(&mut sys, phase, c);
         sys.use_residual = use_residual;
         let old = validate_two_pass(&mut sys, phase, &val, c).unwrap();
-        set_trainable(&mut sys, phase);
+        set_trainable(&mut sys, phase, c);
         sys.use_residual = use_residual;
         let new = validate(&mut sys, phase, &val, c).unwrap();
         assert_eq!(
@@ -556,9 +556,9 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
     // with pose refinement
     let mut sys = build_system(&refined).unwrap();
     for phase in [1u8, 3] {
-        set_trainable(&mut sys, phase);
+        set_trainable(&mut sys, phase, &refined);
         let old = validate_two_pass(&mut sys, phase, &val, &refined).unwrap();
-        set_trainable(&mut sys, phase);
+        set_trainable(&mut sys, phase, &refined);
         let new = validate(&mut sys, phase, &val, &refined).unwrap();
         assert_eq!(new.loss.to_bits(), old.loss.to_bits(), "phase {phase} loss");
         same_scales(&new, &old);

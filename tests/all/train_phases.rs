@@ -92,7 +92,7 @@ fn phase2_trains_only_resflownet_and_phase3_sends_total_loss_gradient_into_posen
     }
     only_tot.detach_input = true; // only the loss path, not ResFlowNet's input
     for (phase, expect) in [(2u8, false), (3u8, true)] {
-        set_trainable(&mut sys, phase);
+        set_trainable(&mut sys, phase, &cfg);
         sys.posenet.zero_grad();
         let (loss, _) = phase_objective(&mut sys, phase, &t, (&z0, &z1), &only_tot);
         loss.backward();
@@ -324,11 +324,11 @@ fn the_refined_pose_enters_the_losses_and_posenet_still_trains() {
     cfg.pose_distill = 1.0;
     let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
     let mut sys = build_system(&cfg).unwrap();
-    set_trainable(&mut sys, 1);
+    set_trainable(&mut sys, 1, &cfg);
     let b = train.batch(0, 0).unwrap();
     let t = b.to_tensors();
     let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
-    let (pose, net) = batch_pose(&mut sys, &t, &z0, &cfg);
+    let (pose, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg);
     let net = net.expect("PoseNet ran");
     let refined = resflow::geometry::direct_align(
         &t.left_t,
@@ -439,5 +439,136 @@ fn pose_replay_adds_posenet_steps_towards_the_refined_motion() {
     assert!(
         !log2.contains("pose_replay"),
         "phase 2 does not train PoseNet"
+    );
+}
+
+/// `phase3_train_posenet = false`: phase 3 trains ResFlowNet and leaves PoseNet exactly as
+/// phase 1 left it (no pose replay either); the default (the paper) changes PoseNet.
+#[test]
+fn phase3_can_keep_posenet_frozen() {
+    let mut cfg = tiny_config();
+    cfg.pose_refine_iterations = 2;
+    cfg.pose_distill = 1.0;
+    cfg.pose_replay_steps = 1;
+    cfg.pose_replay_capacity = 4;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let run = |cfg: &TrainConfig| {
+        let mut sys = build_system(cfg).unwrap();
+        let before = (params(&mut sys.posenet), params(&mut sys.resflownet));
+        let dir = tempfile::tempdir().unwrap();
+        run_phase(&mut sys, 3, cfg, &train, None, dir.path(), &quiet(2)).unwrap();
+        let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+        let after = (params(&mut sys.posenet), params(&mut sys.resflownet));
+        (before, after, log)
+    };
+    let (before, after, log) = run(&cfg);
+    assert_ne!(after.0, before.0, "the paper's phase 3 trains PoseNet");
+    assert!(log.contains("pose_replay"), "{log}");
+    cfg.phase3_train_posenet = false;
+    let (before, after, log) = run(&cfg);
+    assert_eq!(
+        after.0, before.0,
+        "phase3_train_posenet = false keeps PoseNet"
+    );
+    assert_ne!(after.1, before.1, "phase 3 still trains ResFlowNet");
+    assert!(!log.contains("pose_replay"), "{log}");
+}
+
+/// `pose_refine_from = "posenet-and-stereo-pnp"`: the stereo-PnP start recovers the camera
+/// motion from true depth without PoseNet, and the refined pose of each sample is one of the
+/// two alignments — the PnP-started one wherever an untrained PoseNet's guess is far off.
+#[test]
+fn the_stereo_pnp_start_rescues_the_alignment_from_an_untrained_posenet() {
+    use resflow::train::config::PoseRefineFrom;
+    use resflow::train::pnp_start::stereo_pnp_poses;
+    let mut cfg = tiny_config();
+    cfg.width = 128;
+    cfg.height = 64;
+    cfg.batch_size = 4;
+    cfg.pose_refine_iterations = 3;
+    cfg.pose_refine_from = PoseRefineFrom::PosenetAndStereoPnp;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    set_trainable(&mut sys, 1, &cfg);
+    let b = train.batch(0, 0).unwrap();
+    let t = b.to_tensors();
+    let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
+    let gt = t
+        .pose
+        .as_ref()
+        .expect("generated batches carry the motion")
+        .to_vec();
+    // the seed `batch_pose` uses
+    let pnp = stereo_pnp_poses(&t.left_t, &t.left_t1, &z0, &z1, &t.k, cfg.seed);
+    assert_eq!(
+        pnp,
+        stereo_pnp_poses(&t.left_t, &t.left_t1, &z0, &z1, &t.k, cfg.seed)
+    );
+    let err = |p: &[f32], i: usize| {
+        (0..3)
+            .map(|j| (p[j] - gt[6 * i + j]).powi(2))
+            .sum::<f32>()
+            .sqrt()
+    };
+    let fitted: Vec<usize> = (0..4).filter(|&i| pnp[i].is_some()).collect();
+    assert!(
+        fitted.len() >= 2,
+        "stereo PnP fitted {fitted:?} of 4 samples"
+    );
+    for &i in &fitted {
+        let speed = gt[6 * i..6 * i + 3]
+            .iter()
+            .map(|v| v * v)
+            .sum::<f32>()
+            .sqrt();
+        let e = err(&pnp[i].unwrap(), i);
+        assert!(
+            e < 0.1 * speed.max(0.1),
+            "sample {i}: PnP off by {e} m on {speed} m"
+        );
+    }
+    let (pose, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg);
+    let net = net.expect("PoseNet ran").detach();
+    let rc = cfg.pose_refinement().unwrap();
+    let from_net = resflow::geometry::direct_align(&t.left_t, &t.left_t1, &z0, &t.k, &net, &rc);
+    let mut start = net.to_vec();
+    for &i in &fitted {
+        start[6 * i..6 * i + 6].copy_from_slice(&pnp[i].unwrap());
+    }
+    let from_pnp = resflow::geometry::direct_align(
+        &t.left_t,
+        &t.left_t1,
+        &z0,
+        &t.k,
+        &Tensor::from_vec(start, net.shape()),
+        &rc,
+    );
+    let (p, a, c) = (
+        pose.to_vec(),
+        from_net.pose.to_vec(),
+        from_pnp.pose.to_vec(),
+    );
+    // the alignment sums in parallel: equal to a few ulps, not bit for bit
+    let near = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(x, y)| (x - y).abs() < 1e-5);
+    let mut rescued = 0;
+    for i in 0..4 {
+        let row = &p[6 * i..6 * i + 6];
+        let (a, c) = (&a[6 * i..6 * i + 6], &c[6 * i..6 * i + 6]);
+        let pick_pnp = near(row, c) && !near(row, a);
+        assert!(
+            near(row, a) || pick_pnp,
+            "sample {i}: the refined pose {row:?} is neither alignment ({a:?}, {c:?})"
+        );
+        if pick_pnp {
+            assert!(from_pnp.cost_final[i] < from_net.cost_final[i]);
+            assert!(err(row, i) < err(a, i), "sample {i}");
+            rescued += 1;
+        }
+    }
+    assert!(
+        rescued >= 1,
+        "no sample took the PnP start (costs {:?} vs {:?})",
+        from_pnp.cost_final,
+        from_net.cost_final
     );
 }
