@@ -241,6 +241,9 @@ pub struct EvalMotionArgs {
     /// Segmentation rule: smallest region kept, pixels.
     #[arg(long, default_value_t = crate::eval::SegmentConfig::default().min_region_px)]
     pub seg_min_region: usize,
+    /// Segmentation rule: depth band of one object, relative to its depth (0 = off).
+    #[arg(long, default_value_t = crate::eval::SegmentConfig::default().depth_band_rel)]
+    pub seg_depth_band: f64,
 }
 
 /// `resflow eval odom`.

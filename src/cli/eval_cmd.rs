@@ -148,6 +148,7 @@ pub fn eval_motion(m: &EvalMotionArgs) -> Result<MotionEval, CliError> {
             min_motion_m: m.seg_min_motion,
             min_flow_px: m.seg_min_flow,
             min_region_px: m.seg_min_region,
+            depth_band_rel: m.seg_depth_band,
             ..crate::eval::SegmentConfig::default()
         },
     })?)

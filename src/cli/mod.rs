@@ -255,6 +255,9 @@ fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
             "{}\n{}\n{}",
             report.flow_noc, report.flow_occ, report.rigid_occ
         );
+        if let Some(t) = &report.rigid_occ_true_motion {
+            println!("{t}");
+        }
         if let (Some(t), Some(r)) = (
             report.pose_translation_error_m,
             report.pose_rotation_error_deg,

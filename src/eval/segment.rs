@@ -11,7 +11,12 @@
 //!    ‖F^res(p)‖ ≥ `min_flow_px` (so that a far pixel needs a larger flow than a near one to
 //!    count as moving, and sub-pixel noise never does). Pixels with depth ≤ 0 or invalid flow are
 //!    not moving.
-//! 3. **Connected components** of the moving pixels (4- or 8-connected).
+//! 3. **Connected components** of the moving pixels (4- or 8-connected), then, with
+//!    `depth_band_rel` > 0, **one depth per object**: in each component the reference depth
+//!    d₀ is the median depth of its pixels with the largest residual (the top 30 % by
+//!    ‖F^res‖), pixels with |D − d₀| > `depth_band_rel`·d₀ stop being moving, and the
+//!    components are taken again. A learned residual is smooth across an object's outline,
+//!    so it spills onto the background beside and behind the object; the depth there differs.
 //! 4. **Merge** two components when some pixels of each lie within `merge_radius_px`
 //!    (Chebyshev distance) of each other and their mean motions agree:
 //!    ‖m̄_a − m̄_b‖ ≤ max(`merge_abs_m`, `merge_rel`·max(‖m̄_a‖, ‖m̄_b‖)) (union-find, means of
@@ -61,6 +66,11 @@ pub struct SegmentConfig {
     pub merge_abs_m: f64,
     /// Relative agreement of mean motions for a merge (default 0.2).
     pub merge_rel: f64,
+    /// Depth band of one object, relative to its reference depth (step 3; default 0.1, 0 =
+    /// off). On 24 generated pairs at 208×64 with a trained `cpu-small`-style residual it
+    /// raised the cars found at IoU 0.5 from 2 to 12 of 43 (pixel precision 0.20 → 0.35)
+    /// (README, "Segmentation").
+    pub depth_band_rel: f64,
 }
 
 impl Default for SegmentConfig {
@@ -73,6 +83,7 @@ impl Default for SegmentConfig {
             merge_radius_px: 2,
             merge_abs_m: 0.1,
             merge_rel: 0.2,
+            depth_band_rel: 0.1,
         }
     }
 }
@@ -82,7 +93,8 @@ impl SegmentConfig {
         check::non_negative("min_motion_m", self.min_motion_m)?;
         check::non_negative("min_flow_px", self.min_flow_px)?;
         check::non_negative("merge_abs_m", self.merge_abs_m)?;
-        check::non_negative("merge_rel", self.merge_rel)
+        check::non_negative("merge_rel", self.merge_rel)?;
+        check::non_negative("depth_band_rel", self.depth_band_rel)
     }
 }
 
@@ -200,6 +212,39 @@ fn find(parent: &mut [usize], mut a: usize) -> usize {
     a
 }
 
+/// Step 3's depth band: the pixels of each component (labels 1…`count`, 0 = none) whose depth
+/// lies within `band`·d₀ of the component's reference depth d₀ (the median depth of its pixels
+/// in the top 30 % by `flow(i)` = ‖F^res‖).
+fn one_depth_per_object(
+    components: &[u32],
+    count: u32,
+    depth: &[f32],
+    flow: impl Fn(usize) -> f64,
+    band: f64,
+) -> Vec<bool> {
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); count as usize + 1];
+    for (i, &l) in components.iter().enumerate().filter(|(_, l)| **l > 0) {
+        members[l as usize].push(i);
+    }
+    let mut kept = vec![false; components.len()];
+    for pixels in members.iter().filter(|m| !m.is_empty()) {
+        let mut mags: Vec<f64> = pixels.iter().map(|&i| flow(i)).collect();
+        mags.sort_by(f64::total_cmp);
+        let threshold = mags[(0.7 * (mags.len() - 1) as f64).floor() as usize];
+        let mut top: Vec<f64> = pixels
+            .iter()
+            .filter(|&&i| flow(i) >= threshold)
+            .map(|&i| f64::from(depth[i]))
+            .collect();
+        top.sort_by(f64::total_cmp);
+        let d0 = top[top.len() / 2];
+        for &i in pixels {
+            kept[i] = (f64::from(depth[i]) - d0).abs() <= band * d0;
+        }
+    }
+    kept
+}
+
 /// Segments moving objects from the residual flow F^res_{t,t+1} and the depth D_t (module doc:
 /// steps 1–5).
 ///
@@ -224,6 +269,13 @@ pub fn segment_residual_flow(
         })
         .collect();
     let (components, count) = connected_components(&moving, width, height, config.connectivity)?;
+    let (components, count) = if config.depth_band_rel > 0.0 {
+        let flow = |i: usize| f64::from(residual_flow.u[i]).hypot(f64::from(residual_flow.v[i]));
+        let kept = one_depth_per_object(&components, count, depth, flow, config.depth_band_rel);
+        connected_components(&kept, width, height, config.connectivity)?
+    } else {
+        (components, count)
+    };
     let count = count as usize;
 
     // Mean motion and size of each component (index = label).

@@ -31,6 +31,11 @@ pub struct EvalReport {
     pub flow_occ: FlowMetrics,
     /// Rigid flow alone against `flow_occ` (what phase 1 gives).
     pub rigid_occ: FlowMetrics,
+    /// The rigid flow of the same (stereo) depth with the *true* camera motion, against
+    /// `flow_occ`, when the generator's motion files are present (and the run does not use
+    /// the true motion already): the floor the camera motion can reach with this depth. Its
+    /// background EPE beside `rigid_occ`'s is how much the estimated motion adds.
+    pub rigid_occ_true_motion: Option<FlowMetrics>,
     /// Disparity against `disp_occ_0`.
     pub disparity: Option<crate::eval::disparity::DispMetrics>,
     /// Camera motion error: mean translation error (m/frame) and rotation error (degrees),
@@ -103,6 +108,8 @@ pub fn evaluate_kitti2015(
         FlowAccumulator::new("flow occ (all)", fcfg),
         FlowAccumulator::new("rigid flow occ", fcfg),
     );
+    let mut rig_true = FlowAccumulator::new("rigid flow occ, true camera motion", fcfg);
+    let mut any_true = false;
     let mut disp_acc = DispAccumulator::new("disparity occ", Default::default());
     let mut any_disp = false;
     let (mut terr, mut rerr, mut npose) = (0.0, 0.0, 0usize);
@@ -186,6 +193,23 @@ pub fn evaluate_kitti2015(
                 .map_err(|e| io(&e))?;
             rig.add(&view(&rigid), &gtv(g), obj.as_deref())
                 .map_err(|e| io(&e))?;
+            if let (Some(m), false) = (&motion, cfg.use_gt_pose) {
+                let v: Vec<f32> = m.pose_vec_t_to_t1.iter().map(|&x| x as f32).collect();
+                let (p, _) = predict_pair(
+                    sys,
+                    &s.images,
+                    &s.calib,
+                    (w, h),
+                    &settings,
+                    gt_disp,
+                    Some(&Tensor::from_vec(v, &[1, 6])),
+                );
+                let r = upscale_flow(&flow_map(&p.rigid_flow, 0), gw, gh)?.quantized();
+                rig_true
+                    .add(&view(&r), &gtv(g), obj.as_deref())
+                    .map_err(|e| io(&e))?;
+                any_true = true;
+            }
         }
         // disparity at the ground truth's size, values rescaled to its pixels
         let dm = {
@@ -252,6 +276,7 @@ pub fn evaluate_kitti2015(
         flow_noc: noc.metrics(),
         flow_occ: occ.metrics(),
         rigid_occ: rig.metrics(),
+        rigid_occ_true_motion: any_true.then(|| rig_true.metrics()),
         disparity: any_disp.then(|| disp_acc.metrics()),
         pose_translation_error_m: (npose > 0).then(|| terr / npose as f64),
         pose_rotation_error_deg: (npose > 0).then(|| rerr / npose as f64),

@@ -233,6 +233,7 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         seg_min_motion: 0.05,
         seg_min_flow: 0.5,
         seg_min_region: 30,
+        seg_depth_band: 0.1,
     };
     let report = eval_motion(&args(false)).unwrap();
     // the rule on the true residual marks no static pixel (the true residual is 0 there, up to
@@ -390,6 +391,17 @@ fn infer_then_score_gives_the_numbers_of_eval() {
         resflow::pipeline::evaluate::evaluate_kitti2015(&mut sys, &data, &cfg, Some(&eval_pred), 0)
             .unwrap();
     assert_eq!(report.pairs, 3);
+    // the generator's motion files give the rigid flow of the same depth with the true motion
+    let epe = |m: &resflow::eval::flow::FlowMetrics| m.all.as_ref().unwrap().kitti_pooled.epe;
+    let floor = report
+        .rigid_occ_true_motion
+        .as_ref()
+        .expect("generated pairs carry the camera motion");
+    assert_ne!(
+        epe(floor),
+        epe(&report.rigid_occ),
+        "an untrained PoseNet is not the truth"
+    );
 
     // 2. infer on the folder: every pair, gathered into KITTI prediction folders
     let infer_out = tmp.path().join("infer");

@@ -237,3 +237,41 @@ fn bad_segmentation_inputs_are_typed_errors() {
         Err(EvalError::Invalid { .. })
     ));
 }
+
+/// Step 3's depth band: a 20×20 object at 10 m moves by 3 px, and the residual spills
+/// (2 px) onto a 4-pixel ring of background at 25 m around it, as a smooth learned residual
+/// does. Without the band the region is object + ring; with it, exactly the object.
+#[test]
+fn the_depth_band_trims_a_residual_that_spills_onto_the_background() {
+    let (w, h) = (60usize, 40usize);
+    let mut u = vec![0.0f32; w * h];
+    let v = vec![0.0f32; w * h];
+    let mut depth = vec![25.0f32; w * h];
+    let mut object = vec![0u32; w * h];
+    for y in 6..34 {
+        for x in 16..44 {
+            let i = y * w + x;
+            let inside = (10..30).contains(&y) && (20..40).contains(&x);
+            u[i] = if inside { 3.0 } else { 2.0 };
+            if inside {
+                depth[i] = 10.0;
+                object[i] = 1;
+            }
+        }
+    }
+    let flow = FlowView::dense(w, h, &u, &v);
+    let off = SegmentConfig {
+        depth_band_rel: 0.0,
+        ..SegmentConfig::default()
+    };
+    let seg = segment_residual_flow(&flow, &depth, &intrinsics(), &off).unwrap();
+    assert_eq!(seg.instances.len(), 1);
+    assert_eq!(seg.instances[0].pixels, 28 * 28, "object and ring");
+    let seg =
+        segment_residual_flow(&flow, &depth, &intrinsics(), &SegmentConfig::default()).unwrap();
+    assert_eq!(seg.instances.len(), 1);
+    assert_eq!(seg.instances[0].pixels, 400, "the object alone");
+    let labelled: Vec<bool> = seg.labels.iter().map(|&l| l > 0).collect();
+    let truth: Vec<bool> = object.iter().map(|&l| l > 0).collect();
+    assert_eq!(labelled, truth);
+}
