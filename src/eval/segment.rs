@@ -69,7 +69,7 @@ pub struct SegmentConfig {
     /// Depth band of one object, relative to its reference depth (step 3; default 0.1, 0 =
     /// off). On 24 generated pairs at 208×64 with a trained `cpu-small`-style residual it
     /// raised the cars found at IoU 0.5 from 2 to 12 of 43 (pixel precision 0.20 → 0.35)
-    /// (README, "Segmentation").
+    /// (README, "The smoothness weight at 208×64").
     pub depth_band_rel: f64,
 }
 
