@@ -214,12 +214,12 @@ fn find(parent: &mut [usize], mut a: usize) -> usize {
 
 /// Step 3's depth band: the pixels of each component (labels 1…`count`, 0 = none) whose depth
 /// lies within `band`·d₀ of the component's reference depth d₀ (the median depth of its pixels
-/// in the top 30 % by `flow(i)` = ‖F^res‖).
+/// in the top 30 % by `flow[i]` = ‖F^res‖).
 fn one_depth_per_object(
     components: &[u32],
     count: u32,
     depth: &[f32],
-    flow: impl Fn(usize) -> f64,
+    flow: &[f64],
     band: f64,
 ) -> Vec<bool> {
     let mut members: Vec<Vec<usize>> = vec![Vec::new(); count as usize + 1];
@@ -228,12 +228,12 @@ fn one_depth_per_object(
     }
     let mut kept = vec![false; components.len()];
     for pixels in members.iter().filter(|m| !m.is_empty()) {
-        let mut mags: Vec<f64> = pixels.iter().map(|&i| flow(i)).collect();
+        let mut mags: Vec<f64> = pixels.iter().map(|&i| flow[i]).collect();
         mags.sort_by(f64::total_cmp);
         let threshold = mags[(0.7 * (mags.len() - 1) as f64).floor() as usize];
         let mut top: Vec<f64> = pixels
             .iter()
-            .filter(|&&i| flow(i) >= threshold)
+            .filter(|&&i| flow[i] >= threshold)
             .map(|&i| f64::from(depth[i]))
             .collect();
         top.sort_by(f64::total_cmp);
@@ -258,20 +258,20 @@ pub fn segment_residual_flow(
     config.validate()?;
     let motion = residual_motion_3d(residual_flow, depth, intrinsics)?;
     let (width, height) = (residual_flow.width, residual_flow.height);
+    // ‖F^res(p)‖, used by steps 2 and 3
+    let flow: Vec<f64> = (0..motion.len())
+        .map(|i| f64::from(residual_flow.u[i]).hypot(f64::from(residual_flow.v[i])))
+        .collect();
     let moving: Vec<bool> = motion
         .iter()
-        .enumerate()
-        .map(|(i, m)| {
-            m.is_some_and(|m| {
-                let flow = f64::from(residual_flow.u[i]).hypot(f64::from(residual_flow.v[i]));
-                m.norm() >= config.min_motion_m && flow >= config.min_flow_px
-            })
+        .zip(&flow)
+        .map(|(m, &f)| {
+            m.is_some_and(|m| m.norm() >= config.min_motion_m && f >= config.min_flow_px)
         })
         .collect();
     let (components, count) = connected_components(&moving, width, height, config.connectivity)?;
     let (components, count) = if config.depth_band_rel > 0.0 {
-        let flow = |i: usize| f64::from(residual_flow.u[i]).hypot(f64::from(residual_flow.v[i]));
-        let kept = one_depth_per_object(&components, count, depth, flow, config.depth_band_rel);
+        let kept = one_depth_per_object(&components, count, depth, &flow, config.depth_band_rel);
         connected_components(&kept, width, height, config.connectivity)?
     } else {
         (components, count)

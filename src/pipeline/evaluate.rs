@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::input::to_network_size;
+use super::input::{intrinsics_tensor, to_network_size};
 use super::pair::{inference_settings, predict_pair};
 use super::{PipelineError, Result};
 use crate::data::image::ImageF32;
@@ -16,8 +16,9 @@ use crate::data::kitti::{Calib, DispMap, FlowMap, write_disp_png, write_flow_png
 use crate::data::synth::MotionFile;
 use crate::eval::disparity::DispAccumulator;
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowMetrics, FlowView};
+use crate::geometry::rigid_flow;
 use crate::models::system::{Prediction, ResidualFlowSystem};
-use crate::tensor::Tensor;
+use crate::tensor::{Tensor, no_grad};
 use crate::train::TrainConfig;
 
 /// Everything [`evaluate_kitti2015`] measures.
@@ -144,18 +145,17 @@ pub fn evaluate_kitti2015(
         let motion = std::fs::read_to_string(&motion_path)
             .ok()
             .and_then(|text| serde_json::from_str::<MotionFile>(&text).ok());
-        let gt_pose = if cfg.use_gt_pose {
-            let m = motion.as_ref().ok_or_else(|| {
-                io(&format!(
-                    "{}: use_gt_pose needs the generator's motion file",
-                    motion_path.display()
-                ))
-            })?;
+        let true_pose = motion.as_ref().map(|m| {
             let v: Vec<f32> = m.pose_vec_t_to_t1.iter().map(|&x| x as f32).collect();
-            Some(Tensor::from_vec(v, &[1, 6]))
-        } else {
-            None
-        };
+            Tensor::from_vec(v, &[1, 6])
+        });
+        if cfg.use_gt_pose && true_pose.is_none() {
+            return Err(io(&format!(
+                "{}: use_gt_pose needs the generator's motion file",
+                motion_path.display()
+            )));
+        }
+        let gt_pose = true_pose.as_ref().filter(|_| cfg.use_gt_pose);
         let (pred, calib) = predict_pair(
             sys,
             &s.images,
@@ -163,7 +163,7 @@ pub fn evaluate_kitti2015(
             (w, h),
             &settings,
             gt_disp,
-            gt_pose.as_ref(),
+            gt_pose,
         );
         let obj = s
             .obj_map
@@ -193,18 +193,11 @@ pub fn evaluate_kitti2015(
                 .map_err(|e| io(&e))?;
             rig.add(&view(&rigid), &gtv(g), obj.as_deref())
                 .map_err(|e| io(&e))?;
-            if let (Some(m), false) = (&motion, cfg.use_gt_pose) {
-                let v: Vec<f32> = m.pose_vec_t_to_t1.iter().map(|&x| x as f32).collect();
-                let (p, _) = predict_pair(
-                    sys,
-                    &s.images,
-                    &s.calib,
-                    (w, h),
-                    &settings,
-                    gt_disp,
-                    Some(&Tensor::from_vec(v, &[1, 6])),
-                );
-                let r = upscale_flow(&flow_map(&p.rigid_flow, 0), gw, gh)?.quantized();
+            if let (Some(pose), false) = (&true_pose, cfg.use_gt_pose) {
+                // Eq. 2 on the prediction's own depth: no second pass of the networks
+                let f =
+                    no_grad(|| rigid_flow(&pred.depth_t, pose, &intrinsics_tensor(&calib), false));
+                let r = upscale_flow(&flow_map(&f, 0), gw, gh)?.quantized();
                 rig_true
                     .add(&view(&r), &gtv(g), obj.as_deref())
                     .map_err(|e| io(&e))?;

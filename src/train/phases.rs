@@ -237,6 +237,9 @@ fn better_of_two_starts(
     pnp: &[Option<[f32; 6]>],
     rc: &crate::geometry::DirectAlignConfig,
 ) -> Tensor<f32> {
+    if pnp.iter().all(Option::is_none) {
+        return crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, net, rc).pose;
+    }
     let n = net.shape()[0];
     let mut start = net.to_vec();
     start.extend_from_within(..);
@@ -244,9 +247,6 @@ fn better_of_two_starts(
         if let Some(p) = p {
             start[6 * (n + i)..6 * (n + i) + 6].copy_from_slice(p);
         }
-    }
-    if pnp.iter().all(Option::is_none) {
-        return crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, net, rc).pose;
     }
     let twice = |x: &Tensor<f32>| Tensor::cat(&[x, x], 0);
     let both = crate::geometry::direct_align(

@@ -19,24 +19,17 @@
 use nalgebra::Matrix3;
 use rayon::prelude::*;
 
-use crate::eval::odometry::lk::LkPyramid;
+use crate::eval::odometry::lk::{LkPyramid, gray_from_planes};
 use crate::eval::odometry::stereo_pnp::{
     MatchSource, PnpFrame, StereoPnpConfig, estimate_stereo_motion,
 };
 use crate::geometry::isometry_to_pose_vec;
 use crate::tensor::Tensor;
 
-/// Luma `0.299·R + 0.587·G + 0.114·B` of sample `i` of an `(N,3,H,W)` image batch.
+/// Luma of sample `i` of an `(N,3,H,W)` image batch ([`gray_from_planes`]).
 fn luma(images: &[f32], i: usize, hw: usize) -> Vec<f32> {
-    let base = 3 * hw * i;
-    let (r, g, b) = (
-        &images[base..base + hw],
-        &images[base + hw..base + 2 * hw],
-        &images[base + 2 * hw..base + 3 * hw],
-    );
-    (0..hw)
-        .map(|p| 0.299 * r[p] + 0.587 * g[p] + 0.114 * b[p])
-        .collect()
+    let plane = |c: usize| &images[(3 * i + c) * hw..(3 * i + c + 1) * hw];
+    gray_from_planes(plane(0), plane(1), plane(2))
 }
 
 /// Stereo-PnP camera motion `[tx, ty, tz, rx, ry, rz]` (`T_{t→t+1}`, the pose convention) per
@@ -74,19 +67,19 @@ pub fn stereo_pnp_poses(
     );
     let hw = h * w;
     let (it, it1, dt, dt1, kd) = (
-        left_t.to_vec(),
-        left_t1.to_vec(),
-        depth_t.to_vec(),
-        depth_t1.to_vec(),
-        k.to_vec(),
+        left_t.data(),
+        left_t1.data(),
+        depth_t.data(),
+        depth_t1.data(),
+        k.data(),
     );
     (0..n)
         .into_par_iter()
         .map(|i| {
             let mut cfg = StereoPnpConfig::default();
             cfg.ransac.seed = seed.wrapping_add(i as u64);
-            let prev = LkPyramid::new(&luma(&it, i, hw), w, h, cfg.lk.levels);
-            let next = LkPyramid::new(&luma(&it1, i, hw), w, h, cfg.lk.levels);
+            let prev = LkPyramid::new(&luma(it, i, hw), w, h, cfg.lk.levels);
+            let next = LkPyramid::new(&luma(it1, i, hw), w, h, cfg.lk.levels);
             let kk = &kd[9 * i..9 * i + 9];
             let intrinsics = Matrix3::from_fn(|r, c| f64::from(kk[3 * r + c]));
             let frame = PnpFrame {

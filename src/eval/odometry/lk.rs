@@ -95,7 +95,12 @@ impl Default for FeatureConfig {
 
 /// Luma of an RGB image, `0.299·R + 0.587·G + 0.114·B`, row-major `H·W`.
 pub fn gray_from_rgb(img: &ImageF32) -> Vec<f32> {
-    let (r, g, b) = (img.channel(0), img.channel(1), img.channel(2));
+    gray_from_planes(img.channel(0), img.channel(1), img.channel(2))
+}
+
+/// [`gray_from_rgb`] of three colour planes of equal length (e.g. one sample of an
+/// `(N,3,H,W)` batch).
+pub fn gray_from_planes(r: &[f32], g: &[f32], b: &[f32]) -> Vec<f32> {
     r.iter()
         .zip(g)
         .zip(b)
