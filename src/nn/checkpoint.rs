@@ -410,6 +410,23 @@ pub fn load_module<T: Element>(
     load_state_dict(module, &state, true, path)
 }
 
+/// Loads into `module` the entries of `path` named `prefix` + a name of `module` (e.g. the
+/// `stereo.` network of a whole-system file), strictly for the module: each of its tensors
+/// must be there with its shape. Entries outside `prefix` are ignored.
+pub fn load_module_prefixed<T: Element>(
+    module: &mut dyn Module<T>,
+    path: impl AsRef<Path>,
+    prefix: &str,
+) -> Result<(), CheckpointError> {
+    let path = path.as_ref();
+    let (state, _) = read_safetensors::<T>(path)?;
+    let inner: StateDict<T> = state
+        .into_iter()
+        .filter_map(|(k, v)| k.strip_prefix(prefix).map(|n| (n.to_string(), v)))
+        .collect();
+    load_state_dict(module, &inner, true, path)
+}
+
 /// State an optimiser keeps between steps, saved in the checkpoint beside the model.
 pub trait OptimizerState<T: Element> {
     /// Entries to save, each name inside the optimiser's namespace (e.g. `adam.m.<param>`).

@@ -20,6 +20,9 @@ pub enum WeightInit {
     XavierUniform,
     /// N(0, 2/n) with n = Πk·out_channels (fan-out), zero bias — the released PSMNet loop.
     NormalFanOut,
+    /// He (Kaiming) uniform for ReLU, U(±√(6/fan_in)), zero bias: keeps the activations'
+    /// second moment through a stack of ReLU layers, where Xavier halves it at each.
+    KaimingUniformRelu,
     /// All zeros (for tests).
     Zeros,
 }
@@ -75,6 +78,7 @@ pub fn conv_params<T: Element>(
     let w = match init {
         WeightInit::TorchDefault => kaiming_uniform(shape, 5f64.sqrt(), rng),
         WeightInit::XavierUniform => xavier_uniform(shape, rng),
+        WeightInit::KaimingUniformRelu => kaiming_uniform(shape, 0.0, rng),
         WeightInit::NormalFanOut => {
             let out_ch = if transposed { shape[1] } else { shape[0] };
             let n = shape[2..].iter().product::<usize>() * out_ch;

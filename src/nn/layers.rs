@@ -252,6 +252,87 @@ impl<T: Element> Layer<T> for Relu {
     }
 }
 
+/// Group normalisation (Wu & He 2018; PyTorch's `nn.GroupNorm`) of (N, C, ...): the
+/// channels split into `groups` groups of `C/groups`, each normalised per sample over its
+/// channels and positions, `y = (x − μ_{n,g}) / √(σ²_{n,g} + eps) · γ_c + β_c` (biased
+/// variance). No batch statistics, so the same in training and evaluation and for any batch
+/// size. Parameters `weight` (γ, C, initialised to 1) and `bias` (β, C, 0). Composed of
+/// differentiable tensor ops, so its gradient is theirs.
+pub struct GroupNorm<T: Element = f32> {
+    /// γ (C).
+    pub weight: Tensor<T>,
+    /// β (C).
+    pub bias: Tensor<T>,
+    /// Number of groups; divides C.
+    pub groups: usize,
+    /// Added to the variance (PyTorch: 1e-5).
+    pub eps: f64,
+}
+
+impl<T: Element> GroupNorm<T> {
+    /// `c` channels in `groups` groups, eps 1e-5. Panics unless `groups` divides `c`.
+    pub fn new(groups: usize, c: usize) -> Self {
+        assert!(
+            groups > 0 && c % groups == 0,
+            "GroupNorm::new: {groups} groups do not divide {c} channels"
+        );
+        GroupNorm {
+            weight: Tensor::ones(&[c]).requires_grad(),
+            bias: Tensor::zeros(&[c]).requires_grad(),
+            groups,
+            eps: 1e-5,
+        }
+    }
+}
+
+impl<T: Element> Module<T> for GroupNorm<T> {
+    fn visit(&mut self, prefix: &str, v: &mut dyn Visitor<T>) {
+        v.param(&format!("{prefix}weight"), &mut self.weight);
+        v.param(&format!("{prefix}bias"), &mut self.bias);
+    }
+}
+
+impl<T: Element> Layer<T> for GroupNorm<T> {
+    fn forward(&mut self, x: &Tensor<T>) -> Tensor<T> {
+        let shape = x.shape().to_vec();
+        assert!(
+            shape.len() >= 2 && shape[1] == self.weight.shape()[0],
+            "GroupNorm::forward: expected (N, {}, ...), got {shape:?}",
+            self.weight.shape()[0]
+        );
+        let (n, c) = (shape[0], shape[1]);
+        let per_group = x.numel() / (n * self.groups);
+        let g = x.reshape(&[n, self.groups, per_group]);
+        let centred = g.sub(&g.mean_axes(&[2], true));
+        let var = centred.square().mean_axes(&[2], true);
+        let normed = centred
+            .div(&var.add_scalar(self.eps).sqrt())
+            .reshape(&shape);
+        let mut affine = vec![1; shape.len()];
+        affine[1] = c;
+        normed
+            .mul(&self.weight.reshape(&affine))
+            .add(&self.bias.reshape(&affine))
+    }
+}
+
+/// Leaky ReLU, `x` for x > 0 and `slope·x` otherwise. No parameters.
+#[derive(Clone, Copy, Debug)]
+pub struct LeakyRelu {
+    /// The negative slope, in (0, 1).
+    pub slope: f64,
+}
+
+impl<T: Element> Module<T> for LeakyRelu {
+    fn visit(&mut self, _prefix: &str, _v: &mut dyn Visitor<T>) {}
+}
+
+impl<T: Element> Layer<T> for LeakyRelu {
+    fn forward(&mut self, x: &Tensor<T>) -> Tensor<T> {
+        x.leaky_relu(self.slope)
+    }
+}
+
 /// Max pooling (N, C, H, W), kernel `k`, stride `s`, padding `p` (−∞ padding).
 #[derive(Clone, Copy, Debug)]
 pub struct MaxPool2d {

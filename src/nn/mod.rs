@@ -26,14 +26,14 @@ pub mod optim;
 
 pub use checkpoint::{
     CheckpointError, OptimizerState, StateDict, StateEntry, load_checkpoint, load_matching,
-    load_module, load_state_dict, read_safetensors, save_checkpoint, save_module, state_dict,
-    write_safetensors,
+    load_module, load_module_prefixed, load_state_dict, read_safetensors, save_checkpoint,
+    save_module, state_dict, write_safetensors,
 };
 pub use init::WeightInit;
 pub use layers::{
     AvgPool2d, BatchNorm, BatchNorm2d, BatchNorm3d, Conv2d, Conv3d, ConvOptions, ConvTranspose2d,
-    ConvTranspose3d, Layer, MaxPool2d, Relu, Sequential, UpsampleBilinear2d, UpsampleNearest2d,
-    avg_pool2d_rect,
+    ConvTranspose3d, GroupNorm, Layer, LeakyRelu, MaxPool2d, Relu, Sequential, UpsampleBilinear2d,
+    UpsampleNearest2d, avg_pool2d_rect,
 };
 pub use module::{Join, Module, Visitor, child};
 pub use optim::{Adam, AdamConfig, Optimizer, Sgd, SgdConfig, StepLr};

@@ -272,3 +272,38 @@ fn optimizer_state_is_saved_with_the_checkpoint_and_resume_is_exact() {
         "resumed training differs from uninterrupted training"
     );
 }
+
+/// Phase 1 starts from the stereo pre-training's file, whose PoseNet is the seed's
+/// initialisation: `load_module_prefixed` takes the `stereo.` network alone, so a PoseNet of
+/// another architecture can follow it, while the strict whole-system load names the mismatch.
+#[test]
+fn a_prefixed_load_takes_one_network_of_a_system_file() {
+    use resflow::models::system::{ResidualFlowSystem, SystemConfig};
+    use resflow::nn::load_module_prefixed;
+    let dir = std::env::temp_dir().join(format!("resflow_prefixed_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("stereo.safetensors");
+    let plain = SystemConfig::from_presets("tiny", "tiny", "tiny").unwrap();
+    let mut a = ResidualFlowSystem::new(&plain, 3);
+    save_module(&mut a, &path).unwrap();
+    let mut wide = plain.clone();
+    wide.posenet.coord_channels = true;
+    let mut b = ResidualFlowSystem::new(&wide, 4);
+    match load_module(&mut b, &path) {
+        Err(CheckpointError::Shape { name, .. }) => assert_eq!(name, "posenet.encoder.0.weight"),
+        other => panic!("expected a shape error, got {other:?}"),
+    }
+    load_module_prefixed(&mut b.stereo, &path, "stereo.").unwrap();
+    let (sa, sb) = (state_dict(&mut a.stereo), state_dict(&mut b.stereo));
+    assert_eq!(sa.len(), sb.len());
+    for (k, v) in &sa {
+        match (v, &sb[k]) {
+            (StateEntry::Float(x), StateEntry::Float(y)) => assert_eq!(x.data(), y.data(), "{k}"),
+            (StateEntry::Int(x), StateEntry::Int(y)) => assert_eq!(x, y, "{k}"),
+            _ => panic!("{k}: entry kinds differ"),
+        }
+    }
+    // and the file's stereo network is required whole
+    assert!(load_module_prefixed(&mut b.stereo, &path, "posenet.").is_err());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -57,10 +57,11 @@ proptest! {
 
     #[test]
     fn kinked_unary_ops_match_finite_differences_away_from_kinks(shape in small_shape(), seed in 0u64..1000) {
-        // abs, relu and elu have a kink at 0: values are at least 0.2 away from it.
+        // abs, relu, elu and leaky_relu have a kink at 0: values are at least 0.2 away from it.
         check1(|x| x.abs(), away_from_zero(&shape, seed));
         check1(|x| x.relu(), away_from_zero(&shape, seed));
         check1(|x| x.elu(1.0), away_from_zero(&shape, seed));
+        check1(|x| x.leaky_relu(0.1), away_from_zero(&shape, seed));
         // smooth-L1 (β = 1) has a kink in its second derivative at |x| = β and at 0 in its first
         // for the linear part; keep |x| in [0.2, 0.8] ∪ [1.2, 2]: magnitudes scaled away from 1.
         let x = away_from_zero(&shape, seed);
@@ -330,6 +331,12 @@ fn f32_unary_ops_and_softmax_agree_with_f64() {
     close("sigmoid", &x64.sigmoid(), &x32.sigmoid(), 1e-6);
     close("elu", &x64.elu(0.7), &x32.elu(0.7), 1e-6);
     close("relu", &x64.relu(), &x32.relu(), f64::EPSILON);
+    close(
+        "leaky_relu",
+        &x64.leaky_relu(0.1),
+        &x32.leaky_relu(0.1),
+        1e-7,
+    );
     close("tanh", &x64.tanh(), &x32.tanh(), 1e-6);
     close("abs", &x64.abs(), &x32.abs(), f64::EPSILON);
     close("square", &x64.square(), &x32.square(), 1e-6);

@@ -288,3 +288,94 @@ fn batch_norm_rejects_rank_2() {
         1e-5,
     );
 }
+
+// ---- group norm (nn::GroupNorm, composed of tensor ops) -----------------------------------
+
+/// `GroupNorm(groups, C)` with the given affine parameters, applied to `x`.
+fn group_norm<T: Element>(x: &Tensor<T>, w: &Tensor<T>, b: &Tensor<T>, groups: usize) -> Tensor<T> {
+    use resflow::nn::{GroupNorm, Layer};
+    let mut gn = GroupNorm::<T>::new(groups, w.shape()[0]);
+    gn.weight = w.clone();
+    gn.bias = b.clone();
+    gn.forward(x)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, failure_persistence: None, ..ProptestConfig::default() })]
+
+    // Smooth (no kinks); as for batch norm, groups with a tiny variance are skipped
+    // (the Jacobian grows like 1/σ³ and central differences lose digits).
+    #[test]
+    fn group_norm_gradcheck(n in 1usize..3, groups in 1usize..4, per in 1usize..3, h in 1usize..3, w in 1usize..4, seed in 0u64..1000) {
+        let c = groups * per;
+        let shape = [n, c, h, w];
+        let len = n * c * h * w;
+        let x = values(len, seed);
+        let group_len = len / (n * groups);
+        prop_assume!(group_len >= 2);
+        let vars_ok = x.chunks(group_len).all(|g| {
+            let m = g.iter().sum::<f64>() / g.len() as f64;
+            g.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / g.len() as f64 > 0.02
+        });
+        prop_assume!(vars_ok);
+        let wv: Vec<f64> = values(c, seed + 1).iter().map(|v| 1.0 + 0.5 * v).collect();
+        let inputs = [Tensor::from_vec(x, &shape), Tensor::from_vec(wv, &[c]), Tensor::from_vec(values(c, seed + 2), &[c])];
+        check_grad("group_norm", &inputs, |t| group_norm(&t[0], &t[1], &t[2], groups));
+    }
+}
+
+#[test]
+fn group_norm_normalises_each_group_of_each_sample() {
+    let (n, c, h, w, groups) = (2, 6, 2, 3, 3);
+    let x = Tensor::<f64>::from_vec(
+        values(n * c * h * w, 7)
+            .iter()
+            .map(|v| 3.0 * v + 1.0)
+            .collect(),
+        &[n, c, h, w],
+    );
+    let y = group_norm(&x, &Tensor::ones(&[c]), &Tensor::zeros(&[c]), groups);
+    for g in y.data().chunks(c / groups * h * w) {
+        let m = g.iter().sum::<f64>() / g.len() as f64;
+        let v = g.iter().map(|a| (a - m) * (a - m)).sum::<f64>() / g.len() as f64;
+        assert!(
+            m.abs() < 1e-12 && (v - 1.0).abs() < 1e-3,
+            "group mean {m}, variance {v}"
+        );
+    }
+}
+
+#[test]
+fn group_norm_json_matches_pytorch_in_f32() {
+    let fx = fixture("group_norm.json");
+    for name in ["gn4_2d", "gn1_1x1", "gn2_3d"] {
+        let c = case(&fx, name);
+        let i = &c["inputs"];
+        let groups = c["params"]["groups"].as_u64().unwrap() as usize;
+        let ins: [Tensor<f32>; 3] = [tensor(&i["x"]), tensor(&i["weight"]), tensor(&i["bias"])];
+        let (y, grads) = f32_vjp(&ins, &tensor(&i["cotangent"]), |t| {
+            group_norm(&t[0], &t[1], &t[2], groups)
+        });
+        let o = &c["outputs"];
+        assert_close(
+            &format!("{name} y"),
+            &y,
+            &tensor::<f64>(&o["y"]).to_vec(),
+            1e-5,
+        );
+        for (k, key) in ["grad_x", "grad_weight", "grad_bias"].iter().enumerate() {
+            assert_close(
+                &format!("{name} {key}"),
+                &grads[k],
+                &tensor::<f64>(&o[*key]).to_vec(),
+                1e-4,
+            );
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "GroupNorm::new: 4 groups do not divide 6 channels")]
+fn group_norm_rejects_groups_that_do_not_divide_the_channels() {
+    let _ = resflow::nn::GroupNorm::<f32>::new(4, 6);
+}

@@ -43,6 +43,8 @@ pub(crate) enum Unary<T> {
     Abs,
     Square,
     Relu,
+    /// `x` for x > 0, `a·x` otherwise (a > 0).
+    LeakyRelu(T),
     /// `x` for x > 0, `α(eˣ − 1)` otherwise.
     Elu(T),
     Sigmoid,
@@ -68,7 +70,7 @@ pub(crate) enum Unary<T> {
 macro_rules! with_const_variant {
     ($self:expr, |$op:ident| $body:expr) => {
         with_const_variant!(@arms $self, $op, $body;
-            Neg, Exp, Log, Sqrt, Abs, Square, Relu, Elu(a), Sigmoid, Tanh, Sin, Cos,
+            Neg, Exp, Log, Sqrt, Abs, Square, Relu, LeakyRelu(a), Elu(a), Sigmoid, Tanh, Sin, Cos,
             Clamp(lo, hi), AddScalar(c), MulScalar(c), Powf(p), SmoothL1(b))
     };
     (@arms $self:expr, $op:ident, $body:expr; $($v:ident $(($($a:ident),*))?),*) => {
@@ -97,6 +99,13 @@ impl<T: Element> Unary<T> {
                     x
                 } else {
                     T::zero()
+                }
+            }
+            Unary::LeakyRelu(a) => {
+                if x > T::zero() {
+                    x
+                } else {
+                    a * x
                 }
             }
             Unary::Elu(a) => {
@@ -140,7 +149,12 @@ impl<T: Element> Unary<T> {
     fn saves_output(self) -> bool {
         matches!(
             self,
-            Unary::Exp | Unary::Sqrt | Unary::Sigmoid | Unary::Tanh | Unary::Relu
+            Unary::Exp
+                | Unary::Sqrt
+                | Unary::Sigmoid
+                | Unary::Tanh
+                | Unary::Relu
+                | Unary::LeakyRelu(_)
         )
     }
 
@@ -174,6 +188,14 @@ impl<T: Element> Unary<T> {
                     one
                 } else {
                     zero
+                }
+            }
+            // from the output, which has the input's sign (a > 0)
+            Unary::LeakyRelu(a) => {
+                if s > zero {
+                    one
+                } else {
+                    a
                 }
             }
             Unary::Elu(a) => {
@@ -274,6 +296,15 @@ impl<T: Element> Tensor<T> {
     /// `max(x, 0)` (subgradient 0 at 0).
     pub fn relu(&self) -> Tensor<T> {
         self.unary(Unary::Relu)
+    }
+    /// `x` for x > 0, `slope·x` otherwise (PyTorch's `leaky_relu`; `slope` in (0, 1);
+    /// subgradient `slope` at 0).
+    pub fn leaky_relu(&self, slope: f64) -> Tensor<T> {
+        assert!(
+            slope > 0.0 && slope < 1.0,
+            "leaky_relu: slope must be in (0, 1), got {slope}"
+        );
+        self.unary(Unary::LeakyRelu(T::of(slope)))
     }
     /// ELU with parameter `alpha`.
     pub fn elu(&self, alpha: f64) -> Tensor<T> {
