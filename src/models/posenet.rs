@@ -7,7 +7,11 @@
 
 use rand::Rng;
 
-use crate::nn::{Conv2d, ConvOptions, Layer, Module, Relu, Sequential, Visitor, WeightInit, child};
+use crate::geometry::{CostVolumeConfig, local_cost_volume};
+use crate::nn::{
+    Conv2d, ConvOptions, GroupNorm, Layer, LeakyRelu, Module, Relu, Sequential, Visitor,
+    WeightInit, child,
+};
 use crate::tensor::{Element, Tensor};
 
 /// PoseNet's sizes. [`PoseNetConfig::full`] is the paper's network (1,586,774 parameters).
@@ -23,6 +27,37 @@ pub struct PoseNetConfig {
     pub num_source: usize,
     /// Factor applied to the averaged prediction (0.01, as SfMLearner).
     pub output_scale: f64,
+    /// Map the input images from [0, 1] to [−1, 1] (`2x − 1`) before the first convolution,
+    /// as SfMLearner's and GeoNet's PoseNets see them; `false` feeds [0, 1] as the SPEC
+    /// prints. **(choice)**
+    pub input_centering: bool,
+    /// Predict `p(I_t, I_{t+1}) = (f(I_t, I_{t+1}) − f(I_{t+1}, I_t)) / 2`, the network `f`
+    /// run on the pair in both orders: the reversed pair then gets exactly the negated
+    /// motion vector (the inverse motion to first order in the rotation), and no output can
+    /// depend on the pair without depending on its order (an "average speed" read from how
+    /// different the frames are is impossible). Twice PoseNet's cost. **(choice)**
+    pub antisymmetric: bool,
+    /// Append two channels of normalised pixel coordinates (x and y in [−1, 1], CoordConv)
+    /// to the input, so the first layers can tell where a motion pattern is (the sign of the
+    /// forward motion is the sign of the expansion *about the image centre*); `in_channels`
+    /// counts the images only. **(choice)**
+    pub coord_channels: bool,
+    /// Initialisation of the convolutions (SPEC §3: Xavier-uniform, zero bias). **(choice)**
+    pub init: WeightInit,
+    /// Negative slope of the activations: 0 = ReLU (SPEC §3), else a leaky ReLU
+    /// (`x` for x > 0, `slope·x` otherwise; FlowNet's 0.1), whose units cannot die — a
+    /// ReLU unit whose input stays negative passes no gradient again. **(choice)**
+    pub leaky_slope: f64,
+    /// Group normalisation after every convolution with this many groups (the convolutions
+    /// then have no bias, and the prediction layer starts at zero); 0 = none (SPEC §3). Normalised activations cannot shrink towards a
+    /// constant, which is how the plain network collapses (README, "Why PoseNet predicts a
+    /// constant"). **(choice)**
+    pub group_norm: usize,
+    /// A local matching-cost volume of `I_t` against `I_{t+1}`
+    /// ([`crate::geometry::local_cost_volume`], `(2r+1)²` channels, no gradient) appended to
+    /// the input: the displacement of each patch is then read off the input instead of being
+    /// discovered by the first convolutions. `None` = the SPEC's 6 channels. **(choice)**
+    pub cost_volume: Option<CostVolumeConfig>,
 }
 
 impl PoseNetConfig {
@@ -34,6 +69,13 @@ impl PoseNetConfig {
             kernels: vec![7, 5, 3, 3, 3, 3, 3],
             num_source: 1,
             output_scale: 0.01,
+            input_centering: false,
+            antisymmetric: false,
+            coord_channels: false,
+            init: WeightInit::XavierUniform,
+            leaky_slope: 0.0,
+            group_norm: 0,
+            cost_volume: None,
         }
     }
 
@@ -66,29 +108,55 @@ pub struct PoseNet<T: Element = f32> {
 }
 
 impl<T: Element> PoseNet<T> {
-    /// A network with Xavier-uniform weights and zero biases (SPEC §3).
+    /// A network with `config.init` weights (SPEC §3: Xavier-uniform) and zero biases.
     pub fn new(config: PoseNetConfig, rng: &mut impl Rng) -> Self {
         assert_eq!(
             config.channels.len(),
             config.kernels.len(),
             "PoseNetConfig: one kernel size per conv"
         );
-        let opts = ConvOptions::default().init(WeightInit::XavierUniform);
+        assert!(
+            !config.antisymmetric || (config.num_source == 1 && config.in_channels == 6),
+            "PoseNetConfig: antisymmetric needs one source frame (6 input channels), got {} sources, {} channels",
+            config.num_source,
+            config.in_channels
+        );
+        let opts = ConvOptions::default().init(config.init);
+        assert!(
+            (0.0..1.0).contains(&config.leaky_slope),
+            "PoseNetConfig: leaky_slope must be in [0, 1), got {}",
+            config.leaky_slope
+        );
         let mut encoder = Sequential::new();
-        let mut c = config.in_channels;
+        let mut c = config.in_channels
+            + if config.coord_channels { 2 } else { 0 }
+            + config.cost_volume.map_or(0, |cv| cv.channels());
         for (&co, &k) in config.channels.iter().zip(&config.kernels) {
-            encoder = encoder
-                .push(Conv2d::new(
-                    c,
-                    co,
-                    k,
-                    opts.stride(2).padding((k - 1) / 2),
-                    rng,
-                ))
-                .push(Relu);
+            let conv = opts.stride(2).padding((k - 1) / 2);
+            if config.group_norm > 0 {
+                encoder = encoder
+                    .push(Conv2d::new(c, co, k, conv.bias(false), rng))
+                    .push(GroupNorm::new(config.group_norm, co));
+            } else {
+                encoder = encoder.push(Conv2d::new(c, co, k, conv, rng));
+            }
+            encoder = if config.leaky_slope > 0.0 {
+                encoder.push(LeakyRelu {
+                    slope: config.leaky_slope,
+                })
+            } else {
+                encoder.push(Relu)
+            };
             c = co;
         }
-        let pred = Conv2d::new(c, 6 * config.num_source, 1, opts, rng);
+        // with group norm the features have unit scale whatever the weights, so a Xavier
+        // prediction layer would start at motions of ±1 m and ±1 rad: it starts at zero
+        let pred_init = if config.group_norm > 0 {
+            WeightInit::Zeros
+        } else {
+            config.init
+        };
+        let pred = Conv2d::new(c, 6 * config.num_source, 1, opts.init(pred_init), rng);
         PoseNet {
             config,
             encoder,
@@ -98,17 +166,74 @@ impl<T: Element> PoseNet<T> {
 
     /// The pose vector(s), (N, 6·num_source).
     pub fn forward(&mut self, x: &Tensor<T>) -> Tensor<T> {
-        let [n, c, _, _] = x.dims::<4>("PoseNet::forward");
+        let [n, c, h, w] = x.dims::<4>("PoseNet::forward");
         assert_eq!(
             c, self.config.in_channels,
             "PoseNet::forward: expected {} input channels, got {c}",
             self.config.in_channels
         );
-        let p = self.pred.forward(&self.encoder.forward(x));
+        if !self.config.antisymmetric {
+            return self.network(x, n, h, w);
+        }
+        // the frames in the other order: the target's 3 channels after the sources'
+        let swapped = Tensor::cat(&[&x.narrow(1, c - 3, 3), &x.narrow(1, 0, c - 3)], 1);
+        let both = self.network(&Tensor::cat(&[&x, &swapped], 0), 2 * n, h, w);
+        both.narrow(0, 0, n)
+            .sub(&both.narrow(0, n, n))
+            .mul_scalar(0.5)
+    }
+
+    /// `f` on `n` image pairs in [0, 1]: the extra input channels, the convolutions, the
+    /// mean over H and W and the output scale.
+    fn network(&mut self, x: &Tensor<T>, n: usize, h: usize, w: usize) -> Tensor<T> {
+        let images = if self.config.input_centering {
+            x.mul_scalar(2.0).add_scalar(-1.0)
+        } else {
+            x.clone()
+        };
+        let mut parts = vec![images];
+        if let Some(cv) = &self.config.cost_volume {
+            let c = self.config.in_channels;
+            parts.push(local_cost_volume(
+                &x.narrow(1, 0, 3),
+                &x.narrow(1, c - 3, 3),
+                cv,
+            ));
+        }
+        if self.config.coord_channels {
+            parts.push(coordinate_planes(n, h, w));
+        }
+        let x = if parts.len() == 1 {
+            parts.swap_remove(0)
+        } else {
+            Tensor::cat(&parts.iter().collect::<Vec<_>>(), 1)
+        };
+        let p = self.pred.forward(&self.encoder.forward(&x));
         p.mean_axes(&[2, 3], false)
             .mul_scalar(self.config.output_scale)
             .reshape(&[n, 6 * self.config.num_source])
     }
+}
+
+/// (n, 2, h, w): x and y of every pixel centre, normalised to [−1, 1] across the image.
+fn coordinate_planes<T: Element>(n: usize, h: usize, w: usize) -> Tensor<T> {
+    let norm = |i: usize, len: usize| {
+        if len > 1 {
+            2.0 * i as f64 / (len - 1) as f64 - 1.0
+        } else {
+            0.0
+        }
+    };
+    let mut data = Vec::with_capacity(n * 2 * h * w);
+    for _ in 0..n {
+        for _ in 0..h {
+            data.extend((0..w).map(|x| norm(x, w)));
+        }
+        for y in 0..h {
+            data.extend(std::iter::repeat_n(norm(y, h), w));
+        }
+    }
+    Tensor::from_f64s(&data, &[n, 2, h, w])
 }
 
 impl<T: Element> Module<T> for PoseNet<T> {

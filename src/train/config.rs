@@ -78,6 +78,27 @@ fn default_true() -> bool {
     true
 }
 
+/// How PoseNet's convolutions are initialised (`posenet_init`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PoseNetInit {
+    /// Xavier-uniform, zero bias (SPEC §3, SfMLearner).
+    #[default]
+    Xavier,
+    /// He uniform for ReLU, zero bias.
+    Kaiming,
+}
+
+impl PoseNetInit {
+    /// The layer initialisation it names.
+    pub fn weight_init(self) -> crate::nn::WeightInit {
+        match self {
+            PoseNetInit::Xavier => crate::nn::WeightInit::XavierUniform,
+            PoseNetInit::Kaiming => crate::nn::WeightInit::KaimingUniformRelu,
+        }
+    }
+}
+
 fn default_smoothness_order() -> SmoothnessOrder {
     SmoothnessOrder::Second
 }
@@ -167,6 +188,40 @@ pub struct TrainConfig {
     /// `demo` and `cpu-small` presets therefore use ×1. Omitted in a file: 0.01.
     #[serde(default = "default_posenet_output_scale")]
     pub posenet_output_scale: f64,
+    /// Feed PoseNet its images in [−1, 1] (`2x − 1`, SfMLearner's and GeoNet's input range)
+    /// instead of [0, 1] (`models::PoseNetConfig::input_centering`). **(choice)** Omitted in a
+    /// file: false.
+    #[serde(default)]
+    pub posenet_input_centering: bool,
+    /// PoseNet as `(f(I_t, I_{t+1}) − f(I_{t+1}, I_t)) / 2` (`models::PoseNetConfig::
+    /// antisymmetric`): a reversed pair gets the negated motion by construction. **(choice)**
+    /// Omitted in a file: false.
+    #[serde(default)]
+    pub posenet_antisymmetric: bool,
+    /// Two normalised pixel-coordinate channels appended to PoseNet's input (CoordConv,
+    /// `models::PoseNetConfig::coord_channels`). **(choice)** Omitted in a file: false.
+    #[serde(default)]
+    pub posenet_coord_channels: bool,
+    /// PoseNet's initialisation: `xavier` (SPEC §3) or `kaiming` ([`PoseNetInit`]).
+    /// **(choice)** Omitted in a file: `xavier`.
+    #[serde(default)]
+    pub posenet_init: PoseNetInit,
+    /// Negative slope of PoseNet's activations: 0 = ReLU (SPEC §3), e.g. 0.1 = leaky ReLU
+    /// (`models::PoseNetConfig::leaky_slope`). **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub posenet_leaky_slope: f64,
+    /// Groups of a group normalisation after each of PoseNet's convolutions (0 = none, SPEC
+    /// §3; `models::PoseNetConfig::group_norm`). **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub posenet_group_norm: usize,
+    /// Radius of a local cost volume of `I_t` against `I_{t+1}` appended to PoseNet's input
+    /// (0 = off, SPEC §3; `models::PoseNetConfig::cost_volume`, the same volume as
+    /// `resflownet_cost_radius`'s, temperature 0.02). **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub posenet_cost_radius: usize,
+    /// Level of that cost volume (images matched at `1/2^level`). Omitted in a file: 1.
+    #[serde(default = "default_cost_level")]
+    pub posenet_cost_level: usize,
     /// What phases 1–3 keep as `best.safetensors`: `epe` (validation flow EPE against ground
     /// truth) or `loss` (the validation objective). Measured in the demo: EPE-all picked phase
     /// 2's first epoch, whose held-out Fl-fg was 27.1 % against the last weights' 14.7 %
@@ -373,6 +428,14 @@ impl TrainConfig {
             use_gt_depth: false,
             posenet_preset: "full".into(),
             posenet_output_scale: 0.01,
+            posenet_input_centering: false,
+            posenet_antisymmetric: false,
+            posenet_coord_channels: false,
+            posenet_init: PoseNetInit::Xavier,
+            posenet_leaky_slope: 0.0,
+            posenet_group_norm: 0,
+            posenet_cost_radius: 0,
+            posenet_cost_level: 1,
             checkpoint_metric: CheckpointMetric::Epe,
             pose_refine_iterations: 0,
             pose_refine_max_depth: 0.0,
@@ -621,7 +684,16 @@ impl TrainConfig {
         toml::to_string_pretty(self).expect("a TrainConfig always serialises")
     }
 
-    /// The cost-volume input of ResFlowNet, if enabled (`resflownet_cost_radius > 0`).
+    /// PoseNet's input cost volume, if `posenet_cost_radius > 0`.
+    pub fn posenet_cost_volume(&self) -> Option<crate::geometry::CostVolumeConfig> {
+        (self.posenet_cost_radius > 0).then_some(crate::geometry::CostVolumeConfig {
+            radius: self.posenet_cost_radius,
+            level: self.posenet_cost_level,
+            temperature: 0.02,
+        })
+    }
+
+    /// ResFlowNet's input cost volume, if `resflownet_cost_radius > 0`.
     pub fn cost_volume(&self) -> Option<crate::geometry::CostVolumeConfig> {
         (self.resflownet_cost_radius > 0).then_some(crate::geometry::CostVolumeConfig {
             radius: self.resflownet_cost_radius,
@@ -668,6 +740,9 @@ impl TrainConfig {
         }
         if !(1..=6).contains(&self.num_scales) {
             return bad("num_scales", "must be between 1 and 6");
+        }
+        if !(0.0..1.0).contains(&self.posenet_leaky_slope) {
+            return bad("posenet_leaky_slope", "must be in [0, 1)");
         }
         if !(self.posenet_output_scale > 0.0 && self.posenet_output_scale.is_finite()) {
             return bad("posenet_output_scale", "must be positive");
@@ -722,6 +797,31 @@ impl TrainConfig {
         }
         if self.resflownet_cost_radius > 6 {
             return bad("resflownet_cost_radius", "must be at most 6 (169 channels)");
+        }
+        if self.posenet_cost_radius > 6 {
+            return bad("posenet_cost_radius", "must be at most 6 (169 channels)");
+        }
+        if self.posenet_cost_radius > 0 {
+            let f = 1usize << self.posenet_cost_level;
+            if self.width % f != 0 || self.height % f != 0 {
+                return bad(
+                    "posenet_cost_level",
+                    "width and height must be divisible by 2^level",
+                );
+            }
+        }
+        if self.posenet_group_norm > 0 {
+            let channels = match self.posenet_preset.as_str() {
+                "full" => crate::models::PoseNetConfig::full().channels,
+                "small" => crate::models::PoseNetConfig::small().channels,
+                _ => crate::models::PoseNetConfig::tiny().channels,
+            };
+            if channels.iter().any(|c| c % self.posenet_group_norm != 0) {
+                return bad(
+                    "posenet_group_norm",
+                    "must divide every channel count of the PoseNet preset",
+                );
+            }
         }
         if self.resflownet_cost_radius > 0 {
             let f = 1usize
@@ -861,6 +961,14 @@ mod tests {
                 "resflownet_coarse_to_fine",
                 "resflownet_cost_radius",
                 "resflownet_cost_level",
+                "posenet_input_centering",
+                "posenet_antisymmetric",
+                "posenet_coord_channels",
+                "posenet_init",
+                "posenet_leaky_slope",
+                "posenet_group_norm",
+                "posenet_cost_radius",
+                "posenet_cost_level",
                 "use_gt_pose",
                 "checkpoint_metric",
                 "pose_refine_iterations",

@@ -11,7 +11,7 @@ use super::phases::{
 use crate::data::loader::{Dataset, Loader, LoaderConfig, Source};
 use crate::data::synth::SynthConfig;
 use crate::models::system::{ResidualFlowSystem, SystemConfig};
-use crate::nn::load_module;
+use crate::nn::{load_module, load_module_prefixed};
 
 /// Where the training pairs come from.
 #[derive(Clone, Debug)]
@@ -122,6 +122,13 @@ pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
         ))
     })?;
     sc.posenet.output_scale = cfg.posenet_output_scale;
+    sc.posenet.input_centering = cfg.posenet_input_centering;
+    sc.posenet.antisymmetric = cfg.posenet_antisymmetric;
+    sc.posenet.coord_channels = cfg.posenet_coord_channels;
+    sc.posenet.init = cfg.posenet_init.weight_init();
+    sc.posenet.leaky_slope = cfg.posenet_leaky_slope;
+    sc.posenet.group_norm = cfg.posenet_group_norm;
+    sc.posenet.cost_volume = cfg.posenet_cost_volume();
     if cfg.stereo_maxdisp > 0 {
         sc.stereo.maxdisp = cfg.stereo_maxdisp;
     }
@@ -142,7 +149,15 @@ pub fn load_phase_checkpoint(
     phase: Phase,
 ) -> Result<PathBuf, RunError> {
     let path = best_checkpoint(run, phase);
-    load_module(sys, &path).map_err(|e| RunError::Io(e.to_string()))?;
+    if phase == 0 {
+        // the stereo pre-training trains only the stereo network: the file's PoseNet and
+        // ResFlowNet are the seed's initialisation, so a run may change their architecture
+        // after pre-training (the same seed gives the same initialisation otherwise)
+        load_module_prefixed(&mut sys.stereo, &path, "stereo.")
+    } else {
+        load_module(sys, &path)
+    }
+    .map_err(|e| RunError::Io(e.to_string()))?;
     sys.use_residual = phase >= 2;
     Ok(path)
 }

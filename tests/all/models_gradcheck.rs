@@ -92,3 +92,27 @@ fn psmnet_input_gradient() {
     )
     .unwrap();
 }
+
+/// The PoseNet departures that keep its features alive (README, "Why PoseNet predicts a
+/// constant"): group norm, leaky ReLU, centred input, coordinate channels and the
+/// antisymmetric form, through the whole network. (The cost-volume input is a constant of
+/// the images, outside the tape, so it is left out here.)
+#[test]
+fn posenet_variants_input_gradient() {
+    let cfg = PoseNetConfig {
+        group_norm: 4,
+        leaky_slope: 0.1,
+        input_centering: true,
+        coord_channels: true,
+        antisymmetric: true,
+        ..PoseNetConfig::tiny()
+    };
+    let net = RefCell::new(PoseNet::<f64>::new(cfg, &mut ChaCha8Rng::seed_from_u64(0)));
+    let x = rand(&[2, 6, 12, 20], 5);
+    gradcheck(
+        |x| net.borrow_mut().forward(&x[0]).mul_scalar(100.0),
+        &[x],
+        &opts(),
+    )
+    .unwrap();
+}

@@ -157,3 +157,52 @@ fn bench_reference_suite() {
         );
     }
 }
+
+/// The antisymmetric PoseNet gives a reversed pair exactly the negated motion vector, and its
+/// cost-volume and coordinate inputs widen only the first convolution.
+#[test]
+fn posenet_antisymmetric_reverses_exactly_and_extra_inputs_widen_the_first_layer() {
+    use resflow::geometry::CostVolumeConfig;
+    let cfg = PoseNetConfig {
+        antisymmetric: true,
+        group_norm: 4,
+        coord_channels: true,
+        cost_volume: Some(CostVolumeConfig {
+            radius: 2,
+            level: 1,
+            temperature: 0.02,
+        }),
+        ..PoseNetConfig::small()
+    };
+    let mut net = PoseNet::<f32>::new(cfg, &mut rng());
+    let mut r = rng();
+    let a = Tensor::<f32>::rand_uniform(&[2, 3, 16, 32], 0.0, 1.0, &mut r);
+    let b = Tensor::<f32>::rand_uniform(&[2, 3, 16, 32], 0.0, 1.0, &mut r);
+    let fwd = net.forward(&Tensor::cat(&[&a, &b], 1));
+    let bwd = net.forward(&Tensor::cat(&[&b, &a], 1));
+    assert_eq!(fwd.shape(), &[2, 6]);
+    for (f, g) in fwd.data().iter().zip(bwd.data()) {
+        assert_eq!(*f, -*g, "reversed pair: {f} vs {g}");
+    }
+    assert!(
+        fwd.data().iter().any(|v| *v != 0.0),
+        "the motion is not identically zero"
+    );
+    // 6 image + 25 cost-volume + 2 coordinate channels into the first 7×7 convolution
+    let mut shapes = Vec::new();
+    struct S<'a>(&'a mut Vec<(String, Vec<usize>)>);
+    impl resflow::nn::Visitor<f32> for S<'_> {
+        fn param(&mut self, name: &str, t: &mut Tensor<f32>) {
+            self.0.push((name.to_string(), t.shape().to_vec()));
+        }
+    }
+    net.visit("", &mut S(&mut shapes));
+    assert_eq!(
+        shapes[0],
+        ("encoder.0.weight".to_string(), vec![4, 33, 7, 7])
+    );
+    assert_eq!(
+        shapes[1].0, "encoder.1.weight",
+        "group norm right after the first convolution (no conv bias)"
+    );
+}
