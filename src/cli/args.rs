@@ -244,6 +244,24 @@ pub struct EvalMotionArgs {
     /// Segmentation rule: depth band of one object, relative to its depth (0 = off).
     #[arg(long, default_value_t = crate::eval::SegmentConfig::default().depth_band_rel)]
     pub seg_depth_band: f64,
+    /// RANSAC of each object's motion: absolute inlier radius, metres per frame.
+    #[arg(long, default_value_t = crate::eval::RansacConfig::default().inlier_abs_m)]
+    pub ransac_inlier_m: f64,
+    /// RANSAC of each object's motion: inlier radius relative to the hypothesis' length.
+    #[arg(long, default_value_t = crate::eval::RansacConfig::default().inlier_rel)]
+    pub ransac_inlier_rel: f64,
+    /// RANSAC of each object's motion: how the winner's inliers are combined.
+    #[arg(long, value_enum, default_value_t = RansacRefineArg::Mean)]
+    pub ransac_refine: RansacRefineArg,
+}
+
+/// `--ransac-refine`: [`crate::eval::Refinement`].
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RansacRefineArg {
+    /// The mean of the inlier vectors (least squares).
+    Mean,
+    /// Their component-wise median.
+    Median,
 }
 
 /// `resflow eval odom`.

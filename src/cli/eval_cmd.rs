@@ -151,6 +151,15 @@ pub fn eval_motion(m: &EvalMotionArgs) -> Result<MotionEval, CliError> {
             depth_band_rel: m.seg_depth_band,
             ..crate::eval::SegmentConfig::default()
         },
+        ransac: crate::eval::RansacConfig {
+            inlier_abs_m: m.ransac_inlier_m,
+            inlier_rel: m.ransac_inlier_rel,
+            refinement: match m.ransac_refine {
+                super::args::RansacRefineArg::Mean => crate::eval::Refinement::Mean,
+                super::args::RansacRefineArg::Median => crate::eval::Refinement::Median,
+            },
+            ..crate::eval::RansacConfig::default()
+        },
     })?)
 }
 

@@ -36,6 +36,8 @@ pub struct MotionOptions {
     pub gt_depth: bool,
     /// The residual-flow segmentation rule's settings (both the run's and the oracle's).
     pub segment: SegmentConfig,
+    /// RANSAC of one motion per instance (its seed is offset by the instance id).
+    pub ransac: crate::eval::RansacConfig,
 }
 
 /// One moving car of one image: its true motion and the two estimates.
@@ -472,6 +474,7 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
         })?;
         let config = MotionConfig {
             frame_interval_s: motion.frame_interval_s,
+            ransac: m.ransac,
             ..MotionConfig::default()
         };
         let gt_disp = if use_gt_depth {

@@ -147,6 +147,11 @@ impl fmt::Display for OdomScore {
         )?;
         writeln!(
             f,
+            "per-frame translation length, std over the frames: estimate {:.4} m, truth {:.4} m",
+            r.predicted_speed_std_m, r.true_speed_std_m
+        )?;
+        writeln!(
+            f,
             "per-frame motion error: translation {} of the motion ({} frames moving ≥ 1 cm), rotation {:.4}°/frame; Sim3 scale {}",
             r.mean_translation_percent
                 .map_or("n/a".to_string(), |p| format!("{p:.2} %")),

@@ -234,6 +234,9 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         seg_min_flow: 0.5,
         seg_min_region: 30,
         seg_depth_band: 0.1,
+        ransac_inlier_m: 0.1,
+        ransac_inlier_rel: 0.1,
+        ransac_refine: resflow::cli::args::RansacRefineArg::Mean,
     };
     let report = eval_motion(&args(false)).unwrap();
     // the rule on the true residual marks no static pixel (the true residual is 0 there, up to

@@ -411,3 +411,40 @@ fn motion_scale_recovers_a_uniformly_slow_prediction_and_is_undefined_without_mo
     assert_eq!(resflow::eval::motion_scale(&gt, &slow[..3]), None);
     assert_eq!(resflow::eval::motion_scale(&[], &[]), None);
 }
+
+/// A constant-speed estimate of a drive with stops shows as a zero spread of its per-frame
+/// translation lengths beside the truth's.
+#[test]
+fn the_speed_spread_exposes_an_estimate_that_does_not_follow_the_motion() {
+    let speeds = [0.0, 0.2, 0.9, 1.3, 0.6, 0.0];
+    let gt: Vec<Isometry3<f64>> = speeds
+        .iter()
+        .map(|&v| {
+            Isometry3::from_parts(Translation3::new(0.0, 0.0, -v), UnitQuaternion::identity())
+        })
+        .collect();
+    let constant: Vec<Isometry3<f64>> = gt
+        .iter()
+        .map(|_| {
+            Isometry3::from_parts(
+                Translation3::new(0.0, 0.0, -0.5),
+                UnitQuaternion::identity(),
+            )
+        })
+        .collect();
+    let r = relative_pose_errors(&gt, &constant).unwrap();
+    let m = speeds.iter().sum::<f64>() / 6.0;
+    let sd = (speeds.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / 6.0).sqrt();
+    assert!(
+        r.predicted_speed_std_m.abs() < 1e-12,
+        "{}",
+        r.predicted_speed_std_m
+    );
+    assert!(
+        (r.true_speed_std_m - sd).abs() < 1e-12,
+        "{} vs {sd}",
+        r.true_speed_std_m
+    );
+    let exact = relative_pose_errors(&gt, &gt).unwrap();
+    assert!((exact.predicted_speed_std_m - sd).abs() < 1e-12);
+}

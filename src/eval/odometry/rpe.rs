@@ -32,6 +32,12 @@ pub struct RelativePoseErrors {
     pub mean_rotation_deg: f64,
     /// √(mean of squares) of `rotation_deg`.
     pub rmse_rotation_deg: f64,
+    /// Standard deviation over the frames of the predicted per-frame translation length
+    /// ‖t_pred,k‖ (m): beside `true_speed_std_m`, it shows an estimator whose output does not
+    /// follow the motion (a collapsed network predicts one speed: ≈ 0 here).
+    pub predicted_speed_std_m: f64,
+    /// The same for the true motion, ‖t_gt,k‖ (m).
+    pub true_speed_std_m: f64,
 }
 
 /// Relative pose error of each predicted 2-frame motion against the ground truth
@@ -75,7 +81,14 @@ pub fn relative_pose_errors(
     let n = translation_m.len() as f64;
     let mean = |v: &[f64]| v.iter().sum::<f64>() / n;
     let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+    let speed_std = |rel: &[Isometry3<f64>]| {
+        let v: Vec<f64> = rel.iter().map(|g| g.translation.vector.norm()).collect();
+        let m = mean(&v);
+        (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n).sqrt()
+    };
     Ok(RelativePoseErrors {
+        predicted_speed_std_m: speed_std(pred_rel),
+        true_speed_std_m: speed_std(gt_rel),
         mean_translation_m: mean(&translation_m),
         rmse_translation_m: rms(&translation_m),
         mean_rotation_deg: mean(&rotation_deg),
