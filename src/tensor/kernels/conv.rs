@@ -1135,7 +1135,7 @@ pub fn conv_backward_input<T: Element>(
 /// For a stride-1 convolution (not pointwise) whose output is its full formula size, the
 /// geometry of its adjoint as a convolution: `dy (N, Cout, out..) → dx (N, Cin, in..)` with
 /// the same kernel and dilation and padding `d(k−1) − p` (which must be ≥ 0).
-fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
+pub(super) fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
     if g.stride != [1, 1, 1] || g.is_pointwise() {
         return None;
     }
@@ -1165,7 +1165,7 @@ fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
 }
 
 /// `wt[c, o, a, b, e] = w[o, c, kD−1−a, kH−1−b, kW−1−e]`: `(Cout, Cin, k..)` → `(Cin, Cout, k..)`.
-fn flip_transpose_kernel<T: Element>(w: &[T], g: &ConvGeom) -> Vec<T> {
+pub(super) fn flip_transpose_kernel<T: Element>(w: &[T], g: &ConvGeom) -> Vec<T> {
     let ks = g.kernel_spatial();
     let mut wt = vec![T::zero(); w.len()];
     for o in 0..g.c_out {

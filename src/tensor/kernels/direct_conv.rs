@@ -1,8 +1,7 @@
-//! Direct convolution for `f32` on x86-64 CPUs with AVX-512, without a column matrix: the
-//! forward pass, the stride-1 input gradient (through [`super::conv`]'s flipped-kernel
-//! rewrite, a forward convolution) and the strided input gradient, which is also the forward
-//! of a transposed convolution ([`conv_input_grad_direct`]: one stride-1 correlation per
-//! stride phase).
+//! Direct convolution for `f32`, without a column matrix: the forward pass, the stride-1
+//! input gradient (through [`super::conv`]'s flipped-kernel rewrite, a forward convolution)
+//! and the strided input gradient, which is also the forward of a transposed convolution
+//! ([`conv_input_grad_direct`]: one stride-1 correlation per stride phase).
 //!
 //! `y[n, o, od, oh, ow] = bias[o] + Σ_{c,a,b,e} w[o, c, a, b, e] · xp[n, c, od·sd + a·dd,
 //! oh·sh + b·dh, ow·sw + e·dw]`, where `xp` is the input with its zero padding made explicit.
@@ -14,69 +13,544 @@
 //! alone was a fifth of the forward time. Here the micro-kernel reads the (padded) input in
 //! place.
 //!
+//! ## Instruction sets
+//! The micro-kernel ([`kernel`]) is written once, generic over a small SIMD trait
+//! ([`Simd`]: splat, unaligned load / store, fused multiply–add, add, and a load / store of
+//! the first `n` lanes), and instantiated per [`Isa`]:
+//!
+//! | [`Isa`] | vector | lanes | block `MR × NV` | accumulators + inputs + broadcast | registers |
+//! |---|---|---|---|---|---|
+//! | `Avx512` (x86-64 AVX-512F) | `__m512` | 16 | 8 × 3 | 24 + 3 + 1 | 32 zmm |
+//! | `Avx2` (x86-64 AVX2 + FMA) | `__m256` | 8 | 4 × 3 | 12 + 3 + 1 | 16 ymm |
+//! | `Neon` (aarch64) | `float32x4_t` | 4 | 8 × 3 | 24 + 3 + 1 | 32 q |
+//! | `Scalar` (portable Rust) | `[f32; 4]` | 4 | 8 × 3 | — | — |
+//!
+//! Each instantiation is compiled with its target features enabled (`#[target_feature]` on
+//! the entry of every `MR × NV` block kernel, the trait's methods inlined into it), and runs
+//! only when the CPU reports them (`is_x86_feature_detected!` / `is_aarch64_feature_detected!`).
+//! The direct path uses the best one the CPU has ([`selected_isa`]); the environment variable
+//! `RESFLOW_SIMD` = `avx512` | `avx2` | `neon` | `scalar` | `auto` (read once) picks another,
+//! falling back to the best one when the CPU cannot run the one asked for. `Scalar` is never
+//! chosen by itself (a CPU without AVX2 or NEON keeps im2col + GEMM); it exists for
+//! `RESFLOW_SIMD=scalar` and for tests: it has NEON's lane count and blocking, so on an x86
+//! machine it runs NEON's block layout (width blocks, row tails, channel blocks). The
+//! `*_with` functions ([`conv_forward_with`], [`conv_input_grad_with`]) take the instruction
+//! set explicitly, so one test process checks every path its CPU can run.
+//!
+//! The AVX-512 path was tested on an AMD EPYC (Zen 5) with AVX-512F; the AVX2 and scalar
+//! paths on the same machine (forced through the `*_with` functions and `RESFLOW_SIMD`).
+//! The NEON path has not been run nor compiled here (no aarch64 target installed).
+//!
 //! ## How
 //! - `xp` is built once per call: per image and channel, each padded row is stored as `sw`
 //!   *phases* of `Wq = ⌈Wp/sw⌉` values, phase `φ` holding padded columns `φ, φ+sw, …`. The
 //!   input column of output `ow` and width tap `e` is then `(e·dw mod sw, ow + ⌊e·dw/sw⌋)`:
 //!   consecutive outputs read consecutive floats, whatever the stride.
-//! - A block of the output is `MR ≤ 8` output channels × `16·NV` consecutive `ow` (`NV ≤ 3`
-//!   vectors of 16 lanes), held in `MR·NV ≤ 24` registers over the whole reduction
-//!   `K = Cin·kD·kH·kW`: per tap, `NV` unaligned loads of input, `MR` broadcast weights (packed
-//!   `K × MR` per channel block) and `MR·NV` fused multiply–adds. The last vector of a row is
-//!   stored under a lane mask; lanes past the row read (and discard) whatever follows it in
-//!   `xp`, which ends with slack for that.
+//! - A block of the output is `MR` output channels × `L·NV` consecutive `ow` (`NV` vectors of
+//!   `L` lanes, table above), held in `MR·NV` registers over the whole reduction
+//!   `K = Cin·kD·kH·kW`: per tap, `NV` unaligned loads of input, `MR` broadcast weights
+//!   (packed `K × MR` per channel block) and `MR·NV` fused multiply–adds. The last vector of
+//!   a row is stored through its first lanes only (AVX-512 lane mask, AVX2 `vmaskmovps`,
+//!   elsewhere a copy through the stack); lanes past the row read (and discard) whatever
+//!   follows it in `xp`, which ends with slack for that, and are never written.
 //! - Tasks are output rows `(n, od, oh)`, spread over the rayon pool; each writes only its row
 //!   of every output channel.
 //!
-//! The sums run over `(c, a, b, e)` in the same order for every output, in f32 with FMA, so
-//! results differ from the im2col + GEMM path only by rounding (tests compare both with an
-//! f64 reference).
+//! The sums run over `(c, a, b, e)` in the same order for every output, in f32 with one
+//! fused multiply–add per tap, whatever the instruction set, so every [`Isa`] gives the same
+//! bits (the tests check that), and the results differ from the im2col + GEMM path only by
+//! rounding (tests compare both with an f64 reference).
 
 use std::mem::MaybeUninit;
+use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::conv::{ConvGeom, SharedPtr};
+use super::conv::{ConvGeom, SharedPtr, conv_out_size, flip_transpose_kernel, flipped_geometry};
 
-/// Output channels per register block.
-const MR: usize = 8;
-/// Vectors of 16 lanes per register block along the output width.
-const NV: usize = 3;
+// ---------------------------------------------------------------------------------------------
+// instruction sets
 
-/// Whether this CPU can run the direct kernel (checked once; `is_x86_feature_detected!`
-/// caches).
-pub fn available() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
+/// An instruction set the direct kernel is built for (see the module doc's table).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// x86-64 with AVX-512F: 16 lanes, blocks of 8 channels × 3 vectors.
+    Avx512,
+    /// x86-64 with AVX2 and FMA: 8 lanes, blocks of 4 channels × 3 vectors.
+    Avx2,
+    /// aarch64 NEON: 4 lanes, blocks of 8 channels × 3 vectors.
+    Neon,
+    /// Portable Rust on `[f32; 4]` with NEON's blocking; for tests and `RESFLOW_SIMD=scalar`.
+    Scalar,
+}
+
+/// The register block of an [`Isa`]: `mr` output channels × `nv` vectors of `lanes` floats.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Blocking {
+    /// `f32` lanes per vector.
+    pub lanes: usize,
+    /// Output channels per block (`MR`).
+    pub mr: usize,
+    /// Vectors per block along the output width (`NV`).
+    pub nv: usize,
+}
+
+/// The widest blocks over all instruction sets (fixed-size scratch in the kernel).
+const MAX_LANES: usize = 16;
+const MAX_MR: usize = 8;
+
+impl Isa {
+    /// Every instruction set, best first.
+    pub const ALL: [Isa; 4] = [Isa::Avx512, Isa::Avx2, Isa::Neon, Isa::Scalar];
+
+    /// The name `RESFLOW_SIMD` takes: `avx512`, `avx2`, `neon`, `scalar`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
+            Isa::Neon => "neon",
+            Isa::Scalar => "scalar",
+        }
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+
+    /// The instruction set of a [`Isa::name`] (ASCII case ignored).
+    pub fn parse(name: &str) -> Option<Isa> {
+        Isa::ALL
+            .into_iter()
+            .find(|i| i.name().eq_ignore_ascii_case(name.trim()))
+    }
+
+    /// The register block (see the module doc for how it fits the register file).
+    pub const fn blocking(self) -> Blocking {
+        match self {
+            Isa::Avx512 => Blocking {
+                lanes: 16,
+                mr: 8,
+                nv: 3,
+            },
+            Isa::Avx2 => Blocking {
+                lanes: 8,
+                mr: 6,
+                nv: 2,
+            },
+            Isa::Neon | Isa::Scalar => Blocking {
+                lanes: 4,
+                mr: 8,
+                nv: 3,
+            },
+        }
+    }
+
+    /// Whether this CPU runs it (and this build has it: `Neon` only on aarch64, the x86 ones
+    /// only on x86-64). `is_*_feature_detected!` caches the CPU's answer.
+    pub fn is_supported(self) -> bool {
+        match self {
+            Isa::Avx512 => {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    std::arch::is_x86_feature_detected!("avx512f")
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                {
+                    false
+                }
+            }
+            Isa::Avx2 => {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    std::arch::is_x86_feature_detected!("avx2")
+                        && std::arch::is_x86_feature_detected!("fma")
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                {
+                    false
+                }
+            }
+            Isa::Neon => {
+                #[cfg(target_arch = "aarch64")]
+                {
+                    std::arch::is_aarch64_feature_detected!("neon")
+                }
+                #[cfg(not(target_arch = "aarch64"))]
+                {
+                    false
+                }
+            }
+            Isa::Scalar => true,
+        }
     }
 }
 
-/// Whether [`conv_forward_direct`] is the faster choice for this geometry:
+/// Every instruction set this CPU runs, best first; always ends with [`Isa::Scalar`].
+pub fn supported_isas() -> Vec<Isa> {
+    Isa::ALL.into_iter().filter(|i| i.is_supported()).collect()
+}
+
+/// The best SIMD instruction set this CPU runs (never [`Isa::Scalar`]), if any.
+pub fn best_isa() -> Option<Isa> {
+    Isa::ALL
+        .into_iter()
+        .find(|&i| i != Isa::Scalar && i.is_supported())
+}
+
+/// The instruction set a `RESFLOW_SIMD` value selects: unset, empty or `auto` → [`best_isa`];
+/// a name ([`Isa::name`]) → that one if the CPU runs it, else [`best_isa`] (an unknown name
+/// too). `None`: no SIMD, the direct path is off.
+pub fn isa_for_setting(setting: Option<&str>) -> Option<Isa> {
+    let Some(s) = setting.map(str::trim).filter(|s| !s.is_empty()) else {
+        return best_isa();
+    };
+    match Isa::parse(s) {
+        Some(i) if i.is_supported() => Some(i),
+        _ => best_isa(),
+    }
+}
+
+/// The instruction set the direct path of [`super::conv`] uses: `RESFLOW_SIMD` (read once)
+/// through [`isa_for_setting`]. When the variable asks for something this CPU cannot run,
+/// one line on stderr says what runs instead.
+pub fn selected_isa() -> Option<Isa> {
+    static SELECTED: OnceLock<Option<Isa>> = OnceLock::new();
+    *SELECTED.get_or_init(|| {
+        let setting = std::env::var("RESFLOW_SIMD").ok();
+        let isa = isa_for_setting(setting.as_deref());
+        if let Some(s) = setting.as_deref().map(str::trim)
+            && !s.is_empty()
+            && !s.eq_ignore_ascii_case("auto")
+            && Isa::parse(s) != isa
+        {
+            eprintln!(
+                "RESFLOW_SIMD={s:?}: not an instruction set this CPU runs ({}); the direct \
+                 convolution uses {}",
+                supported_isas()
+                    .iter()
+                    .map(|i| i.name())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                isa.map_or("none (im2col + GEMM)", Isa::name)
+            );
+        }
+        isa
+    })
+}
+
+/// Whether this CPU can run the direct kernel: some instruction set is selected
+/// ([`selected_isa`]; without AVX-512, AVX2 + FMA or NEON only under `RESFLOW_SIMD=scalar`).
+pub fn available() -> bool {
+    selected_isa().is_some()
+}
+
+/// One instruction set as the kernel sees it: vectors of `LANES` floats.
+///
+/// # Safety
+/// Every method may only run on a CPU that has `Self::ISA` ([`Isa::is_supported`]); the
+/// pointer arguments must be valid for the floats named.
+trait Simd {
+    const ISA: Isa;
+    const LANES: usize = Self::ISA.blocking().lanes;
+    const MR: usize = Self::ISA.blocking().mr;
+    const NV: usize = Self::ISA.blocking().nv;
+    type F32s: Copy;
+
+    unsafe fn splat(v: f32) -> Self::F32s;
+    /// `LANES` floats from `p` (unaligned).
+    unsafe fn load(p: *const f32) -> Self::F32s;
+    /// `LANES` floats to `p` (unaligned).
+    unsafe fn store(p: *mut f32, v: Self::F32s);
+    /// `a·b + c` with one rounding.
+    unsafe fn fma(a: Self::F32s, b: Self::F32s, c: Self::F32s) -> Self::F32s;
+    unsafe fn add(a: Self::F32s, b: Self::F32s) -> Self::F32s;
+
+    /// The `n < LANES` floats at `p` in the first lanes, zeros in the others; reads nothing
+    /// past `p + n`.
+    #[inline(always)]
+    unsafe fn load_first(p: *const f32, n: usize) -> Self::F32s {
+        let mut buf = [0.0f32; MAX_LANES];
+        // SAFETY: `p` has `n < LANES ≤ MAX_LANES` readable floats; `buf` has LANES.
+        unsafe {
+            std::ptr::copy_nonoverlapping(p, buf.as_mut_ptr(), n);
+            Self::load(buf.as_ptr())
+        }
+    }
+
+    /// Writes the first `n < LANES` lanes of `v` to `p`, nothing past `p + n`.
+    #[inline(always)]
+    unsafe fn store_first(p: *mut f32, v: Self::F32s, n: usize) {
+        let mut buf = [0.0f32; MAX_LANES];
+        // SAFETY: `buf` has LANES floats; `p` has `n` writable ones.
+        unsafe {
+            Self::store(buf.as_mut_ptr(), v);
+            std::ptr::copy_nonoverlapping(buf.as_ptr(), p, n);
+        }
+    }
+
+    /// [`kernel`]`::<Self, M, V>(job)`, compiled with this instruction set's features.
+    ///
+    /// # Safety
+    /// The CPU has `Self::ISA`, `M ≤ MR`, `V ≤ NV`, and `job` obeys [`Block`]'s contract.
+    unsafe fn block<const M: usize, const V: usize>(job: &Block);
+}
+
+/// The `Simd::block` entry of an instruction set: a `#[target_feature]` function around the
+/// generic kernel, so that the kernel and the trait's `#[inline(always)]` methods are
+/// compiled with those features.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+macro_rules! block_entry {
+    ($isa:ty, $features:literal) => {
+        #[inline]
+        unsafe fn block<const M: usize, const V: usize>(job: &Block) {
+            #[target_feature(enable = $features)]
+            unsafe fn entry<const M: usize, const V: usize>(job: &Block) {
+                // SAFETY: the caller's contract.
+                unsafe { kernel::<$isa, M, V>(job) }
+            }
+            // SAFETY: the caller guarantees the CPU has these features.
+            unsafe { entry::<M, V>(job) }
+        }
+    };
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{Block, Isa, Simd, kernel};
+    use std::arch::x86_64::*;
+
+    pub(super) struct Avx512;
+
+    impl Simd for Avx512 {
+        const ISA: Isa = Isa::Avx512;
+        type F32s = __m512;
+
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> __m512 {
+            // SAFETY (all methods): the trait's contract (AVX-512F, valid pointers).
+            unsafe { _mm512_set1_ps(v) }
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m512 {
+            unsafe { _mm512_loadu_ps(p) }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m512) {
+            unsafe { _mm512_storeu_ps(p, v) }
+        }
+        #[inline(always)]
+        unsafe fn fma(a: __m512, b: __m512, c: __m512) -> __m512 {
+            unsafe { _mm512_fmadd_ps(a, b, c) }
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m512, b: __m512) -> __m512 {
+            unsafe { _mm512_add_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn load_first(p: *const f32, n: usize) -> __m512 {
+            // masked-off lanes are not read (no fault), and zeroed
+            unsafe { _mm512_maskz_loadu_ps(((1u32 << n) - 1) as u16, p) }
+        }
+        #[inline(always)]
+        unsafe fn store_first(p: *mut f32, v: __m512, n: usize) {
+            unsafe { _mm512_mask_storeu_ps(p, ((1u32 << n) - 1) as u16, v) }
+        }
+
+        block_entry!(Avx512, "avx512f");
+    }
+
+    pub(super) struct Avx2;
+
+    /// The AVX2 lane mask of the first `n` lanes (sign bit set).
+    #[inline(always)]
+    unsafe fn first_lanes(n: usize) -> __m256i {
+        // SAFETY: the caller has AVX2.
+        unsafe {
+            _mm256_cmpgt_epi32(
+                _mm256_set1_epi32(n as i32),
+                _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+            )
+        }
+    }
+
+    impl Simd for Avx2 {
+        const ISA: Isa = Isa::Avx2;
+        type F32s = __m256;
+
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> __m256 {
+            // SAFETY (all methods): the trait's contract (AVX2 + FMA, valid pointers).
+            unsafe { _mm256_set1_ps(v) }
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> __m256 {
+            unsafe { _mm256_loadu_ps(p) }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: __m256) {
+            unsafe { _mm256_storeu_ps(p, v) }
+        }
+        #[inline(always)]
+        unsafe fn fma(a: __m256, b: __m256, c: __m256) -> __m256 {
+            unsafe { _mm256_fmadd_ps(a, b, c) }
+        }
+        #[inline(always)]
+        unsafe fn add(a: __m256, b: __m256) -> __m256 {
+            unsafe { _mm256_add_ps(a, b) }
+        }
+        #[inline(always)]
+        unsafe fn load_first(p: *const f32, n: usize) -> __m256 {
+            // vmaskmovps: masked-off lanes are not accessed (no fault), and zeroed
+            unsafe { _mm256_maskload_ps(p, first_lanes(n)) }
+        }
+        #[inline(always)]
+        unsafe fn store_first(p: *mut f32, v: __m256, n: usize) {
+            unsafe { _mm256_maskstore_ps(p, first_lanes(n), v) }
+        }
+
+        block_entry!(Avx2, "avx2,fma");
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+mod arm {
+    use super::{Block, Isa, Simd, kernel};
+    use std::arch::aarch64::*;
+
+    pub(super) struct Neon;
+
+    // Not compiled where this was written (no aarch64 target): the arithmetic intrinsics may
+    // be safe functions there, which would make some `unsafe` blocks below unneeded.
+    #[allow(unused_unsafe)]
+    impl Simd for Neon {
+        const ISA: Isa = Isa::Neon;
+        type F32s = float32x4_t;
+
+        #[inline(always)]
+        unsafe fn splat(v: f32) -> float32x4_t {
+            // SAFETY (all methods): the trait's contract (NEON, valid pointers).
+            unsafe { vdupq_n_f32(v) }
+        }
+        #[inline(always)]
+        unsafe fn load(p: *const f32) -> float32x4_t {
+            unsafe { vld1q_f32(p) }
+        }
+        #[inline(always)]
+        unsafe fn store(p: *mut f32, v: float32x4_t) {
+            unsafe { vst1q_f32(p, v) }
+        }
+        #[inline(always)]
+        unsafe fn fma(a: float32x4_t, b: float32x4_t, c: float32x4_t) -> float32x4_t {
+            // vfmaq_f32(acc, x, y) = acc + x·y, fused (FMLA)
+            unsafe { vfmaq_f32(c, a, b) }
+        }
+        #[inline(always)]
+        unsafe fn add(a: float32x4_t, b: float32x4_t) -> float32x4_t {
+            unsafe { vaddq_f32(a, b) }
+        }
+
+        block_entry!(Neon, "neon");
+    }
+}
+
+/// Portable Rust, 4 lanes as an array (the compiler may or may not vectorise it); fused
+/// multiply–adds through `f32::mul_add`, a libm call where the build target has no FMA
+/// (baseline x86-64), so this is slow: it is a reference and a test path, not a fast path.
+struct Scalar;
+
+impl Simd for Scalar {
+    const ISA: Isa = Isa::Scalar;
+    type F32s = [f32; 4];
+
+    #[inline(always)]
+    unsafe fn splat(v: f32) -> [f32; 4] {
+        [v; 4]
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> [f32; 4] {
+        // SAFETY: the caller gives 4 readable floats.
+        unsafe { p.cast::<[f32; 4]>().read_unaligned() }
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: [f32; 4]) {
+        // SAFETY: the caller gives 4 writable floats.
+        unsafe { p.cast::<[f32; 4]>().write_unaligned(v) }
+    }
+    #[inline(always)]
+    unsafe fn fma(a: [f32; 4], b: [f32; 4], c: [f32; 4]) -> [f32; 4] {
+        std::array::from_fn(|i| a[i].mul_add(b[i], c[i]))
+    }
+    #[inline(always)]
+    unsafe fn add(a: [f32; 4], b: [f32; 4]) -> [f32; 4] {
+        std::array::from_fn(|i| a[i] + b[i])
+    }
+
+    #[inline]
+    unsafe fn block<const M: usize, const V: usize>(job: &Block) {
+        // SAFETY: the caller's contract.
+        unsafe { kernel::<Scalar, M, V>(job) }
+    }
+}
+
+/// Floats of slack after a padded input: the widest block reads up to `lanes − 1` floats
+/// past the last input value any output uses (see [`Block`]); this leaves a block to spare.
+const SLACK: usize = 64;
+const _: () = {
+    let mut i = 0;
+    while i < Isa::ALL.len() {
+        let b = Isa::ALL[i].blocking();
+        assert!(b.lanes * (b.nv + 1) <= SLACK && b.lanes <= MAX_LANES && b.mr <= MAX_MR);
+        i += 1;
+    }
+};
+
+/// Runs `row` with the kernel of `isa`.
+///
+/// # Safety
+/// The CPU has `isa`, and `row` obeys [`Row::run`]'s contract.
+unsafe fn run_row(isa: Isa, row: &Row) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => row.run::<x86::Avx512>(),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => row.run::<x86::Avx2>(),
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => row.run::<arm::Neon>(),
+            Isa::Scalar => row.run::<Scalar>(),
+            other => unreachable!("direct conv: {other:?} is not built for this target"),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// when the direct path is taken
+
+/// Whether [`conv_forward_direct`] is the faster choice for this geometry, with the
+/// instruction set the direct path uses ([`selected_isa`]; without one, `Scalar`'s lane
+/// count, though then [`available`] is false). See [`suits_for`].
+pub fn suits(g: &ConvGeom) -> bool {
+    suits_for(selected_isa().unwrap_or(Isa::Scalar), g)
+}
+
+/// Whether the direct forward is the faster choice for this geometry on `isa`:
 /// - not a 1×1 stride-1 convolution (that is a plain GEMM on the input itself);
 /// - `8 ≤ Cout ≤ 64`: im2col's cost is per `K × P` column entry and the GEMM's per
 ///   `Cout × K × P`, so the copy weighs most when `Cout` is small; from 128 output channels
-///   on, im2col + GEMM was faster (below). Under 8 the register block is mostly empty;
-/// - `K = Cin·kD·kH·kW ≤ 2048` (a `K × 8` weight panel of ≤ 64 KiB, near L1) and rows of at
-///   least 16 outputs (one full vector).
+///   on, im2col + GEMM was faster (below). Under 8 the AVX-512 register block is mostly
+///   empty;
+/// - `K = Cin·kD·kH·kW ≤ 2048` (a `K × MR` weight panel of ≤ 64 KiB, near L1) and rows of at
+///   least one full vector (`lanes` outputs).
 ///
-/// Measured (`examples`-style timing, batch 4, 2 threads, best of 15, direct vs im2col ms):
-/// stem 12→64 k7 s2 @416×128 20.2 vs 25.0; 6→16 k7 s2 @416×128 3.6 vs 6.4; 3×3 64→64
-/// @104×32 4.9 vs 5.3; 3×3 18→16 @416×128 6.9 vs 11.1; 3-D 3×3×3 64→32 @104×32×12 94 vs 134,
-/// 32→32 @52×16×6 6.0 vs 9.0; but 3×3 128→128 @52×16 9.7 vs 7.6, 3×3 256→256 @26×8 8.7 vs
-/// 5.5, 3×3 1536→512 @13×4 73 vs 21.
-pub fn suits(g: &ConvGeom) -> bool {
+/// Measured with AVX-512 (`examples`-style timing, batch 4, 2 threads, best of 15, direct vs
+/// im2col ms): stem 12→64 k7 s2 @416×128 20.2 vs 25.0; 6→16 k7 s2 @416×128 3.6 vs 6.4; 3×3
+/// 64→64 @104×32 4.9 vs 5.3; 3×3 18→16 @416×128 6.9 vs 11.1; 3-D 3×3×3 64→32 @104×32×12 94
+/// vs 134, 32→32 @52×16×6 6.0 vs 9.0; but 3×3 128→128 @52×16 9.7 vs 7.6, 3×3 256→256 @26×8
+/// 8.7 vs 5.5, 3×3 1536→512 @13×4 73 vs 21.
+pub fn suits_for(isa: Isa, g: &ConvGeom) -> bool {
     !g.is_pointwise()
         && (8..=64).contains(&g.c_out)
         && g.col_rows() <= 2048
-        && g.output[2] >= 16
+        && g.output[2] >= isa.blocking().lanes
         && g.out_spatial() > 0
 }
-
 /// Padded-input layout: `(N, Cin, Dp, Hp, sw, Wq)` plus slack.
 #[derive(Clone, Copy, Debug)]
 struct Padded {
@@ -103,8 +577,6 @@ impl Padded {
     fn chan_len(&self) -> usize {
         self.dp * self.hp * self.row_len()
     }
-    /// Floats read past the last row by the widest masked block.
-    const SLACK: usize = 16 * NV + 16;
 }
 
 /// Builds `xp` (see the module doc) for all images.
@@ -115,7 +587,7 @@ fn pad_input(x: &[f32], g: &ConvGeom, pd: Padded, parallel: bool) -> Box<[f32]> 
     let wp = wi + 2 * px;
     // Every element is written below (zero rows, rows with zero borders, slack), so the
     // buffer is not zeroed first: that memset was 4 % of the ResNet stem's time.
-    let mut xp = Box::<[f32]>::new_uninit_slice(chans * cl + Padded::SLACK);
+    let mut xp = Box::<[f32]>::new_uninit_slice(chans * cl + SLACK);
     let fill = |(nc, dst): (usize, &mut [MaybeUninit<f32>])| {
         let src = &x[nc * di * hi * wi..][..di * hi * wi];
         // one padded row, contiguous, then split into its sw phases
@@ -179,12 +651,21 @@ fn write_all(dst: &mut [MaybeUninit<f32>], src: &[f32]) {
     }
 }
 
-/// `w: (Cout, K)` → per block of `MR` output channels (the last one `Cout mod MR` wide), a
-/// `K × mr` row-major panel; block `b` starts at `b·MR·K`.
-fn pack_weights(w: &[f32], c_out: usize, k: usize) -> Vec<f32> {
+/// `channels` cut into the fewest blocks of at most `mr_max`, as even as possible (the first
+/// ones one larger): `(c0, mr)` pairs. With `MR = 6` (AVX2), 16 channels run as 6 + 5 + 5
+/// rather than 6 + 6 + 4, and 32 as 6 + 6 + 5 + 5 + 5 + 5 rather than 6 × 5 + 2: a block of
+/// few channels has too few independent accumulators to hide the FMA latency.
+fn channel_blocks(channels: usize, mr_max: usize) -> impl Iterator<Item = (usize, usize)> {
+    let blocks = channels.div_ceil(mr_max);
+    let (base, extra) = (channels / blocks.max(1), channels % blocks.max(1));
+    (0..blocks).map(move |b| (b * base + b.min(extra), base + usize::from(b < extra)))
+}
+
+/// `w: (Cout, K)` → per block `(o0, mr)` of [`channel_blocks`], a `K × mr` row-major panel
+/// at `o0·K`.
+fn pack_weights(w: &[f32], c_out: usize, k: usize, mr_max: usize) -> Vec<f32> {
     let mut wp = vec![0.0f32; c_out * k];
-    for o0 in (0..c_out).step_by(MR) {
-        let mr = MR.min(c_out - o0);
+    for (o0, mr) in channel_blocks(c_out, mr_max) {
         let panel = &mut wp[o0 * k..][..mr * k];
         for m in 0..mr {
             let row = &w[(o0 + m) * k..][..k];
@@ -196,9 +677,68 @@ fn pack_weights(w: &[f32], c_out: usize, k: usize) -> Vec<f32> {
     wp
 }
 
-/// `y = (accumulate ? y : 0) + bias + conv(x, w)` for `f32` with the direct kernel.
-/// Shapes as [`super::conv::conv_forward`]; the caller has checked the lengths and that
-/// [`available`] holds.
+/// Panics unless `g` is a geometry the kernels may trust (each output size at most its
+/// formula's, so every tap of every output lies in the padded input) and the slices have its
+/// lengths. The `*_with` entry points are public and safe; the kernels behind them are not.
+fn check_call(what: &str, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
+    for a in 0..3 {
+        let full = conv_out_size(
+            g.input[a],
+            g.kernel[a],
+            g.stride[a],
+            g.padding[a],
+            g.dilation[a],
+        );
+        assert!(
+            full.is_some_and(|f| g.output[a] <= f) || g.output[a] == 0,
+            "{what}: output size {:?} does not fit geometry {g:?}",
+            g.output
+        );
+    }
+    for &(name, got, want) in lens {
+        assert_eq!(
+            got, want,
+            "{what}: {name} has {got} elements, geometry {g:?} needs {want}"
+        );
+    }
+}
+
+/// `y = (accumulate ? y : 0) + bias + conv(x, w)` for `f32` with the direct kernel of `isa`,
+/// whatever the geometry (also where [`suits_for`] would say im2col is faster). Shapes as
+/// [`super::conv::conv_forward`]; `parallel` spreads the output rows over the rayon pool.
+///
+/// # Panics
+/// If the CPU cannot run `isa` ([`Isa::is_supported`]), or the lengths or the geometry are
+/// inconsistent.
+pub fn conv_forward_with(
+    isa: Isa,
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    assert!(
+        isa.is_supported(),
+        "conv_forward_with: this CPU cannot run {isa:?}"
+    );
+    check_call(
+        "conv_forward_with",
+        g,
+        &[
+            ("x", x.len(), g.x_len()),
+            ("w", w.len(), g.w_len()),
+            ("y", y.len(), g.y_len()),
+            ("bias", bias.map_or(g.c_out, <[f32]>::len), g.c_out),
+        ],
+    );
+    forward(isa, x, w, bias, y, g, accumulate, parallel);
+}
+
+/// [`conv_forward_with`] with [`selected_isa`]. The caller ([`super::conv`]) has checked the
+/// lengths and that [`available`] holds.
 pub(crate) fn conv_forward_direct(
     x: &[f32],
     w: &[f32],
@@ -208,11 +748,28 @@ pub(crate) fn conv_forward_direct(
     accumulate: bool,
     parallel: bool,
 ) {
-    assert!(available(), "conv_forward_direct: the CPU has no AVX-512");
+    let isa = selected_isa().expect("conv_forward_direct: no SIMD instruction set");
+    forward(isa, x, w, bias, y, g, accumulate, parallel);
+}
+
+/// The forward; `isa` is supported and the lengths and geometry are checked.
+fn forward(
+    isa: Isa,
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    y: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    if g.y_len() == 0 {
+        return;
+    }
     let pd = Padded::new(g);
     let xp = pad_input(x, g, pd, parallel);
     let k = g.col_rows();
-    let wp = pack_weights(w, g.c_out, k);
+    let wp = pack_weights(w, g.c_out, k, isa.blocking().mr);
     let [_, ho, wo] = g.output;
     let po = g.out_spatial();
     let [kd, kh, kw] = g.kernel;
@@ -252,9 +809,10 @@ pub(crate) fn conv_forward_direct(
             bias,
             accumulate,
         };
-        // SAFETY: `available()` was asserted; `row` obeys `Row`'s contract: the padding and
-        // slack of `xp` cover every read, and this task writes only output row (n, od, oh).
-        unsafe { row.run() };
+        // SAFETY: the CPU has `isa` (the callers check); `row` obeys `Row`'s contract: the
+        // padding and slack of `xp` cover every read, and this task writes only output row
+        // (n, od, oh).
+        unsafe { run_row(isa, &row) };
     };
     let offsets = || Vec::with_capacity(g.c_in * kd * kh);
     if parallel {
@@ -267,17 +825,19 @@ pub(crate) fn conv_forward_direct(
     }
 }
 
-/// The output row cut into blocks `(ow0, nv)` of `nv ≤ NV` vectors of 16 lanes: as many full
-/// `NV`-vector blocks as fit, and a remainder of one vector merged with the block before it
-/// into two of two (a single-vector block keeps the FMA units half busy).
-fn width_blocks(wo: usize) -> Vec<(usize, usize)> {
-    let nvec = wo.div_ceil(16);
-    let mut sizes = vec![NV; nvec / NV];
-    match nvec % NV {
+/// The output row cut into blocks `(ow0, nv)` of `nv ≤ nv_max` vectors of `lanes` floats: as
+/// many full `nv_max`-vector blocks as fit, and the rest in one block; a rest of one vector
+/// after full blocks (with `nv_max ≥ 3`) is merged with the block before it into two of about
+/// half (`3 + 1` → `2 + 2`: a single-vector block keeps the FMA units half busy).
+fn width_blocks(wo: usize, lanes: usize, nv_max: usize) -> Vec<(usize, usize)> {
+    let nvec = wo.div_ceil(lanes);
+    let mut sizes = vec![nv_max; nvec / nv_max];
+    match nvec % nv_max {
         0 => {}
-        1 if !sizes.is_empty() => {
+        1 if nv_max >= 3 && !sizes.is_empty() => {
             sizes.pop();
-            sizes.extend([2, 2]);
+            let n = nv_max + 1;
+            sizes.extend([n - n / 2, n / 2]);
         }
         r => sizes.push(r),
     }
@@ -286,20 +846,21 @@ fn width_blocks(wo: usize) -> Vec<(usize, usize)> {
         .into_iter()
         .map(|nv| {
             let b = (ow0, nv);
-            ow0 += 16 * nv;
+            ow0 += lanes * nv;
             b
         })
         .collect()
 }
 
-/// One output row of a direct convolution: all `channels` (in blocks of `MR`) × `width`
-/// positions (in [`width_blocks`]), output channel `c` at `y + y_base + c·y_stride`.
+/// One output row of a direct convolution: all `channels` (in [`channel_blocks`] of `MR`) ×
+/// `width` positions (in [`width_blocks`]), output channel `c` at `y + y_base + c·y_stride`.
 struct Row<'a> {
     /// The padded input of this image, from its first element.
     x: &'a [f32],
     rows: &'a [usize],
     taps: &'a [usize],
-    /// Packed weights (see [`pack_weights`]): block `c0` at `c0·k`, `k × mr`.
+    /// Packed weights (see [`pack_weights`], `channel_blocks` of `S::MR`): block `c0` at `c0·k`,
+    /// `k × mr`.
     w: &'a [f32],
     k: usize,
     channels: usize,
@@ -313,19 +874,16 @@ struct Row<'a> {
 
 impl Row<'_> {
     /// # Safety
-    /// The CPU has AVX-512F; every `rows[i] + taps[j] + width + 15` lies in `x`; the output
-    /// row `y + y_base + c·y_stride + [0, width)` is in bounds and written by no other task.
-    unsafe fn run(&self) {
-        for (j0, nv) in width_blocks(self.width) {
-            let lanes = (self.width - j0).min(16 * nv) - 16 * (nv - 1);
-            let mask = if lanes >= 16 {
-                u16::MAX
-            } else {
-                (1u16 << lanes) - 1
-            };
-            for c0 in (0..self.channels).step_by(MR) {
-                let mr = MR.min(self.channels - c0);
-                let mut init = [0.0f32; MR];
+    /// The CPU has `S::ISA`; `w` is packed in `channel_blocks(channels, S::MR)`; every
+    /// `rows[i] + taps[j] + width + LANES − 1` lies in `x`; the output row
+    /// `y + y_base + c·y_stride + [0, width)` is in bounds and written by no other task.
+    unsafe fn run<S: Simd>(&self) {
+        let (lanes, mr_max) = (S::LANES, S::MR);
+        for (j0, nv) in width_blocks(self.width, lanes, S::NV) {
+            // lanes of the block's last vector inside the row, 1..=lanes
+            let tail = (self.width - j0).min(lanes * nv) - lanes * (nv - 1);
+            for (c0, mr) in channel_blocks(self.channels, mr_max) {
+                let mut init = [0.0f32; MAX_MR];
                 if let Some(b) = self.bias {
                     init[..mr].copy_from_slice(&b[c0..c0 + mr]);
                 }
@@ -339,68 +897,101 @@ impl Row<'_> {
                     // SAFETY: in bounds by this function's contract.
                     y: unsafe { self.y.get().add(self.y_base + c0 * self.y_stride + j0) },
                     y_stride: self.y_stride,
-                    mask,
+                    tail,
                     accumulate: self.accumulate,
                 };
                 // SAFETY: the caller's contract is `Block`'s.
-                unsafe { dispatch(mr, nv, &job) };
+                unsafe { dispatch::<S>(mr, nv, &job) };
             }
         }
     }
 }
 
-/// One register block's inputs. Memory contract: for every row offset `r`, tap `t` and vector
-/// `v < NV`, `x[r + t + 16v .. +16]` lies in the first `x_len` floats; `w` holds `K × mr`
-/// floats; `y + m·y_stride + 16v + lane` is writable for `m < mr`, `v < nv` and every lane set
-/// in the mask (all lanes for `v < nv − 1`).
+/// One register block's inputs. Memory contract, with `L` the lanes of the instruction set
+/// and `nv` the block's vectors: for every row offset `r` and tap `t`,
+/// `x[r + t .. r + t + L·nv]` lies in the first `x_len` floats; `w` holds `K × mr` floats;
+/// `y + m·y_stride + [0, L·(nv − 1) + tail)` is writable for `m < mr`.
 struct Block<'a> {
     x: *const f32,
     x_len: usize,
     rows: &'a [usize],
     taps: &'a [usize],
     w: *const f32,
-    init: [f32; MR],
+    init: [f32; MAX_MR],
     y: *mut f32,
     y_stride: usize,
-    mask: u16,
+    /// Lanes of the last vector inside the row, `1..=L`.
+    tail: usize,
     accumulate: bool,
 }
 
-/// Runs the kernel instantiated for `mr` channels and `nv` vectors.
+/// Runs the kernel of `S` instantiated for `mr` channels and `nv` vectors (only the
+/// `mr ≤ S::MR`, `nv ≤ S::NV` instances are built).
 ///
 /// # Safety
-/// The CPU has AVX-512F and `job` obeys [`Block`]'s contract.
-unsafe fn dispatch(mr: usize, nv: usize, job: &Block) {
+/// The CPU has `S::ISA` and `job` obeys [`Block`]'s contract for `nv`.
+unsafe fn dispatch<S: Simd>(mr: usize, nv: usize, job: &Block) {
     debug_assert!(
         job.rows.iter().max().copied().unwrap_or(0)
             + job.taps.iter().max().copied().unwrap_or(0)
-            + 16 * nv
+            + S::LANES * nv
             <= job.x_len
     );
+    debug_assert!((1..=S::LANES).contains(&job.tail));
     macro_rules! go {
-        ($($m:literal),*) => {
-            match (mr, nv) {
-                $(
-                    ($m, 1) => unsafe { kernel::<$m, 1>(job) },
-                    ($m, 2) => unsafe { kernel::<$m, 2>(job) },
-                    ($m, 3) => unsafe { kernel::<$m, 3>(job) },
-                )*
-                _ => unreachable!("direct conv block {mr}×{nv}"),
-            }
+        ($(($m:literal, $v:literal)),*) => {
+            $(
+                if const { $m <= S::MR && $v <= S::NV } && mr == $m && nv == $v {
+                    // SAFETY: the caller's contract; `M ≤ MR`, `V ≤ NV` by the test above.
+                    return unsafe { S::block::<$m, $v>(job) };
+                }
+            )*
         };
     }
-    go!(1, 2, 3, 4, 5, 6, 7, 8)
+    go!(
+        (1, 1),
+        (1, 2),
+        (1, 3),
+        (2, 1),
+        (2, 2),
+        (2, 3),
+        (3, 1),
+        (3, 2),
+        (3, 3),
+        (4, 1),
+        (4, 2),
+        (4, 3),
+        (5, 1),
+        (5, 2),
+        (5, 3),
+        (6, 1),
+        (6, 2),
+        (6, 3),
+        (7, 1),
+        (7, 2),
+        (7, 3),
+        (8, 1),
+        (8, 2),
+        (8, 3)
+    );
+    unreachable!("direct conv block {mr}×{nv} on {:?}", S::ISA)
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn kernel<const M: usize, const V: usize>(job: &Block) {
-    use std::arch::x86_64::*;
-    // SAFETY: the caller guarantees AVX-512F and `Block`'s memory contract.
+/// The micro-kernel, once for every instruction set: `M` output channels × `V` vectors of
+/// `S::LANES` outputs, accumulated in registers over all `(row, tap)` pairs, then stored
+/// (added to `y` when accumulating), the last vector through its first `tail` lanes only.
+/// Always inlined into `S::block`'s `#[target_feature]` entry.
+///
+/// # Safety
+/// As [`Simd::block`].
+#[inline(always)]
+unsafe fn kernel<S: Simd, const M: usize, const V: usize>(job: &Block) {
+    let lanes = S::LANES;
+    // SAFETY: the caller guarantees the CPU has `S::ISA` and `Block`'s memory contract.
     unsafe {
-        let mut acc = [[_mm512_setzero_ps(); V]; M];
+        let mut acc = [[S::splat(0.0); V]; M];
         for (m, row) in acc.iter_mut().enumerate() {
-            let b = _mm512_set1_ps(job.init[m]);
+            let b = S::splat(job.init[m]);
             for a in row.iter_mut() {
                 *a = b;
             }
@@ -410,14 +1001,14 @@ unsafe fn kernel<const M: usize, const V: usize>(job: &Block) {
             let xr = job.x.add(r);
             for &t in job.taps {
                 let xt = xr.add(t);
-                let mut xv = [_mm512_setzero_ps(); V];
+                let mut xv = [S::splat(0.0); V];
                 for (v, xv) in xv.iter_mut().enumerate() {
-                    *xv = _mm512_loadu_ps(xt.add(16 * v));
+                    *xv = S::load(xt.add(lanes * v));
                 }
                 for (m, row) in acc.iter_mut().enumerate() {
-                    let wv = _mm512_set1_ps(*wk.add(m));
+                    let wv = S::splat(*wk.add(m));
                     for (a, &xv) in row.iter_mut().zip(&xv) {
-                        *a = _mm512_fmadd_ps(wv, xv, *a);
+                        *a = S::fma(wv, xv, *a);
                     }
                 }
                 wk = wk.add(M);
@@ -426,22 +1017,25 @@ unsafe fn kernel<const M: usize, const V: usize>(job: &Block) {
         for (m, row) in acc.iter().enumerate() {
             let yr = job.y.add(m * job.y_stride);
             for (v, &a) in row.iter().enumerate() {
-                let p = yr.add(16 * v);
-                let mask = if v + 1 == V { job.mask } else { u16::MAX };
-                let a = if job.accumulate {
-                    _mm512_add_ps(a, _mm512_maskz_loadu_ps(mask, p))
+                let p = yr.add(lanes * v);
+                if v + 1 == V && job.tail < lanes {
+                    let a = if job.accumulate {
+                        S::add(a, S::load_first(p, job.tail))
+                    } else {
+                        a
+                    };
+                    S::store_first(p, a, job.tail);
                 } else {
-                    a
-                };
-                _mm512_mask_storeu_ps(p, mask, a);
+                    let a = if job.accumulate {
+                        S::add(a, S::load(p))
+                    } else {
+                        a
+                    };
+                    S::store(p, a);
+                }
             }
         }
     }
-}
-
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel<const M: usize, const V: usize>(_job: &Block) {
-    unreachable!("direct conv kernel without x86-64")
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -500,17 +1094,77 @@ impl AxisPhases {
     }
 }
 
-/// Whether [`conv_input_grad_direct`] takes this strided geometry: a stride above 1 on some
-/// axis, 8–64 input channels (the register block runs over them), at most 2048 taps per
-/// phase, and phase rows of at least 16 positions.
+/// Whether [`conv_input_grad_direct`] takes this strided geometry, with the instruction set
+/// the direct path uses ([`selected_isa`]; without one, `Scalar`'s lane count). See
+/// [`suits_input_grad_for`].
 pub fn suits_input_grad(g: &ConvGeom) -> bool {
+    suits_input_grad_for(selected_isa().unwrap_or(Isa::Scalar), g)
+}
+
+/// Whether the strided input gradient by stride phases suits this geometry on `isa`: a
+/// stride above 1 on some axis, 8–64 input channels (the register block runs over them), at
+/// most 2048 taps per phase, and phase rows of at least one full vector (`lanes` positions).
+pub fn suits_input_grad_for(isa: Isa, g: &ConvGeom) -> bool {
     if g.stride == [1, 1, 1] || !(8..=64).contains(&g.c_in) || g.x_len() == 0 || g.y_len() == 0 {
         return false;
     }
     let taps_max: usize = (0..3)
         .map(|a| g.kernel[a].div_ceil(g.stride[a]).max(1))
         .product();
-    g.c_out * taps_max <= 2048 && g.input[2] / g.stride[2] >= 16
+    g.c_out * taps_max <= 2048 && g.input[2] / g.stride[2] >= isa.blocking().lanes
+}
+
+/// `dx = (accumulate ? dx : 0) + convᵀ(dy)` with the direct kernel of `isa`, the way
+/// [`super::conv::conv_backward_input`] runs it: a stride-1 convolution (not 1×1) through the
+/// flipped-kernel rewrite (a direct forward of `dy`), any other by stride phases
+/// ([`conv_input_grad_direct`]); whatever the geometry. Shapes as
+/// [`super::conv::conv_backward_input`].
+///
+/// # Panics
+/// If the CPU cannot run `isa` ([`Isa::is_supported`]), or the lengths or the geometry are
+/// inconsistent.
+pub fn conv_input_grad_with(
+    isa: Isa,
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    assert!(
+        isa.is_supported(),
+        "conv_input_grad_with: this CPU cannot run {isa:?}"
+    );
+    check_call(
+        "conv_input_grad_with",
+        g,
+        &[
+            ("dy", dy.len(), g.y_len()),
+            ("w", w.len(), g.w_len()),
+            ("dx", dx.len(), g.x_len()),
+        ],
+    );
+    if let Some(flipped) = flipped_geometry(g) {
+        let wt = flip_transpose_kernel(w, g);
+        forward(isa, dy, &wt, None, dx, &flipped, accumulate, parallel);
+    } else {
+        input_grad_by_phases(isa, dy, w, dx, g, accumulate, parallel);
+    }
+}
+
+/// [`input_grad_by_phases`] with [`selected_isa`]. The caller ([`super::conv`]) has checked
+/// the lengths and that [`available`] holds.
+pub(crate) fn conv_input_grad_direct(
+    dy: &[f32],
+    w: &[f32],
+    dx: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    let isa = selected_isa().expect("conv_input_grad_direct: no SIMD instruction set");
+    input_grad_by_phases(isa, dy, w, dx, g, accumulate, parallel);
 }
 
 /// `dx = (accumulate ? dx : 0) + convᵀ(dy)` for a strided convolution, without col2im:
@@ -521,9 +1175,11 @@ pub fn suits_input_grad(g: &ConvGeom) -> bool {
 /// Tasks are rows `(n, d, h)` of `dx`: the D and H phases pick the taps, the `sW` W phases of
 /// the row are computed into a per-thread scratch and interleaved straight into the row
 /// (measured on the stereo network's 3-D transposed conv 32→16 at 6×8×26: 7.1 ms with one
-/// pass per phase over a phase-major buffer and then over `dx`, 2.1 ms this way). Shapes as
-/// [`super::conv::conv_backward_input`].
-pub(crate) fn conv_input_grad_direct(
+/// pass per phase over a phase-major buffer and then over `dx`, 2.1 ms this way; AVX-512).
+/// Shapes as [`super::conv::conv_backward_input`]; `isa` is supported and the lengths and
+/// geometry are checked.
+fn input_grad_by_phases(
+    isa: Isa,
     dy: &[f32],
     w: &[f32],
     dx: &mut [f32],
@@ -531,10 +1187,16 @@ pub(crate) fn conv_input_grad_direct(
     accumulate: bool,
     parallel: bool,
 ) {
-    assert!(
-        available(),
-        "conv_input_grad_direct: the CPU has no AVX-512"
-    );
+    if g.x_len() == 0 {
+        return;
+    }
+    if g.y_len() == 0 {
+        if !accumulate {
+            dx.fill(0.0);
+        }
+        return;
+    }
+    let mr_max = isa.blocking().mr;
     let axes = [
         AxisPhases::new(g, 0),
         AxisPhases::new(g, 1),
@@ -563,7 +1225,7 @@ pub(crate) fn conv_input_grad_direct(
     let (cin, cout) = (g.c_in, g.c_out);
     let (sd, sh, sw) = (axes[0].s, axes[1].s, axes[2].s);
     // per (rd, rh, rw) phase with taps on every axis: its packed weights (rows (o, ud, uh, uw),
-    // blocks of MR input channels) and reduction length
+    // channel_blocks of `mr_max` input channels) and reduction length
     let phase_index = |rd: usize, rh: usize, rw: usize| (rd * sh + rh) * sw + rw;
     let mut packed: Vec<Option<(Vec<f32>, usize)>> = Vec::with_capacity(sd * sh * sw);
     for rd in 0..sd {
@@ -576,8 +1238,7 @@ pub(crate) fn conv_input_grad_direct(
                 }
                 let k = cout * td.len() * th.len() * tw.len();
                 let mut wp = vec![0.0f32; cin * k];
-                for c0 in (0..cin).step_by(MR) {
-                    let mr = MR.min(cin - c0);
+                for (c0, mr) in channel_blocks(cin, mr_max) {
                     let panel = &mut wp[c0 * k..][..mr * k];
                     let mut row = 0;
                     for o in 0..cout {
@@ -656,9 +1317,10 @@ pub(crate) fn conv_input_grad_direct(
                 bias: None,
                 accumulate: false,
             };
-            // SAFETY: AVX-512 asserted; the padding of `dyp` covers every read; `buf` holds
-            // sw·Cin·J_w floats and this W phase writes its own Cin × len block of it.
-            unsafe { row.run() };
+            // SAFETY: the CPU has `isa` (the callers check); the padding of `dyp` covers every
+            // read; `buf` holds sw·Cin·J_w floats and this W phase writes its own Cin × len
+            // block of it.
+            unsafe { run_row(isa, &row) };
         }
         for c in 0..cin {
             let base = (((n * cin + c) * di + d) * hi + h) * wi;
