@@ -1,4 +1,5 @@
-//! The slice-level convolution kernels (`resflow::tensor::kernels::conv`, `direct_conv`)
+//! The slice-level convolution kernels (`resflow::tensor::kernels::conv`, `direct_conv` with
+//! every instruction set the CPU runs)
 //! against the crate's naive nested loops (`resflow::tensor::kernels::reference`), over
 //! awkward geometries (odd sizes, strides that do not divide, C == H == W, batch 1,
 //! dilation, rectangular kernels, 2-D and 3-D, 1×1 fast path) and awkward tilings (tiles of
@@ -13,7 +14,7 @@ use resflow::tensor::kernels::conv::{
     ConvGeom, ConvOptions, bias_backward, col2im, conv_backward_input, conv_backward_weight,
     conv_forward, conv_transpose_forward, im2col,
 };
-use resflow::tensor::kernels::direct_conv;
+use resflow::tensor::kernels::direct_conv::{self, Isa};
 use resflow::tensor::kernels::reference::{self, TransposedGeom};
 
 // ---------------------------------------------------------------------------------------------
@@ -83,6 +84,80 @@ fn in_pool<R: Send>(pool: Pool, f: impl FnOnce() -> R + Send) -> R {
             })
         }
     }
+}
+
+/// Written after the end of each output; a kernel that wrote past its last row would change it.
+const GUARD: f32 = -7.25e7;
+const GUARD_LEN: usize = 64;
+
+/// The direct forward and input gradient (`direct_conv::conv_forward_with`,
+/// `conv_input_grad_with`: stride 1 through the flipped kernel, strided by stride phases) of
+/// `g` with every instruction set this CPU runs, against the f64 loops (relative error
+/// ≤ 1e-5; outputs start as NaN unless accumulating, so an element never written fails), with
+/// bit-identical results across instruction sets (the same FMAs in the same order), and the
+/// `GUARD_LEN` floats after each output untouched. Returns the instruction sets checked.
+fn every_isa(
+    g: &ConvGeom,
+    with_bias: bool,
+    acc: bool,
+    parallel: bool,
+    seed: u64,
+) -> Result<Vec<Isa>, String> {
+    let mut s = seed;
+    let x = to64(&to32(&lcg_vec(&mut s, g.x_len())));
+    let w = to64(&to32(&lcg_vec(&mut s, g.w_len())));
+    let b = to64(&to32(&lcg_vec(&mut s, g.c_out)));
+    let dy = to64(&to32(&lcg_vec(&mut s, g.y_len())));
+    let y0 = to64(&to32(&lcg_vec(&mut s, g.y_len())));
+    let dx0 = to64(&to32(&lcg_vec(&mut s, g.x_len())));
+    let bias = with_bias.then_some(&b[..]);
+    let mut y_ref = reference::conv_forward(&x, &w, bias, g);
+    let mut dx_ref = reference::conv_backward_input(&dy, &w, g);
+    if acc {
+        y_ref.iter_mut().zip(&y0).for_each(|(a, b)| *a += b);
+        dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
+    }
+    let (x32, w32, b32, dy32) = (to32(&x), to32(&w), to32(&b), to32(&dy));
+    let start = |init: &[f64], n: usize| {
+        let mut v = if acc { to32(init) } else { vec![f32::NAN; n] };
+        v.extend([GUARD; GUARD_LEN]);
+        v
+    };
+    let guard_ok = |v: &[f32], n: usize| v[n..].iter().all(|g| g.to_bits() == GUARD.to_bits());
+    let isas = direct_conv::supported_isas();
+    let mut first: Option<(Isa, Vec<f32>, Vec<f32>)> = None;
+    for &isa in &isas {
+        let (ny, nx) = (g.y_len(), g.x_len());
+        let mut y = start(&y0, ny);
+        let b32 = with_bias.then_some(&b32[..]);
+        direct_conv::conv_forward_with(isa, &x32, &w32, b32, &mut y[..ny], g, acc, parallel);
+        let mut dx = start(&dx0, nx);
+        direct_conv::conv_input_grad_with(isa, &dy32, &w32, &mut dx[..nx], g, acc, parallel);
+        if !guard_ok(&y, ny) || !guard_ok(&dx, nx) {
+            return Err(format!("{isa:?} wrote past the output, {g:?}"));
+        }
+        let e = [
+            rel_err(&to64(&y[..ny]), &y_ref),
+            rel_err(&to64(&dx[..nx]), &dx_ref),
+        ];
+        if e.iter().any(|&v| v > 1e-5) {
+            return Err(format!(
+                "{isa:?}: rel errors (y, dx) vs f64 {e:?}, {g:?} bias {with_bias} acc {acc}"
+            ));
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        match &first {
+            None => first = Some((isa, y, dx)),
+            Some((i0, y1, dx1)) => {
+                if bits(&y) != bits(y1) || bits(&dx) != bits(dx1) {
+                    return Err(format!(
+                        "{isa:?} and {i0:?} give different bits, {g:?} bias {with_bias} acc {acc}"
+                    ));
+                }
+            }
+        }
+    }
+    Ok(isas)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -268,12 +343,15 @@ proptest! {
         prop_assert!(e.iter().all(|&v| v <= 1e-4), "f32 rel errors (y, dx, dw) {e:?} for {g:?} {o:?}");
     }
 
-    /// The direct AVX-512 kernel (f32 forward, and the stride-1 input gradient, which is a
-    /// forward convolution with the flipped kernel, accumulating), on geometries it takes:
-    /// 8–24 output channels (full and partial 8-channel blocks), output rows of 16–70 (full
-    /// 3-vector blocks, 2+2 splits, masked tails), strides 1–3 (the phase-split rows),
-    /// dilation, padding, 2-D and 3-D. Checked against the f64 loops and against the
-    /// im2col path, serial and parallel. (On a CPU without AVX-512 both paths are im2col.)
+    /// The direct kernel through `conv_forward` / `conv_backward_input` (f32 forward, and the
+    /// stride-1 input gradient, which is a forward convolution with the flipped kernel,
+    /// accumulating), on geometries the selected instruction set takes (`suits`): 8–24
+    /// output channels (full and partial channel blocks), output rows of 16–70 (full 3-vector
+    /// blocks, 2+2 splits, masked tails), strides 1–3 (the phase-split rows), dilation,
+    /// padding, 2-D and 3-D. Checked against the f64 loops and against the im2col path,
+    /// serial and parallel; then the same forward and input gradient with every instruction
+    /// set the CPU runs (`every_isa`: f64 reference, identical bits across them, no write
+    /// past the output). (On a CPU without SIMD the first half compares im2col with itself.)
     #[test]
     fn direct_conv_matches_naive_f32(
         (n, ci, co) in (1usize..3, 1usize..20, 8usize..25),
@@ -314,6 +392,9 @@ proptest! {
         }
         let e = [rel_err(&y, &y_ref), rel_err(&dx, &dx_ref), rel_err(&y, &y_gemm), rel_err(&dx, &dx_gemm)];
         prop_assert!(e.iter().all(|&v| v <= 1e-5), "rel errors (y, dx vs f64; y, dx vs im2col) {e:?} for {g:?}");
+        if let Err(msg) = every_isa(&g, with_bias, acc, parallel, seed) {
+            prop_assert!(false, "{}", msg);
+        }
     }
 
     /// The strided input gradient by stride phases (each a stride-1 correlation run by the
@@ -352,6 +433,33 @@ proptest! {
         }
         let e = [rel_err(&dx, &dx_ref), rel_err(&dx, &dx_col2im)];
         prop_assert!(e.iter().all(|&v| v <= 1e-5), "rel errors (vs f64, vs col2im) {e:?} for {g:?}");
+        if let Err(msg) = every_isa(&g, false, acc, parallel, seed) {
+            prop_assert!(false, "{}", msg);
+        }
+    }
+
+    /// The direct kernel with every instruction set the CPU runs (`every_isa`), on any
+    /// geometry, also those `suits` leaves to im2col: 1–19 output channels and 1–11 input
+    /// channels (blocks of 1 to MR channels, uneven splits), output rows of 1–60 (shorter
+    /// than one vector, not a multiple of 4, 8 or 16 lanes), strides 1–3, dilation, padding,
+    /// 2-D and 3-D, bias, accumulating, serial and parallel; the strided input gradients by
+    /// stride phases whatever the channel counts.
+    #[test]
+    fn direct_kernel_every_isa_matches_naive_f32(
+        (n, ci, co) in (1usize..3, 1usize..12, 1usize..20),
+        three_d: bool,
+        (k, s, p, d) in (1usize..6, 1usize..4, 0usize..4, 1usize..3),
+        (h, wo) in (1usize..5, 1usize..61),
+        with_bias: bool, parallel: bool, acc: bool, seed: u64,
+    ) {
+        let w_in = (wo - 1) * s + d * (k - 1) + 1 - 2 * p.min(((wo - 1) * s + d * (k - 1)).div_ceil(2));
+        let dims = |v: usize, one: usize| if three_d { v } else { one };
+        let g = ConvGeom::new(n, ci, co, [dims(h, 1), h.max(k), w_in], [dims(k.min(3), 1), k, k],
+            [dims(s.min(2), 1), s, s], [dims(p.min(1), 0), p.min(k - 1), p], [dims(d, 1), d, d]);
+        prop_assume!(g.is_ok());
+        if let Err(msg) = every_isa(&g.unwrap(), with_bias, acc, parallel, seed) {
+            prop_assert!(false, "{}", msg);
+        }
     }
 
     /// Transposed convolution vs PyTorch's scatter formula, and its backward (input gradient
@@ -622,4 +730,113 @@ fn realistic_sizes_all_pools() {
             }
         }
     }
+}
+
+/// The direct kernel with every instruction set the CPU runs (`every_isa`) on fixed shapes
+/// chosen around each lane count (4: NEON / Scalar, 8: AVX2, 16: AVX-512): output rows of
+/// `L − 1`, `L + 1`, `3L + 1` (the 2 + 2 split), `4L + 3` outputs; channel counts that are not
+/// multiples of the register blocks (MR 8 and 6: 1, 5, 7, 9, 13, 17 channels); strides 1, 2,
+/// 3, dilation 2, 3-D; each without and with accumulation, with and without bias, serial and
+/// parallel.
+#[test]
+fn direct_kernel_every_isa_fixed_shapes() {
+    let g2 = |ci, co, h, w, k, s, p, d| {
+        ConvGeom::new(
+            2,
+            ci,
+            co,
+            [1, h, w],
+            [1, k, k],
+            [1, s, s],
+            [0, p, p],
+            [1, d, d],
+        )
+        .unwrap()
+    };
+    let mut shapes = Vec::new();
+    // width = output width (k3 p1 s1): around 4, 8 and 16 lanes
+    for wo in [3, 5, 7, 9, 13, 15, 17, 19, 25, 35, 49, 51, 67] {
+        shapes.push(g2(5, 7, 3, wo, 3, 1, 1, 1));
+    }
+    // channel counts around the blocks
+    for c in [1, 5, 7, 9, 13, 17] {
+        shapes.push(g2(c, c, 4, 21, 3, 1, 1, 1));
+    }
+    // strides 2 and 3 (the phase layout of xp; the strided input gradient by phases),
+    // dilation 2, a 7×7 stride-2 stem-like layer
+    shapes.push(g2(9, 11, 9, 37, 5, 2, 2, 1));
+    shapes.push(g2(13, 6, 8, 31, 3, 3, 1, 1));
+    shapes.push(g2(17, 9, 7, 29, 4, 3, 0, 1));
+    shapes.push(g2(6, 10, 6, 41, 3, 1, 2, 2));
+    shapes.push(g2(9, 5, 6, 33, 3, 2, 2, 2));
+    shapes.push(g2(3, 16, 12, 70, 7, 2, 3, 1));
+    // 3-D: stride 1 (flipped input gradient) and stride 2 (phases on every axis)
+    shapes.push(ConvGeom::new(2, 4, 10, [3, 4, 23], [3; 3], [1; 3], [1; 3], [1; 3]).unwrap());
+    shapes.push(ConvGeom::new(1, 9, 5, [5, 6, 35], [3; 3], [2; 3], [1; 3], [1; 3]).unwrap());
+    // a transposed-convolution geometry (PSMNet's hourglass k3 s2 p1 op1)
+    shapes.push(
+        ConvGeom::transposed(1, 12, 9, [3, 4, 13], [3; 3], [2; 3], [1; 3], [1; 3], [1; 3]).unwrap(),
+    );
+    let mut checked = Vec::new();
+    for (i, g) in shapes.iter().enumerate() {
+        for acc in [false, true] {
+            let (with_bias, parallel) = (i % 2 == 0, (i + usize::from(acc)) % 2 == 0);
+            match every_isa(g, with_bias, acc, parallel, 1000 + i as u64) {
+                Ok(isas) => checked = isas,
+                Err(msg) => panic!("{msg}"),
+            }
+        }
+    }
+    eprintln!("direct kernel checked with {checked:?}");
+    assert!(checked.contains(&Isa::Scalar));
+}
+
+/// `RESFLOW_SIMD` values: a supported name selects it, anything the CPU cannot run (or an
+/// unknown name, or nothing) falls back to the best SIMD instruction set, without a panic;
+/// the list of supported ones agrees with the CPU's feature flags.
+#[test]
+fn simd_setting_falls_back_to_what_the_cpu_runs() {
+    let best = direct_conv::best_isa();
+    assert_eq!(direct_conv::isa_for_setting(None), best);
+    assert_eq!(direct_conv::isa_for_setting(Some("")), best);
+    assert_eq!(direct_conv::isa_for_setting(Some("auto")), best);
+    assert_eq!(direct_conv::isa_for_setting(Some("no-such-isa")), best);
+    assert_eq!(
+        direct_conv::isa_for_setting(Some(" Scalar ")),
+        Some(Isa::Scalar)
+    );
+    for isa in Isa::ALL {
+        assert_eq!(Isa::parse(isa.name()), Some(isa));
+        let want = if isa.is_supported() { Some(isa) } else { best };
+        assert_eq!(
+            direct_conv::isa_for_setting(Some(isa.name())),
+            want,
+            "{isa:?}"
+        );
+    }
+    let supported = direct_conv::supported_isas();
+    assert_eq!(supported.last(), Some(&Isa::Scalar));
+    assert!(supported.iter().all(|i| i.is_supported()));
+    assert_eq!(best, supported.iter().copied().find(|&i| i != Isa::Scalar));
+    assert_eq!(
+        direct_conv::available(),
+        direct_conv::selected_isa().is_some()
+    );
+    #[cfg(target_arch = "x86_64")]
+    {
+        let (avx512, avx2) = (
+            std::arch::is_x86_feature_detected!("avx512f"),
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma"),
+        );
+        assert_eq!(supported.contains(&Isa::Avx512), avx512);
+        assert_eq!(supported.contains(&Isa::Avx2), avx2);
+        assert!(!supported.contains(&Isa::Neon));
+    }
+    #[cfg(target_arch = "aarch64")]
+    assert!(supported.contains(&Isa::Neon));
+    // the lane counts the block layout is built on
+    assert_eq!(Isa::Avx512.blocking().lanes, 16);
+    assert_eq!(Isa::Avx2.blocking().lanes, 8);
+    assert_eq!(Isa::Neon.blocking(), Isa::Scalar.blocking());
 }
