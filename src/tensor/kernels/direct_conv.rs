@@ -1,7 +1,7 @@
 //! Direct convolution for `f32`, without a column matrix: the forward pass, the stride-1
 //! input gradient (through [`super::conv`]'s flipped-kernel rewrite, a forward convolution)
 //! and the strided input gradient, which is also the forward of a transposed convolution
-//! ([`conv_input_grad_direct`]: one stride-1 correlation per stride phase).
+//! ([`conv_input_grad_with`]: one stride-1 correlation per stride phase).
 //!
 //! `y[n, o, od, oh, ow] = bias[o] + Σ_{c,a,b,e} w[o, c, a, b, e] · xp[n, c, od·sd + a·dd,
 //! oh·sh + b·dh, ow·sw + e·dw]`, where `xp` is the input with its zero padding made explicit.
@@ -14,16 +14,23 @@
 //! place.
 //!
 //! ## Instruction sets
-//! The micro-kernel ([`kernel`]) is written once, generic over a small SIMD trait
-//! ([`Simd`]: splat, unaligned load / store, fused multiply–add, add, and a load / store of
+//! The micro-kernel (`kernel`) is written once, generic over a small SIMD trait
+//! (`Simd`: splat, unaligned load / store, fused multiply–add, add, and a load / store of
 //! the first `n` lanes), and instantiated per [`Isa`]:
 //!
 //! | [`Isa`] | vector | lanes | block `MR × NV` | accumulators + inputs + broadcast | registers |
 //! |---|---|---|---|---|---|
 //! | `Avx512` (x86-64 AVX-512F) | `__m512` | 16 | 8 × 3 | 24 + 3 + 1 | 32 zmm |
-//! | `Avx2` (x86-64 AVX2 + FMA) | `__m256` | 8 | 4 × 3 | 12 + 3 + 1 | 16 ymm |
+//! | `Avx2` (x86-64 AVX2 + FMA) | `__m256` | 8 | 6 × 2 | 12 + 2 + 1 | 16 ymm |
 //! | `Neon` (aarch64) | `float32x4_t` | 4 | 8 × 3 | 24 + 3 + 1 | 32 q |
 //! | `Scalar` (portable Rust) | `[f32; 4]` | 4 | 8 × 3 | — | — |
+//!
+//! AVX2's block was measured (`cargo bench --bench direct_conv`, 18 shapes, AVX2 time over
+//! AVX-512 time in the same runs, best of 14; 2026-12-20 on the Zen 5 VM below, shared):
+//! 6 × 2 median 1.43× (0.93–1.93), 5 × 2 1.70×, 4 × 2 1.80×, 4 × 3 2.12× (up to 3.2×: its
+//! 12 + 3 + 1 = 16 vectors left the compiler no spare register, and it spilled an accumulator
+//! in the inner loop). NEON's block is chosen, not measured (no ARM machine): AVX-512's, as
+//! NEON has 32 vector registers too.
 //!
 //! Each instantiation is compiled with its target features enabled (`#[target_feature]` on
 //! the entry of every `MR × NV` block kernel, the trait's methods inlined into it), and runs
@@ -31,15 +38,18 @@
 //! The direct path uses the best one the CPU has ([`selected_isa`]); the environment variable
 //! `RESFLOW_SIMD` = `avx512` | `avx2` | `neon` | `scalar` | `auto` (read once) picks another,
 //! falling back to the best one when the CPU cannot run the one asked for. `Scalar` is never
-//! chosen by itself (a CPU without AVX2 or NEON keeps im2col + GEMM); it exists for
+//! chosen by itself: a CPU without AVX2 or NEON keeps im2col + GEMM (the scalar kernel took
+//! 298 ms for `posenet_fwd` at 208×64 where AVX-512 took 10, one run each). It exists for
 //! `RESFLOW_SIMD=scalar` and for tests: it has NEON's lane count and blocking, so on an x86
 //! machine it runs NEON's block layout (width blocks, row tails, channel blocks). The
 //! `*_with` functions ([`conv_forward_with`], [`conv_input_grad_with`]) take the instruction
 //! set explicitly, so one test process checks every path its CPU can run.
 //!
-//! The AVX-512 path was tested on an AMD EPYC (Zen 5) with AVX-512F; the AVX2 and scalar
-//! paths on the same machine (forced through the `*_with` functions and `RESFLOW_SIMD`).
-//! The NEON path has not been run nor compiled here (no aarch64 target installed).
+//! Tested (`tests/all/tensor_conv.rs`): the AVX-512, AVX2 and scalar paths on a 2-core AMD
+//! EPYC VM (Zen 5, AVX-512F/BW/VL and AVX2 + FMA), each against the f64 loops and bit for
+//! bit against the others. The NEON path has been neither run nor compiled (no aarch64
+//! target was installed); its kernel is the same generic body, and its block layout is the
+//! one the scalar path runs.
 //!
 //! ## How
 //! - `xp` is built once per call: per image and channel, each padded row is stored as `sw`
@@ -523,27 +533,39 @@ unsafe fn run_row(isa: Isa, row: &Row) {
 // ---------------------------------------------------------------------------------------------
 // when the direct path is taken
 
-/// Whether [`conv_forward_direct`] is the faster choice for this geometry, with the
+/// Whether the direct forward is the faster choice for this geometry, with the
 /// instruction set the direct path uses ([`selected_isa`]; without one, `Scalar`'s lane
 /// count, though then [`available`] is false). See [`suits_for`].
 pub fn suits(g: &ConvGeom) -> bool {
     suits_for(selected_isa().unwrap_or(Isa::Scalar), g)
 }
 
-/// Whether the direct forward is the faster choice for this geometry on `isa`:
+/// Whether the direct forward is the faster choice for this geometry on `isa` (the same
+/// bounds for every instruction set but the row length):
 /// - not a 1×1 stride-1 convolution (that is a plain GEMM on the input itself);
 /// - `8 ≤ Cout ≤ 64`: im2col's cost is per `K × P` column entry and the GEMM's per
 ///   `Cout × K × P`, so the copy weighs most when `Cout` is small; from 128 output channels
 ///   on, im2col + GEMM was faster (below). Under 8 the AVX-512 register block is mostly
 ///   empty;
 /// - `K = Cin·kD·kH·kW ≤ 2048` (a `K × MR` weight panel of ≤ 64 KiB, near L1) and rows of at
-///   least one full vector (`lanes` outputs).
+///   least one full vector (`lanes` outputs: 16 AVX-512, 8 AVX2, 4 NEON).
 ///
 /// Measured with AVX-512 (`examples`-style timing, batch 4, 2 threads, best of 15, direct vs
 /// im2col ms): stem 12→64 k7 s2 @416×128 20.2 vs 25.0; 6→16 k7 s2 @416×128 3.6 vs 6.4; 3×3
 /// 64→64 @104×32 4.9 vs 5.3; 3×3 18→16 @416×128 6.9 vs 11.1; 3-D 3×3×3 64→32 @104×32×12 94
 /// vs 134, 32→32 @52×16×6 6.0 vs 9.0; but 3×3 128→128 @52×16 9.7 vs 7.6, 3×3 256→256 @26×8
 /// 8.7 vs 5.5, 3×3 1536→512 @13×4 73 vs 21.
+///
+/// AVX2 (bounds chosen, with rows of 8, from these measurements; `cargo bench --bench
+/// direct_conv`, batch 4, 2 threads, best of 45 runs in three rounds, 2026-12-20, on the
+/// 2-core AMD EPYC Zen 5 VM with a training job beside it, so rough; that CPU has AVX-512, so
+/// im2col was timed with faer's GEMM kept to AVX2 by a local patch of its `avx512f` checks,
+/// as on an AVX2-only CPU; direct vs im2col ms): stem 30.8 vs 36.6; 6→16 k7 s2 6.2 vs 9.1;
+/// 16→32 k5 s2 @208×64 3.6 vs 4.9; 3×3 64→64 @104×32 9.4 vs 10.5; 3×3 18→16 @416×128 12.2
+/// vs 15.9; 3-D 64→32 201 vs 242, 32→32 12.4 vs 13.9; even: 32→64 k3 s2 @104×32 1.43 vs
+/// 1.50, 3×3 32→32 @13×4 (rows of 13) 0.08 vs 0.08, 3×3 64→64 @26×8 0.71 vs 0.68; and
+/// 3×3 128→128 @52×16 7.9 vs 7.9, 3×3 256→256 @26×8 7.5 vs 6.5. NEON takes AVX-512's
+/// bounds with rows of 4, not measured (no ARM machine).
 pub fn suits_for(isa: Isa, g: &ConvGeom) -> bool {
     !g.is_pointwise()
         && (8..=64).contains(&g.c_out)
@@ -551,6 +573,7 @@ pub fn suits_for(isa: Isa, g: &ConvGeom) -> bool {
         && g.output[2] >= isa.blocking().lanes
         && g.out_spatial() > 0
 }
+
 /// Padded-input layout: `(N, Cin, Dp, Hp, sw, Wq)` plus slack.
 #[derive(Clone, Copy, Debug)]
 struct Padded {
@@ -1094,7 +1117,7 @@ impl AxisPhases {
     }
 }
 
-/// Whether [`conv_input_grad_direct`] takes this strided geometry, with the instruction set
+/// Whether the direct strided input gradient takes this geometry, with the instruction set
 /// the direct path uses ([`selected_isa`]; without one, `Scalar`'s lane count). See
 /// [`suits_input_grad_for`].
 pub fn suits_input_grad(g: &ConvGeom) -> bool {
@@ -1102,10 +1125,23 @@ pub fn suits_input_grad(g: &ConvGeom) -> bool {
 }
 
 /// Whether the strided input gradient by stride phases suits this geometry on `isa`: a
-/// stride above 1 on some axis, 8–64 input channels (the register block runs over them), at
-/// most 2048 taps per phase, and phase rows of at least one full vector (`lanes` positions).
+/// stride above 1 on some axis, 8–64 input channels (AVX2: 8–32; the register block runs
+/// over them), at most 2048 taps per phase, and phase rows of at least one full vector
+/// (`lanes` positions).
+///
+/// AVX2's 32 is chosen from these measurements (as in [`suits_for`]: 2026-12-20, the shared
+/// Zen 5 VM, im2col's GEMM kept to AVX2; direct vs col2im ms): input gradient of 16→32 k5 s2
+/// @208×64 3.75 vs 7.50, of 32→64 k3 s2 @104×32 1.66 vs 1.95, 3-D transposed conv 32→16 k3
+/// s2 @26×8×6 2.18 vs 2.91; but of 64→128 k3 s2 @52×16 1.66 vs 1.45. (AVX-512 on the same
+/// machine, with faer's AVX-512 GEMM: 2.37 vs 6.18, 1.04 vs 1.43, 1.44 vs 2.31, 0.99 vs
+/// 1.00.)
 pub fn suits_input_grad_for(isa: Isa, g: &ConvGeom) -> bool {
-    if g.stride == [1, 1, 1] || !(8..=64).contains(&g.c_in) || g.x_len() == 0 || g.y_len() == 0 {
+    let c_in_max = if isa == Isa::Avx2 { 32 } else { 64 };
+    if g.stride == [1, 1, 1]
+        || !(8..=c_in_max).contains(&g.c_in)
+        || g.x_len() == 0
+        || g.y_len() == 0
+    {
         return false;
     }
     let taps_max: usize = (0..3)
@@ -1117,7 +1153,7 @@ pub fn suits_input_grad_for(isa: Isa, g: &ConvGeom) -> bool {
 /// `dx = (accumulate ? dx : 0) + convᵀ(dy)` with the direct kernel of `isa`, the way
 /// [`super::conv::conv_backward_input`] runs it: a stride-1 convolution (not 1×1) through the
 /// flipped-kernel rewrite (a direct forward of `dy`), any other by stride phases
-/// ([`conv_input_grad_direct`]); whatever the geometry. Shapes as
+/// (`input_grad_by_phases`); whatever the geometry. Shapes as
 /// [`super::conv::conv_backward_input`].
 ///
 /// # Panics
