@@ -23,8 +23,9 @@
 //!    in `f64`) and `conv2d_matches_pytorch` in `tests/all/tensor_conv_torch.rs`.
 //! 4. **The kernels.** [`kernels`]: plain-slice code with no tape. [`kernels::conv`] lowers
 //!    every convolution to im2col + [`gemm`] (the one place that calls faer),
-//!    [`kernels::direct_conv`] is the AVX-512 `f32` path, and [`kernels::reference`] holds the
-//!    naive loops both are tested against (`tests/all/tensor_conv.rs`).
+//!    [`kernels::direct_conv`] is the SIMD `f32` path (AVX-512, AVX2 + FMA, NEON), and
+//!    [`kernels::reference`] holds the naive loops both are tested against
+//!    (`tests/all/tensor_conv.rs`).
 //!
 //! ```
 //! use resflow::tensor::Tensor;

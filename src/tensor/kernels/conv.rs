@@ -21,9 +21,10 @@
 //!
 //! The column buffer lives only inside a call (one per task); nothing is kept afterwards.
 //!
-//! For `f32` on CPUs with AVX-512, the forward and the input gradient of convolutions with
-//! few output (resp. input) channels skip im2col / col2im altogether and run the
-//! register-blocked kernel of [`super::direct_conv`] (see [`super::direct_conv::suits`] and
+//! For `f32` on CPUs with AVX-512, AVX2 + FMA or NEON, the forward and the input gradient of
+//! convolutions with few output (resp. input) channels skip im2col / col2im altogether and
+//! run the register-blocked kernel of [`super::direct_conv`], one generic body built for each
+//! of those instruction sets (`RESFLOW_SIMD` picks one; see [`super::direct_conv::suits`] and
 //! [`super::direct_conv::suits_input_grad`] for when, and why); [`ConvOptions::direct`] or
 //! `RESFLOW_CONV=im2col` turns that off. The weight gradient always takes the path below.
 //!
@@ -298,8 +299,11 @@ pub struct ConvOptions {
     /// (`merges_weight_grad`).
     pub merge_below: usize,
     /// Run `f32` forward convolutions (and stride-1 input gradients) that
-    /// [`direct_conv::suits`] with the direct AVX-512 kernel when the CPU has it, instead of
-    /// im2col + GEMM. Off, every convolution takes the im2col path (tests compare the two).
+    /// [`direct_conv::suits`], and strided input gradients that
+    /// [`direct_conv::suits_input_grad`], with the direct kernel instead of im2col + GEMM /
+    /// col2im, when the CPU has one of its instruction sets ([`direct_conv::selected_isa`]:
+    /// AVX-512, AVX2 + FMA or NEON; `RESFLOW_SIMD` overrides the choice). Off, every
+    /// convolution takes the im2col path (tests compare the two).
     pub direct: bool,
 }
 

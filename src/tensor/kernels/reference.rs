@@ -2,8 +2,8 @@
 //! SIMD or threads — the oracle that the fast paths are tested against
 //! (`tests/all/tensor_conv.rs`): [`super::conv`]'s im2col + faer GEMM lowering (forward,
 //! input gradient, weight gradient, transposed convolution) and [`super::direct_conv`]'s
-//! AVX-512 kernel. Nothing in the crate calls them; they are public so the oracle is written
-//! once, next to what it checks, and can be read as the definition.
+//! SIMD kernel (every instruction set). Nothing in the crate calls them; they are public so
+//! the oracle is written once, next to what it checks, and can be read as the definition.
 //!
 //! Layouts are those of [`super::conv`] (row-major, PyTorch), described by a [`ConvGeom`]:
 //! input `x: (N, Cin, D, H, W)`, weight `w: (Cout, Cin, kD, kH, kW)`, output
