@@ -4,9 +4,14 @@
 //! (default 15) runs, the paths interleaved run by run (im2col, then each instruction set
 //! the CPU has, Scalar left out) so that they see about the same load on a shared machine.
 //!
-//! `cargo bench --bench direct_conv` prints one row per shape: milliseconds per path, and
-//! whether `suits_for` / `suits_input_grad_for` takes the direct path for that instruction
-//! set (`*`).
+//! `cargo bench --bench direct_conv` prints one row per shape (`DIRECT_BENCH_ONLY=a,b`: only
+//! the shapes whose names contain `a` or `b`): milliseconds per path, a `*` where
+//! `suits_for` / `suits_input_grad_for` takes the direct path for that instruction set.
+//!
+//! The im2col column runs faer's GEMM, which uses AVX-512 when the CPU has it: on such a CPU
+//! it is not what an AVX2-only CPU would run next to the AVX2 kernel. (The AVX2 thresholds
+//! were measured with faer's `avx512f` checks patched to `false` in a local copy, see
+//! `suits_for`.)
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -124,7 +129,14 @@ fn main() {
         direct: false,
         ..ConvOptions::default()
     };
+    let only = std::env::var("DIRECT_BENCH_ONLY").ok();
     for s in shapes() {
+        if only
+            .as_ref()
+            .is_some_and(|o| !o.split(',').any(|p| s.name.contains(p.trim())))
+        {
+            continue;
+        }
         let g = s.geom;
         let (x, w, dy) = (data(g.x_len(), 1), data(g.w_len(), 2), data(g.y_len(), 3));
         let (mut y, mut dx) = (vec![0.0f32; g.y_len()], vec![0.0f32; g.x_len()]);
