@@ -86,7 +86,7 @@ use super::conv::{ConvGeom, SharedPtr, conv_out_size, flip_transpose_kernel, fli
 pub enum Isa {
     /// x86-64 with AVX-512F: 16 lanes, blocks of 8 channels × 3 vectors.
     Avx512,
-    /// x86-64 with AVX2 and FMA: 8 lanes, blocks of 4 channels × 3 vectors.
+    /// x86-64 with AVX2 and FMA: 8 lanes, blocks of 6 channels × 2 vectors.
     Avx2,
     /// aarch64 NEON: 4 lanes, blocks of 8 channels × 3 vectors.
     Neon,
