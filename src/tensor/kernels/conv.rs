@@ -21,9 +21,10 @@
 //!
 //! The column buffer lives only inside a call (one per task); nothing is kept afterwards.
 //!
-//! For `f32` on CPUs with AVX-512, the forward and the input gradient of convolutions with
-//! few output (resp. input) channels skip im2col / col2im altogether and run the
-//! register-blocked kernel of [`super::direct_conv`] (see [`super::direct_conv::suits`] and
+//! For `f32` on CPUs with AVX-512, AVX2 + FMA or NEON, the forward and the input gradient of
+//! convolutions with few output (resp. input) channels skip im2col / col2im altogether and
+//! run the register-blocked kernel of [`super::direct_conv`], one generic body built for each
+//! of those instruction sets (`RESFLOW_SIMD` picks one; see [`super::direct_conv::suits`] and
 //! [`super::direct_conv::suits_input_grad`] for when, and why); [`ConvOptions::direct`] or
 //! `RESFLOW_CONV=im2col` turns that off. The weight gradient always takes the path below.
 //!
@@ -298,8 +299,11 @@ pub struct ConvOptions {
     /// (`merges_weight_grad`).
     pub merge_below: usize,
     /// Run `f32` forward convolutions (and stride-1 input gradients) that
-    /// [`direct_conv::suits`] with the direct AVX-512 kernel when the CPU has it, instead of
-    /// im2col + GEMM. Off, every convolution takes the im2col path (tests compare the two).
+    /// [`direct_conv::suits`], and strided input gradients that
+    /// [`direct_conv::suits_input_grad`], with the direct kernel instead of im2col + GEMM /
+    /// col2im, when the CPU has one of its instruction sets ([`direct_conv::selected_isa`]:
+    /// AVX-512, AVX2 + FMA or NEON; `RESFLOW_SIMD` overrides the choice). Off, every
+    /// convolution takes the im2col path (tests compare the two).
     pub direct: bool,
 }
 
@@ -1135,7 +1139,7 @@ pub fn conv_backward_input<T: Element>(
 /// For a stride-1 convolution (not pointwise) whose output is its full formula size, the
 /// geometry of its adjoint as a convolution: `dy (N, Cout, out..) → dx (N, Cin, in..)` with
 /// the same kernel and dilation and padding `d(k−1) − p` (which must be ≥ 0).
-fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
+pub(super) fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
     if g.stride != [1, 1, 1] || g.is_pointwise() {
         return None;
     }
@@ -1165,7 +1169,7 @@ fn flipped_geometry(g: &ConvGeom) -> Option<ConvGeom> {
 }
 
 /// `wt[c, o, a, b, e] = w[o, c, kD−1−a, kH−1−b, kW−1−e]`: `(Cout, Cin, k..)` → `(Cin, Cout, k..)`.
-fn flip_transpose_kernel<T: Element>(w: &[T], g: &ConvGeom) -> Vec<T> {
+pub(super) fn flip_transpose_kernel<T: Element>(w: &[T], g: &ConvGeom) -> Vec<T> {
     let ks = g.kernel_spatial();
     let mut wt = vec![T::zero(); w.len()];
     for o in 0..g.c_out {
