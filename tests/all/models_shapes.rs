@@ -175,7 +175,11 @@ fn posenet_antisymmetric_reverses_exactly_and_extra_inputs_widen_the_first_layer
         ..PoseNetConfig::small()
     };
     let mut net = PoseNet::<f32>::new(cfg, &mut rng());
+    // with group norm the prediction layer starts at zero (every motion 0): give it weights
+    assert!(net.pred.weight.data().iter().all(|w| *w == 0.0));
     let mut r = rng();
+    let w = Tensor::<f32>::rand_uniform(net.pred.weight.shape(), -0.1, 0.1, &mut r);
+    net.pred.weight.assign_values(w.data());
     let a = Tensor::<f32>::rand_uniform(&[2, 3, 16, 32], 0.0, 1.0, &mut r);
     let b = Tensor::<f32>::rand_uniform(&[2, 3, 16, 32], 0.0, 1.0, &mut r);
     let fwd = net.forward(&Tensor::cat(&[&a, &b], 1));
