@@ -558,17 +558,9 @@ impl TrainConfig {
         // flow's held-out background Fl from 1.87 to 2.47 %, and phase 3's Fl-all above phase
         // 2's; frozen, phase 3 lowers Fl-all 3.54 → 3.40 % (README)
         c.phase3_train_posenet = false;
-        // (choices) a PoseNet that does not collapse to one speed: a cost volume of I_t against
-        // I_t+1 as input and group norm after every convolution, trained on drives with stops
-        // and speed changes and with reversed pairs in the replay. After 700 phase-1 steps its
-        // own error on held-out varied-speed sequences is 18 / 14 / 7 % (the SPEC's network on
-        // constant speeds: 29 / 99 / 48 %), 6 / 11 / 8 % on constant speeds (5 / 6 / 5 %)
+        // PoseNet keeps the SPEC's network here: the one that does not collapse (cost volume +
+        // group norm, varied speeds, reversed replay) is measured in phase 1 only so far
         // (README, "Why PoseNet predicts a constant")
-        c.posenet_group_norm = 4;
-        c.posenet_cost_radius = 3;
-        c.posenet_cost_level = 1;
-        c.synth_speed_profile = crate::data::synth::SpeedProfile::Varied;
-        c.pose_replay_reverse = true;
         c
     }
 
@@ -943,7 +935,7 @@ mod tests {
                 (0.1, 0.0)
             );
             // and the pose replay (the paper has none)
-            assert_eq!(p.pose_replay_steps, 8);
+            assert_eq!((p.pose_replay_steps, p.pose_replay_reverse), (8, false));
             p.validate("preset").unwrap();
         }
         assert_eq!(c.pose_replay_steps, 0);
@@ -952,12 +944,12 @@ mod tests {
         assert_eq!((c.phase2.lambda.das, c.phase3.lambda.das), (0.2, 0.2));
         let cs = TrainConfig::cpu_small();
         assert_eq!((cs.phase2.lambda.das, cs.phase3.lambda.das), (0.05, 0.05));
-        // cpu-small's PoseNet: cost volume + group norm, varied speeds, reversed replay; the
-        // demo keeps the SPEC's network and forward pairs
-        assert_eq!((cs.posenet_group_norm, cs.posenet_cost_radius), (4, 3));
-        assert!(cs.pose_replay_reverse && !TrainConfig::demo().pose_replay_reverse);
-        assert_eq!(TrainConfig::demo().posenet_cost_radius, 0);
-        assert_eq!((c.posenet_group_norm, c.posenet_cost_radius), (0, 0));
+        // every preset keeps the SPEC's PoseNet
+        for p in [&c, &cs, &TrainConfig::demo()] {
+            assert_eq!((p.posenet_group_norm, p.posenet_cost_radius), (0, 0));
+            assert!(!p.posenet_antisymmetric && !p.posenet_coord_channels);
+            assert_eq!(p.posenet_leaky_slope, 0.0);
+        }
         assert!(!cs.trains_posenet(3) && cs.trains_posenet(1));
         assert_eq!(
             c.residual_unobserved_mask,

@@ -287,17 +287,8 @@ fn training_config_keys_reach_the_training_loader_only() {
     use resflow::train::runner::{DataSource, loaders, synth_config};
     for name in ["demo", "cpu-small", "paper"] {
         let c = TrainConfig::preset(name).unwrap();
-        // cpu-small trains PoseNet on drives with stops and speed changes (README)
-        let profile = if name == "cpu-small" {
-            SpeedProfile::Varied
-        } else {
-            SpeedProfile::Constant
-        };
-        assert_eq!(c.synth_speed_profile, profile, "{name}");
+        assert_eq!(c.synth_speed_profile, SpeedProfile::Constant, "{name}");
         assert_eq!(c.frame_skip_max, 1, "{name}");
-        if profile != SpeedProfile::Constant {
-            continue;
-        }
         // A file written before these keys existed reads the same.
         let text: String = c
             .to_toml()
