@@ -28,17 +28,7 @@ struct Shape {
 
 fn shapes() -> Vec<Shape> {
     let g = |n, ci, co, h, w, k, s, p| {
-        ConvGeom::new(
-            n,
-            ci,
-            co,
-            [1, h, w],
-            [1, k, k],
-            [1, s, s],
-            [0, p, p],
-            [1, 1, 1],
-        )
-        .unwrap()
+        ConvGeom::new_2d(n, ci, co, [h, w], [k, k], [s, s], [p, p], [1, 1]).unwrap()
     };
     vec![
         Shape {

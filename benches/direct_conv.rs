@@ -36,17 +36,7 @@ struct Shape {
 
 fn shapes() -> Vec<Shape> {
     let g2 = |ci, co, h, w, k, s, p| {
-        ConvGeom::new(
-            4,
-            ci,
-            co,
-            [1, h, w],
-            [1, k, k],
-            [1, s, s],
-            [0, p, p],
-            [1, 1, 1],
-        )
-        .unwrap()
+        ConvGeom::new_2d(4, ci, co, [h, w], [k, k], [s, s], [p, p], [1, 1]).unwrap()
     };
     let g3 = |ci, co, d, h, w| {
         ConvGeom::new(4, ci, co, [d, h, w], [3; 3], [1; 3], [1; 3], [1; 3]).unwrap()

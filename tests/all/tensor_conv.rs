@@ -175,17 +175,7 @@ fn geom() -> impl Strategy<Value = ConvGeom> {
         .prop_filter_map(
             "kernel larger than padded input",
             |((n, ci, co), (h, w), (kh, kw), (sh, sw), (ph, pw), (dh, dw))| {
-                ConvGeom::new(
-                    n,
-                    ci,
-                    co,
-                    [1, h, w],
-                    [1, kh, kw],
-                    [1, sh, sw],
-                    [0, ph, pw],
-                    [1, dh, dw],
-                )
-                .ok()
+                ConvGeom::new_2d(n, ci, co, [h, w], [kh, kw], [sh, sw], [ph, pw], [dh, dw]).ok()
             },
         );
     let three_d = (
@@ -684,17 +674,7 @@ fn realistic_sizes_all_pools() {
         (1, 32, 16, 20, 20, 1, 1, 0),
         (2, 12, 8, 64, 70, 7, 2, 3),
     ] {
-        let g = ConvGeom::new(
-            n,
-            ci,
-            co,
-            [1, h, w],
-            [1, k, k],
-            [1, st, st],
-            [0, pd, pd],
-            [1, 1, 1],
-        )
-        .unwrap();
+        let g = ConvGeom::new_2d(n, ci, co, [h, w], [k, k], [st, st], [pd, pd], [1, 1]).unwrap();
         let mut s = 99u64;
         let x = lcg_vec(&mut s, g.x_len());
         let wt = lcg_vec(&mut s, g.w_len());
@@ -741,17 +721,7 @@ fn realistic_sizes_all_pools() {
 #[test]
 fn direct_kernel_every_isa_fixed_shapes() {
     let g2 = |ci, co, h, w, k, s, p, d| {
-        ConvGeom::new(
-            2,
-            ci,
-            co,
-            [1, h, w],
-            [1, k, k],
-            [1, s, s],
-            [0, p, p],
-            [1, d, d],
-        )
-        .unwrap()
+        ConvGeom::new_2d(2, ci, co, [h, w], [k, k], [s, s], [p, p], [d, d]).unwrap()
     };
     let mut shapes = Vec::new();
     // width = output width (k3 p1 s1): around 4, 8 and 16 lanes

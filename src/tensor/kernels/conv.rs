@@ -186,6 +186,31 @@ impl ConvGeom {
         })
     }
 
+    /// [`ConvGeom::new`] for a 2-D convolution (depth 1): `[h, w]` input, `[kh, kw]` kernel,
+    /// and stride, padding, dilation per axis.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_2d(
+        batch: usize,
+        c_in: usize,
+        c_out: usize,
+        [h, w]: [usize; 2],
+        [kh, kw]: [usize; 2],
+        [sh, sw]: [usize; 2],
+        [ph, pw]: [usize; 2],
+        [dh, dw]: [usize; 2],
+    ) -> Result<Self, String> {
+        Self::new(
+            batch,
+            c_in,
+            c_out,
+            [1, h, w],
+            [1, kh, kw],
+            [1, sh, sw],
+            [0, ph, pw],
+            [1, dh, dw],
+        )
+    }
+
     /// The convolution whose adjoint is the transposed convolution of `x: (N, Cin_t, in..)`
     /// with `w: (Cin_t, Cout_t, k..)`: its input is the transposed output
     /// (`(in − 1)s − 2p + d(k−1) + output_padding + 1` per axis, `Cout_t` channels) and its
@@ -743,7 +768,7 @@ pub fn col2im<T: Element>(col: &[T], g: &ConvGeom, x_n: &mut [T]) {
 }
 
 #[track_caller]
-fn check_lens(what: &str, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
+pub(super) fn check_lens(what: &str, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
     for &(name, got, want) in lens {
         assert_eq!(
             got, want,

@@ -76,7 +76,9 @@ use std::sync::OnceLock;
 
 use rayon::prelude::*;
 
-use super::conv::{ConvGeom, SharedPtr, conv_out_size, flip_transpose_kernel, flipped_geometry};
+use super::conv::{
+    ConvGeom, SharedPtr, check_lens, conv_out_size, flip_transpose_kernel, flipped_geometry,
+};
 
 // ---------------------------------------------------------------------------------------------
 // instruction sets
@@ -718,12 +720,7 @@ fn check_call(what: &str, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
             g.output
         );
     }
-    for &(name, got, want) in lens {
-        assert_eq!(
-            got, want,
-            "{what}: {name} has {got} elements, geometry {g:?} needs {want}"
-        );
-    }
+    check_lens(what, g, lens);
 }
 
 /// `y = (accumulate ? y : 0) + bias + conv(x, w)` for `f32` with the direct kernel of `isa`,
