@@ -251,17 +251,8 @@ pub struct EvalMotionArgs {
     #[arg(long, default_value_t = crate::eval::RansacConfig::default().inlier_rel)]
     pub ransac_inlier_rel: f64,
     /// RANSAC of each object's motion: how the winner's inliers are combined.
-    #[arg(long, value_enum, default_value_t = RansacRefineArg::Mean)]
-    pub ransac_refine: RansacRefineArg,
-}
-
-/// `--ransac-refine`: [`crate::eval::Refinement`].
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum RansacRefineArg {
-    /// The mean of the inlier vectors (least squares).
-    Mean,
-    /// Their component-wise median.
-    Median,
+    #[arg(long, value_enum, default_value_t = crate::eval::RansacConfig::default().refinement)]
+    pub ransac_refine: crate::eval::Refinement,
 }
 
 /// `resflow eval odom`.

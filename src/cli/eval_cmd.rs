@@ -154,10 +154,7 @@ pub fn eval_motion(m: &EvalMotionArgs) -> Result<MotionEval, CliError> {
         ransac: crate::eval::RansacConfig {
             inlier_abs_m: m.ransac_inlier_m,
             inlier_rel: m.ransac_inlier_rel,
-            refinement: match m.ransac_refine {
-                super::args::RansacRefineArg::Mean => crate::eval::Refinement::Mean,
-                super::args::RansacRefineArg::Median => crate::eval::Refinement::Median,
-            },
+            refinement: m.ransac_refine,
             ..crate::eval::RansacConfig::default()
         },
     })?)

@@ -94,8 +94,9 @@ pub fn motion_vectors(scene: &MotionScene<'_>, mask: &[bool]) -> Result<Vec<Vect
         .collect())
 }
 
-/// How the inliers of the best hypothesis are combined into the motion.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// How the inliers of the best hypothesis are combined into the motion (`eval motion
+/// --ransac-refine`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 pub enum Refinement {
     /// Mean of the inlier vectors (least squares). The default.
     #[default]

@@ -87,6 +87,16 @@ impl PoseNetConfig {
         }
     }
 
+    /// A preset by name: `full`, `small` or `tiny`; `None` for another name.
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "full" => Some(Self::full()),
+            "small" => Some(Self::small()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
     /// The fixture size: every layer of the full network at a few thousand parameters.
     pub fn tiny() -> Self {
         PoseNetConfig {
@@ -166,18 +176,18 @@ impl<T: Element> PoseNet<T> {
 
     /// The pose vector(s), (N, 6·num_source).
     pub fn forward(&mut self, x: &Tensor<T>) -> Tensor<T> {
-        let [n, c, h, w] = x.dims::<4>("PoseNet::forward");
+        let [n, c, _, _] = x.dims::<4>("PoseNet::forward");
         assert_eq!(
             c, self.config.in_channels,
             "PoseNet::forward: expected {} input channels, got {c}",
             self.config.in_channels
         );
         if !self.config.antisymmetric {
-            return self.network(x, n, h, w);
+            return self.network(x);
         }
         // the frames in the other order: the target's 3 channels after the sources'
         let swapped = Tensor::cat(&[&x.narrow(1, c - 3, 3), &x.narrow(1, 0, c - 3)], 1);
-        let both = self.network(&Tensor::cat(&[&x, &swapped], 0), 2 * n, h, w);
+        let both = self.network(&Tensor::cat(&[x, &swapped], 0));
         both.narrow(0, 0, n)
             .sub(&both.narrow(0, n, n))
             .mul_scalar(0.5)
@@ -185,7 +195,8 @@ impl<T: Element> PoseNet<T> {
 
     /// `f` on `n` image pairs in [0, 1]: the extra input channels, the convolutions, the
     /// mean over H and W and the output scale.
-    fn network(&mut self, x: &Tensor<T>, n: usize, h: usize, w: usize) -> Tensor<T> {
+    fn network(&mut self, x: &Tensor<T>) -> Tensor<T> {
+        let [n, _, h, w] = x.dims::<4>("PoseNet::forward");
         let images = if self.config.input_centering {
             x.mul_scalar(2.0).add_scalar(-1.0)
         } else {

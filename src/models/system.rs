@@ -29,12 +29,7 @@ pub struct SystemConfig {
 impl SystemConfig {
     /// Builds from preset names (`full`, `small`, `tiny` each); `None` for an unknown name.
     pub fn from_presets(posenet: &str, resflownet: &str, stereo: &str) -> Option<Self> {
-        let p = match posenet {
-            "full" => PoseNetConfig::full(),
-            "small" => PoseNetConfig::small(),
-            "tiny" => PoseNetConfig::tiny(),
-            _ => return None,
-        };
+        let p = PoseNetConfig::preset(posenet)?;
         let r = match resflownet {
             "full" => ResFlowNetConfig::full(),
             "small" => ResFlowNetConfig::small(),

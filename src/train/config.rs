@@ -99,6 +99,16 @@ impl PoseNetInit {
     }
 }
 
+/// A network's input cost volume of radius `radius` at `level` (0 = none), softmin
+/// temperature 0.02.
+fn input_cost_volume(radius: usize, level: usize) -> Option<crate::geometry::CostVolumeConfig> {
+    (radius > 0).then_some(crate::geometry::CostVolumeConfig {
+        radius,
+        level,
+        temperature: 0.02,
+    })
+}
+
 fn default_smoothness_order() -> SmoothnessOrder {
     SmoothnessOrder::Second
 }
@@ -689,20 +699,12 @@ impl TrainConfig {
 
     /// PoseNet's input cost volume, if `posenet_cost_radius > 0`.
     pub fn posenet_cost_volume(&self) -> Option<crate::geometry::CostVolumeConfig> {
-        (self.posenet_cost_radius > 0).then_some(crate::geometry::CostVolumeConfig {
-            radius: self.posenet_cost_radius,
-            level: self.posenet_cost_level,
-            temperature: 0.02,
-        })
+        input_cost_volume(self.posenet_cost_radius, self.posenet_cost_level)
     }
 
     /// ResFlowNet's input cost volume, if `resflownet_cost_radius > 0`.
     pub fn cost_volume(&self) -> Option<crate::geometry::CostVolumeConfig> {
-        (self.resflownet_cost_radius > 0).then_some(crate::geometry::CostVolumeConfig {
-            radius: self.resflownet_cost_radius,
-            level: self.resflownet_cost_level,
-            temperature: 0.02,
-        })
+        input_cost_volume(self.resflownet_cost_radius, self.resflownet_cost_level)
     }
 
     /// Whether `phase` (0–3) trains PoseNet: phase 1, and phase 3 unless
@@ -814,11 +816,9 @@ impl TrainConfig {
             }
         }
         if self.posenet_group_norm > 0 {
-            let channels = match self.posenet_preset.as_str() {
-                "full" => crate::models::PoseNetConfig::full().channels,
-                "small" => crate::models::PoseNetConfig::small().channels,
-                _ => crate::models::PoseNetConfig::tiny().channels,
-            };
+            // an unknown preset name is reported where the networks are built
+            let channels = crate::models::PoseNetConfig::preset(&self.posenet_preset)
+                .map_or_else(Vec::new, |p| p.channels);
             if channels.iter().any(|c| c % self.posenet_group_norm != 0) {
                 return bad(
                     "posenet_group_norm",

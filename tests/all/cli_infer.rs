@@ -236,7 +236,7 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         seg_depth_band: 0.1,
         ransac_inlier_m: 0.1,
         ransac_inlier_rel: 0.1,
-        ransac_refine: resflow::cli::args::RansacRefineArg::Mean,
+        ransac_refine: resflow::eval::Refinement::Mean,
     };
     let report = eval_motion(&args(false)).unwrap();
     // the rule on the true residual marks no static pixel (the true residual is 0 there, up to

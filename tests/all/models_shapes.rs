@@ -193,20 +193,15 @@ fn posenet_antisymmetric_reverses_exactly_and_extra_inputs_widen_the_first_layer
         "the motion is not identically zero"
     );
     // 6 image + 25 cost-volume + 2 coordinate channels into the first 7×7 convolution
-    let mut shapes = Vec::new();
-    struct S<'a>(&'a mut Vec<(String, Vec<usize>)>);
-    impl resflow::nn::Visitor<f32> for S<'_> {
-        fn param(&mut self, name: &str, t: &mut Tensor<f32>) {
-            self.0.push((name.to_string(), t.shape().to_vec()));
-        }
-    }
-    net.visit("", &mut S(&mut shapes));
-    assert_eq!(
-        shapes[0],
-        ("encoder.0.weight".to_string(), vec![4, 33, 7, 7])
+    let state = resflow::nn::state_dict(&mut net);
+    assert_eq!(state["encoder.0.weight"].shape(), vec![4, 33, 7, 7]);
+    assert!(
+        !state.contains_key("encoder.0.bias"),
+        "no conv bias before group norm"
     );
     assert_eq!(
-        shapes[1].0, "encoder.1.weight",
-        "group norm right after the first convolution (no conv bias)"
+        state["encoder.1.weight"].shape(),
+        vec![4],
+        "group norm right after the first convolution"
     );
 }
