@@ -43,8 +43,8 @@ use rayon::prelude::*;
 use super::error::{DataError, Result};
 use super::image::ImageF32;
 use super::kitti::{
-    Calib, CxRule, DispKind, DispMap, FlowMap, OdometrySequence, SceneFlowDataset, StereoQuad,
-    check_size, list_raw_drives, list_sequences,
+    Calib, CxRule, DispKind, DispMap, FlowMap, ObjMap, OdometrySequence, SceneFlowDataset,
+    StereoQuad, check_size, list_raw_drives, list_sequences,
 };
 use super::synth::{MAX_PAIR_SKIP, SynthConfig, render_pair, render_pair_skip};
 use crate::tensor::Tensor;
@@ -301,6 +301,9 @@ impl Dataset {
                     if ds.dir.join("flow_occ").is_dir() {
                         s.flow[0][0] = Some(ds.load_flow(*index, true, size)?);
                     }
+                    if ds.dir.join("obj_map").is_dir() {
+                        s.obj_map[0][0] = Some(ds.load_obj_map(*index, size)?);
+                    }
                 }
                 Ok(s)
             }
@@ -431,6 +434,10 @@ fn synth_raw(config: &SynthConfig, index: u64, k: usize) -> Result<RawSample> {
             [Some(l0.flow_occ), Some(l1.flow_occ)],
             [Some(r0.flow_occ), Some(r1.flow_occ)],
         ],
+        obj_map: [
+            [Some(l0.obj_map), Some(l1.obj_map)],
+            [Some(r0.obj_map), Some(r1.obj_map)],
+        ],
         pose: Some(p.pose_t_to_t1),
     })
 }
@@ -448,6 +455,9 @@ pub struct RawSample {
     pub disp: [[Option<DispMap>; 2]; 2],
     /// Flow ground truth `[eye][time]` (to the other time), where available.
     pub flow: [[Option<FlowMap>; 2]; 2],
+    /// Moving-object instance ids `[eye][time]` (KITTI `obj_map`, 0 = static), where
+    /// available: they split flow errors into background and foreground.
+    pub obj_map: [[Option<ObjMap>; 2]; 2],
     /// Ground-truth camera motion `[R|T]_{t,t+1}` of the left camera (maps left-camera-t
     /// points to left-camera-(t+1) points; for a pair `k` frames apart `[R|T]_{t,t+k}`, the
     /// composition of the `k` per-frame motions), where the source has it (the generator).
@@ -461,6 +471,7 @@ impl RawSample {
             calib,
             disp: [[None, None], [None, None]],
             flow: [[None, None], [None, None]],
+            obj_map: [[None, None], [None, None]],
             pose: None,
         }
     }
@@ -639,6 +650,9 @@ pub struct Sample {
     pub disp_t1: Option<DispMap>,
     /// Ground-truth flow `left_t → left_t1`, if requested and available.
     pub flow: Option<FlowMap>,
+    /// Moving-object instance ids of `left_t` (0 = static), row-major `H·W`, if requested
+    /// and available.
+    pub obj_map: Option<Vec<u32>>,
     /// Ground-truth camera motion `[R|T]_{t,t+1}` of this sample's left camera (after the
     /// augmentation, [`augmented_pose`]), where the source has it. `left_t1` is the image
     /// [`SampleMeta::frame_skip`] frames after `left_t` (before a time reversal).
@@ -721,6 +735,13 @@ pub fn augment_and_resize(
     let flow = raw.flow[eye_l][t0]
         .as_ref()
         .map(|f| f.resize_nearest(w, h, a.flip));
+    let obj_map = raw.obj_map[eye_l][t0].as_ref().map(|m| {
+        let mut ids = m.resize_ids_nearest(w, h);
+        if a.flip {
+            ids.chunks_mut(w).for_each(|row| row.reverse());
+        }
+        ids
+    });
     let [left_t, right_t, left_t1, right_t1] = imgs;
     let pose = raw
         .pose
@@ -735,6 +756,7 @@ pub fn augment_and_resize(
         disp,
         disp_t1,
         flow,
+        obj_map,
         pose,
         meta: SampleMeta {
             item: usize::MAX,
@@ -782,6 +804,9 @@ pub struct Batch {
     pub flow: Option<Vec<f32>>,
     /// Its validity, `B×1×H×W` of 0/1, when requested.
     pub flow_valid: Option<Vec<f32>>,
+    /// Moving-object instance ids of `left_t` (0 = static), `B×H×W`, when requested and
+    /// every sample has them.
+    pub obj_map: Option<Vec<u32>>,
     /// Per-sample provenance.
     pub meta: Vec<SampleMeta>,
 }
@@ -818,7 +843,7 @@ impl Batch {
         };
         let n = w * h;
         let (mut disp, mut disp_valid, mut flow, mut flow_valid) = (None, None, None, None);
-        let (mut disp_t1, mut disp_t1_valid) = (None, None);
+        let (mut disp_t1, mut disp_t1_valid, mut obj_map) = (None, None, None);
         if with_gt {
             let mut d1 = vec![0.0; samples.len() * n];
             let mut dv1 = vec![0.0; samples.len() * n];
@@ -857,6 +882,14 @@ impl Batch {
                 }
             }
             (disp, disp_valid, flow, flow_valid) = (Some(d), Some(dv), Some(f), Some(fv));
+            if samples.iter().all(|s| s.obj_map.is_some()) {
+                obj_map = Some(
+                    samples
+                        .iter()
+                        .flat_map(|s| s.obj_map.iter().flatten().copied())
+                        .collect(),
+                );
+            }
         }
         Batch {
             batch_size: samples.len(),
@@ -877,6 +910,7 @@ impl Batch {
             disp_t1_valid,
             flow,
             flow_valid,
+            obj_map,
             pose: samples.iter().map(|s| s.pose).collect(),
             meta: samples.iter().map(|s| s.meta.clone()).collect(),
         }

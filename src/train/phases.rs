@@ -94,6 +94,15 @@ pub struct Validation {
     pub fl: f64,
     /// EPE of the rigid flow alone, px.
     pub epe_rigid: f64,
+    /// Fl of the validated flow (as `fl`) on the moving objects (`obj_map > 0`) and on the
+    /// static scene, where the source has object maps (the generator, KITTI scene flow):
+    /// the residual flow's whole job is the first number.
+    pub fl_fg: Option<f64>,
+    /// Fl on the static scene, as `fl_fg`.
+    pub fl_bg: Option<f64>,
+    /// Fl of the rigid flow alone on the moving objects: phase 2's `fl_fg` against this is
+    /// what the residual flow adds.
+    pub fl_fg_rigid: Option<f64>,
     /// Validation loss (the phase's objective).
     pub loss: f64,
     /// Disparity EPE of the stereo network against ground truth, px (phase 0).
@@ -569,6 +578,7 @@ pub fn validate(
                 let r = &rigid_flow.data()[i * 2 * n..(i + 1) * 2 * n];
                 let g = &gt[i * 2 * n..(i + 1) * 2 * n];
                 let vm: Vec<bool> = valid[i * n..(i + 1) * n].iter().map(|v| *v > 0.5).collect();
+                let obj = b.obj_map.as_ref().map(|o| &o[i * n..(i + 1) * n]);
                 let gv = FlowView {
                     width: w,
                     height: h,
@@ -576,10 +586,10 @@ pub fn validate(
                     v: &g[n..],
                     valid: Some(&vm),
                 };
-                acc.add(&FlowView::dense(w, h, &f[..n], &f[n..]), &gv, None)
+                acc.add(&FlowView::dense(w, h, &f[..n], &f[n..]), &gv, obj)
                     .map_err(|e| RunError::Io(e.to_string()))?;
                 acc_rig
-                    .add(&FlowView::dense(w, h, &r[..n], &r[n..]), &gv, None)
+                    .add(&FlowView::dense(w, h, &r[..n], &r[n..]), &gv, obj)
                     .map_err(|e| RunError::Io(e.to_string()))?;
             }
         }
@@ -594,10 +604,16 @@ pub fn validate(
     };
     let (epe, fl) = pooled(&m).unwrap_or((f64::NAN, f64::NAN));
     let (epe_rigid, _) = pooled(&mr).unwrap_or((f64::NAN, f64::NAN));
+    let fl_of = |r: &Option<crate::eval::stats::RegionMetrics>| {
+        r.as_ref().map(|r| r.kitti_pooled.outlier_percent)
+    };
     Ok(Validation {
         epe,
         fl,
         epe_rigid,
+        fl_fg: fl_of(&m.foreground),
+        fl_bg: fl_of(&m.background),
+        fl_fg_rigid: fl_of(&mr.foreground),
         loss: if n_batches > 0 {
             loss_sum / n_batches as f64
         } else {
@@ -868,10 +884,17 @@ pub fn run_phase(
                         format!("{label} epoch {epoch}: val disparity EPE {:.3} px", v.disp_epe)
                     } else {
                         format!(
-                            "{label} epoch {epoch}: val EPE {:.3} px (rigid {:.3}), Fl {:.2}%, loss {:.4}{}",
+                            "{label} epoch {epoch}: val EPE {:.3} px (rigid {:.3}), Fl {:.2}%{}, loss {:.4}{}",
                             v.epe,
                             v.epe_rigid,
                             v.fl,
+                            match (v.fl_fg, v.fl_bg, v.fl_fg_rigid) {
+                                (Some(fg), Some(bg), Some(fr)) if phase >= 2 => {
+                                    format!(" (moving {fg:.2}%, rigid {fr:.2}%; static {bg:.2}%)")
+                                }
+                                (Some(fg), Some(bg), _) => format!(" (moving {fg:.2}%, static {bg:.2}%)"),
+                                _ => String::new(),
+                            },
                             v.loss,
                             match (v.pose_t_err, v.pose_r_err_deg) {
                                 (Some(t), Some(r)) => format!(", pose error {t:.3} m {r:.3}°"),

@@ -360,7 +360,10 @@ fn loader_reports_bad_files_as_errors() {
 /// The ground-truth camera motion of every augmented sample (flip, reversal, both) agrees
 /// with that sample's own ground-truth disparity and flow: the rigid flow it implies,
 /// `π(K·(T·D·K⁻¹p̃)) − p`, matches the true flow on most pixels (all but the moving cars and
-/// the far, depth-clamped sky). A wrong conjugation by the baseline or mirror would not.
+/// the far, depth-clamped sky). A wrong conjugation by the baseline or mirror would not. The
+/// sample's object map marks the pixels where it does not: off by > 2 px on almost no static
+/// pixel (none here; a map left unmirrored under the flip puts 0.8–1.9 % of the static
+/// pixels on the cars) and on a fifth or more of the moving ones.
 #[test]
 fn augmented_ground_truth_pose_agrees_with_the_samples_depth_and_flow() {
     // a turning rig, so that the mirror's sign flips of tx, ry, rz show in the flow (the
@@ -394,40 +397,60 @@ fn augmented_ground_truth_pose_agrees_with_the_samples_depth_and_flow() {
             reverse,
             ..Augment::NONE
         };
-        let s = l.load_with(3, &a).unwrap();
-        let t = s.pose.expect("the generator gives the camera motion");
-        let (d, f, c) = (s.disp.as_ref().unwrap(), s.flow.as_ref().unwrap(), s.calib);
-        let (w, h) = (d.width, d.height);
-        let (mut close, mut n) = (0usize, 0usize);
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                if !(d.valid[i] && f.valid[i]) || d.disp[i] < 0.5 {
-                    continue;
-                }
-                let z = c.fx * c.baseline / d.disp[i] as f64;
-                let p = nalgebra::Vector4::new(
-                    (x as f64 - c.cx) / c.fx * z,
-                    (y as f64 - c.cy) / c.fy * z,
-                    z,
-                    1.0,
-                );
-                let q = t * p;
-                let (u, v) = (
-                    c.fx * q.x / q.z + c.cx - x as f64,
-                    c.fy * q.y / q.z + c.cy - y as f64,
-                );
-                n += 1;
-                if (u - f.u[i] as f64).hypot(v - f.v[i] as f64) < 0.5 {
-                    close += 1;
+        // [static, moving] × (pixels, pixels off by > 2 px), over all six pairs
+        let mut region = [(0usize, 0usize); 2];
+        for index in 0..6 {
+            let s = l.load_with(index, &a).unwrap();
+            let t = s.pose.expect("the generator gives the camera motion");
+            let (d, f, c) = (s.disp.as_ref().unwrap(), s.flow.as_ref().unwrap(), s.calib);
+            let (w, h) = (d.width, d.height);
+            let obj = s.obj_map.as_ref().expect("the generator gives object maps");
+            assert_eq!(obj.len(), w * h);
+            let (mut close, mut n) = (0usize, 0usize);
+            for y in 0..h {
+                for x in 0..w {
+                    let i = y * w + x;
+                    if !(d.valid[i] && f.valid[i]) || d.disp[i] < 0.5 {
+                        continue;
+                    }
+                    let z = c.fx * c.baseline / d.disp[i] as f64;
+                    let p = nalgebra::Vector4::new(
+                        (x as f64 - c.cx) / c.fx * z,
+                        (y as f64 - c.cy) / c.fy * z,
+                        z,
+                        1.0,
+                    );
+                    let q = t * p;
+                    let (u, v) = (
+                        c.fx * q.x / q.z + c.cx - x as f64,
+                        c.fy * q.y / q.z + c.cy - y as f64,
+                    );
+                    let e = (u - f.u[i] as f64).hypot(v - f.v[i] as f64);
+                    if obj[i] == 0 {
+                        n += 1;
+                        close += usize::from(e < 0.5);
+                    }
+                    let r = &mut region[usize::from(obj[i] > 0)];
+                    r.0 += 1;
+                    r.1 += usize::from(e > 2.0);
                 }
             }
+            let frac = close as f64 / n as f64;
+            assert!(
+                n > w * h / 3 && frac > 0.85,
+                "pair {index} flip {flip} reverse {reverse}: rigid flow of the GT pose matches the GT flow on {:.1}% of {n} static pixels",
+                100.0 * frac
+            );
         }
-        let frac = close as f64 / n as f64;
+        let rate = |(n, off): (usize, usize)| off as f64 / n.max(1) as f64;
+        let (stat, mov) = (rate(region[0]), rate(region[1]));
         assert!(
-            n > w * h / 3 && frac > 0.8,
-            "flip {flip} reverse {reverse}: rigid flow of the GT pose matches the GT flow on {:.1}% of {n} pixels",
-            100.0 * frac
+            region[1].0 > 200 && stat < 0.002 && mov > 0.2,
+            "flip {flip} reverse {reverse}: off by > 2 px on {:.1}% of {} static and {:.1}% of {} moving pixels",
+            100.0 * stat,
+            region[0].0,
+            100.0 * mov,
+            region[1].0
         );
     }
 }

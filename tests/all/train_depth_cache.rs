@@ -432,6 +432,7 @@ fn validate_two_pass(
             let r = &pred.rigid_flow.data()[i * 2 * n..(i + 1) * 2 * n];
             let g = &gt[i * 2 * n..(i + 1) * 2 * n];
             let vm: Vec<bool> = valid[i * n..(i + 1) * n].iter().map(|v| *v > 0.5).collect();
+            let obj = b.obj_map.as_ref().map(|o| &o[i * n..(i + 1) * n]);
             let gv = FlowView {
                 width: w,
                 height: h,
@@ -439,10 +440,10 @@ fn validate_two_pass(
                 v: &g[n..],
                 valid: Some(&vm),
             };
-            acc.add(&FlowView::dense(w, h, &f[..n], &f[n..]), &gv, None)
+            acc.add(&FlowView::dense(w, h, &f[..n], &f[n..]), &gv, obj)
                 .unwrap();
             acc_rig
-                .add(&FlowView::dense(w, h, &r[..n], &r[n..]), &gv, None)
+                .add(&FlowView::dense(w, h, &r[..n], &r[n..]), &gv, obj)
                 .unwrap();
         }
     }
@@ -453,10 +454,16 @@ fn validate_two_pass(
     };
     let (epe, fl) = pooled(&acc.metrics());
     let (epe_rigid, _) = pooled(&acc_rig.metrics());
+    let fl_of = |r: &Option<resflow::eval::stats::RegionMetrics>| {
+        r.as_ref().map(|r| r.kitti_pooled.outlier_percent)
+    };
     Ok(Validation {
         epe,
         fl,
         epe_rigid,
+        fl_fg: fl_of(&acc.metrics().foreground),
+        fl_bg: fl_of(&acc.metrics().background),
+        fl_fg_rigid: fl_of(&acc_rig.metrics().foreground),
         loss: loss_sum / n_batches as f64,
         disp_epe: 0.0,
         pose_t_err: (pose_n > 0).then(|| pose_t_sum / pose_n as f64),
@@ -485,8 +492,11 @@ fn same_scales(new: &Validation, old: &Validation) {
     }
 }
 
-fn figures(v: &Validation) -> [Option<u64>; 7] {
+fn figures(v: &Validation) -> [Option<u64>; 10] {
     [
+        v.fl_fg.map(f64::to_bits),
+        v.fl_bg.map(f64::to_bits),
+        v.fl_fg_rigid.map(f64::to_bits),
         Some(v.epe.to_bits()),
         Some(v.fl.to_bits()),
         Some(v.epe_rigid.to_bits()),
