@@ -23,7 +23,7 @@ use crate::geometry::validity_mask;
 use crate::train::config::TrainConfig;
 use crate::train::phases::{Phase, RunOptions, run_phase};
 use crate::train::runner::{
-    DataSource, build_system, load_phase_checkpoint, load_previous, loaders,
+    DataSource, PhaseData, build_system, load_phase_checkpoint, load_previous,
 };
 use crate::vis;
 
@@ -244,7 +244,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     std::fs::create_dir_all(&run).map_err(|e| io(&format!("{}: {e}", run.display())))?;
     crate::train::atomic::atomic_write(&run.join("config.toml"), cfg.to_toml().as_bytes())
         .map_err(|e| io(&format!("{}: {e}", run.join("config.toml").display())))?;
-    let (train, val) = loaders(&cfg, &DataSource::Synthetic, true)?;
+    let mut data = PhaseData::new(DataSource::Synthetic, true);
     let mut sys = build_system(&cfg)?;
     let stages: Vec<(Phase, f64)> = if gt_depth {
         vec![(1, 0.25), (2, 0.30), (3, 0.30)]
@@ -263,7 +263,8 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
             until_deadline: true,
             ..RunOptions::default()
         };
-        let r = run_phase(&mut sys, phase, &cfg, &train, Some(&val), &run, &ro)?;
+        let (train, val) = data.get(&cfg, phase)?;
+        let r = run_phase(&mut sys, phase, &cfg, train, Some(val), &run, &ro)?;
         let name = if phase == 0 {
             "stereo".to_string()
         } else {

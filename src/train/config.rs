@@ -64,6 +64,13 @@ pub struct PhaseConfig {
     pub epochs: usize,
     /// Optional cap on optimiser steps (0 = no cap); the demo uses it to fit its time budget.
     pub max_steps: usize,
+    /// The synthetic rig's drive for this phase's training and validation pairs, overriding
+    /// the top-level `synth_speed_profile` ([`TrainConfig::speed_profile`]). `cpu-small`
+    /// trains PoseNet (phase 1) on varied speeds, which it needs to follow stops, and
+    /// ResFlowNet (phases 2–3) on constant ones, on which it learns the cars (README, "One
+    /// drive per phase"). Omitted: the top-level key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub synth_speed_profile: Option<crate::data::synth::SpeedProfile>,
 }
 
 fn default_posenet_output_scale() -> f64 {
@@ -494,6 +501,7 @@ impl TrainConfig {
                 lr: 2e-4,
                 epochs: 70,
                 max_steps: 0,
+                synth_speed_profile: None,
             },
             phase2: PhaseConfig {
                 lambda: LambdaConfig {
@@ -504,6 +512,7 @@ impl TrainConfig {
                 lr: 2e-4,
                 epochs: 40,
                 max_steps: 0,
+                synth_speed_profile: None,
             },
             phase3: PhaseConfig {
                 lambda: LambdaConfig {
@@ -514,6 +523,7 @@ impl TrainConfig {
                 lr: 1e-4,
                 epochs: 30,
                 max_steps: 0,
+                synth_speed_profile: None,
             },
         }
     }
@@ -545,7 +555,7 @@ impl TrainConfig {
         // (choice) step caps that fit the hour on 2 cores with the refinement's and the pose
         // replay's cost (README: the measured minutes per stage)
         c.phase1.max_steps = 700;
-        c.phase2.max_steps = 1200;
+        c.phase2.max_steps = 1000;
         c.phase3.max_steps = 400;
         c.small_scale_residual_flow();
         // (choices) at 208×64 the cars move up to ~12 px: the cost volume at 1/4 (±12 px), and
@@ -568,9 +578,22 @@ impl TrainConfig {
         // flow's held-out background Fl from 1.87 to 2.47 %, and phase 3's Fl-all above phase
         // 2's; frozen, phase 3 lowers Fl-all 3.54 → 3.40 % (README)
         c.phase3_train_posenet = false;
-        // PoseNet keeps the SPEC's network here: the one that does not collapse (cost volume +
-        // group norm, varied speeds, reversed replay) is measured in phase 1 only so far
-        // (README, "Why PoseNet predicts a constant")
+        // (choices) a PoseNet that follows the rig's speed instead of predicting its average:
+        // a local cost volume of I_t against I_t+1 (radius 3 at 1/2) as extra input and group
+        // norm (4 groups) in its convolutions, trained in phase 1 on drives with stops, braking
+        // and accelerating and with the replay also on time-reversed pairs. On held-out varied
+        // drives its error per frame 28.8 / 99.2 / 48.1 % → 18.2 / 13.9 / 7.2 % (README, "Why
+        // PoseNet predicts a constant")
+        c.posenet_group_norm = 4;
+        c.posenet_cost_radius = 3;
+        c.posenet_cost_level = 1;
+        c.pose_replay_reverse = true;
+        c.phase1.synth_speed_profile = Some(crate::data::synth::SpeedProfile::Varied);
+        // (choice) phases 2 and 3 on constant-speed drives: on the varied ones ResFlowNet
+        // learned no residual even with the true camera motion (held-out Fl-fg 53.4 → 53.4 %);
+        // on constant ones, from the same phase 1, 44.8 → 19.0 % (README, "One drive per phase")
+        c.phase2.synth_speed_profile = Some(crate::data::synth::SpeedProfile::Constant);
+        c.phase3.synth_speed_profile = Some(crate::data::synth::SpeedProfile::Constant);
         c
     }
 
@@ -662,6 +685,16 @@ impl TrainConfig {
             "paper" => Ok(Self::paper()),
             other => Err(ConfigError::UnknownPreset(other.into())),
         }
+    }
+
+    /// The synthetic rig's drive for phase `n` (0 = the stereo pre-training, which has no
+    /// phase section): the phase's `synth_speed_profile` if set, else the top-level key.
+    pub fn speed_profile(&self, n: u8) -> crate::data::synth::SpeedProfile {
+        match n {
+            1..=3 => self.phase(n).synth_speed_profile,
+            _ => None,
+        }
+        .unwrap_or(self.synth_speed_profile)
     }
 
     /// The phase settings (1, 2 or 3).
@@ -935,7 +968,7 @@ mod tests {
                 (0.1, 0.0)
             );
             // and the pose replay (the paper has none)
-            assert_eq!((p.pose_replay_steps, p.pose_replay_reverse), (8, false));
+            assert_eq!(p.pose_replay_steps, 8);
             p.validate("preset").unwrap();
         }
         assert_eq!(c.pose_replay_steps, 0);
@@ -944,8 +977,19 @@ mod tests {
         assert_eq!((c.phase2.lambda.das, c.phase3.lambda.das), (0.2, 0.2));
         let cs = TrainConfig::cpu_small();
         assert_eq!((cs.phase2.lambda.das, cs.phase3.lambda.das), (0.05, 0.05));
-        // every preset keeps the SPEC's PoseNet
-        for p in [&c, &cs, &TrainConfig::demo()] {
+        // the paper and the demo keep the SPEC's PoseNet; cpu-small trains the one with a
+        // cost volume and group norm on varied drives in phase 1 only
+        assert_eq!((cs.posenet_group_norm, cs.posenet_cost_radius), (4, 3));
+        assert!(cs.pose_replay_reverse);
+        assert_eq!(
+            [1, 2, 3].map(|p| cs.speed_profile(p)),
+            [
+                crate::data::synth::SpeedProfile::Varied,
+                crate::data::synth::SpeedProfile::Constant,
+                crate::data::synth::SpeedProfile::Constant
+            ]
+        );
+        for p in [&c, &TrainConfig::demo()] {
             assert_eq!((p.posenet_group_norm, p.posenet_cost_radius), (0, 0));
             assert!(!p.posenet_antisymmetric && !p.posenet_coord_channels);
             assert_eq!(p.posenet_leaky_slope, 0.0);

@@ -23,15 +23,15 @@ pub enum DataSource {
     Folder(PathBuf),
 }
 
-/// The synthetic generator settings a configuration implies (its resolution, its seed, its
-/// `synth_speed_profile`).
-pub fn synth_config(cfg: &TrainConfig) -> SynthConfig {
+/// The synthetic generator settings a configuration implies for `phase` (its resolution, its
+/// seed, the phase's speed profile: [`TrainConfig::speed_profile`]).
+pub fn synth_config(cfg: &TrainConfig, phase: Phase) -> SynthConfig {
     SynthConfig {
         width: cfg.width,
         height: cfg.height,
         pairs: cfg.synth_sequences * cfg.synth_frames.max(2),
         seed: cfg.seed,
-        speed_profile: cfg.synth_speed_profile,
+        speed_profile: cfg.speed_profile(phase),
         ..SynthConfig::default()
     }
 }
@@ -55,20 +55,22 @@ fn detect_source(root: &Path) -> Result<Source, RunError> {
     }
 }
 
-/// Training and validation loaders: groups (sequences, drives, pairs) are split by
+/// Training and validation loaders of `phase`: groups (sequences, drives, pairs) are split by
 /// `val_fraction` so no scene is in both; validation has no augmentation, consecutive frames
 /// only (the training loader skips up to `frame_skip_max` frames) and carries ground truth
-/// when the source has it. A `frame_skip_max` outside 1..=16 is an error.
+/// when the source has it. A `frame_skip_max` outside 1..=16 is an error. The phase matters
+/// only for synthetic data (its speed profile).
 pub fn loaders(
     cfg: &TrainConfig,
     source: &DataSource,
     with_gt: bool,
+    phase: Phase,
 ) -> Result<(Loader, Loader), RunError> {
     let io = |e: &dyn std::fmt::Display| RunError::Io(e.to_string());
     let src = match source {
         DataSource::Synthetic => Source::Synthetic {
-            config: synth_config(cfg),
-            pairs: synth_config(cfg).pairs,
+            config: synth_config(cfg, phase),
+            pairs: synth_config(cfg, phase).pairs,
             cache: true,
         },
         DataSource::Folder(p) => detect_source(p)?,
@@ -177,6 +179,45 @@ pub fn load_previous(
     Ok(None)
 }
 
+/// The training and validation loaders of a run's phases: one pair per speed profile the
+/// phases use ([`TrainConfig::speed_profile`]; the synthetic pairs are cached inside a
+/// loader, so phases with the same drive share them).
+pub struct PhaseData {
+    source: DataSource,
+    with_gt: bool,
+    loaders: Vec<(crate::data::synth::SpeedProfile, Loader, Loader)>,
+}
+
+impl PhaseData {
+    /// No loader is built until a phase asks.
+    pub fn new(source: DataSource, with_gt: bool) -> Self {
+        PhaseData {
+            source,
+            with_gt,
+            loaders: Vec::new(),
+        }
+    }
+
+    /// `(train, val)` for `phase`, built at the first phase with its speed profile.
+    pub fn get(&mut self, cfg: &TrainConfig, phase: Phase) -> Result<(&Loader, &Loader), RunError> {
+        let profile = match self.source {
+            DataSource::Synthetic => cfg.speed_profile(phase),
+            // a folder's pairs do not depend on the phase: one pair of loaders
+            DataSource::Folder(_) => crate::data::synth::SpeedProfile::Constant,
+        };
+        let slot = match self.loaders.iter().position(|(p, _, _)| *p == profile) {
+            Some(i) => i,
+            None => {
+                let (train, val) = loaders(cfg, &self.source, self.with_gt, phase)?;
+                self.loaders.push((profile, train, val));
+                self.loaders.len() - 1
+            }
+        };
+        let (_, train, val) = &self.loaders[slot];
+        Ok((train, val))
+    }
+}
+
 /// Runs `phases` in order, each starting from the previous phase's best checkpoint (or, with
 /// `opts.resume`, from its own latest checkpoint). Writes `config.toml` into the run folder.
 pub fn run_phases(
@@ -190,11 +231,11 @@ pub fn run_phases(
     super::atomic::atomic_write(&run.join("config.toml"), cfg.to_toml().as_bytes())
         .map_err(|e| RunError::Io(format!("{}: {e}", run.display())))?;
     let needs_gt = cfg.use_gt_depth || cfg.use_gt_pose || phases.contains(&0);
-    let (train, val) = loaders(cfg, source, needs_gt)?;
+    let mut data = PhaseData::new(source.clone(), needs_gt);
     let mut sys = build_system(cfg)?;
-    let _ = &mut sys;
     let mut reports = Vec::new();
     for &phase in phases {
+        let (train, val) = data.get(cfg, phase)?;
         let resume_here = opts.resume && latest_checkpoint(run, phase).exists();
         if !resume_here {
             load_previous(&mut sys, run, phase)?;
@@ -206,7 +247,7 @@ pub fn run_phases(
                 )));
             }
         }
-        let r = run_phase(&mut sys, phase, cfg, &train, Some(&val), run, opts)?;
+        let r = run_phase(&mut sys, phase, cfg, train, Some(val), run, opts)?;
         let stop = r.interrupted;
         reports.push(r);
         if stop {

@@ -290,12 +290,15 @@ fn training_config_keys_reach_the_training_loader_only() {
         assert_eq!(c.synth_speed_profile, SpeedProfile::Constant, "{name}");
         assert_eq!(c.frame_skip_max, 1, "{name}");
         // A file written before these keys existed reads the same.
+        // (the top-level keys only: a phase section's own drive is a later key of its own)
+        let mut top = true;
         let text: String = c
             .to_toml()
             .lines()
             .filter(|l| {
+                top &= !l.starts_with('[');
                 let key = l.split('=').next().unwrap_or("").trim();
-                key != "synth_speed_profile" && key != "frame_skip_max"
+                !top || (key != "synth_speed_profile" && key != "frame_skip_max")
             })
             .map(|l| format!("{l}\n"))
             .collect();
@@ -311,13 +314,50 @@ fn training_config_keys_reach_the_training_loader_only() {
         .replace("frame_skip_max = 1", "frame_skip_max = 3");
     let c = TrainConfig::from_toml(&text, "new.toml").unwrap();
     assert_eq!(c.synth_speed_profile, SpeedProfile::Varied);
-    assert_eq!(synth_config(&c).speed_profile, SpeedProfile::Varied);
-    let (train, val) = loaders(&c, &DataSource::Synthetic, false).unwrap();
+    assert_eq!(synth_config(&c, 1).speed_profile, SpeedProfile::Varied);
+    let (train, val) = loaders(&c, &DataSource::Synthetic, false, 1).unwrap();
     assert_eq!(train.config().frame_skip_max, 3);
     assert_eq!(val.config().frame_skip_max, 1);
     let bad = TrainConfig {
         frame_skip_max: 0,
         ..c
     };
-    assert!(loaders(&bad, &DataSource::Synthetic, false).is_err());
+    assert!(loaders(&bad, &DataSource::Synthetic, false, 1).is_err());
+}
+
+/// A phase section's `synth_speed_profile` overrides the top-level one for that phase only
+/// (the stereo pre-training, phase 0, has no section and follows the top level), survives the
+/// TOML round trip, and gives that phase loaders of its own drive: other camera motions for
+/// the same seed and pair indices.
+#[test]
+fn a_phase_trains_on_its_own_drive() {
+    use resflow::train::TrainConfig;
+    use resflow::train::runner::{DataSource, PhaseData, synth_config};
+    let mut c = TrainConfig::demo();
+    c.synth_sequences = 2;
+    c.synth_frames = 4;
+    c.phase1.synth_speed_profile = Some(SpeedProfile::Varied);
+    let back = TrainConfig::from_toml(&c.to_toml(), "phases.toml").unwrap();
+    assert_eq!(back, c);
+    assert!(c.to_toml().contains("synth_speed_profile = \"varied\""));
+    for (phase, want) in [
+        (0, SpeedProfile::Constant),
+        (1, SpeedProfile::Varied),
+        (2, SpeedProfile::Constant),
+        (3, SpeedProfile::Constant),
+    ] {
+        assert_eq!(c.speed_profile(phase), want, "phase {phase}");
+        assert_eq!(synth_config(&c, phase).speed_profile, want, "phase {phase}");
+    }
+    let mut data = PhaseData::new(DataSource::Synthetic, true);
+    let first_motions = |l: &Loader| -> Vec<nalgebra::Matrix4<f64>> {
+        (0..l.dataset().len().min(4))
+            .map(|i| l.load_with(i, &Augment::NONE).unwrap().pose.unwrap())
+            .collect()
+    };
+    let p1 = first_motions(data.get(&c, 1).unwrap().0);
+    let p2 = first_motions(data.get(&c, 2).unwrap().0);
+    let p3 = first_motions(data.get(&c, 3).unwrap().0);
+    assert_eq!(p2, p3, "phases 2 and 3 share the constant drive");
+    assert_ne!(p1, p2, "phase 1's varied drive moves the rig differently");
 }

@@ -80,7 +80,7 @@ fn delta(after: CacheStats, before: CacheStats) -> (u64, u64) {
 #[test]
 fn cached_depths_equal_recomputed_ones_bit_for_bit_in_any_batch() {
     let cfg = small_stereo_config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let mut cache = DepthCache::with_cap_mb(16);
     let none = Augment::NONE;
@@ -126,7 +126,7 @@ fn cached_depths_equal_recomputed_ones_bit_for_bit_in_any_batch() {
 #[test]
 fn a_flipped_sample_misses_the_unflipped_entry_and_a_reversed_one_finds_both_frames() {
     let cfg = config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let mut cache = DepthCache::with_cap_mb(16);
     let plain = batch_of(&train, &[(0, Augment::NONE)]);
@@ -184,7 +184,7 @@ fn a_flipped_sample_misses_the_unflipped_entry_and_a_reversed_one_finds_both_fra
 #[test]
 fn changing_the_stereo_weights_misses_the_cache() {
     let cfg = config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let mut cache = DepthCache::with_cap_mb(16);
     let b = batch_of(&train, &[(0, Augment::NONE), (1, Augment::NONE)]);
@@ -235,7 +235,7 @@ fn changing_the_stereo_weights_misses_the_cache() {
 #[test]
 fn the_cap_is_respected_and_frames_past_it_are_still_served_exactly() {
     let cfg = config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, false, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let eb = DepthCache::entry_bytes(cfg.height, cfg.width);
     assert_eq!(eb, 4 * 64 * 32 + 96);
@@ -284,7 +284,7 @@ fn the_cap_is_respected_and_frames_past_it_are_still_served_exactly() {
 fn ground_truth_depth_does_not_touch_the_cache_and_old_files_get_the_default_cap() {
     let mut cfg = config();
     cfg.use_gt_depth = true;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let b = train.batch(0, 0).unwrap();
     let before = with_thread_cache(|c| c.stats());
@@ -325,7 +325,7 @@ fn log_without_seconds(run: &std::path::Path) -> Vec<serde_json::Value> {
 #[test]
 fn a_phase1_run_with_the_cache_logs_exactly_the_losses_of_a_run_without_it() {
     let cfg = config(); // flips on: flipped and plain frames both come back over the epochs
-    let (train, val) = loaders(&cfg, &DataSource::Synthetic, false).unwrap();
+    let (train, val) = loaders(&cfg, &DataSource::Synthetic, false, 1).unwrap();
     let opts = RunOptions {
         quiet: true,
         max_steps: 6,
@@ -521,7 +521,7 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
     let mut cfg = refined.clone();
     cfg.pose_refine_iterations = 0;
     cfg.pose_distill = 0.0;
-    let (train, val) = loaders(&cfg, &DataSource::Synthetic, false).unwrap();
+    let (train, val) = loaders(&cfg, &DataSource::Synthetic, false, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     // PoseNet and ResFlowNet a few steps away from their initialisation
     let dir = tempfile::tempdir().unwrap();

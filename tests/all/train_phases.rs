@@ -58,7 +58,7 @@ fn quiet(max_steps: usize) -> RunOptions {
 #[test]
 fn phase2_trains_only_resflownet_and_phase3_sends_total_loss_gradient_into_posenet() {
     let cfg = tiny_config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let pose_before = params(&mut sys.posenet);
@@ -118,7 +118,7 @@ fn each_phase_loss_falls_on_a_tiny_set() {
     cfg.phase1.lr = 2e-3;
     cfg.phase2.lr = 2e-3;
     cfg.phase3.lr = 1e-3;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let dir = tempfile::tempdir().unwrap();
     for phase in [1u8, 2, 3] {
@@ -135,7 +135,7 @@ fn each_phase_loss_falls_on_a_tiny_set() {
 #[test]
 fn resume_continues_bit_for_bit() {
     let cfg = tiny_config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
     let n = 4;
@@ -162,7 +162,7 @@ fn resume_continues_bit_for_bit() {
 #[test]
 fn an_interrupted_checkpoint_write_leaves_the_previous_checkpoint_loadable() {
     let cfg = tiny_config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut sys = build_system(&cfg).unwrap();
     run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(1)).unwrap();
@@ -195,7 +195,7 @@ fn an_interrupted_checkpoint_write_leaves_the_previous_checkpoint_loadable() {
 #[test]
 fn a_nan_in_the_input_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint() {
     let cfg = tiny_config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut sys = build_system(&cfg).unwrap();
     run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(2)).unwrap();
@@ -234,7 +234,7 @@ fn validation_reports_the_camera_motion_error() {
     let mut cfg = tiny_config();
     cfg.flip = false;
     cfg.time_reversal = false;
-    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     let v = resflow::train::phases::validate(&mut sys, 1, &val, &cfg).unwrap();
     let t = v.pose_t_err.expect("the generator gives the true motion");
@@ -289,7 +289,7 @@ fn phase2_validates_the_total_flow_after_starting_from_phase1() {
         .collect();
     assert!(epes.len() >= 2, "phase 2 validated {} times", epes.len());
     let min = epes.iter().cloned().fold(f64::INFINITY, f64::min);
-    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     resflow::train::runner::load_phase_checkpoint(&mut sys, dir.path(), 2).unwrap();
     let vb = resflow::train::phases::validate(&mut sys, 2, &val, &cfg).unwrap();
@@ -322,7 +322,7 @@ fn the_refined_pose_enters_the_losses_and_posenet_still_trains() {
     let mut cfg = tiny_config();
     cfg.pose_refine_iterations = 3;
     cfg.pose_distill = 1.0;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     set_trainable(&mut sys, 1, &cfg);
     let b = train.batch(0, 0).unwrap();
@@ -393,7 +393,7 @@ fn the_loss_metric_keeps_the_validation_with_the_lowest_objective() {
         losses.len()
     );
     let min = losses.iter().cloned().fold(f64::INFINITY, f64::min);
-    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     resflow::train::runner::load_phase_checkpoint(&mut sys, dir.path(), 2).unwrap();
     let vb = resflow::train::phases::validate(&mut sys, 2, &val, &cfg).unwrap();
@@ -413,7 +413,7 @@ fn pose_replay_adds_posenet_steps_towards_the_refined_motion() {
     let mut cfg = tiny_config();
     cfg.pose_refine_iterations = 2;
     cfg.pose_distill = 1.0;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let run = |cfg: &TrainConfig, phase| {
         let mut sys = build_system(cfg).unwrap();
         let dir = tempfile::tempdir().unwrap();
@@ -451,7 +451,7 @@ fn phase3_can_keep_posenet_frozen() {
     cfg.pose_distill = 1.0;
     cfg.pose_replay_steps = 1;
     cfg.pose_replay_capacity = 4;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let run = |cfg: &TrainConfig| {
         let mut sys = build_system(cfg).unwrap();
         let before = (params(&mut sys.posenet), params(&mut sys.resflownet));
@@ -487,7 +487,7 @@ fn the_stereo_pnp_start_rescues_the_alignment_from_an_untrained_posenet() {
     cfg.batch_size = 4;
     cfg.pose_refine_iterations = 3;
     cfg.pose_refine_from = PoseRefineFrom::PosenetAndStereoPnp;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true).unwrap();
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let mut sys = build_system(&cfg).unwrap();
     set_trainable(&mut sys, 1, &cfg);
     let b = train.batch(0, 0).unwrap();
