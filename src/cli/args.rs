@@ -74,6 +74,10 @@ pub struct ProbeLossArgs {
     /// Adam's step of the landscape test, pixels.
     #[arg(long, default_value_t = 0.05)]
     pub free_form_lr: f64,
+    /// How the generated pairs' rig drives (as `resflow synth --speed-profile`); default: the
+    /// configuration's phase-2 drive.
+    #[arg(long, value_enum)]
+    pub speed_profile: Option<SpeedProfileArg>,
 }
 
 /// `resflow synth`.

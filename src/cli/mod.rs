@@ -163,7 +163,11 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         }
         Command::ProbeLoss(a) => {
             let mut cfg = config(&a.preset, a.config.as_deref())?;
-            let opts = resflow_probe_options(a.pairs, a.seed);
+            let mut opts = resflow_probe_options(a.pairs, a.seed);
+            let drive = |cfg: &TrainConfig| match a.speed_profile {
+                Some(p) => p.into(),
+                None => cfg.speed_profile(2),
+            };
             let r = match &a.run {
                 Some(run) => {
                     let (run_cfg, mut sys, path) =
@@ -171,10 +175,14 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
                     if a.config.is_none() {
                         cfg = run_cfg;
                     }
+                    opts.synth.speed_profile = drive(&cfg);
                     eprintln!("comparing with the residual of {}", path.display());
                     crate::train::probe::probe_loss_against(&cfg, &opts, Some(&mut sys.resflownet))?
                 }
-                None => crate::train::probe::probe_loss(&cfg, &opts)?,
+                None => {
+                    opts.synth.speed_profile = drive(&cfg);
+                    crate::train::probe::probe_loss(&cfg, &opts)?
+                }
             };
             print!("{}", crate::train::probe::format_report(&r));
             if a.free_form_steps > 0 {

@@ -555,6 +555,17 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
             c.use_gt_pose
         );
         assert!(new.epe.is_finite() && new.loss.is_finite());
+        // the generator's object maps split Fl into the moving cars and the static scene; in
+        // phase 1 (and with F^res = 0) the validated flow is the rigid flow
+        let (fg, bg, fg_rigid) = (
+            new.fl_fg.unwrap(),
+            new.fl_bg.unwrap(),
+            new.fl_fg_rigid.unwrap(),
+        );
+        assert!(fg.is_finite() && bg.is_finite() && fg_rigid.is_finite(), "{new:?}");
+        if phase == 1 || !use_residual {
+            assert_eq!(fg.to_bits(), fg_rigid.to_bits());
+        }
         same_scales(&new, &old);
         if phase >= 2 && use_residual {
             assert!(
