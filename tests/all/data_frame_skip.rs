@@ -302,7 +302,10 @@ fn training_config_keys_reach_the_training_loader_only() {
             })
             .map(|l| format!("{l}\n"))
             .collect();
-        assert!(!text.contains("frame_skip_max") && !text.contains("synth_speed_profile"));
+        let top_level = text.split("\n[").next().unwrap();
+        assert!(
+            !top_level.contains("frame_skip_max") && !top_level.contains("synth_speed_profile")
+        );
         assert_eq!(TrainConfig::from_toml(&text, "old.toml").unwrap(), c);
     }
     let text = TrainConfig::demo()

@@ -562,7 +562,10 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
             new.fl_bg.unwrap(),
             new.fl_fg_rigid.unwrap(),
         );
-        assert!(fg.is_finite() && bg.is_finite() && fg_rigid.is_finite(), "{new:?}");
+        assert!(
+            fg.is_finite() && bg.is_finite() && fg_rigid.is_finite(),
+            "{new:?}"
+        );
         if phase == 1 || !use_residual {
             assert_eq!(fg.to_bits(), fg_rigid.to_bits());
         }
