@@ -528,7 +528,8 @@ impl TrainConfig {
         }
     }
 
-    /// About an hour on 2 cores: 208×64, narrow ResFlowNet, small StereoNet.
+    /// 208×64, narrow ResFlowNet, small StereoNet: 78 min on the 2-core development VM
+    /// (README, "The `cpu-small` run"; the hour it aims at is not reached yet).
     pub fn cpu_small() -> Self {
         let mut c = Self::paper();
         c.preset = "cpu-small".into();
@@ -552,8 +553,9 @@ impl TrainConfig {
         c.phase1.epochs = 15;
         c.phase2.epochs = 10;
         c.phase3.epochs = 10;
-        // (choice) step caps that fit the hour on 2 cores with the refinement's and the pose
-        // replay's cost (README: the measured minutes per stage)
+        // (choice) step caps for about an hour on 2 cores with the refinement's and the pose
+        // replay's cost (README: the measured minutes per stage; phase 2 at 1 000 steps is the
+        // run that measured "One drive per phase")
         c.phase1.max_steps = 700;
         c.phase2.max_steps = 1000;
         c.phase3.max_steps = 400;
