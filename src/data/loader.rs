@@ -465,6 +465,15 @@ pub struct RawSample {
 }
 
 impl RawSample {
+    /// Drops the per-pixel ground truth (disparity, flow, object maps), which a loader
+    /// without `with_gt` would otherwise resize for every sample; the camera motion stays
+    /// (it is 16 numbers, and pose metrics use it).
+    pub fn clear_ground_truth_maps(&mut self) {
+        self.disp = Default::default();
+        self.flow = Default::default();
+        self.obj_map = Default::default();
+    }
+
     fn from_quad(q: StereoQuad, calib: Calib) -> Self {
         RawSample {
             images: [[q.left_t, q.left_t1], [q.right_t, q.right_t1]],
@@ -1102,8 +1111,7 @@ impl Loader {
     pub fn load_skip(&self, item: usize, a: &Augment, k: usize) -> Result<Sample> {
         let mut raw = self.dataset.load_raw_skip(item, k, self.cfg.with_gt)?;
         if !self.cfg.with_gt {
-            raw.disp = Default::default();
-            raw.flow = Default::default();
+            raw.clear_ground_truth_maps();
         }
         let mut s = augment_and_resize(&raw, a, self.cfg.width, self.cfg.height, self.cfg.cx_rule);
         s.meta.item = item;
