@@ -597,16 +597,14 @@ pub fn validate(
     set_trainable(sys, phase, cfg);
     let m = acc.metrics();
     let mr = acc_rig.metrics();
-    let pooled = |m: &crate::eval::flow::FlowMetrics| {
-        m.all
-            .as_ref()
+    // (EPE, Fl) of a region, KITTI-pooled
+    let pooled = |r: &Option<crate::eval::stats::RegionMetrics>| {
+        r.as_ref()
             .map(|r| (r.kitti_pooled.epe, r.kitti_pooled.outlier_percent))
     };
-    let (epe, fl) = pooled(&m).unwrap_or((f64::NAN, f64::NAN));
-    let (epe_rigid, _) = pooled(&mr).unwrap_or((f64::NAN, f64::NAN));
-    let fl_of = |r: &Option<crate::eval::stats::RegionMetrics>| {
-        r.as_ref().map(|r| r.kitti_pooled.outlier_percent)
-    };
+    let (epe, fl) = pooled(&m.all).unwrap_or((f64::NAN, f64::NAN));
+    let (epe_rigid, _) = pooled(&mr.all).unwrap_or((f64::NAN, f64::NAN));
+    let fl_of = |r| pooled(r).map(|(_, fl)| fl);
     Ok(Validation {
         epe,
         fl,

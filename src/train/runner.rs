@@ -185,7 +185,8 @@ pub fn load_previous(
 pub struct PhaseData {
     source: DataSource,
     with_gt: bool,
-    loaders: Vec<(crate::data::synth::SpeedProfile, Loader, Loader)>,
+    /// Keyed by the drive (`None`: a folder, whose pairs do not depend on the phase).
+    loaders: Vec<(Option<crate::data::synth::SpeedProfile>, Loader, Loader)>,
 }
 
 impl PhaseData {
@@ -201,9 +202,8 @@ impl PhaseData {
     /// `(train, val)` for `phase`, built at the first phase with its speed profile.
     pub fn get(&mut self, cfg: &TrainConfig, phase: Phase) -> Result<(&Loader, &Loader), RunError> {
         let profile = match self.source {
-            DataSource::Synthetic => cfg.speed_profile(phase),
-            // a folder's pairs do not depend on the phase: one pair of loaders
-            DataSource::Folder(_) => crate::data::synth::SpeedProfile::Constant,
+            DataSource::Synthetic => Some(cfg.speed_profile(phase)),
+            DataSource::Folder(_) => None,
         };
         let slot = match self.loaders.iter().position(|(p, _, _)| *p == profile) {
             Some(i) => i,
