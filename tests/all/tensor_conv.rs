@@ -53,6 +53,14 @@ fn rel_err(got: &[f64], want: &[f64]) -> f64 {
 fn to32(v: &[f64]) -> Vec<f32> {
     v.iter().map(|&x| x as f32).collect()
 }
+/// A reference result as an accumulating kernel leaves it: `start + v` when `acc`, else `v`.
+fn accumulated(mut v: Vec<f64>, start: &[f64], acc: bool) -> Vec<f64> {
+    if acc {
+        v.iter_mut().zip(start).for_each(|(a, b)| *a += b);
+    }
+    v
+}
+
 fn to64(v: &[f32]) -> Vec<f64> {
     v.iter().map(|&x| x as f64).collect()
 }
@@ -111,12 +119,8 @@ fn every_isa(
     let y0 = to64(&to32(&lcg_vec(&mut s, g.y_len())));
     let dx0 = to64(&to32(&lcg_vec(&mut s, g.x_len())));
     let bias = with_bias.then_some(&b[..]);
-    let mut y_ref = reference::conv_forward(&x, &w, bias, g);
-    let mut dx_ref = reference::conv_backward_input(&dy, &w, g);
-    if acc {
-        y_ref.iter_mut().zip(&y0).for_each(|(a, b)| *a += b);
-        dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
-    }
+    let y_ref = accumulated(reference::conv_forward(&x, &w, bias, g), &y0, acc);
+    let dx_ref = accumulated(reference::conv_backward_input(&dy, &w, g), &dx0, acc);
     let (x32, w32, b32, dy32) = (to32(&x), to32(&w), to32(&b), to32(&dy));
     let start = |init: &[f64], n: usize| {
         let mut v = if acc { to32(init) } else { vec![f32::NAN; n] };
@@ -295,12 +299,8 @@ proptest! {
         });
 
         let y_ref = reference::conv_forward(&x, &w, bias, &g);
-        let mut dx_ref = reference::conv_backward_input(&dy, &w, &g);
-        let mut dw_ref = reference::conv_backward_weight(&x, &dy, &g);
-        if acc {
-            dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
-            dw_ref.iter_mut().zip(&dw0).for_each(|(a, b)| *a += b);
-        }
+        let dx_ref = accumulated(reference::conv_backward_input(&dy, &w, &g), &dx0, acc);
+        let dw_ref = accumulated(reference::conv_backward_weight(&x, &dy, &g), &dw0, acc);
         prop_assert!(rel_err(&y, &y_ref) <= 1e-10, "forward: rel err {:e} for {g:?} {o:?}", rel_err(&y, &y_ref));
         prop_assert!(rel_err(&dx, &dx_ref) <= 1e-10, "input grad: rel err {:e} for {g:?} {o:?}", rel_err(&dx, &dx_ref));
         prop_assert!(rel_err(&dw, &dw_ref) <= 1e-10, "weight grad: rel err {:e} for {g:?} {o:?}", rel_err(&dw, &dw_ref));
@@ -376,10 +376,7 @@ proptest! {
         let (y, dx) = run(true);
         let (y_gemm, dx_gemm) = run(false);
         let y_ref = reference::conv_forward(&x, &w, bias, &g);
-        let mut dx_ref = reference::conv_backward_input(&dy, &w, &g);
-        if acc {
-            dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
-        }
+        let dx_ref = accumulated(reference::conv_backward_input(&dy, &w, &g), &dx0, acc);
         let e = [rel_err(&y, &y_ref), rel_err(&dx, &dx_ref), rel_err(&y, &y_gemm), rel_err(&dx, &dx_gemm)];
         prop_assert!(e.iter().all(|&v| v <= 1e-5), "rel errors (y, dx vs f64; y, dx vs im2col) {e:?} for {g:?}");
         if let Err(msg) = every_isa(&g, with_bias, acc, parallel, seed) {
@@ -417,10 +414,7 @@ proptest! {
             to64(&dx)
         };
         let (dx, dx_col2im) = (run(true), run(false));
-        let mut dx_ref = reference::conv_backward_input(&dy, &w, &g);
-        if acc {
-            dx_ref.iter_mut().zip(&dx0).for_each(|(a, b)| *a += b);
-        }
+        let dx_ref = accumulated(reference::conv_backward_input(&dy, &w, &g), &dx0, acc);
         let e = [rel_err(&dx, &dx_ref), rel_err(&dx, &dx_col2im)];
         prop_assert!(e.iter().all(|&v| v <= 1e-5), "rel errors (vs f64, vs col2im) {e:?} for {g:?}");
         if let Err(msg) = every_isa(&g, false, acc, parallel, seed) {
