@@ -324,6 +324,12 @@ pub struct TrainConfig {
     /// 1024.
     #[serde(default = "crate::train::depth_cache::default_stereo_cache_mb")]
     pub stereo_cache_mb: usize,
+    /// Keep the frozen PoseNet's camera motion of every pair it has computed (phase 2, and
+    /// phase 3 when PoseNet is not trained), instead of running PoseNet and the refinement
+    /// again each time the pair comes back (`train::pose_cache`; a motion is six f32, exact:
+    /// cached motions are bit for bit the computed ones). Omitted in a file: true.
+    #[serde(default = "default_true")]
+    pub pose_cache: bool,
     /// Synthetic data: number of sequences to generate when no dataset is given.
     pub synth_sequences: usize,
     /// Synthetic data: frames per sequence.
@@ -471,6 +477,7 @@ impl TrainConfig {
             stereo_max_steps: 0,
             stereo_lr: 1e-3,
             stereo_cache_mb: crate::train::depth_cache::DEFAULT_STEREO_CACHE_MB,
+            pose_cache: true,
             synth_sequences: 20,
             synth_frames: 100,
             val_fraction: 0.1,
@@ -555,8 +562,9 @@ impl TrainConfig {
         c.phase3.epochs = 10;
         // (choice) step caps for about an hour on 2 cores with the refinement's and the pose
         // replay's cost (README: the measured minutes per stage; phase 2 at 1 000 steps is the
-        // run that measured "One drive per phase")
-        c.phase1.max_steps = 700;
+        // run that measured "One drive per phase"; phase 1's validation flow is flat from its
+        // 225th step on, 700 → 600 steps)
+        c.phase1.max_steps = 600;
         c.phase2.max_steps = 1000;
         c.phase3.max_steps = 400;
         c.small_scale_residual_flow();

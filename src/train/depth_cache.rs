@@ -164,6 +164,14 @@ impl Digest128 {
 /// the network's configuration (`Debug`). Equal fingerprints, equal forward passes in eval
 /// mode.
 pub fn stereo_fingerprint(stereo: &mut PsmNet<f32>) -> [u64; 2] {
+    let config = format!("{:?}", stereo.config);
+    module_fingerprint(stereo, 0x5354_4552_454f, &config) // "STEREO"
+}
+
+/// The fingerprint of any module's state ([`stereo_fingerprint`]'s rule): the digest, in
+/// domain `domain`, of `config` and of every parameter, float buffer and counter with its name
+/// and shape, in visiting order. [`super::pose_cache`] keys the frozen PoseNet with it.
+pub fn module_fingerprint(m: &mut impl Module<f32>, domain: u64, config: &str) -> [u64; 2] {
     struct V<'a>(&'a mut Digest128);
     impl V<'_> {
         fn tensor(&mut self, kind: u64, name: &str, t: &Tensor<f32>) {
@@ -189,9 +197,9 @@ pub fn stereo_fingerprint(stereo: &mut PsmNet<f32>) -> [u64; 2] {
             self.0.word(*c as u64);
         }
     }
-    let mut d = Digest128::new(0x5354_4552_454f); // "STEREO"
-    d.bytes(format!("{:?}", stereo.config).as_bytes());
-    stereo.visit("", &mut V(&mut d));
+    let mut d = Digest128::new(domain);
+    d.bytes(config.as_bytes());
+    m.visit("", &mut V(&mut d));
     d.finish()
 }
 

@@ -9,6 +9,7 @@ pub mod guard;
 pub mod log;
 pub mod phases;
 pub mod pnp_start;
+pub mod pose_cache;
 pub mod pose_replay;
 pub mod probe;
 pub mod runner;

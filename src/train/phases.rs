@@ -21,6 +21,7 @@ use serde::Serialize;
 use super::config::{CheckpointMetric, PoseRefineFrom, TrainConfig};
 use super::guard::{self, RunError};
 use super::log::{MetricsLog, PhaseProgress};
+use super::pose_cache::PairInputs;
 use super::pose_replay::PoseReplay;
 use crate::data::loader::{Batch, BatchTensors, Loader};
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowView};
@@ -189,8 +190,12 @@ pub fn smoothness(cfg: &TrainConfig) -> Smoothness {
     }
 }
 
-/// The camera motion of a step, `(N,6)`, and PoseNet's own output when PoseNet ran:
+/// The camera motion of a step, `(N,6)`, and PoseNet's own output when PoseNet ran with a
+/// gradient:
 /// - with `use_gt_pose`, the batch's true motion (a constant; no PoseNet output);
+/// - with `frozen` (PoseNet is not trained in this phase), [`posenet_motion`] of each pair
+///   alone, a constant, through the calling thread's [`super::pose_cache`] when the
+///   configuration's `pose_cache` is on (the same values either way; no PoseNet output);
 /// - otherwise PoseNet on `cat(I_t, I_{t+1})`; with `pose_refine_iterations > 0` the motion
 ///   is then the direct photometric alignment started from it
 ///   ([`crate::geometry::direct_align`] on `depth_t`), entering as
@@ -201,8 +206,8 @@ pub fn batch_pose(
     t: &BatchTensors,
     depth: (&Tensor<f32>, &Tensor<f32>),
     cfg: &TrainConfig,
+    frozen: bool,
 ) -> (Tensor<f32>, Option<Tensor<f32>>) {
-    let depth_t = depth.0;
     if cfg.use_gt_pose {
         let gt = t
             .pose
@@ -210,29 +215,51 @@ pub fn batch_pose(
             .expect("use_gt_pose: the loader gave no ground-truth camera motion");
         return (gt, None);
     }
-    let net = sys
-        .posenet
-        .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1));
-    match cfg.pose_refinement() {
-        Some(rc) => {
-            let align = |start: &Tensor<f32>| {
-                crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, start, &rc)
-            };
-            let refined = match cfg.pose_refine_from {
-                PoseRefineFrom::Posenet => align(&net).pose,
-                PoseRefineFrom::PosenetAndStereoPnp => {
-                    let pnp = super::pnp_start::stereo_pnp_poses(
-                        &t.left_t, &t.left_t1, depth.0, depth.1, &t.k, cfg.seed,
-                    );
-                    better_of_two_starts(t, depth_t, &net, &pnp, &rc)
-                }
-            };
-            // value exactly `refined`, gradient that of PoseNet's output (straight-through)
-            let through = refined.add(&net.sub(&net.detach()));
-            (through, Some(net))
-        }
-        None => (net.clone(), Some(net)),
+    let pairs = PairInputs {
+        left_t: &t.left_t,
+        left_t1: &t.left_t1,
+        depth_t: depth.0,
+        depth_t1: depth.1,
+        k: &t.k,
+    };
+    if frozen {
+        let mut one = |sys: &mut ResidualFlowSystem, p: &PairInputs<'_>| {
+            let (net, refined) = posenet_motion(sys, p, cfg);
+            let v = refined.unwrap_or(net).to_vec();
+            [v[0], v[1], v[2], v[3], v[4], v[5]]
+        };
+        let pose =
+            no_grad(|| super::pose_cache::frozen_poses(sys, &pairs, cfg, cfg.pose_cache, &mut one));
+        return (pose, None);
     }
+    match posenet_motion(sys, &pairs, cfg) {
+        // value exactly `refined`, gradient that of PoseNet's output (straight-through)
+        (net, Some(refined)) => (refined.add(&net.sub(&net.detach())), Some(net)),
+        (net, None) => (net.clone(), Some(net)),
+    }
+}
+
+/// PoseNet's motion of a batch of pairs, `(N,6)`, and with `pose_refine_iterations > 0` its
+/// refinement by direct photometric alignment on `D_t` (started from PoseNet, or from the
+/// better of PoseNet and the stereo-PnP pose per pair, `pose_refine_from`), `(N,6)`.
+pub fn posenet_motion(
+    sys: &mut ResidualFlowSystem,
+    p: &PairInputs<'_>,
+    cfg: &TrainConfig,
+) -> (Tensor<f32>, Option<Tensor<f32>>) {
+    let net = sys.posenet.forward(&Tensor::cat(&[p.left_t, p.left_t1], 1));
+    let refined = cfg.pose_refinement().map(|rc| match cfg.pose_refine_from {
+        PoseRefineFrom::Posenet => {
+            crate::geometry::direct_align(p.left_t, p.left_t1, p.depth_t, p.k, &net, &rc).pose
+        }
+        PoseRefineFrom::PosenetAndStereoPnp => {
+            let pnp = super::pnp_start::stereo_pnp_poses(
+                p.left_t, p.left_t1, p.depth_t, p.depth_t1, p.k, cfg.seed,
+            );
+            better_of_two_starts(p, &net, &pnp, &rc)
+        }
+    });
+    (net, refined)
 }
 
 /// Per sample, the direct alignment of lower final cost: started from PoseNet's `net`
@@ -240,36 +267,35 @@ pub fn batch_pose(
 /// batch of `2N` (each sample's alignment is independent of the others'; one call costs far
 /// less than two at these sizes).
 fn better_of_two_starts(
-    t: &BatchTensors,
-    depth_t: &Tensor<f32>,
+    p: &PairInputs<'_>,
     net: &Tensor<f32>,
     pnp: &[Option<[f32; 6]>],
     rc: &crate::geometry::DirectAlignConfig,
 ) -> Tensor<f32> {
     if pnp.iter().all(Option::is_none) {
-        return crate::geometry::direct_align(&t.left_t, &t.left_t1, depth_t, &t.k, net, rc).pose;
+        return crate::geometry::direct_align(p.left_t, p.left_t1, p.depth_t, p.k, net, rc).pose;
     }
     let n = net.shape()[0];
     let mut start = net.to_vec();
     start.extend_from_within(..);
-    for (i, p) in pnp.iter().enumerate() {
-        if let Some(p) = p {
-            start[6 * (n + i)..6 * (n + i) + 6].copy_from_slice(p);
+    for (i, q) in pnp.iter().enumerate() {
+        if let Some(q) = q {
+            start[6 * (n + i)..6 * (n + i) + 6].copy_from_slice(q);
         }
     }
     let twice = |x: &Tensor<f32>| Tensor::cat(&[x, x], 0);
     let both = crate::geometry::direct_align(
-        &twice(&t.left_t),
-        &twice(&t.left_t1),
-        &twice(depth_t),
-        &twice(&t.k),
+        &twice(p.left_t),
+        &twice(p.left_t1),
+        &twice(p.depth_t),
+        &twice(p.k),
         &Tensor::from_vec(start, &[2 * n, 6]),
         rc,
     );
     let all = both.pose.to_vec();
     let mut out = all[..6 * n].to_vec();
-    for (i, p) in pnp.iter().enumerate() {
-        if p.is_some() && both.cost_final[n + i] < both.cost_final[i] {
+    for (i, q) in pnp.iter().enumerate() {
+        if q.is_some() && both.cost_final[n + i] < both.cost_final[i] {
             out[6 * i..6 * i + 6].copy_from_slice(&all[6 * (n + i)..6 * (n + i) + 6]);
         }
     }
@@ -379,7 +405,7 @@ pub fn phase_objective_parts(
     let lc = loss_config(cfg, phase);
     let photo = photometric(cfg);
     let smooth = smoothness(cfg);
-    let (pose, net) = batch_pose(sys, t, depth, cfg);
+    let (pose, net) = batch_pose(sys, t, depth, cfg, !cfg.trains_posenet(phase));
     let pair = FramePair {
         tgt: &t.left_t,
         src: &t.left_t1,

@@ -328,7 +328,7 @@ fn the_refined_pose_enters_the_losses_and_posenet_still_trains() {
     let b = train.batch(0, 0).unwrap();
     let t = b.to_tensors();
     let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
-    let (pose, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg);
+    let (pose, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg, false);
     let net = net.expect("PoseNet ran");
     let refined = resflow::geometry::direct_align(
         &t.left_t,
@@ -527,7 +527,7 @@ fn the_stereo_pnp_start_rescues_the_alignment_from_an_untrained_posenet() {
             "sample {i}: PnP off by {e} m on {speed} m"
         );
     }
-    let (pose, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg);
+    let (pose, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg, false);
     let net = net.expect("PoseNet ran").detach();
     let rc = cfg.pose_refinement().unwrap();
     let from_net = resflow::geometry::direct_align(&t.left_t, &t.left_t1, &z0, &t.k, &net, &rc);
@@ -571,4 +571,55 @@ fn the_stereo_pnp_start_rescues_the_alignment_from_an_untrained_posenet() {
         from_pnp.cost_final,
         from_net.cost_final
     );
+}
+
+/// With PoseNet frozen (phase 2) the camera motion is computed per pair and kept: a second
+/// batch of the same pairs is served from the cache bit for bit, equal to the uncached
+/// per-pair computation and (within the kernels' batch-size rounding) to the batched path; a
+/// changed PoseNet weight drops the entries and changes the motion.
+#[test]
+fn the_frozen_posenet_motion_is_cached_exactly_and_invalidated_by_new_weights() {
+    use resflow::train::pose_cache::with_thread_cache;
+    let mut cfg = tiny_config();
+    cfg.pose_refine_iterations = 2;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 2).unwrap();
+    let mut sys = build_system(&cfg).unwrap();
+    set_trainable(&mut sys, 2, &cfg);
+    let b = train.batch(0, 0).unwrap();
+    let t = b.to_tensors();
+    let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
+    with_thread_cache(|c| c.clear());
+    let before = with_thread_cache(|c| c.stats());
+    let (first, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg, true);
+    assert!(net.is_none(), "a frozen PoseNet gives no output to train");
+    let (second, _) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg, true);
+    let after = with_thread_cache(|c| c.stats());
+    let n = b.batch_size as u64;
+    assert_eq!(
+        after.misses - before.misses,
+        n,
+        "the first batch is computed"
+    );
+    assert_eq!(after.hits - before.hits, n, "the second is served");
+    assert_eq!(first.data(), second.data(), "served bit for bit");
+    let mut uncached_cfg = cfg.clone();
+    uncached_cfg.pose_cache = false;
+    let (uncached, _) = batch_pose(&mut sys, &t, (&z0, &z1), &uncached_cfg, true);
+    assert_eq!(first.data(), uncached.data(), "cached = computed");
+    // the batched (training) path gives the same motion up to batch-size rounding
+    let (batched, _) =
+        resflow::tensor::no_grad(|| batch_pose(&mut sys, &t, (&z0, &z1), &cfg, false));
+    for (a, c) in first.data().iter().zip(batched.data()) {
+        assert!((a - c).abs() < 1e-4, "per pair {a} vs batched {c}");
+    }
+    // new weights: the cache is dropped and the motion follows them
+    sys.posenet.visit_params(&mut |_, p| {
+        for x in p.data_mut().iter_mut() {
+            *x *= 1.5;
+        }
+    });
+    let (changed, _) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg, true);
+    let stats = with_thread_cache(|c| c.stats());
+    assert_eq!(stats.invalidations - after.invalidations, 1);
+    assert_ne!(changed.data(), first.data(), "served stale motion");
 }
