@@ -23,11 +23,12 @@
 //! odometry method beside PoseNet and stereo-PnP.
 
 use nalgebra::{Matrix6, Vector6};
+use rayon::prelude::*;
 
+use super::Z_MIN;
 use super::pyramid::{intrinsics_pyramid, pyramid};
-use super::warp::warp;
-use super::{Z_MIN, rigid_flow_from_transform};
-use crate::geometry::RigidTransform;
+use super::warp::WARP_PADDING;
+use crate::tensor::kernels::sample::{SampleDims, sample_forward};
 use crate::tensor::{Tensor, no_grad};
 
 /// Settings of [`direct_align`].
@@ -94,7 +95,15 @@ fn huber(r: f64, d: f64) -> (f64, f64) {
     }
 }
 
-/// The warped source and the in-image mask for one pose batch at one level.
+/// The residual `I_t − I_{t+1}(p + F^rig(p; D_t, ξ))` `(N·C·H·W)` and the in-image mask
+/// `(N·H·W)` for one pose batch at one level, in one pass per pixel: back-projection by
+/// `D_t` and `K⁻¹`, the rigid transform of `ξ` (the [`pose`](super::pose) convention, in f64),
+/// projection `K[:2]·[X/z, Y/z, 1]` with `z` clamped at [`Z_MIN`], and the engine's bilinear sampling kernel with
+/// the losses' zero padding — the rigid flow and warp of the losses
+/// ([`rigid_flow_from_transform`] then [`warp`](super::warp::warp)) without their tensors
+/// (the alignment calls this 8 times an iteration; the tensor path cost ~9 ms a call at
+/// 4 × 208×64, most of a `cpu-small` training step). A pixel counts when its depth is at most
+/// `max_depth` and its warp lands at least `border` pixels inside the image.
 fn warp_residual(
     tgt: &Tensor<f32>,
     src: &Tensor<f32>,
@@ -105,34 +114,41 @@ fn warp_residual(
     max_depth: f64,
 ) -> (Vec<f32>, Vec<bool>) {
     let [n, c, h, w] = tgt.dims::<4>("direct_align");
-    let flat: Vec<f32> = pose.iter().flatten().map(|v| *v as f32).collect();
-    let tr = RigidTransform::from_pose_vec(&Tensor::from_vec(flat, &[n, 6]));
-    let flow = rigid_flow_from_transform(depth, &tr, k, Z_MIN);
-    let warped = warp(src, &flow);
-    let (t, wd, f, z) = (tgt.data(), warped.data(), flow.data(), depth.data());
     let hw = h * w;
-    let mut res = vec![0f32; n * c * hw];
+    let (kd, z) = (k.data(), depth.data());
+    let mut pos = vec![(0f32, 0f32); n * hw];
     let mut ok = vec![false; n * hw];
     for i in 0..n {
+        let km = nalgebra::Matrix3::from_fn(|r, q| f64::from(kd[9 * i + 3 * r + q]));
+        let kinv = km
+            .try_inverse()
+            .unwrap_or_else(|| panic!("direct_align: K of sample {i} is singular: {km}"));
+        let iso = super::pose::pose_vec_to_isometry(&pose[i]);
+        let (rot, t) = (iso.rotation.to_rotation_matrix(), iso.translation.vector);
+        // R·K⁻¹: then X'(p) = z·(R K⁻¹) p̃ + t, one matrix–vector per pixel
+        let rk = rot.matrix() * kinv;
         for y in 0..h {
             for x in 0..w {
                 let p = y * w + x;
-                let u = x as f64 + f[i * 2 * hw + p] as f64;
-                let v = y as f64 + f[i * 2 * hw + hw + p] as f64;
-                ok[i * hw + p] = f64::from(z[i * hw + p]) <= max_depth
+                let d = f64::from(z[i * hw + p]);
+                let q = rk * nalgebra::Vector3::new(x as f64, y as f64, 1.0) * d + t;
+                let zc = q.z.max(Z_MIN);
+                let (xn, yn) = (q.x / zc, q.y / zc);
+                let u = km[(0, 0)] * xn + km[(0, 1)] * yn + km[(0, 2)];
+                let v = km[(1, 0)] * xn + km[(1, 1)] * yn + km[(1, 2)];
+                pos[i * hw + p] = (u as f32, v as f32);
+                ok[i * hw + p] = d <= max_depth
                     && u >= border
                     && v >= border
                     && u <= (w - 1) as f64 - border
                     && v <= (h - 1) as f64 - border;
             }
         }
-        for ch in 0..c {
-            for p in 0..hw {
-                let j = (i * c + ch) * hw + p;
-                res[j] = t[j] - wd[j];
-            }
-        }
     }
+    let dims = SampleDims { n, c, h, w, p: hw };
+    let warped = sample_forward(src.data(), dims, WARP_PADDING, |i, p| pos[i * hw + p]);
+    let t = tgt.data();
+    let res = t.iter().zip(&warped).map(|(a, b)| a - b).collect();
     (res, ok)
 }
 
@@ -211,7 +227,10 @@ pub fn direct_align(
                     let inv = 1.0 / steps[j] as f32;
                     jac.push(rp.iter().zip(&r).map(|(a, b)| (a - b) * inv).collect());
                 }
+                // each sample's normal equations on its own (in parallel: per sample, the same
+                // sums in the same order whatever the thread count)
                 let proposal: Vec<Option<[f64; 6]>> = (0..n)
+                    .into_par_iter()
                     .map(|i| {
                         let mut hm = Matrix6::<f64>::zeros();
                         let mut g = Vector6::<f64>::zeros();
@@ -276,4 +295,78 @@ pub fn direct_align(
             cost_final,
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{RigidTransform, rigid_flow_from_transform};
+
+    /// The fused residual is the losses' rigid flow + warp (the tensor path it replaces), up to
+    /// the f32 rounding of the sample positions.
+    #[test]
+    fn fused_residual_matches_the_rigid_flow_and_warp_of_the_losses() {
+        let (n, c, h, w) = (2, 3, 16, 40);
+        let img = |s: f32| {
+            Tensor::from_vec(
+                (0..n * c * h * w)
+                    .map(|j| {
+                        let (x, y) = ((j % w) as f32, ((j / w) % h) as f32);
+                        0.5 + 0.3 * (0.37 * x + s).sin() * (0.23 * y + 0.5 * s).cos()
+                    })
+                    .collect(),
+                &[n, c, h, w],
+            )
+        };
+        let (tgt, src) = (img(0.0), img(0.7));
+        let depth = Tensor::from_vec(
+            (0..n * h * w)
+                .map(|j| {
+                    4.0 + 20.0 * ((j % w) as f32 / w as f32) + 3.0 * ((j / w) % h) as f32 / h as f32
+                })
+                .collect(),
+            &[n, 1, h, w],
+        );
+        let kk: Vec<f32> = (0..n)
+            .flat_map(|_| [24.0, 0.0, 19.5, 0.0, 25.0, 7.5, 0.0, 0.0, 1.0])
+            .collect();
+        let k = Tensor::from_vec(kk, &[n, 3, 3]);
+        let pose = [
+            [0.1, -0.02, 0.8, 0.01, -0.02, 0.005],
+            [-0.3, 0.05, -0.4, -0.01, 0.03, 0.0],
+        ];
+        let (fused, ok) = warp_residual(&tgt, &src, &depth, &k, &pose, 1.0, f64::INFINITY);
+        let flat: Vec<f32> = pose.iter().flatten().map(|v| *v as f32).collect();
+        let tr = RigidTransform::from_pose_vec(&Tensor::from_vec(flat, &[n, 6]));
+        let flow = rigid_flow_from_transform(&depth, &tr, &k, Z_MIN);
+        let warped = crate::geometry::warp::warp(&src, &flow);
+        let (f, hw) = (flow.data(), h * w);
+        let (mut agree, mut used) = (0usize, 0usize);
+        for i in 0..n {
+            for p in 0..hw {
+                let (u, v) = (
+                    (p % w) as f32 + f[i * 2 * hw + p],
+                    (p / w) as f32 + f[i * 2 * hw + hw + p],
+                );
+                let inside = u >= 1.0 && v >= 1.0 && u <= (w - 2) as f32 && v <= (h - 2) as f32;
+                agree += usize::from(inside == ok[i * hw + p]);
+                used += usize::from(ok[i * hw + p]);
+                for ch in 0..c {
+                    let j = (i * c + ch) * hw + p;
+                    let reference = tgt.data()[j] - warped.data()[j];
+                    assert!(
+                        (fused[j] - reference).abs() < 1e-4,
+                        "sample {i} pixel {p} channel {ch}: {} vs {reference}",
+                        fused[j]
+                    );
+                }
+            }
+        }
+        assert!(used > hw / 2, "only {used} pixels in view");
+        assert!(
+            agree + 2 >= n * hw,
+            "in-view masks differ at {} pixels",
+            n * hw - agree
+        );
+    }
 }
