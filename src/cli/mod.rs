@@ -289,28 +289,17 @@ fn eval_kitti(a: &EvalArgs, stereo: bool) -> Result<(), CliError> {
 /// names, batch 4, 416×128 and 208×64; a table and optionally JSON.
 fn bench(a: &BenchArgs) -> Result<(), CliError> {
     use crate::models::bench::{BenchOptions, run_benchmarks};
-    const NAMES: [&str; 10] = [
-        "posenet_fwd",
-        "posenet_fwd_bwd",
-        "resflownet_fwd",
-        "resflownet_fwd_bwd",
-        "stereo_fwd",
-        "phase1_step",
-        "phase1_step_nocache",
-        "phase2_step",
-        "phase2_step_nocache",
-        "phase3_step",
-    ];
+    let names = crate::train::bench::workload_names();
     let only: Option<Vec<String>> = a
         .only
         .as_ref()
         .map(|s| s.split(',').map(|x| x.trim().to_string()).collect());
     if let Some(o) = &only {
         for n in o {
-            if !NAMES.contains(&n.as_str()) {
+            if !names.contains(&n.as_str()) {
                 return Err(CliError::Usage(format!(
                     "--only {n:?}: unknown workload (expected one of {})",
-                    NAMES.join(", ")
+                    names.join(", ")
                 )));
             }
         }
@@ -333,6 +322,12 @@ fn bench(a: &BenchArgs) -> Result<(), CliError> {
         .is_none_or(|o| o.iter().any(|x| x == "phase3_step"))
     {
         rows.extend(crate::train::bench::phase3_step_rows(&opts));
+    }
+    if only
+        .as_ref()
+        .is_none_or(|o| o.iter().any(|x| x == "gemm_1024"))
+    {
+        rows.push(crate::models::bench::gemm_row(&opts));
     }
     println!(
         "{:<20} {:>9} {:>11} {:>9} {:>13}",

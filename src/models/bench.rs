@@ -33,6 +33,27 @@ pub const WORKLOADS: &[&str] = &[
     "stereo_fwd",
 ];
 
+/// The machine's own speed in the same sitting: `gemm_1024` times one 1024×1024 by
+/// 1024×1024 f32 matrix product (`Tensor::matmul`, faer), 2·1024³ flops; the PyTorch
+/// reference's `bench.py` times its own (`gemm`) — a slow minute of the VM shows on both.
+pub fn gemm_row(opts: &BenchOptions) -> BenchRow {
+    reset_peak_rss();
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let a = Tensor::<f32>::rand_uniform(&[1024, 1024], -1.0, 1.0, &mut rng);
+    let b = Tensor::<f32>::rand_uniform(&[1024, 1024], -1.0, 1.0, &mut rng);
+    let (median_ms, min_ms) = time_ms(opts.warmup, opts.iters, || {
+        no_grad(|| a.matmul(&b));
+    });
+    BenchRow {
+        name: "gemm_1024".into(),
+        resolution: "1024^3".into(),
+        median_ms,
+        min_ms,
+        iters: opts.iters,
+        peak_rss_mb: peak_rss_mb().unwrap_or(0.0),
+    }
+}
+
 /// The reference resolutions, (width, height).
 pub const RESOLUTIONS: &[(usize, usize)] = &[(416, 128), (208, 64)];
 

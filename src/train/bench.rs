@@ -6,8 +6,9 @@
 //!   as the PyTorch reference builds them (no stereo network);
 //! - `phase1_step`, `phase2_step`: one optimiser step of phase 1 / phase 2 as
 //!   [`super::phases::run_phase`] runs it, stereo depths included — through a warm depth
-//!   cache ([`super::depth_cache`], every frame a hit), and `phase1_step_nocache` /
-//!   `phase2_step_nocache` with the stereo network run on each frame. [`WORKLOADS_HELP`] (the
+//!   cache ([`super::depth_cache`], every frame a hit; in phase 2 the frozen PoseNet's motion
+//!   through a warm [`super::pose_cache`] too), and `phase1_step_nocache` /
+//!   `phase2_step_nocache` without the caches. [`WORKLOADS_HELP`] (the
 //!   text of `resflow bench --help`) says what each row times.
 
 use rand::SeedableRng;
@@ -24,7 +25,22 @@ use crate::models::bench::{BenchOptions, BenchRow, peak_rss_mb, reset_peak_rss, 
 use crate::models::system::{ResidualFlowSystem, SystemConfig};
 use crate::models::{PoseNet, ResFlowNet};
 use crate::nn::{Adam, AdamConfig, Join, Module, Optimizer};
-use crate::tensor::Tensor;
+use crate::tensor::{Tensor, no_grad};
+
+/// Every workload of `resflow bench`, in the order it runs them: the networks'
+/// ([`crate::models::bench::WORKLOADS`]) and then the training steps of this module.
+pub fn workload_names() -> Vec<&'static str> {
+    let mut names = crate::models::bench::WORKLOADS.to_vec();
+    names.extend([
+        "phase1_step",
+        "phase1_step_nocache",
+        "phase2_step",
+        "phase2_step_nocache",
+        "phase3_step",
+        "gemm_1024",
+    ]);
+    names
+}
 
 /// What every workload of `resflow bench` times (its `--help`).
 pub const WORKLOADS_HELP: &str = "\
@@ -50,10 +66,13 @@ memory while the workload ran. Networks: PoseNet full (1.59 M parameters), ResFl
   phase1_step_nocache  phase1_step with stereo_cache_mb = 0: PSMNet small() run on each of the
                        8 frames (batch 1 each, as training computes a frame the cache lacks)
   phase2_step          one phase-2 step as training runs it: depths through the warm cache,
-                       PoseNet frozen (eval, no gradient), rigid stage, ResFlowNet forward
-                       (train) on (8, 12, H, W), L_tot masked by M^rig and L_das at 4 scales,
-                       backward, the non-finite check, Adam on ResFlowNet
-  phase2_step_nocache  phase2_step with the stereo network run on each of the 8 frames";
+                       the frozen PoseNet's motion through the warm pose cache, rigid stage,
+                       ResFlowNet forward (train) on (8, 12, H, W), L_tot masked by M^rig and
+                       L_das at 4 scales, backward, the non-finite check, Adam on ResFlowNet
+  phase2_step_nocache  phase2_step without either cache: the stereo network on each of the 8
+                       frames, PoseNet (eval, no gradient) on each of the 4 pairs
+  gemm_1024            one 1024x1024 by 1024x1024 f32 matrix product (faer), the machine's own
+                       speed in the same sitting (GFLOP/s = 2147.5 / ms)";
 
 /// KITTI-like pinhole for a `W × H` image (fx ≈ 0.58 W, fy ≈ 1.92 H, centred), `(B,3,3)` —
 /// the reference's `make_intrinsics`.
@@ -231,6 +250,7 @@ pub fn phase_step_rows(opts: &BenchOptions) -> Vec<BenchRow> {
             let mut c = cfg.clone();
             if !cached {
                 c.stereo_cache_mb = 0;
+                c.pose_cache = false;
             }
             set_trainable(&mut sys, phase, &c);
             let mut adam = Adam::<f32>::new(AdamConfig {
@@ -239,8 +259,13 @@ pub fn phase_step_rows(opts: &BenchOptions) -> Vec<BenchRow> {
                 ..AdamConfig::new(c.phase(phase).lr)
             });
             if cached {
-                // warm: every frame of the batch in the cache before the first timed run
-                batch_depths(&mut sys, &b, &b.to_tensors(), &c);
+                // warm: every frame of the batch in the cache before the first timed run (and,
+                // in phase 2, every pair's motion in the pose cache)
+                let t = b.to_tensors();
+                let (z0, z1) = batch_depths(&mut sys, &b, &t, &c);
+                if phase == 2 {
+                    let _ = no_grad(|| phase_objective(&mut sys, phase, &t, (&z0, &z1), &c));
+                }
             }
             let t = time_ms(opts.warmup, opts.iters, || {
                 let t = b.to_tensors();
@@ -264,6 +289,7 @@ pub fn phase_step_rows(opts: &BenchOptions) -> Vec<BenchRow> {
                 peak_rss_mb: peak_rss_mb().unwrap_or(0.0),
             });
             super::depth_cache::with_thread_cache(|c| c.clear());
+            super::pose_cache::with_thread_cache(|c| c.clear());
             reset_peak_rss();
         }
     }
