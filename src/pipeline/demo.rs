@@ -17,6 +17,7 @@ use serde::Serialize;
 
 use super::evaluate::{EvalReport, PairOutput, evaluate_kitti2015, flow_map};
 use super::{PipelineError, Result};
+use crate::data::ImageF32;
 use crate::data::kitti::FlowMap;
 use crate::data::synth::{SynthConfig, generate};
 use crate::geometry::validity_mask;
@@ -133,18 +134,14 @@ fn gt_residual(
     Some(r)
 }
 
-fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result<()> {
+/// Writes the pictures of `outs` into `dir` and returns the labelled panels' file names.
+fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result<Vec<String>> {
     let io = |e: &dyn std::fmt::Display| PipelineError::Failed(e.to_string());
     std::fs::create_dir_all(dir).map_err(|e| io(&e))?;
+    let mut panels = Vec::new();
     let ds = crate::data::kitti::SceneFlowDataset::open(data).ok();
     for o in outs {
         let p = &o.prediction;
-        let total = vis::flow_color::flow_to_image(&flow_map(&p.total_flow, 0), None);
-        let rigid_map = flow_map(&p.rigid_flow, 0);
-        let rigid = vis::flow_color::flow_to_image(&rigid_map, None);
-        // learned and true residual on one colour scale: the larger of the two maxima
-        let res_map = flow_map(&p.residual_flow, 0);
-        let gt_res = gt_residual(ds.as_ref(), o.index, &rigid_map);
         let max_of = |f: &FlowMap| {
             f.u.iter()
                 .zip(&f.v)
@@ -153,6 +150,15 @@ fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result
                 .map(|((u, v), _)| (u * u + v * v).sqrt())
                 .fold(0.0f32, f32::max)
         };
+        // the rigid and the total flow on one colour scale, the learned and the true residual
+        // on another (the larger of each two maxima)
+        let total_map = flow_map(&p.total_flow, 0);
+        let rigid_map = flow_map(&p.rigid_flow, 0);
+        let fmax = max_of(&total_map).max(max_of(&rigid_map)).max(1.0);
+        let total = vis::flow_color::flow_to_image(&total_map, Some(fmax));
+        let rigid = vis::flow_color::flow_to_image(&rigid_map, Some(fmax));
+        let res_map = flow_map(&p.residual_flow, 0);
+        let gt_res = gt_residual(ds.as_ref(), o.index, &rigid_map);
         let rmax = gt_res
             .as_ref()
             .map_or(max_of(&res_map), |g| max_of(g).max(max_of(&res_map)))
@@ -162,27 +168,84 @@ fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result
             .as_ref()
             .map(|g| vis::flow_color::flow_to_image(g, Some(rmax)));
         let [_, _, h, w] = p.depth_t.dims::<4>("pictures");
+        let finite: Vec<f32> = p
+            .depth_t
+            .data()
+            .iter()
+            .copied()
+            .filter(|z| z.is_finite() && *z > 0.0)
+            .collect();
+        let (zlo, zhi) = finite
+            .iter()
+            .fold((f32::INFINITY, 0.0f32), |(a, b), &z| (a.min(z), b.max(z)));
+        let (zlo, zhi) = if zlo < zhi { (zlo, zhi) } else { (0.0, 1.0) };
         let depth = vis::colormap::colorize(
             p.depth_t.data(),
             &vec![true; w * h],
             w,
             h,
             vis::colormap::Colormap::Magma,
-            None,
+            Some((zlo, zhi)),
         );
         let mask = validity_mask(&p.total_flow, &p.total_flow_bwd, &Default::default());
         let m: Vec<bool> = mask.data().iter().map(|v| *v < 0.5).collect();
         let masked = vis::panel::overlay_mask(&o.image, &m, [1.0, 0.0, 0.0], 0.5);
-        let mut tiles = vec![&o.image, &depth, &rigid, &total, &residual];
+        let mut tiles = vec![
+            (&o.image, "image I_t".to_string()),
+            (&depth, format!("depth D_t (stereo), {zlo:.0}-{zhi:.0} m")),
+            (&rigid, format!("rigid flow F^rig (rim {fmax:.1} px)")),
+            (
+                &total,
+                format!("total flow F^rig + F^res (rim {fmax:.1} px)"),
+            ),
+            (
+                &residual,
+                format!("learned residual F^res (rim {rmax:.1} px)"),
+            ),
+        ];
         if let Some(g) = &gt_residual_img {
-            tiles.push(g);
+            tiles.push((g, format!("true residual F_gt - F^rig (rim {rmax:.1} px)")));
         }
-        tiles.push(&masked);
-        let panel = vis::panel::grid(&tiles, 2, 2);
+        tiles.push((
+            &masked,
+            "red: M^tot = 0 (forward-backward rejects)".to_string(),
+        ));
+        let factor = 320usize.div_ceil(w).max(1);
+        let tile_w = w * factor;
+        let legend = vis::hstack(
+            &[
+                &vis::text::flow_wheel_legend(
+                    64,
+                    "flow colours",
+                    "rim: the px in the tile's title; white: 0",
+                ),
+                &vis::text::colour_bar(
+                    vis::colormap::Colormap::Magma,
+                    zlo,
+                    zhi,
+                    "m",
+                    "depth",
+                    tile_w.min(360),
+                ),
+            ],
+            16,
+        );
+        let labelled: Vec<ImageF32> = tiles
+            .iter()
+            .map(|(t, title)| vis::titled(&vis::upscale_nearest(t, factor), title, 14))
+            .collect();
+        let refs: Vec<&ImageF32> = labelled.iter().collect();
+        let heading = vis::text::titled(
+            &vis::vstack(&[&vis::grid(&refs, 2, 6), &legend], 10),
+            &format!("{stage}, held-out pair {:06}", o.index),
+            16,
+        );
+        let panel = heading;
         let name = format!("{stage}_{:06}", o.index);
         panel
             .save_png(dir.join(format!("{name}_panel.png")))
             .map_err(|e| io(&e))?;
+        panels.push(format!("{name}_panel.png"));
         total
             .save_png(dir.join(format!("{name}_total_flow.png")))
             .map_err(|e| io(&e))?;
@@ -200,7 +263,32 @@ fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result
             .save_png(dir.join(format!("{name}_mask_tot.png")))
             .map_err(|e| io(&e))?;
     }
-    Ok(())
+    Ok(panels)
+}
+
+/// The report's pictures section: the training curves, then each phase's labelled panels.
+fn pictures_markdown(panels: &[(Phase, Vec<String>)]) -> String {
+    let mut md = String::from(
+        "\n## Training curves\n\nEvery stage's loss (running mean, log scale when it spans \
+         decades) and validation EPE on one step axis; each stage's own figure, with Fl on the \
+         moving objects and on the static scene, is `loss_curve_<stage>.png`.\n\n\
+         ![training curves](curves.png)\n\n## Pictures\n\nOne panel per held-out pair and \
+         phase (`pictures/`, enlarged with nearest neighbour): the image and its depth (colour \
+         bar in metres); the rigid and the total flow on one colour scale; the learned residual \
+         flow F^res beside the ground-truth residual F_gt − F^rig on another (the flow wheel \
+         shows the colours, each title the length at the wheel's rim); the pixels M^tot \
+         rejects in red. The tiles without labels are beside them at the network's resolution.\n",
+    );
+    for (phase, files) in panels {
+        md += &format!("\n### After phase {phase}\n\n");
+        if *phase == 1 {
+            md += "ResFlowNet is not trained yet: the total flow is the rigid flow.\n\n";
+        }
+        for f in files {
+            md += &format!("![phase {phase}: {f}](pictures/{f})\n\n");
+        }
+    }
+    md
 }
 
 /// Runs the demo (see the module docs).
@@ -253,7 +341,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
         vec![(0, 0.22), (1, 0.15), (2, 0.36), (3, 0.15)]
     };
     let mut rows = Vec::new();
-    let mut last_outs = Vec::new();
+    let mut panel_files: Vec<(Phase, Vec<String>)> = Vec::new();
     for (phase, share) in stages {
         let deadline = Instant::now() + budget.mul_f64(share);
         load_previous(&mut sys, &run, phase)?;
@@ -278,13 +366,16 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
             // after phase 1 the flow is the rigid flow: ResFlowNet is not trained yet
             load_phase_checkpoint(&mut sys, &run, phase)?;
             let (e, outs) = evaluate_kitti2015(&mut sys, &eval_root, &cfg, None, 2)?;
-            pictures(
-                &opts.out.join("pictures"),
-                &eval_root,
-                &outs,
-                &format!("phase{phase}"),
-            )?;
-            last_outs = outs;
+            panel_files.push((
+                phase,
+                pictures(
+                    &opts.out.join("pictures"),
+                    &eval_root,
+                    &outs,
+                    &format!("phase{phase}"),
+                )?,
+            ));
+            let _ = outs;
             Some(e)
         } else {
             None
@@ -307,7 +398,8 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
             eval,
         });
     }
-    let _ = last_outs;
+    // the run's curves (every phase on one step axis) beside the report
+    let _ = std::fs::copy(run.join("curves.png"), opts.out.join("curves.png"));
     let table = report_table(&rows);
     let mut md = String::from("# resflow demo report\n\n");
     md += &format!(
@@ -338,7 +430,7 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
         opts.minutes,
         run.display()
     );
-    md += "\nPictures: `pictures/`, one panel per pair and phase, two tiles a row: the image and its depth; the rigid and the total flow; the learned residual flow F^res and the ground-truth residual F_gt − F^rig (the same colour scale); M^tot over the image in red where it rejects. Loss curves: `loss_curve_*.png`.\n";
+    md += &pictures_markdown(&panel_files);
     crate::train::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes())
         .map_err(|e| io(&e))?;
     let report = DemoReport {

@@ -4,6 +4,7 @@
 pub mod atomic;
 pub mod bench;
 pub mod config;
+pub mod curves;
 pub mod depth_cache;
 pub mod guard;
 pub mod log;

@@ -974,12 +974,8 @@ pub fn run_phase(
             s.iter().sum::<f64>() / s.len() as f64
         }
     };
-    let curve: Vec<(f64, f64)> = losses
-        .iter()
-        .enumerate()
-        .map(|(i, l)| (i as f64, *l))
-        .collect();
-    let _ = crate::vis::plot::line_plot(&[(label.clone(), curve)], dir.join("loss_curve.png"));
+    // the phase's figure and the run's (pictures only: a failure to draw is not the run's)
+    let _ = super::curves::write_curves(run, phase);
     Ok(PhaseReport {
         phase,
         steps: step,

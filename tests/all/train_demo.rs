@@ -43,6 +43,38 @@ fn demo_writes_a_report_with_every_phase_evaluated() {
         "flow, residual, depth, mask and panel pictures"
     );
     assert!(out.join("loss_curve_phase3.png").exists());
+    // the report renders as a page: every picture it embeds exists, the curves and a
+    // labelled panel per phase among them
+    let embedded: Vec<&str> = md
+        .split("](")
+        .skip(1)
+        .filter_map(|s| s.split(')').next())
+        .collect();
+    assert!(embedded.contains(&"curves.png"), "{embedded:?}");
+    for phase in 1..=3 {
+        assert!(
+            embedded
+                .iter()
+                .any(|e| e.starts_with(&format!("pictures/phase{phase}_"))
+                    && e.ends_with("_panel.png")),
+            "no panel of phase {phase}: {embedded:?}"
+        );
+    }
+    for e in &embedded {
+        assert!(
+            out.join(e).exists(),
+            "report.md embeds {e}, which is missing"
+        );
+    }
+    // the labelled panel is larger than the tiles it shows (upscaled, titles, legend)
+    let panel = embedded.iter().find(|e| e.ends_with("_panel.png")).unwrap();
+    let img = resflow::data::ImageF32::load_png(out.join(panel)).unwrap();
+    assert!(
+        img.width >= 2 * 320 && img.height > 4 * 64 * 2,
+        "{}×{}",
+        img.width,
+        img.height
+    );
     // the run folder can be evaluated and used for inference like any other
     let (cfg, _, ckpt) = resflow::train::runner::load_trained(&out.join("run")).unwrap();
     assert!(cfg.use_gt_depth);

@@ -2,6 +2,8 @@
 //! render what they claim. Set `RESFLOW_LOOK_DIR=/some/dir` to also save a synthetic frame
 //! (416×128) with its flow, disparity and instance pictures there.
 
+use std::path::Path;
+
 use resflow::data::kitti::FlowMap;
 use resflow::data::synth::{SynthConfig, render_pair};
 use resflow::data::{DispMap, ImageF32};
@@ -110,26 +112,116 @@ fn line_plot_draws_axes_and_series() {
         .collect();
     vis::line_plot(&[("train", a.clone()), ("val", b.clone())], &p).unwrap();
     let img = ImageF32::load_png(&p).unwrap();
+    if let Some(look) = std::env::var_os("RESFLOW_LOOK_DIR") {
+        std::fs::copy(&p, Path::new(&look).join("line_plot.png")).unwrap();
+    }
     assert_eq!((img.width, img.height), (640, 400));
-    // The y axis: a black column at x = 64 from the top margin to the x axis (y = 360).
-    assert!((40..350).all(|y| img.pixel(64, y) == [0.0; 3]));
-    assert!((70..620).all(|x| img.pixel(x, 360) == [0.0; 3]));
-    // Both series' colours appear (tab10 blue and orange).
     let rgb = img.to_rgb8();
     let has = |c: [u8; 3]| {
         rgb.chunks(3)
             .any(|p| (0..3).all(|k| (p[k] as i32 - c[k] as i32).abs() <= 2))
     };
-    assert!(has([31, 119, 180]) && has([255, 127, 14]));
-    // Log scale and options render too, and a series with NaN does not break it.
+    // both series' colours (tab10 blue and orange) and the axes' and labels' black
+    assert!(has([31, 119, 180]) && has([255, 127, 14]) && has([0, 0, 0]));
+    // the axis titles and tick labels leave ink in the left margin, the plot area stays
+    // mostly white
+    let dark_in = |x0: usize, x1: usize| {
+        (0..img.height)
+            .flat_map(|y| (x0..x1).map(move |x| (x, y)))
+            .filter(|&(x, y)| img.pixel(x, y).iter().sum::<f32>() < 1.8)
+            .count()
+    };
+    assert!(dark_in(0, 40) > 10, "no y-axis title");
+    assert!(dark_in(40, 64) > 40, "no tick labels");
+    let white = (0..img.pixels())
+        .filter(|&i| rgb[3 * i..3 * i + 3].iter().all(|&v| v > 240))
+        .count();
+    assert!(white > img.pixels() / 2, "{white} white pixels");
+    // a log scale, options, and a series with NaN and non-positive values render too
     let opts = PlotOptions {
         log_y: true,
-        title: Some("LOSS".into()),
+        title: Some("loss".into()),
         ..PlotOptions::default()
     };
     let mut c = a.clone();
     c.push((50.0, f64::NAN));
+    c.push((51.0, 0.0));
     vis::line_plot_with(&[("train", c)], dir.path().join("log.png"), &opts).unwrap();
+    assert!(dir.path().join("log.png").exists());
+}
+
+/// The curves of a run are drawn from its metrics log: one figure per phase (loss, then the
+/// validation per epoch) and one for the run. With `RESFLOW_LOOK_RUN=RUN` the test draws that
+/// run's log instead, and with `RESFLOW_LOOK_DIR` it keeps the pictures there.
+#[test]
+fn training_curves_are_drawn_from_the_metrics_log() {
+    use resflow::train::curves::{phase_panels, read_curves, write_curves};
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path();
+    match std::env::var_os("RESFLOW_LOOK_RUN") {
+        Some(r) => {
+            std::fs::copy(
+                Path::new(&r).join("metrics.jsonl"),
+                run.join("metrics.jsonl"),
+            )
+            .unwrap();
+        }
+        None => {
+            let mut log = String::new();
+            for phase in 0..3u32 {
+                for step in 1..=120u32 {
+                    let loss = (5.0 - phase as f64) / step as f64 + 0.01;
+                    log += &format!(
+                        "{{\"phase\":{phase},\"epoch\":0,\"step\":{step},\"loss\":{loss},\"seconds\":1.0}}\n"
+                    );
+                    if step % 40 == 0 {
+                        let v = if phase == 0 {
+                            format!("{{\"disp_epe\":{}}}", 1.0 / step as f64)
+                        } else {
+                            format!(
+                                "{{\"epe\":{},\"epe_rigid\":0.7,\"pose_t_err\":0.05}}",
+                                1.0 / step as f64
+                            )
+                        };
+                        log += &format!(
+                            "{{\"phase\":{phase},\"epoch\":0,\"step\":{step},\"validation\":{v}}}\n"
+                        );
+                    }
+                }
+            }
+            log += "{\"phase\":2,\"step\":"; // cut short by a crash
+            std::fs::write(run.join("metrics.jsonl"), log).unwrap();
+        }
+    }
+    let curves = read_curves(run).unwrap();
+    if std::env::var_os("RESFLOW_LOOK_RUN").is_none() {
+        assert_eq!(curves.len(), 3);
+        assert_eq!(curves[&2].loss.len(), 120);
+        assert_eq!(curves[&0].val_disp_epe.len(), 3);
+        assert_eq!(curves[&1].val_epe.len(), 3);
+        // stereo: loss and validation; phase 1: loss, flow EPE, camera motion
+        assert_eq!(phase_panels(0, &curves[&0]).len(), 2);
+        assert_eq!(phase_panels(1, &curves[&1]).len(), 3);
+        assert!(curves[&1].val_fl_fg.is_empty());
+    }
+    for phase in curves.keys().copied() {
+        write_curves(run, phase).unwrap();
+        let dir = resflow::train::phases::phase_dir(run, phase);
+        let img = ImageF32::load_png(dir.join("loss_curve.png")).unwrap();
+        assert_eq!(img.width, 720);
+        if let Some(look) = std::env::var_os("RESFLOW_LOOK_DIR") {
+            std::fs::copy(
+                dir.join("loss_curve.png"),
+                Path::new(&look).join(format!("curve_phase{phase}.png")),
+            )
+            .unwrap();
+        }
+    }
+    let img = ImageF32::load_png(run.join("curves.png")).unwrap();
+    assert_eq!((img.width, img.height), (900, 640));
+    if let Some(look) = std::env::var_os("RESFLOW_LOOK_DIR") {
+        std::fs::copy(run.join("curves.png"), Path::new(&look).join("curves.png")).unwrap();
+    }
 }
 
 #[test]
