@@ -266,6 +266,105 @@ fn pictures(dir: &Path, data: &Path, outs: &[PairOutput], stage: &str) -> Result
     Ok(panels)
 }
 
+/// `text` with `&`, `<`, `>` escaped and the report's inline markup as HTML: `**bold**`,
+/// `` `code` ``.
+fn inline_html(text: &str) -> String {
+    let esc = text
+        .replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;");
+    let mut out = String::new();
+    let (mut bold, mut code) = (false, false);
+    let mut rest = esc.as_str();
+    while let Some(i) = rest.find(['*', '`']) {
+        out += &rest[..i];
+        if rest[i..].starts_with("**") {
+            out += if bold { "</b>" } else { "<b>" };
+            bold = !bold;
+            rest = &rest[i + 2..];
+        } else if rest[i..].starts_with('`') {
+            out += if code { "</code>" } else { "<code>" };
+            code = !code;
+            rest = &rest[i + 1..];
+        } else {
+            out.push('*');
+            rest = &rest[i + 1..];
+        }
+    }
+    out + rest
+}
+
+/// The report as a small HTML page: the markdown the demo writes (headings, paragraphs,
+/// tables, pictures, bold and code) rendered for a browser, pictures by relative path.
+pub fn markdown_html(md: &str) -> String {
+    let mut html = String::from(
+        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>resflow demo report</title>\n\
+         <style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;line-height:1.4}\
+         table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:3px 8px}\
+         img{max-width:100%;image-rendering:pixelated;margin:6px 0}</style></head><body>\n",
+    );
+    let mut para: Vec<&str> = Vec::new();
+    let mut table: Vec<&str> = Vec::new();
+    let flush_para = |para: &mut Vec<&str>, html: &mut String| {
+        if !para.is_empty() {
+            *html += &format!("<p>{}</p>\n", inline_html(&para.join(" ")));
+            para.clear();
+        }
+    };
+    let flush_table = |table: &mut Vec<&str>, html: &mut String| {
+        if table.is_empty() {
+            return;
+        }
+        *html += "<table>\n";
+        for (k, row) in table.iter().enumerate() {
+            let cells: Vec<&str> = row.trim().trim_matches('|').split('|').collect();
+            if cells
+                .iter()
+                .all(|c| c.trim().chars().all(|ch| ch == '-' || ch == ':'))
+            {
+                continue; // the header separator
+            }
+            let tag = if k == 0 { "th" } else { "td" };
+            html.push_str("<tr>");
+            for c in cells {
+                *html += &format!("<{tag}>{}</{tag}>", inline_html(c.trim()));
+            }
+            html.push_str("</tr>\n");
+        }
+        *html += "</table>\n";
+        table.clear();
+    };
+    for line in md.lines() {
+        let t = line.trim();
+        if t.starts_with('|') {
+            flush_para(&mut para, &mut html);
+            table.push(t);
+            continue;
+        }
+        flush_table(&mut table, &mut html);
+        if t.is_empty() {
+            flush_para(&mut para, &mut html);
+        } else if let Some(h) = ["### ", "## ", "# "].iter().find(|h| t.starts_with(**h)) {
+            flush_para(&mut para, &mut html);
+            let level = h.len() - 1;
+            html += &format!("<h{level}>{}</h{level}>\n", inline_html(&t[h.len()..]));
+        } else if let (true, Some(mid)) = (t.starts_with("![") && t.ends_with(')'), t.find("](")) {
+            flush_para(&mut para, &mut html);
+            let (alt, src) = (&t[2..mid], &t[mid + 2..t.len() - 1]);
+            html += &format!(
+                "<img src=\"{}\" alt=\"{}\">\n",
+                src.replace('"', "%22"),
+                inline_html(alt)
+            );
+        } else {
+            para.push(t);
+        }
+    }
+    flush_table(&mut table, &mut html);
+    flush_para(&mut para, &mut html);
+    html + "</body></html>\n"
+}
+
 /// The report's pictures section: the training curves, then each phase's labelled panels.
 fn pictures_markdown(panels: &[(Phase, Vec<String>)]) -> String {
     let mut md = String::from(
@@ -433,6 +532,11 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     md += &pictures_markdown(&panel_files);
     crate::train::atomic::atomic_write(&opts.out.join("report.md"), md.as_bytes())
         .map_err(|e| io(&e))?;
+    crate::train::atomic::atomic_write(
+        &opts.out.join("report.html"),
+        markdown_html(&md).as_bytes(),
+    )
+    .map_err(|e| io(&e))?;
     let report = DemoReport {
         gt_depth,
         rows,
@@ -444,4 +548,32 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
     crate::train::atomic::atomic_write(&opts.out.join("report.json"), json.as_bytes())
         .map_err(|e| io(&e))?;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::markdown_html;
+
+    #[test]
+    fn the_report_markdown_renders_as_html() {
+        let md = "# Report\n\nSome **bold** and `code <x>` text\non two lines.\n\n| a | b |\n|---|---|\n| 1 | **2** |\n\n## Pictures\n\n![phase 1: p.png](pictures/p.png)\n";
+        let h = markdown_html(md);
+        assert!(
+            h.contains("<h1>Report</h1>") && h.contains("<h2>Pictures</h2>"),
+            "{h}"
+        );
+        assert!(
+            h.contains(
+                "<p>Some <b>bold</b> and <code>code &lt;x&gt;</code> text on two lines.</p>"
+            ),
+            "{h}"
+        );
+        assert!(h.contains("<tr><th>a</th><th>b</th></tr>"), "{h}");
+        assert!(h.contains("<tr><td>1</td><td><b>2</b></td></tr>"), "{h}");
+        assert!(!h.contains("---"), "the separator row is not a row: {h}");
+        assert!(
+            h.contains("<img src=\"pictures/p.png\" alt=\"phase 1: p.png\">"),
+            "{h}"
+        );
+    }
 }

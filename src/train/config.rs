@@ -128,6 +128,10 @@ fn default_cost_level() -> usize {
     1
 }
 
+fn default_phase3_mask() -> TotalMask {
+    TotalMask::Total
+}
+
 fn default_phase2_mask() -> TotalMask {
     TotalMask::Rigid
 }
@@ -358,10 +362,13 @@ pub struct TrainConfig {
     #[serde(default = "default_true")]
     pub smoothness_scale_decay: bool,
     /// Mask of L_tot in phase 2: `rigid` (M^rig, the paper), `total` (M^tot) or `in-image`
-    /// (only the out-of-image test). Phase 3 always uses M^tot. **(choice)** Omitted in a
-    /// file: `rigid`.
+    /// (only the out-of-image test). **(choice)** Omitted in a file: `rigid`.
     #[serde(default = "default_phase2_mask")]
     pub phase2_mask: TotalMask,
+    /// Mask of L_tot in phase 3, the same choices: `total` (M^tot, the paper) by default.
+    /// **(departure when not `total`)** Omitted in a file: `total`.
+    #[serde(default = "default_phase3_mask")]
+    pub phase3_mask: TotalMask,
     /// Initialise ResFlowNet's four flow heads at zero (weights and bias), so training starts
     /// from F^res = 0 = the rigid flow, instead of PyTorch's default (a residual of several
     /// pixels at the first step). **(choice)** Omitted in a file: false.
@@ -488,6 +495,7 @@ impl TrainConfig {
             smoothness_guide: SmoothnessGuide::DepthMean,
             smoothness_scale_decay: true,
             phase2_mask: TotalMask::Rigid,
+            phase3_mask: TotalMask::Total,
             resflownet_zero_init: false,
             resflownet_input_norm: false,
             resflownet_coarse_to_fine: false,
@@ -562,9 +570,11 @@ impl TrainConfig {
         c.phase3.epochs = 10;
         // (choice) step caps for about an hour on 2 cores with the refinement's and the pose
         // replay's cost (README: the measured minutes per stage; phase 2 at 1 000 steps is the
-        // run that measured "One drive per phase"; phase 1's validation flow is flat from its
-        // 225th step on, 700 → 600 steps)
-        c.phase1.max_steps = 600;
+        // run that measured "One drive per phase"). Phase 1 at 1 000 steps: with the direct
+        // alignment's fused warp a phase-1 step is a fraction of what it was, and PoseNet's own
+        // motion (not the flow: phase 1's validation flow is flat from its 225th step) keeps
+        // learning from the replay
+        c.phase1.max_steps = 1000;
         c.phase2.max_steps = 1000;
         c.phase3.max_steps = 400;
         c.small_scale_residual_flow();

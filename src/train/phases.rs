@@ -27,8 +27,7 @@ use crate::data::loader::{Batch, BatchTensors, Loader};
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowView};
 use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth};
 use crate::losses::{
-    FramePair, Lambda, LossConfig, Photometric, Smoothness, TotalMask, multi_scale_loss,
-    resflownet_input,
+    FramePair, Lambda, LossConfig, Photometric, Smoothness, multi_scale_loss, resflownet_input,
 };
 use crate::models::psmnet_loss;
 use crate::models::system::ResidualFlowSystem;
@@ -162,7 +161,7 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
             das: p.lambda.das,
         },
         total_mask: if phase == 3 {
-            TotalMask::Total
+            cfg.phase3_mask
         } else {
             cfg.phase2_mask
         },

@@ -66,6 +66,8 @@ fn demo_writes_a_report_with_every_phase_evaluated() {
             "report.md embeds {e}, which is missing"
         );
     }
+    let html = std::fs::read_to_string(out.join("report.html")).unwrap();
+    assert!(html.contains("<img src=\"curves.png\"") && html.contains("<table>"));
     // the labelled panel is larger than the tiles it shows (upscaled, titles, legend)
     let panel = embedded.iter().find(|e| e.ends_with("_panel.png")).unwrap();
     let img = resflow::data::ImageF32::load_png(out.join(panel)).unwrap();
