@@ -508,7 +508,9 @@ fn figures(v: &Validation) -> [Option<u64>; 10] {
 }
 
 /// Without pose refinement (the paper), bit for bit the figures of the former two-pass
-/// validation. With it (the `demo` and `cpu-small` presets), the loss is still bit for bit;
+/// validation where PoseNet trains (phases 1 and 3) or the true motion is used; to rounding
+/// where PoseNet is frozen (phase 2: each pair's motion computed alone, as the pose cache
+/// does). With it (the `demo` and `cpu-small` presets), the loss is still bit for bit;
 /// the camera motion of the flows and pose errors is now the losses' own
 /// `PoseNet + sg(refined − PoseNet)`, whose value is the refined pose up to f32 rounding
 /// (the former second pass used the refined pose itself), so those agree to rounding.
@@ -548,12 +550,27 @@ fn one_pass_validation_gives_the_figures_of_the_two_pass_computation() {
         set_trainable(&mut sys, phase, c);
         sys.use_residual = use_residual;
         let new = validate(&mut sys, phase, &val, c).unwrap();
-        assert_eq!(
-            figures(&new),
-            figures(&old),
-            "phase {phase} (use_residual {use_residual}, gt pose {}): {new:?} vs {old:?}",
-            c.use_gt_pose
-        );
+        if c.trains_posenet(phase) || c.use_gt_pose {
+            assert_eq!(
+                figures(&new),
+                figures(&old),
+                "phase {phase} (use_residual {use_residual}, gt pose {}): {new:?} vs {old:?}",
+                c.use_gt_pose
+            );
+        } else {
+            // a frozen PoseNet runs on each pair alone (`train::pose_cache`), the former
+            // second pass on the batch: the same motion up to the kernels' batch-size rounding
+            for (a, b) in figures(&new).iter().zip(figures(&old)) {
+                let (a, b) = (a.map(f64::from_bits), b.map(f64::from_bits));
+                assert_eq!(a.is_some(), b.is_some());
+                if let (Some(a), Some(b)) = (a, b) {
+                    assert!(
+                        (a - b).abs() <= 1e-6 * a.abs().max(1.0),
+                        "phase {phase} (frozen PoseNet, use_residual {use_residual}): {new:?} vs {old:?}"
+                    );
+                }
+            }
+        }
         assert!(new.epe.is_finite() && new.loss.is_finite());
         // the generator's object maps split Fl into the moving cars and the static scene; in
         // phase 1 (and with F^res = 0) the validated flow is the rigid flow
