@@ -543,8 +543,8 @@ impl TrainConfig {
         }
     }
 
-    /// 208×64, narrow ResFlowNet, small StereoNet: 78 min on the 2-core development VM
-    /// (README, "The `cpu-small` run"; the hour it aims at is not reached yet).
+    /// 208×64, narrow ResFlowNet, small StereoNet: 51 min on the 2-core development VM
+    /// (README, "The `cpu-small` run").
     pub fn cpu_small() -> Self {
         let mut c = Self::paper();
         c.preset = "cpu-small".into();

@@ -30,9 +30,19 @@ pub fn hstack(images: &[&ImageF32], gap: usize) -> ImageF32 {
     grid(images, images.len().max(1), gap)
 }
 
-/// Images top to bottom with `gap` white pixels between them.
+/// Images top to bottom with `gap` white pixels between them, each at its own height
+/// (narrower ones padded white on the right).
 pub fn vstack(images: &[&ImageF32], gap: usize) -> ImageF32 {
-    grid(images, 1, gap)
+    let w = images.iter().map(|i| i.width).max().unwrap_or(1).max(1);
+    let h = images.iter().map(|i| i.height).sum::<usize>() + gap * images.len().saturating_sub(1);
+    let h = h.max(1);
+    let mut out = ImageF32::from_planar(w, h, vec![1.0; 3 * w * h]).expect("sizes agree");
+    let mut y = 0;
+    for img in images {
+        blit(&mut out, img, 0, y);
+        y += img.height + gap;
+    }
+    out
 }
 
 /// Images in rows of `cols`, each cell as large as the largest image, white background.
@@ -72,5 +82,10 @@ mod tests {
         );
         assert_eq!(m.pixel(0, 0), [0.5, 0.5, 0.0]);
         assert_eq!(m.pixel(1, 0), [1.0, 0.0, 0.0]);
+        // top to bottom, each image at its own height
+        let v = vstack(&[&a, &b], 1);
+        assert_eq!((v.width, v.height), (3, 6));
+        assert_eq!(v.pixel(0, 3), [0.0, 0.0, 1.0]);
+        assert_eq!(v.pixel(2, 3), [1.0, 1.0, 1.0]);
     }
 }
