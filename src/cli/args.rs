@@ -257,6 +257,13 @@ pub struct EvalMotionArgs {
     /// RANSAC of each object's motion: how the winner's inliers are combined.
     #[arg(long, value_enum, default_value_t = crate::eval::RansacConfig::default().refinement)]
     pub ransac_refine: crate::eval::Refinement,
+    /// Each object's motion: `vectors` (Eq. 10, D_t and D_t+1) or `reprojection` (D_t and the
+    /// flow only); default: the run's `motion_estimator` key.
+    #[arg(long, value_enum)]
+    pub motion_estimator: Option<crate::eval::MotionEstimator>,
+    /// The reprojection estimator's inlier radius, pixels.
+    #[arg(long, default_value_t = crate::eval::MotionConfig::default().reprojection_inlier_px)]
+    pub reprojection_inlier_px: f64,
 }
 
 /// `resflow eval odom`.

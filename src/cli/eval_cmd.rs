@@ -157,6 +157,8 @@ pub fn eval_motion(m: &EvalMotionArgs) -> Result<MotionEval, CliError> {
             refinement: m.ransac_refine,
             ..crate::eval::RansacConfig::default()
         },
+        estimator: m.motion_estimator,
+        reprojection_inlier_px: m.reprojection_inlier_px,
     })?)
 }
 

@@ -35,9 +35,10 @@ pub use flow::{
     FlowAccumulator, FlowEvalConfig, FlowField, FlowMetrics, FlowView, flow_errors, resize_flow,
 };
 pub use motion::{
-    InstanceMotion, MotionConfig, MotionDirection, MotionError, MotionEstimate, MotionScene,
-    RansacConfig, RansacMotion, Refinement, instance_motion, instance_motions, motion_error,
-    motion_vectors, ransac_motion,
+    InstanceMotion, MotionConfig, MotionDirection, MotionError, MotionEstimate, MotionEstimator,
+    MotionScene, RansacConfig, RansacMotion, Refinement, ReprojectionConfig,
+    ReprojectionObservation, instance_motion, instance_motions, motion_error, motion_vectors,
+    ransac_motion, reprojection_motion,
 };
 pub use odometry::{
     Alignment, KittiOdometryConfig, KittiOdometryMetrics, MeanStd, RelativePoseErrors, Sim3,

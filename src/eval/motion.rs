@@ -9,6 +9,10 @@
 //! M = 0; a point that moved by m (in camera-t coordinates) gives M = m. Pixels whose p̂ falls
 //! outside [0, W−1]×[0, H−1], or whose depth (at p, or at a bilinear tap of p̂) is ≤ 0, give no
 //! vector. One motion per instance comes from [`ransac_motion`].
+//!
+//! A second estimator ([`MotionEstimator::Reprojection`], a departure from Eq. 10) uses D_t
+//! only: the translation m with π(K·(R·(Ω(D_t, p) + m) + T)) = p̂, fitted by
+//! [`reprojection_motion`].
 
 use std::collections::BTreeMap;
 
@@ -78,6 +82,31 @@ impl MotionScene<'_> {
         let x_t1 = back_project(k_inv, xh, yh, d_t1);
         Some(inverse_motion.transform_point(&Point3::from(x_t1)).coords - x_t)
     }
+
+    /// The [`ReprojectionObservation`] of pixel `i`, or `None` when D_t(p) is invalid or p̂
+    /// leaves [0, W−1]×[0, H−1] (the domain of [`Self::vector_at`] without D_{t+1}).
+    fn observation_at(&self, k_inv: &Matrix3<f64>, i: usize) -> Option<ReprojectionObservation> {
+        let d_t = self.depth_t[i];
+        if !depth_ok(d_t) {
+            return None;
+        }
+        let (x, y) = ((i % self.width) as f64, (i / self.width) as f64);
+        let (xh, yh) = (x + f64::from(self.flow_u[i]), y + f64::from(self.flow_v[i]));
+        let inside = (0.0..=(self.width - 1) as f64).contains(&xh)
+            && (0.0..=(self.height - 1) as f64).contains(&yh);
+        if !inside {
+            return None;
+        }
+        let q = k_inv * Vector3::new(xh, yh, 1.0);
+        Some(ReprojectionObservation {
+            point_t: back_project(k_inv, x, y, f64::from(d_t)),
+            normalised_t1: [q.x / q.z, q.y / q.z],
+        })
+    }
+
+    fn focal(&self) -> [f64; 2] {
+        [self.intrinsics[(0, 0)], self.intrinsics[(1, 1)]]
+    }
 }
 
 /// Eq. 10: the motion vectors M(p) (metres per frame, camera-t coordinates) of the pixels
@@ -119,7 +148,12 @@ pub enum Refinement {
 pub struct RansacConfig {
     /// Number of hypotheses (default 200).
     pub iterations: usize,
-    /// Absolute inlier radius in metres per frame (default 0.1).
+    /// Absolute inlier radius in metres per frame (default 0.3). With stereo depth at 208×64
+    /// (a car's disparity 3–5 px, its error ~0.5 px) the vectors scatter along the rays by
+    /// metres; on 96 generated pairs no run saw (157 cars, seed 31347) widening the radius
+    /// from 0.1 to 0.3 m lowered the cars' median speed error from 42.4 to 37.8 % (0.5 m:
+    /// 37.6 %, 1.0 m: 38.0 %), and on the 24 held-out pairs of the README 42.7 → 37.3 %; with
+    /// true depth it changes nothing (README, "3D motion").
     pub inlier_abs_m: f64,
     /// Relative inlier radius as a fraction of ‖h‖ (default 0.1).
     pub inlier_rel: f64,
@@ -133,7 +167,7 @@ impl Default for RansacConfig {
     fn default() -> Self {
         Self {
             iterations: 200,
-            inlier_abs_m: 0.1,
+            inlier_abs_m: 0.3,
             inlier_rel: 0.1,
             seed: 0,
             refinement: Refinement::Mean,
@@ -252,6 +286,259 @@ pub fn ransac_motion(vectors: &[Vector3<f64>], config: &RansacConfig) -> Result<
     })
 }
 
+/// How one instance's motion is estimated from its pixels (`motion_estimator`, `eval motion
+/// --motion-estimator`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum MotionEstimator {
+    /// The paper's Eq. 10: the 3D vectors M(p) = [R|T]⁻¹·Ω(D_{t+1}, p̂) − Ω(D_t, p), one
+    /// motion by [`ransac_motion`]. Needs both depth maps; the depth errors at t and at t+1
+    /// enter M along the viewing rays, in metres, whatever the object's motion.
+    #[default]
+    Vectors,
+    /// The translation m that carries the points Ω(D_t, p) to where the flow says they are:
+    /// π(K·(R·(Ω(D_t, p) + m) + T)) = p̂, by [`reprojection_motion`] (RANSAC over pixel
+    /// pairs, reprojection error in pixels). Needs D_t only; a depth error of ε·D at t
+    /// scales the object's motion relative to the camera by about (1 + ε), instead of adding
+    /// metres along the ray (**(choice)**, a departure from Eq. 10; README, "3D motion").
+    Reprojection,
+}
+
+/// One pixel of an instance for [`reprojection_motion`]: its point at t and where the
+/// total flow puts it at t+1.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ReprojectionObservation {
+    /// Ω(D_t, p), metres, camera-t coordinates.
+    pub point_t: Vector3<f64>,
+    /// K⁻¹·(p̂, 1) with p̂ = p + F^tot(p): the normalised image coordinates (x, y) at t+1.
+    pub normalised_t1: [f64; 2],
+}
+
+/// Settings of [`reprojection_motion`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ReprojectionConfig {
+    /// Hypotheses (pixel pairs) tried (default 200); with fewer pairs than this every pair is
+    /// tried once.
+    pub iterations: usize,
+    /// Inlier radius: reprojection error in pixels (default 1.0).
+    pub inlier_px: f64,
+    /// RNG seed (default 0).
+    pub seed: u64,
+}
+
+impl Default for ReprojectionConfig {
+    fn default() -> Self {
+        Self {
+            iterations: 200,
+            inlier_px: 1.0,
+            seed: 0,
+        }
+    }
+}
+
+/// Points with the moved point closer than this to the camera at t+1 (metres) give no
+/// equation.
+const REPROJECTION_MIN_DEPTH: f64 = 1e-3;
+
+/// The reprojection model of [`reprojection_motion`]: observations, camera motion, focal
+/// lengths.
+struct Reprojection<'a> {
+    obs: &'a [ReprojectionObservation],
+    /// a_i = R·X_i + T, the point at t+1 if it did not move.
+    static_t1: Vec<Vector3<f64>>,
+    rotation: Matrix3<f64>,
+    focal: [f64; 2],
+}
+
+impl Reprojection<'_> {
+    /// Y_i(m) = a_i + R·m.
+    fn moved(&self, i: usize, m: &Vector3<f64>) -> Vector3<f64> {
+        self.static_t1[i] + self.rotation * m
+    }
+
+    /// Reprojection error of observation i under m, pixels (∞ behind the camera).
+    fn error_px(&self, i: usize, m: &Vector3<f64>) -> f64 {
+        let y = self.moved(i, m);
+        if y.z <= REPROJECTION_MIN_DEPTH {
+            return f64::INFINITY;
+        }
+        let [qx, qy] = self.obs[i].normalised_t1;
+        let ex = self.focal[0] * (y.x / y.z - qx);
+        let ey = self.focal[1] * (y.y / y.z - qy);
+        ex.hypot(ey)
+    }
+
+    /// Weighted linear least squares over `members`: the rows f·((R₁ − q_x·R₃)·m + a_x −
+    /// q_x·a_z)/Y_z (and likewise for y), i.e. the reprojection error linearised with the
+    /// depths Y_z of the current `m`; three rounds. `None` when the normal equations are
+    /// singular or a point goes behind the camera.
+    fn fit(&self, members: &[usize], start: &Vector3<f64>) -> Option<Vector3<f64>> {
+        let mut m = *start;
+        let r = &self.rotation;
+        let (r1, r2, r3) = (
+            r.row(0).transpose(),
+            r.row(1).transpose(),
+            r.row(2).transpose(),
+        );
+        for _ in 0..3 {
+            let mut ata = Matrix3::<f64>::zeros();
+            let mut atb = Vector3::<f64>::zeros();
+            for &i in members {
+                let z = self.moved(i, &m).z;
+                if z <= REPROJECTION_MIN_DEPTH {
+                    return None;
+                }
+                let a = self.static_t1[i];
+                let [qx, qy] = self.obs[i].normalised_t1;
+                for (row, rhs, f) in [
+                    (r1 - qx * r3, qx * a.z - a.x, self.focal[0]),
+                    (r2 - qy * r3, qy * a.z - a.y, self.focal[1]),
+                ] {
+                    let w = (f / z).powi(2);
+                    ata += w * row * row.transpose();
+                    atb += w * rhs * row;
+                }
+            }
+            // (near-)singular normal equations: one ray, or pixels on one line through the
+            // epipole; det ≤ 1e-12·(trace/3)³ bounds λ_min/λ_max from above
+            let scale = (ata.trace() / 3.0).powi(3);
+            if !(ata.determinant() > 1e-12 * scale) {
+                return None;
+            }
+            m = ata.try_inverse()? * atb;
+            if !m.iter().all(|c| c.is_finite()) {
+                return None;
+            }
+        }
+        Some(m)
+    }
+
+    fn inliers(&self, m: &Vector3<f64>, radius: f64) -> (Vec<usize>, f64) {
+        let mut sum = 0.0;
+        let members = (0..self.obs.len())
+            .filter(|&i| {
+                let e = self.error_px(i, m);
+                let ok = e <= radius;
+                if ok {
+                    sum += e;
+                }
+                ok
+            })
+            .collect();
+        (members, sum)
+    }
+}
+
+/// One instance's translation m (metres per frame, camera-t coordinates) from its points at t
+/// and their positions at t+1 (the [`MotionEstimator::Reprojection`] estimator):
+/// the m minimising Σ_i ‖π(R·(X_i + m) + T) − p̂_i‖² over the inliers, π in pixels
+/// (focal lengths `focal` = [fx, fy]).
+///
+/// RANSAC: a hypothesis is the least-squares m of two observations (four equations, three
+/// unknowns); the one with most inliers (reprojection error ≤ `inlier_px`; ties: smaller
+/// sum of errors, then the earlier one) wins; then the least squares over its inliers, the
+/// inliers of that, and the least squares again. Pairs are drawn from a `ChaCha8Rng` seeded
+/// with `config.seed`, or all tried when there are at most `iterations` of them.
+///
+/// Errors: fewer than two observations, non-finite inputs, invalid settings, or no hypothesis
+/// with a solvable system.
+pub fn reprojection_motion(
+    observations: &[ReprojectionObservation],
+    camera_motion: &Isometry3<f64>,
+    focal: [f64; 2],
+    config: &ReprojectionConfig,
+) -> Result<RansacMotion> {
+    if config.iterations == 0 {
+        return Err(EvalError::Invalid {
+            what: "reprojection RANSAC iterations",
+            reason: "must be at least 1".into(),
+        });
+    }
+    check::positive("reprojection inlier_px", config.inlier_px)?;
+    check::positive("focal length fx", focal[0])?;
+    check::positive("focal length fy", focal[1])?;
+    if observations.len() < 2 {
+        return Err(EvalError::Empty {
+            what: "reprojection observations (at least 2)",
+        });
+    }
+    check::finite_f64(
+        "reprojection observations",
+        observations
+            .iter()
+            .flat_map(|o| o.point_t.iter().copied().chain(o.normalised_t1)),
+    )?;
+    let rotation = camera_motion.rotation.to_rotation_matrix().into_inner();
+    let model = Reprojection {
+        obs: observations,
+        static_t1: observations
+            .iter()
+            .map(|o| {
+                camera_motion
+                    .transform_point(&Point3::from(o.point_t))
+                    .coords
+            })
+            .collect(),
+        rotation,
+        focal,
+    };
+    let n = observations.len();
+    let pairs: Vec<(usize, usize)> = if n * (n - 1) / 2 <= config.iterations {
+        (0..n)
+            .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+            .collect()
+    } else {
+        let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+        (0..config.iterations)
+            .map(|_| {
+                let i = rng.gen_range(0..n);
+                let j = (i + rng.gen_range(1..n)) % n;
+                (i, j)
+            })
+            .collect()
+    };
+    let zero = Vector3::zeros();
+    let mut best: Option<(Vector3<f64>, usize, f64)> = None;
+    for (i, j) in pairs {
+        let Some(h) = model.fit(&[i, j], &zero) else {
+            continue;
+        };
+        let (members, sum) = model.inliers(&h, config.inlier_px);
+        let better = match &best {
+            None => true,
+            Some((_, count, s)) => members.len() > *count || (members.len() == *count && sum < *s),
+        };
+        if better {
+            best = Some((h, members.len(), sum));
+        }
+    }
+    let Some((hypothesis, hypothesis_inliers, _)) = best else {
+        return Err(EvalError::Invalid {
+            what: "reprojection observations",
+            reason: "no pixel pair gives a solvable system (degenerate geometry)".into(),
+        });
+    };
+    let (mut motion, mut used) = (hypothesis, hypothesis_inliers);
+    for _ in 0..2 {
+        let (members, _) = model.inliers(&motion, config.inlier_px);
+        if members.len() < 2 {
+            break;
+        }
+        match model.fit(&members, &motion) {
+            Some(m) => {
+                motion = m;
+                used = members.len();
+            }
+            None => break,
+        }
+    }
+    Ok(RansacMotion {
+        motion,
+        inliers: used,
+        vectors: n,
+    })
+}
+
 /// Direction of a motion in camera coordinates (x right, y down, z forward).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MotionDirection {
@@ -315,8 +602,14 @@ pub struct MotionConfig {
     pub ransac: RansacConfig,
     /// Frame interval Δt in seconds (KITTI: 0.1).
     pub frame_interval_s: f64,
-    /// Fewest valid vectors for an estimate (default 5); instances with fewer get none.
+    /// Fewest valid vectors (or observations) for an estimate (default 5); instances with
+    /// fewer get none.
     pub min_vectors: usize,
+    /// The estimator (default [`MotionEstimator::Vectors`], Eq. 10).
+    pub estimator: MotionEstimator,
+    /// [`MotionEstimator::Reprojection`]'s inlier radius, pixels (default 1.0); it uses
+    /// `ransac.iterations` and the instance's seed.
+    pub reprojection_inlier_px: f64,
 }
 
 impl Default for MotionConfig {
@@ -325,6 +618,8 @@ impl Default for MotionConfig {
             ransac: RansacConfig::default(),
             frame_interval_s: 0.1,
             min_vectors: 5,
+            estimator: MotionEstimator::Vectors,
+            reprojection_inlier_px: 1.0,
         }
     }
 }
@@ -355,8 +650,21 @@ pub fn instance_motion(
 ) -> Result<InstanceMotion> {
     check::positive("frame interval", config.frame_interval_s)?;
     config.ransac.validate()?;
-    let vectors = motion_vectors(scene, mask)?;
-    estimate_instance(id, mask.iter().filter(|&&m| m).count(), &vectors, config)
+    let pixels = mask.iter().filter(|&&m| m).count();
+    match config.estimator {
+        MotionEstimator::Vectors => {
+            estimate_instance(id, pixels, &motion_vectors(scene, mask)?, config)
+        }
+        MotionEstimator::Reprojection => {
+            let (n, k_inv) = scene.check()?;
+            check::len("instance mask", mask.len(), n)?;
+            let obs: Vec<_> = (0..n)
+                .filter(|&i| mask[i])
+                .filter_map(|i| scene.observation_at(&k_inv, i))
+                .collect();
+            estimate_instance_by_reprojection(id, pixels, &obs, scene, config)
+        }
+    }
 }
 
 /// The motion of every instance of `instance_map` (ids > 0; 0 = background), sorted by id.
@@ -371,6 +679,22 @@ pub fn instance_motions(
     config.ransac.validate()?;
     let (n, k_inv) = scene.check()?;
     check::len("instance map", instance_map.len(), n)?;
+    if config.estimator == MotionEstimator::Reprojection {
+        let mut instances: BTreeMap<u32, (usize, Vec<ReprojectionObservation>)> = BTreeMap::new();
+        for (i, &id) in instance_map.iter().enumerate().filter(|(_, id)| **id > 0) {
+            let entry = instances.entry(id).or_default();
+            entry.0 += 1;
+            if let Some(o) = scene.observation_at(&k_inv, i) {
+                entry.1.push(o);
+            }
+        }
+        return instances
+            .into_iter()
+            .map(|(id, (pixels, obs))| {
+                estimate_instance_by_reprojection(id, pixels, &obs, scene, config)
+            })
+            .collect();
+    }
     let inverse_motion = scene.camera_motion.inverse();
     let mut instances: BTreeMap<u32, (usize, Vec<Vector3<f64>>)> = BTreeMap::new();
     for (i, &id) in instance_map.iter().enumerate().filter(|(_, id)| **id > 0) {
@@ -409,6 +733,44 @@ pub fn estimate_instance(
         let r = ransac_motion(vectors, &ransac)?;
         motion.inliers = r.inliers;
         motion.estimate = Some(MotionEstimate::new(&r.motion, config.frame_interval_s));
+    }
+    Ok(motion)
+}
+
+/// One instance's motion by [`reprojection_motion`] (seeded by `config.ransac.seed` plus the
+/// id) when it has at least `config.min_vectors` observations (and two), else no estimate.
+pub fn estimate_instance_by_reprojection(
+    id: u32,
+    pixels: usize,
+    observations: &[ReprojectionObservation],
+    scene: &MotionScene<'_>,
+    config: &MotionConfig,
+) -> Result<InstanceMotion> {
+    let mut motion = InstanceMotion {
+        id,
+        pixels,
+        vectors: observations.len(),
+        inliers: 0,
+        estimate: None,
+    };
+    if observations.len() >= config.min_vectors.max(2) {
+        let rc = ReprojectionConfig {
+            iterations: config.ransac.iterations,
+            inlier_px: config.reprojection_inlier_px,
+            seed: config.ransac.seed.wrapping_add(u64::from(id)),
+        };
+        match reprojection_motion(observations, &scene.camera_motion, scene.focal(), &rc) {
+            Ok(r) => {
+                motion.inliers = r.inliers;
+                motion.estimate = Some(MotionEstimate::new(&r.motion, config.frame_interval_s));
+            }
+            // every pair degenerate (e.g. all pixels on one ray): no estimate, as too few
+            Err(EvalError::Invalid {
+                what: "reprojection observations",
+                ..
+            }) => {}
+            Err(e) => return Err(e),
+        }
     }
     Ok(motion)
 }

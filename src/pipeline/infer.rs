@@ -341,6 +341,7 @@ pub fn infer_files(files: &PairFiles, a: &InferOptions) -> Result<InferReport> {
         .map_err(PipelineError::eval_at(&left_t))?;
     let config = MotionConfig {
         frame_interval_s: a.dt,
+        estimator: cfg.motion_estimator,
         ..MotionConfig::default()
     };
     let motions = instance_motions(&out.scene(), &seg.labels, &config)

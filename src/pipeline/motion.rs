@@ -38,6 +38,10 @@ pub struct MotionOptions {
     pub segment: SegmentConfig,
     /// RANSAC of one motion per instance (its seed is offset by the instance id).
     pub ransac: crate::eval::RansacConfig,
+    /// The motion estimator; `None` = the run's `motion_estimator` key.
+    pub estimator: Option<crate::eval::MotionEstimator>,
+    /// The reprojection estimator's inlier radius, pixels.
+    pub reprojection_inlier_px: f64,
 }
 
 /// One moving car of one image: its true motion and the two estimates.
@@ -191,6 +195,8 @@ pub struct MotionEval {
     pub network_size: [usize; 2],
     /// Where the predicted depth comes from.
     pub depth_source: String,
+    /// The estimator of the predicted row (the ground-truth row always uses Eq. 10's vectors).
+    pub estimator: crate::eval::MotionEstimator,
     /// Images evaluated.
     pub images: usize,
     /// Errors of the motion from the predictions.
@@ -214,13 +220,17 @@ impl fmt::Display for MotionEval {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "eval motion: {} images of {}, networks of {} at {}x{}, depth from the {}",
+            "eval motion: {} images of {}, networks of {} at {}x{}, depth from the {}, motion by {}",
             self.images,
             self.data.display(),
             self.checkpoint.display(),
             self.network_size[0],
             self.network_size[1],
-            self.depth_source
+            self.depth_source,
+            match self.estimator {
+                crate::eval::MotionEstimator::Vectors => "Eq. 10's vectors (D_t, D_t+1)",
+                crate::eval::MotionEstimator::Reprojection => "reprojection (D_t and the flow)",
+            }
         )?;
         writeln!(
             f,
@@ -475,6 +485,8 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
         let config = MotionConfig {
             frame_interval_s: motion.frame_interval_s,
             ransac: m.ransac,
+            estimator: m.estimator.unwrap_or(cfg.motion_estimator),
+            reprojection_inlier_px: m.reprojection_inlier_px,
             ..MotionConfig::default()
         };
         let gt_disp = if use_gt_depth {
@@ -558,6 +570,7 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
         checkpoint,
         network_size: [w, h],
         depth_source,
+        estimator: m.estimator.unwrap_or(cfg.motion_estimator),
         images: per_image.len(),
         predicted: MotionSummary::of(objects().map(|o| (o, o.predicted_error.as_ref()))),
         ground_truth_inputs: MotionSummary::of(

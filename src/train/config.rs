@@ -71,6 +71,19 @@ pub struct PhaseConfig {
     /// drive per phase"). Omitted: the top-level key.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub synth_speed_profile: Option<crate::data::synth::SpeedProfile>,
+    /// This phase's weight of the zero prior on the unobserved residual, overriding the
+    /// top-level `residual_unobserved_prior` ([`TrainConfig::unobserved_prior`]). Omitted: the
+    /// top-level key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_unobserved_prior: Option<f64>,
+    /// This phase's region of that prior, overriding the top-level
+    /// `residual_unobserved_mask` ([`TrainConfig::unobserved_mask`]). `cpu-small` uses
+    /// `out-of-view` in phase 2 (with `M^rig` a crossing car's own pixels are unobserved) and
+    /// `loss` = `1 − M^tot` in phase 3, where the cars' pixels pass the total flow's
+    /// forward–backward test and what it rejects is mostly the background a car covers
+    /// (README, "Phase 3"). Omitted: the top-level key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_unobserved_mask: Option<crate::losses::UnobservedMask>,
 }
 
 fn default_posenet_output_scale() -> f64 {
@@ -369,6 +382,12 @@ pub struct TrainConfig {
     /// **(departure when not `total`)** Omitted in a file: `total`.
     #[serde(default = "default_phase3_mask")]
     pub phase3_mask: TotalMask,
+    /// How `eval motion` and `infer` estimate each object's 3D motion: `vectors` (Eq. 10, the
+    /// paper: D_t and D_{t+1}) or `reprojection` (D_t and the flow only,
+    /// [`crate::eval::MotionEstimator`]). Not used in training. **(departure when not
+    /// `vectors`)** Omitted in a file: `vectors`.
+    #[serde(default)]
+    pub motion_estimator: crate::eval::MotionEstimator,
     /// Initialise ResFlowNet's four flow heads at zero (weights and bias), so training starts
     /// from F^res = 0 = the rigid flow, instead of PyTorch's default (a residual of several
     /// pixels at the first step). **(choice)** Omitted in a file: false.
@@ -496,6 +515,7 @@ impl TrainConfig {
             smoothness_scale_decay: true,
             phase2_mask: TotalMask::Rigid,
             phase3_mask: TotalMask::Total,
+            motion_estimator: crate::eval::MotionEstimator::Vectors,
             resflownet_zero_init: false,
             resflownet_input_norm: false,
             resflownet_coarse_to_fine: false,
@@ -517,6 +537,8 @@ impl TrainConfig {
                 epochs: 70,
                 max_steps: 0,
                 synth_speed_profile: None,
+                residual_unobserved_prior: None,
+                residual_unobserved_mask: None,
             },
             phase2: PhaseConfig {
                 lambda: LambdaConfig {
@@ -528,6 +550,8 @@ impl TrainConfig {
                 epochs: 40,
                 max_steps: 0,
                 synth_speed_profile: None,
+                residual_unobserved_prior: None,
+                residual_unobserved_mask: None,
             },
             phase3: PhaseConfig {
                 lambda: LambdaConfig {
@@ -539,6 +563,8 @@ impl TrainConfig {
                 epochs: 30,
                 max_steps: 0,
                 synth_speed_profile: None,
+                residual_unobserved_prior: None,
+                residual_unobserved_mask: None,
             },
         }
     }
@@ -715,6 +741,26 @@ impl TrainConfig {
             _ => None,
         }
         .unwrap_or(self.synth_speed_profile)
+    }
+
+    /// The weight of the zero prior on the unobserved residual in phase `n`: the phase's
+    /// `residual_unobserved_prior` if set, else the top-level key.
+    pub fn unobserved_prior(&self, n: u8) -> f64 {
+        match n {
+            1..=3 => self.phase(n).residual_unobserved_prior,
+            _ => None,
+        }
+        .unwrap_or(self.residual_unobserved_prior)
+    }
+
+    /// The region of that prior in phase `n`: the phase's `residual_unobserved_mask` if set,
+    /// else the top-level key.
+    pub fn unobserved_mask(&self, n: u8) -> crate::losses::UnobservedMask {
+        match n {
+            1..=3 => self.phase(n).residual_unobserved_mask,
+            _ => None,
+        }
+        .unwrap_or(self.residual_unobserved_mask)
     }
 
     /// The phase settings (1, 2 or 3).

@@ -221,7 +221,7 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
 
     let out = tmp.path().join("motion");
     let json = tmp.path().join("motion.json");
-    let args = |gt_depth| EvalMotionArgs {
+    let args_with = |gt_depth, motion_estimator| EvalMotionArgs {
         eval: EvalArgs {
             data: data.clone(),
             run: run.clone(),
@@ -237,8 +237,24 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         ransac_inlier_m: 0.1,
         ransac_inlier_rel: 0.1,
         ransac_refine: resflow::eval::Refinement::Mean,
+        motion_estimator,
+        reprojection_inlier_px: 1.0,
     };
+    let args = |gt_depth| args_with(gt_depth, None);
     let report = eval_motion(&args(false)).unwrap();
+    // the run's key (the paper's Eq. 10 by default), or the switch
+    assert_eq!(report.estimator, resflow::eval::MotionEstimator::Vectors);
+    let reproj = eval_motion(&args_with(
+        false,
+        Some(resflow::eval::MotionEstimator::Reprojection),
+    ))
+    .unwrap();
+    assert_eq!(
+        reproj.estimator,
+        resflow::eval::MotionEstimator::Reprojection
+    );
+    assert!(reproj.to_string().contains("motion by reprojection"));
+    assert_eq!(reproj.predicted.objects, report.predicted.objects);
     // the rule on the true residual marks no static pixel (the true residual is 0 there, up to
     // the PNGs' quantisation)
     assert_eq!(report.oracle_segmentation.false_positives, 0);

@@ -5,9 +5,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use resflow::eval::motion::{
     instance_motion, instance_motions, motion_error, motion_vectors, ransac_motion,
+    reprojection_motion,
 };
 use resflow::eval::{
-    EvalError, MotionConfig, MotionDirection, MotionScene, RansacConfig, Refinement,
+    EvalError, MotionConfig, MotionDirection, MotionEstimator, MotionScene, RansacConfig,
+    Refinement, ReprojectionConfig, ReprojectionObservation,
 };
 
 const W: usize = 96;
@@ -312,4 +314,118 @@ fn bad_motion_inputs_are_typed_errors() {
             index: 17
         }
     );
+}
+
+fn reprojection_config() -> MotionConfig {
+    MotionConfig {
+        estimator: MotionEstimator::Reprojection,
+        ..MotionConfig::default()
+    }
+}
+
+/// The reprojection estimator recovers both objects' motion from D_t and the flow alone: D_{t+1}
+/// is replaced by noise and plays no part.
+#[test]
+fn reprojection_gives_the_motion_from_the_depth_at_t_alone() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let obj = objects();
+    let mut s = synthesize(&obj, &mut rng);
+    for d in &mut s.depth_t1 {
+        *d = rng.gen_range(1.0..80.0);
+    }
+    let config = reprojection_config();
+    let motions = instance_motions(&scene_view(&s), &s.instances, &config).unwrap();
+    assert_eq!(motions.len(), 2);
+    let car = Vector3::from(motions[0].estimate.unwrap().motion_m_per_frame);
+    assert!((car - obj[0].motion).norm() < 1e-6, "{car}");
+    assert_eq!((motions[0].vectors, motions[0].inliers), (400, 400));
+    let parked = Vector3::from(motions[1].estimate.unwrap().motion_m_per_frame);
+    assert!(parked.norm() < 1e-6, "{parked}");
+    // Eq. 10 on the same maps is thrown off by the noisy D_t+1.
+    let vectors =
+        instance_motions(&scene_view(&s), &s.instances, &MotionConfig::default()).unwrap();
+    let m = Vector3::from(vectors[0].estimate.unwrap().motion_m_per_frame);
+    assert!((m - obj[0].motion).norm() > 0.5, "{m}");
+    // The same with a single mask.
+    let mask: Vec<bool> = s.instances.iter().map(|&id| id == 1).collect();
+    let single = instance_motion(&scene_view(&s), &mask, 1, &config).unwrap();
+    assert_eq!(single, motions[0]);
+}
+
+/// Corrupted flow (10 % of the car's pixels), invalid depths and flows leaving the image, as in
+/// the vectors' test: within 2 % speed and 1° direction; the corrupted pixels are outliers.
+#[test]
+fn reprojection_ransac_rejects_flow_outliers() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let obj = objects();
+    let mut s = synthesize(&obj, &mut rng);
+    let object_pixels: Vec<usize> = (0..W * H).filter(|&i| s.instances[i] == 1).collect();
+    for &i in object_pixels.iter().step_by(10) {
+        s.u[i] += rng.gen_range(5.0..15.0);
+        s.v[i] += rng.gen_range(-8.0..8.0);
+    }
+    for &i in &object_pixels[1..4] {
+        s.depth_t[i] = 0.0;
+    }
+    for &i in &object_pixels[5..8] {
+        s.u[i] = -200.0;
+    }
+    let motions = instance_motions(&scene_view(&s), &s.instances, &reprojection_config()).unwrap();
+    let car = &motions[0];
+    assert_eq!((car.pixels, car.vectors), (400, 394));
+    assert!(car.inliers >= 350 && car.inliers <= 360, "{car:?}");
+    let m = Vector3::from(car.estimate.unwrap().motion_m_per_frame);
+    let err = motion_error(&m, &obj[0].motion).unwrap();
+    assert!(err.speed_error_percent < 2.0, "{err:?}");
+    assert!(err.direction_error_deg.unwrap() < 1.0, "{err:?}");
+}
+
+/// A depth map too far by 10 % at t moves every point along its ray; the projections at t+1
+/// are then explained exactly by m' = 1.1·m + 0.1·R⁻¹·T (the motion relative to the camera
+/// scaled by 1.1), which is what the estimator returns. Eq. 10's error, by contrast, is the
+/// depth error in metres along the rays.
+#[test]
+fn reprojection_scales_the_relative_motion_by_a_depth_bias() {
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let obj = objects();
+    let mut s = synthesize(&obj, &mut rng);
+    for (d, &id) in s.depth_t.iter_mut().zip(&s.instances) {
+        if id == 1 {
+            *d *= 1.1;
+        }
+    }
+    let motions = instance_motions(&scene_view(&s), &s.instances, &reprojection_config()).unwrap();
+    let m = Vector3::from(motions[0].estimate.unwrap().motion_m_per_frame);
+    let rt = camera_motion();
+    let expect = 1.1 * obj[0].motion + 0.1 * (rt.rotation.inverse() * rt.translation.vector);
+    assert!((m - expect).norm() < 1e-5, "{m} vs {expect}");
+}
+
+#[test]
+fn reprojection_inputs_are_checked() {
+    let o = ReprojectionObservation {
+        point_t: Vector3::new(0.0, 0.0, 10.0),
+        normalised_t1: [0.0, 0.0],
+    };
+    let rt = camera_motion();
+    let c = ReprojectionConfig::default();
+    assert!(matches!(
+        reprojection_motion(&[o], &rt, [80.0, 80.0], &c),
+        Err(EvalError::Empty { .. })
+    ));
+    let bad = ReprojectionConfig {
+        inlier_px: 0.0,
+        ..c
+    };
+    assert!(reprojection_motion(&[o, o], &rt, [80.0, 80.0], &bad).is_err());
+    let nan = ReprojectionObservation {
+        normalised_t1: [f64::NAN, 0.0],
+        ..o
+    };
+    assert!(reprojection_motion(&[o, nan], &rt, [80.0, 80.0], &c).is_err());
+    // Two copies of one pixel: every pair is degenerate (one ray), a typed error.
+    assert!(matches!(
+        reprojection_motion(&[o, o], &rt, [80.0, 80.0], &c),
+        Err(EvalError::Invalid { .. })
+    ));
 }
