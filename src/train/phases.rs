@@ -168,8 +168,8 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
         smoothness_scale_decay: cfg.smoothness_scale_decay,
         // the residual priors act only where there are residual flows (phases 2 and 3)
         residual_sparsity: cfg.residual_sparsity,
-        residual_unobserved_prior: cfg.residual_unobserved_prior,
-        residual_unobserved_mask: cfg.residual_unobserved_mask,
+        residual_unobserved_prior: cfg.unobserved_prior(phase),
+        residual_unobserved_mask: cfg.unobserved_mask(phase),
         input_cost_volume: cfg.cost_volume(),
         num_scales: cfg.num_scales,
         mask: MaskConfig {
