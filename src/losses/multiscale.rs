@@ -106,6 +106,10 @@ pub struct LossConfig {
     pub residual_unobserved_prior: f64,
     /// Where that prior applies ([`UnobservedMask`]).
     pub residual_unobserved_mask: UnobservedMask,
+    /// Weight of a second zero prior `mean (1 − max(M, 1 − inside(F^rig)))·|F^res|_ε`: on the
+    /// pixels inside the view that `L_tot`'s mask `M` rejects (occluded, or failing the
+    /// forward–backward test), which `OutOfView` leaves free. 0 = off. (choice)
+    pub residual_occluded_prior: f64,
 }
 
 impl LossConfig {
@@ -139,6 +143,7 @@ impl LossConfig {
             residual_sparsity: 0.0,
             residual_unobserved_prior: 0.0,
             residual_unobserved_mask: UnobservedMask::Loss,
+            residual_occluded_prior: 0.0,
         }
     }
     /// The settings of training phase `1`, `2` or `3`.
@@ -273,6 +278,9 @@ pub struct ScaleTerms<T: Element> {
     /// The zero prior where `L_tot`'s mask is 0, `L_uo` at this scale (both directions,
     /// unweighted), if residual flows were given and its weight is not 0.
     pub uo: Option<Tensor<T>>,
+    /// The zero prior on the pixels inside the view that `L_tot`'s mask rejects, `L_occ` at
+    /// this scale (both directions, unweighted), if its weight is not 0.
+    pub occ: Option<Tensor<T>>,
     /// `F^rig_{t,t+1}` at this scale, `(N,2,H_s,W_s)`.
     pub fwd_rigid_flow: Tensor<T>,
     /// `F^rig_{t+1,t}` at this scale.
@@ -317,6 +325,9 @@ impl<T: Element> MultiScaleLoss<T> {
             }
             if let Some(v) = &t.uo {
                 out.push((format!("uo{}", t.scale), v.item().as_f64()));
+            }
+            if let Some(v) = &t.occ {
+                out.push((format!("occ{}", t.scale), v.item().as_f64()));
             }
         }
         out.push(("loss".to_string(), self.loss.item().as_f64()));
@@ -435,8 +446,8 @@ where
         });
         add(lam.rig, &rig);
 
-        let (mut tot, mut das, mut sp, mut uo, mut mask_tot_fwd, mut mask_tot_bwd) =
-            (None, None, None, None, None, None);
+        let (mut tot, mut das, mut sp, mut uo, mut occ, mut mask_tot_fwd, mut mask_tot_bwd) =
+            (None, None, None, None, None, None, None);
         let mut tot_maps = None;
         if let Some(res) = residual_flows {
             let r = &res[s];
@@ -477,6 +488,22 @@ where
                 add(luo, &u);
                 uo = Some(u);
             }
+            let loc = cfg.residual_occluded_prior;
+            if loc != 0.0 {
+                // seen, or out of view: M + (1 − inside) ∈ {0, 1} when M is 0 out of view;
+                // clamped so that it stays a mask when M is not
+                let covered = |m: &Tensor<T>, inside: &Tensor<T>| {
+                    m.detach()
+                        .add(&inside.detach().neg().add_scalar(1.0))
+                        .clamp(0.0, 1.0)
+                };
+                let o = both(
+                    unobserved_residual(&rf, &covered(&mf, &fb_rig_fwd.inside)),
+                    unobserved_residual(&rb, &covered(&mb, &fb_rig_bwd.inside)),
+                );
+                add(loc, &o);
+                occ = Some(o);
+            }
             let (t, maps) = weighted(lam.tot, || {
                 let ef = warp_error(tgt, src, &ff, photometric, cfg.padding).1;
                 let eb = warp_error(src, tgt, &bf, photometric, cfg.padding).1;
@@ -513,6 +540,7 @@ where
             das,
             sp,
             uo,
+            occ,
             fwd_rigid_flow: fr,
             bwd_rigid_flow: br,
             mask_rig_fwd,

@@ -84,6 +84,10 @@ pub struct PhaseConfig {
     /// (README, "Phase 3"). Omitted: the top-level key.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub residual_unobserved_mask: Option<crate::losses::UnobservedMask>,
+    /// This phase's `residual_occluded_prior`, overriding the top-level key
+    /// ([`TrainConfig::occluded_prior`]). Omitted: the top-level key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_occluded_prior: Option<f64>,
 }
 
 fn default_posenet_output_scale() -> f64 {
@@ -426,6 +430,11 @@ pub struct TrainConfig {
     /// **(choice)** Omitted in a file: `loss`.
     #[serde(default)]
     pub residual_unobserved_mask: crate::losses::UnobservedMask,
+    /// Weight of a zero prior on the residual of the pixels inside the view that `L_tot`'s
+    /// mask rejects (`losses::LossConfig::residual_occluded_prior`; phases 2–3; per phase in
+    /// the phase sections). 0 = off, the paper. **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub residual_occluded_prior: f64,
     /// Level of that cost volume: the images are matched at `1/2^level` of the training
     /// resolution, so the window spans `±radius·2^level` pixels. Omitted in a file: 1.
     #[serde(default = "default_cost_level")]
@@ -523,6 +532,7 @@ impl TrainConfig {
             residual_sparsity: 0.0,
             residual_unobserved_prior: 0.0,
             residual_unobserved_mask: crate::losses::UnobservedMask::Loss,
+            residual_occluded_prior: 0.0,
             resflownet_cost_level: 1,
             use_gt_pose: false,
             synth_speed_profile: crate::data::synth::SpeedProfile::Constant,
@@ -539,6 +549,7 @@ impl TrainConfig {
                 synth_speed_profile: None,
                 residual_unobserved_prior: None,
                 residual_unobserved_mask: None,
+                residual_occluded_prior: None,
             },
             phase2: PhaseConfig {
                 lambda: LambdaConfig {
@@ -552,6 +563,7 @@ impl TrainConfig {
                 synth_speed_profile: None,
                 residual_unobserved_prior: None,
                 residual_unobserved_mask: None,
+                residual_occluded_prior: None,
             },
             phase3: PhaseConfig {
                 lambda: LambdaConfig {
@@ -565,6 +577,7 @@ impl TrainConfig {
                 synth_speed_profile: None,
                 residual_unobserved_prior: None,
                 residual_unobserved_mask: None,
+                residual_occluded_prior: None,
             },
         }
     }
@@ -624,6 +637,12 @@ impl TrainConfig {
         // flow's held-out background Fl from 1.87 to 2.47 %, and phase 3's Fl-all above phase
         // 2's; frozen, phase 3 lowers Fl-all 3.54 → 3.40 % (README)
         c.phase3_train_posenet = false;
+        // (choice) in phase 3, a zero prior (0.01) on the residual of the pixels inside the view
+        // that M^tot rejects — mostly background a car covers or uncovers, onto which the
+        // smooth residual spilled the car's flow (of phase 3's extra background outliers, 57 %
+        // lay within 4 px of a car): 400 steps from the same phase 2, held-out Fl-all 3.72 →
+        // 3.54 % (varied drives 3.63 → 3.43 %), Fl-bg 2.89 → 2.61 % (README, "Phase 3")
+        c.phase3.residual_occluded_prior = Some(0.01);
         // (choices) a PoseNet that follows the rig's speed instead of predicting its average:
         // a local cost volume of I_t against I_t+1 (radius 3 at 1/2) as extra input and group
         // norm (4 groups) in its convolutions, trained in phase 1 on drives with stops, braking
@@ -761,6 +780,16 @@ impl TrainConfig {
             _ => None,
         }
         .unwrap_or(self.residual_unobserved_mask)
+    }
+
+    /// The weight of the zero prior on the occluded residual in phase `n`: the phase's
+    /// `residual_occluded_prior` if set, else the top-level key.
+    pub fn occluded_prior(&self, n: u8) -> f64 {
+        match n {
+            1..=3 => self.phase(n).residual_occluded_prior,
+            _ => None,
+        }
+        .unwrap_or(self.residual_occluded_prior)
     }
 
     /// The phase settings (1, 2 or 3).

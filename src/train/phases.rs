@@ -170,6 +170,7 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
         residual_sparsity: cfg.residual_sparsity,
         residual_unobserved_prior: cfg.unobserved_prior(phase),
         residual_unobserved_mask: cfg.unobserved_mask(phase),
+        residual_occluded_prior: cfg.occluded_prior(phase),
         input_cost_volume: cfg.cost_volume(),
         num_scales: cfg.num_scales,
         mask: MaskConfig {

@@ -554,3 +554,61 @@ fn the_residual_priors_add_their_weighted_terms_with_the_mask_of_l_tot() {
         assert!((got - extra).abs() < 1e-10, "{got} vs {extra}");
     }
 }
+
+/// The occluded-residual prior (a departure, 0 in the paper) adds
+/// `λ_occ·Σ_s ½(L_f + L_b)`, `L = mean (1 − min(1, M + 1 − inside(F^rig)))·|F^res|_ε`: the zero
+/// prior on the pixels inside the view that `L_tot`'s mask rejects — a subset of where the
+/// `loss`-masked unobserved prior acts, so never larger than it.
+#[test]
+fn the_occluded_residual_prior_acts_inside_the_view_where_the_mask_of_l_tot_rejects() {
+    use resflow::geometry::forward_backward_check;
+    use resflow::losses::unobserved_residual;
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let pose = inp.pose.detach();
+    let pair = inp.pair(&pose);
+    for base in [LossConfig::phase2(), LossConfig::phase3()] {
+        let ms = |cfg: &LossConfig| {
+            multi_scale_loss(
+                &pair,
+                Some(&inp.res),
+                None,
+                cfg,
+                &Photometric::default(),
+                &DepthAwareSmoothness,
+            )
+        };
+        let plain = ms(&base);
+        let with = ms(&LossConfig {
+            residual_occluded_prior: 0.4,
+            ..base.clone()
+        });
+        assert!(plain.scales.iter().all(|t| t.occ.is_none()));
+        let mut extra = 0.0;
+        for (t, r) in with.scales.iter().zip(&inp.res) {
+            let (rf, rb) = (r.narrow(0, 0, 1), r.narrow(0, 1, 1));
+            let (mf, mb) = match (&t.mask_tot_fwd, &t.mask_tot_bwd) {
+                (Some(f), Some(b)) => (f.clone(), b.clone()),
+                _ => (t.mask_rig_fwd.clone(), t.mask_rig_bwd.clone()),
+            };
+            let inside_f = forward_backward_check(&t.fwd_rigid_flow, &t.bwd_rigid_flow, &base.mask)
+                .inside;
+            let inside_b = forward_backward_check(&t.bwd_rigid_flow, &t.fwd_rigid_flow, &base.mask)
+                .inside;
+            let cover = |m: &Tensor<f64>, inside: &Tensor<f64>| {
+                m.add(&inside.neg().add_scalar(1.0)).clamp(0.0, 1.0)
+            };
+            let occ = 0.5
+                * (unobserved_residual(&rf, &cover(&mf, &inside_f)).item()
+                    + unobserved_residual(&rb, &cover(&mb, &inside_b)).item());
+            let uo =
+                0.5 * (unobserved_residual(&rf, &mf).item() + unobserved_residual(&rb, &mb).item());
+            let got = t.occ.as_ref().unwrap().item();
+            assert!((got - occ).abs() < 1e-12, "{got} vs {occ}");
+            assert!(occ <= uo + 1e-12, "scale {}: {occ} > {uo}", t.scale);
+            extra += 0.4 * occ;
+        }
+        let got = with.loss.item() - plain.loss.item();
+        assert!((got - extra).abs() < 1e-10, "{got} vs {extra}");
+    }
+}
