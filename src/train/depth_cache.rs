@@ -32,7 +32,7 @@
 //!   into an image: whatever changes a pixel changes the key;
 //! - two pairs sharing a frame (`(t, t+1)` and `(t+1, t+2)` of a sequence) share its entry.
 //!
-//! The digest ([`Digest128`]) is a non-cryptographic hash with two independent 64-bit
+//! The digest ([`super::frozen_cache::Digest128`]) is a non-cryptographic hash with two independent 64-bit
 //! multiply-fold lanes; keys are made from non-adversarial data, where a collision has
 //! probability ~2^-128 per pair of frames.
 //!
@@ -65,13 +65,14 @@
 //! `phase1_step_nocache` / `phase2_step_nocache` without one.
 
 use std::cell::RefCell;
-use std::collections::HashMap;
 
+use super::frozen_cache::{Digest128, FrozenCache, module_fingerprint, serve_uncached};
 use crate::data::loader::BatchTensors;
 use crate::models::PsmNet;
 use crate::models::system::ResidualFlowSystem;
-use crate::nn::{Module, Visitor};
 use crate::tensor::Tensor;
+
+pub use super::frozen_cache::CacheStats;
 
 /// Bytes per megabyte of `stereo_cache_mb` (10^6).
 pub const BYTES_PER_MB: usize = 1_000_000;
@@ -89,76 +90,6 @@ pub fn default_stereo_cache_mb() -> usize {
 /// hash table's slot, rounded up).
 pub const ENTRY_OVERHEAD_BYTES: usize = 96;
 
-const P0: u64 = 0xa076_1d64_78bd_642f;
-const P1: u64 = 0xe703_7ed1_a0b4_28db;
-const P2: u64 = 0x8ebc_6af0_9c88_c6e3;
-const P3: u64 = 0x5899_65cc_7537_4cc3;
-
-/// `lo ^ hi` of the 128-bit product.
-fn fold_mul(a: u64, b: u64) -> u64 {
-    let r = (a as u128) * (b as u128);
-    (r as u64) ^ ((r >> 64) as u64)
-}
-
-/// A 128-bit digest of a word stream: two independent multiply-fold lanes (the second sees
-/// every word rotated and with other constants) and the stream length. Fast (a few GB/s) and
-/// well mixed, not cryptographic.
-#[derive(Clone, Debug)]
-pub struct Digest128 {
-    a: u64,
-    b: u64,
-    len: u64,
-}
-
-impl Digest128 {
-    /// A digest of the empty stream in domain `domain` (different domains, different digests
-    /// of the same data).
-    pub fn new(domain: u64) -> Self {
-        Digest128 {
-            a: fold_mul(domain ^ P0, P1),
-            b: fold_mul(domain.rotate_left(32) ^ P2, P3),
-            len: 0,
-        }
-    }
-
-    /// Adds one 64-bit word.
-    #[inline]
-    pub fn word(&mut self, w: u64) {
-        self.a = fold_mul(self.a ^ w ^ P0, P1);
-        self.b = fold_mul(self.b ^ w.rotate_left(23) ^ P2, P3);
-        self.len += 1;
-    }
-
-    /// Adds the bit patterns of `xs` (their count first), two f32 to a word.
-    pub fn f32s(&mut self, xs: &[f32]) {
-        self.word(xs.len() as u64);
-        let mut pairs = xs.chunks_exact(2);
-        for p in &mut pairs {
-            self.word(u64::from(p[0].to_bits()) | (u64::from(p[1].to_bits()) << 32));
-        }
-        if let [x] = pairs.remainder() {
-            self.word(u64::from(x.to_bits()));
-        }
-    }
-
-    /// Adds `bytes` (their count first), eight to a word.
-    pub fn bytes(&mut self, bytes: &[u8]) {
-        self.word(bytes.len() as u64);
-        for c in bytes.chunks(8) {
-            let mut w = [0u8; 8];
-            w[..c.len()].copy_from_slice(c);
-            self.word(u64::from_le_bytes(w));
-        }
-    }
-
-    /// The 128 bits.
-    pub fn finish(&self) -> [u64; 2] {
-        let a = fold_mul(self.a ^ self.len ^ P1, self.b ^ P0);
-        let b = fold_mul(self.b ^ self.len.rotate_left(32) ^ P3, self.a ^ P2);
-        [a, b]
-    }
-}
-
 /// The fingerprint of a stereo network's weights: the digest of every parameter, float buffer
 /// (BatchNorm statistics) and counter, each with its name and shape, in visiting order, and of
 /// the network's configuration (`Debug`). Equal fingerprints, equal forward passes in eval
@@ -166,41 +97,6 @@ impl Digest128 {
 pub fn stereo_fingerprint(stereo: &mut PsmNet<f32>) -> [u64; 2] {
     let config = format!("{:?}", stereo.config);
     module_fingerprint(stereo, 0x5354_4552_454f, &config) // "STEREO"
-}
-
-/// The fingerprint of any module's state ([`stereo_fingerprint`]'s rule): the digest, in
-/// domain `domain`, of `config` and of every parameter, float buffer and counter with its name
-/// and shape, in visiting order. [`super::pose_cache`] keys the frozen PoseNet with it.
-pub fn module_fingerprint(m: &mut impl Module<f32>, domain: u64, config: &str) -> [u64; 2] {
-    struct V<'a>(&'a mut Digest128);
-    impl V<'_> {
-        fn tensor(&mut self, kind: u64, name: &str, t: &Tensor<f32>) {
-            self.0.word(kind);
-            self.0.bytes(name.as_bytes());
-            self.0.word(t.shape().len() as u64);
-            for &d in t.shape() {
-                self.0.word(d as u64);
-            }
-            self.0.f32s(t.data());
-        }
-    }
-    impl Visitor<f32> for V<'_> {
-        fn param(&mut self, name: &str, t: &mut Tensor<f32>) {
-            self.tensor(1, name, t);
-        }
-        fn buffer(&mut self, name: &str, t: &mut Tensor<f32>) {
-            self.tensor(2, name, t);
-        }
-        fn counter(&mut self, name: &str, c: &mut i64) {
-            self.0.word(3);
-            self.0.bytes(name.as_bytes());
-            self.0.word(*c as u64);
-        }
-    }
-    let mut d = Digest128::new(domain);
-    d.bytes(config.as_bytes());
-    m.visit("", &mut V(&mut d));
-    d.finish()
 }
 
 /// The key of one frame: what the stereo network sees (see the module docs).
@@ -233,53 +129,11 @@ impl FrameKey {
     }
 }
 
-/// What a cache did so far.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct CacheStats {
-    /// Frames served from the cache.
-    pub hits: u64,
-    /// Frames computed (not found).
-    pub misses: u64,
-    /// Computed frames stored.
-    pub stored: u64,
-    /// Computed frames not stored because the cap was reached.
-    pub not_stored: u64,
-    /// Times the entries were dropped because the stereo weights changed.
-    pub invalidations: u64,
-}
-
-/// Depths of one stereo network's frames, at most `cap_bytes` of them (see the module docs).
-pub struct DepthCache {
-    cap_bytes: usize,
-    bytes: usize,
-    weights: Option<[u64; 2]>,
-    entries: HashMap<FrameKey, Vec<f32>>,
-    stats: CacheStats,
-}
-
-impl std::fmt::Debug for DepthCache {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("DepthCache")
-            .field("cap_bytes", &self.cap_bytes)
-            .field("bytes", &self.bytes)
-            .field("entries", &self.entries.len())
-            .field("stats", &self.stats)
-            .finish()
-    }
-}
+/// Depths of one stereo network's frames, at most `cap_bytes` of them (see the module docs):
+/// the frozen-value cache ([`FrozenCache`]) with frames as keys and `H·W` depths as values.
+pub type DepthCache = FrozenCache<FrameKey, Vec<f32>>;
 
 impl DepthCache {
-    /// An empty cache holding at most `cap_bytes` (entries counted by [`Self::entry_bytes`]).
-    pub fn new(cap_bytes: usize) -> Self {
-        DepthCache {
-            cap_bytes,
-            bytes: 0,
-            weights: None,
-            entries: HashMap::new(),
-            stats: CacheStats::default(),
-        }
-    }
-
     /// An empty cache of `mb` megabytes (10^6 bytes), as `stereo_cache_mb`.
     pub fn with_cap_mb(mb: usize) -> Self {
         Self::new(mb.saturating_mul(BYTES_PER_MB))
@@ -288,51 +142,6 @@ impl DepthCache {
     /// What one entry of an `H × W` frame counts: `4·H·W + ENTRY_OVERHEAD_BYTES`.
     pub fn entry_bytes(height: usize, width: usize) -> usize {
         4 * height * width + ENTRY_OVERHEAD_BYTES
-    }
-
-    /// The cap, bytes.
-    pub fn cap_bytes(&self) -> usize {
-        self.cap_bytes
-    }
-
-    /// Changes the cap; when the entries already pass the new one, they are all dropped.
-    pub fn set_cap_bytes(&mut self, cap_bytes: usize) {
-        self.cap_bytes = cap_bytes;
-        if self.bytes > cap_bytes {
-            self.clear();
-        }
-    }
-
-    /// Bytes held (never more than the cap).
-    pub fn bytes(&self) -> usize {
-        self.bytes
-    }
-
-    /// Frames held.
-    pub fn len(&self) -> usize {
-        self.entries.len()
-    }
-
-    /// Whether no frame is held.
-    pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
-    }
-
-    /// The counters.
-    pub fn stats(&self) -> CacheStats {
-        self.stats
-    }
-
-    /// The fingerprint of the stereo weights the entries belong to (`None` before the first
-    /// lookup).
-    pub fn weights(&self) -> Option<[u64; 2]> {
-        self.weights
-    }
-
-    /// Drops every entry (the counters stay).
-    pub fn clear(&mut self) {
-        self.entries = HashMap::new();
-        self.bytes = 0;
     }
 
     /// Depths `(D_t, D_{t+1})`, `(N,1,H,W)`, of a batch's frames by `sys`'s stereo network,
@@ -344,50 +153,35 @@ impl DepthCache {
         t: &BatchTensors,
         focal_baseline: &[f64],
     ) -> (Tensor<f32>, Tensor<f32>) {
-        let fp = stereo_fingerprint(&mut sys.stereo);
-        if self.weights != Some(fp) {
-            if !self.entries.is_empty() {
-                self.stats.invalidations += 1;
-            }
-            self.clear();
-            self.weights = Some(fp);
-        }
-        let z0 = self.frames(sys, &t.left_t, &t.right_t, focal_baseline);
-        let z1 = self.frames(sys, &t.left_t1, &t.right_t1, focal_baseline);
+        self.check_fingerprint(stereo_fingerprint(&mut sys.stereo));
+        let z0 = frames(Some(&mut *self), sys, &t.left_t, &t.right_t, focal_baseline);
+        let z1 = frames(Some(self), sys, &t.left_t1, &t.right_t1, focal_baseline);
         (z0, z1)
     }
+}
 
-    fn frames(
-        &mut self,
-        sys: &mut ResidualFlowSystem,
-        left: &Tensor<f32>,
-        right: &Tensor<f32>,
-        focal_baseline: &[f64],
-    ) -> Tensor<f32> {
-        let (n, h, w) = (left.shape()[0], left.shape()[2], left.shape()[3]);
-        check_focal_baseline(focal_baseline, n);
-        let mut out = Vec::with_capacity(n * h * w);
-        for (i, &fb) in focal_baseline.iter().enumerate() {
-            let key = FrameKey::of(left, right, i, fb);
-            if let Some(d) = self.entries.get(&key) {
-                self.stats.hits += 1;
-                out.extend_from_slice(d);
-                continue;
-            }
-            self.stats.misses += 1;
-            let d = frame_depth(sys, left, right, i, fb);
-            out.extend_from_slice(&d);
-            let eb = Self::entry_bytes(h, w);
-            if self.bytes + eb <= self.cap_bytes {
-                self.bytes += eb;
-                self.entries.insert(key, d);
-                self.stats.stored += 1;
-            } else {
-                self.stats.not_stored += 1;
-            }
-        }
-        Tensor::from_vec(out, &[n, 1, h, w])
-    }
+/// The depths `(N,1,H,W)` of `(N,3,H,W)` frames `left`, `right`, each computed alone, through
+/// `cache` when there is one.
+fn frames(
+    cache: Option<&mut DepthCache>,
+    sys: &mut ResidualFlowSystem,
+    left: &Tensor<f32>,
+    right: &Tensor<f32>,
+    focal_baseline: &[f64],
+) -> Tensor<f32> {
+    let (n, h, w) = (left.shape()[0], left.shape()[2], left.shape()[3]);
+    check_focal_baseline(focal_baseline, n);
+    let compute = |i| frame_depth(sys, left, right, i, focal_baseline[i]);
+    let out = match cache {
+        Some(c) => c.serve(
+            n,
+            DepthCache::entry_bytes(h, w),
+            |i| FrameKey::of(left, right, i, focal_baseline[i]),
+            compute,
+        ),
+        None => serve_uncached(n, compute),
+    };
+    Tensor::from_vec(out, &[n, 1, h, w])
 }
 
 fn check_focal_baseline(focal_baseline: &[f64], n: usize) {
@@ -417,21 +211,6 @@ fn frame_depth(
     z.to_vec()
 }
 
-fn frames_uncached(
-    sys: &mut ResidualFlowSystem,
-    left: &Tensor<f32>,
-    right: &Tensor<f32>,
-    focal_baseline: &[f64],
-) -> Tensor<f32> {
-    let (n, h, w) = (left.shape()[0], left.shape()[2], left.shape()[3]);
-    check_focal_baseline(focal_baseline, n);
-    let mut out = Vec::with_capacity(n * h * w);
-    for (i, &fb) in focal_baseline.iter().enumerate() {
-        out.extend(frame_depth(sys, left, right, i, fb));
-    }
-    Tensor::from_vec(out, &[n, 1, h, w])
-}
-
 /// Depths `(D_t, D_{t+1})`, `(N,1,H,W)`, of a batch's frames without a cache: the stereo
 /// network on each frame alone, as [`DepthCache::depths`] computes a frame it lacks.
 pub fn stereo_depths_uncached(
@@ -440,8 +219,8 @@ pub fn stereo_depths_uncached(
     focal_baseline: &[f64],
 ) -> (Tensor<f32>, Tensor<f32>) {
     (
-        frames_uncached(sys, &t.left_t, &t.right_t, focal_baseline),
-        frames_uncached(sys, &t.left_t1, &t.right_t1, focal_baseline),
+        frames(None, sys, &t.left_t, &t.right_t, focal_baseline),
+        frames(None, sys, &t.left_t1, &t.right_t1, focal_baseline),
     )
 }
 
@@ -451,7 +230,7 @@ thread_local! {
 
 /// Runs `f` with the calling thread's cache (the one [`stereo_depths`] uses).
 pub fn with_thread_cache<R>(f: impl FnOnce(&mut DepthCache) -> R) -> R {
-    THREAD_CACHE.with(|c| f(&mut c.borrow_mut()))
+    super::frozen_cache::with_local(&THREAD_CACHE, f)
 }
 
 /// Depths `(D_t, D_{t+1})` of a batch's frames by `sys`'s stereo network through the calling
@@ -469,13 +248,11 @@ pub fn stereo_depths(
         with_thread_cache(|c| c.set_cap_bytes(0));
         return stereo_depths_uncached(sys, t, focal_baseline);
     }
-    // (a re-entrant call, e.g. from a rayon task stolen while the cache is in use on this
-    // thread, computes without it)
-    THREAD_CACHE.with(|c| match c.try_borrow_mut() {
-        Ok(mut c) => {
+    super::frozen_cache::try_with_local(&THREAD_CACHE, |c| match c {
+        Some(c) => {
             c.set_cap_bytes(cap);
             c.depths(sys, t, focal_baseline)
         }
-        Err(_) => stereo_depths_uncached(sys, t, focal_baseline),
+        None => stereo_depths_uncached(sys, t, focal_baseline),
     })
 }

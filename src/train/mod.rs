@@ -6,6 +6,7 @@ pub mod bench;
 pub mod config;
 pub mod curves;
 pub mod depth_cache;
+pub mod frozen_cache;
 pub mod guard;
 pub mod log;
 pub mod phases;

@@ -12,7 +12,7 @@
 //! validation, phase 3 after phase 2).
 //!
 //! ## Exact by construction
-//! As in [`super::depth_cache`], the unit is one pair computed alone (batch 1): the convolution
+//! As in [`super::depth_cache`] (both are a [`super::frozen_cache::FrozenCache`]), the unit is one pair computed alone (batch 1): the convolution
 //! kernels' arithmetic depends on a batch's size and make-up, so a pair's motion inside a
 //! batch of 4 differs from the same pair's inside a batch of 3 in the last bits. Computed alone
 //! the motion is a function of the pair only, and a cached motion is bit for bit the one that
@@ -22,7 +22,7 @@
 //! whole batch, as before.
 //!
 //! ## The key
-//! A pair's key is the 128-bit digest ([`super::depth_cache::Digest128`]) of what the motion is
+//! A pair's key is the 128-bit digest ([`super::frozen_cache::Digest128`]) of what the motion is
 //! computed from: `I_t`, `I_{t+1}` (f32 data, left images), `D_t`, `D_{t+1}` and `K`. Whatever
 //! changes one of them (a flip, a time reversal, a frame skip, another resolution, another
 //! stereo network) changes the key.
@@ -40,15 +40,22 @@
 //! computed motion is returned and not stored, as the depth cache does.
 
 use std::cell::RefCell;
-use std::collections::HashMap;
 
 use super::config::TrainConfig;
-use super::depth_cache::{CacheStats, Digest128, module_fingerprint};
+use super::frozen_cache::{
+    Digest128, FrozenCache, module_fingerprint, serve_uncached, try_with_local, with_local,
+};
 use crate::models::system::ResidualFlowSystem;
 use crate::tensor::Tensor;
 
 /// The most pairs a [`PoseCache`] stores.
 pub const MAX_ENTRIES: usize = 1 << 18;
+
+/// What one entry counts: six f32, the key and the table's slot, rounded up.
+pub const ENTRY_BYTES: usize = 96;
+
+/// A [`PoseCache`]'s cap, [`MAX_ENTRIES`] entries.
+pub const CAP_BYTES: usize = MAX_ENTRIES * ENTRY_BYTES;
 
 /// The key of one pair (see the module docs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -81,16 +88,21 @@ impl PairInputs<'_> {
         self.len() == 0
     }
 
-    /// The key of sample `i`.
-    pub fn key(&self, i: usize) -> PairKey {
-        let mut d = Digest128::new(0x0050_4149_52); // "PAIR"
-        for x in [
+    /// The five inputs, in key order.
+    fn all(&self) -> [&Tensor<f32>; 5] {
+        [
             self.left_t,
             self.left_t1,
             self.depth_t,
             self.depth_t1,
             self.k,
-        ] {
+        ]
+    }
+
+    /// The key of sample `i`.
+    pub fn key(&self, i: usize) -> PairKey {
+        let mut d = Digest128::new(0x0050_4149_52); // "PAIR"
+        for x in self.all() {
             let m = x.numel() / x.shape()[0];
             d.word(m as u64);
             d.f32s(&x.data()[i * m..(i + 1) * m]);
@@ -101,44 +113,16 @@ impl PairInputs<'_> {
         PairKey(d.finish())
     }
 
-    /// Sample `i` alone, as its own batch of one.
-    pub fn sample(&self, i: usize) -> OwnedPair {
-        let one = |x: &Tensor<f32>| x.narrow(0, i, 1).detach();
-        OwnedPair {
-            left_t: one(self.left_t),
-            left_t1: one(self.left_t1),
-            depth_t: one(self.depth_t),
-            depth_t1: one(self.depth_t1),
-            k: one(self.k),
-        }
-    }
-}
-
-/// One pair's inputs as batches of one ([`PairInputs::sample`]).
-#[derive(Clone, Debug)]
-pub struct OwnedPair {
-    /// `I_t`, `(1,3,H,W)`.
-    pub left_t: Tensor<f32>,
-    /// `I_{t+1}`, `(1,3,H,W)`.
-    pub left_t1: Tensor<f32>,
-    /// `D_t`, `(1,1,H,W)`.
-    pub depth_t: Tensor<f32>,
-    /// `D_{t+1}`, `(1,1,H,W)`.
-    pub depth_t1: Tensor<f32>,
-    /// `K`, `(1,3,3)`.
-    pub k: Tensor<f32>,
-}
-
-impl OwnedPair {
-    /// The borrowed view.
-    pub fn view(&self) -> PairInputs<'_> {
-        PairInputs {
-            left_t: &self.left_t,
-            left_t1: &self.left_t1,
-            depth_t: &self.depth_t,
-            depth_t1: &self.depth_t1,
-            k: &self.k,
-        }
+    /// `f` of sample `i` alone, as its own batch of one (the inputs narrowed to it, detached).
+    pub fn with_sample<R>(&self, i: usize, f: impl FnOnce(&PairInputs<'_>) -> R) -> R {
+        let [l0, l1, d0, d1, k] = self.all().map(|x| x.narrow(0, i, 1).detach());
+        f(&PairInputs {
+            left_t: &l0,
+            left_t1: &l1,
+            depth_t: &d0,
+            depth_t1: &d1,
+            k: &k,
+        })
     }
 }
 
@@ -157,40 +141,14 @@ pub fn pose_fingerprint(sys: &mut ResidualFlowSystem, cfg: &TrainConfig) -> [u64
 }
 
 /// Camera motions `[tx, ty, tz, rx, ry, rz]` of the frozen PoseNet (refined when configured),
-/// at most [`MAX_ENTRIES`] of them (see the module docs).
-#[derive(Debug, Default)]
-pub struct PoseCache {
-    weights: Option<[u64; 2]>,
-    entries: HashMap<PairKey, [f32; 6]>,
-    stats: CacheStats,
-}
+/// at most [`MAX_ENTRIES`] of them ([`CAP_BYTES`]; see the module docs): the frozen-value
+/// cache ([`FrozenCache`]) with pairs as keys.
+pub type PoseCache = FrozenCache<PairKey, [f32; 6]>;
+
+/// The motion function of [`PoseCache::poses`]: one pair, a batch of one.
+pub type PairMotion<'m> = dyn FnMut(&mut ResidualFlowSystem, &PairInputs<'_>) -> [f32; 6] + 'm;
 
 impl PoseCache {
-    /// An empty cache.
-    pub fn new() -> Self {
-        Self::default()
-    }
-
-    /// Pairs held.
-    pub fn len(&self) -> usize {
-        self.entries.len()
-    }
-
-    /// Whether no pair is held.
-    pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
-    }
-
-    /// The counters (`hits`, `misses`, `stored`, `not_stored`, `invalidations`).
-    pub fn stats(&self) -> CacheStats {
-        self.stats
-    }
-
-    /// Drops every entry (the counters stay).
-    pub fn clear(&mut self) {
-        self.entries = HashMap::new();
-    }
-
     /// The motions `(N,6)` of a batch's pairs by `sys`'s frozen PoseNet, from the cache where
     /// it has them; `motion` computes one pair (a batch of one) when it lacks it. Bit for bit
     /// [`frozen_poses_uncached`] with the same `motion`.
@@ -199,34 +157,15 @@ impl PoseCache {
         sys: &mut ResidualFlowSystem,
         pairs: &PairInputs<'_>,
         cfg: &TrainConfig,
-        motion: &mut dyn FnMut(&mut ResidualFlowSystem, &PairInputs<'_>) -> [f32; 6],
+        motion: &mut PairMotion<'_>,
     ) -> Tensor<f32> {
-        let fp = pose_fingerprint(sys, cfg);
-        if self.weights != Some(fp) {
-            if !self.entries.is_empty() {
-                self.stats.invalidations += 1;
-            }
-            self.clear();
-            self.weights = Some(fp);
-        }
-        let mut out = Vec::with_capacity(6 * pairs.len());
-        for i in 0..pairs.len() {
-            let key = pairs.key(i);
-            if let Some(p) = self.entries.get(&key) {
-                self.stats.hits += 1;
-                out.extend_from_slice(p);
-                continue;
-            }
-            self.stats.misses += 1;
-            let p = motion(sys, &pairs.sample(i).view());
-            out.extend_from_slice(&p);
-            if self.entries.len() < MAX_ENTRIES {
-                self.entries.insert(key, p);
-                self.stats.stored += 1;
-            } else {
-                self.stats.not_stored += 1;
-            }
-        }
+        self.check_fingerprint(pose_fingerprint(sys, cfg));
+        let out = self.serve(
+            pairs.len(),
+            ENTRY_BYTES,
+            |i| pairs.key(i),
+            |i| pairs.with_sample(i, |p| motion(sys, p)),
+        );
         Tensor::from_vec(out, &[pairs.len(), 6])
     }
 }
@@ -235,22 +174,19 @@ impl PoseCache {
 pub fn frozen_poses_uncached(
     sys: &mut ResidualFlowSystem,
     pairs: &PairInputs<'_>,
-    motion: &mut dyn FnMut(&mut ResidualFlowSystem, &PairInputs<'_>) -> [f32; 6],
+    motion: &mut PairMotion<'_>,
 ) -> Tensor<f32> {
-    let mut out = Vec::with_capacity(6 * pairs.len());
-    for i in 0..pairs.len() {
-        out.extend_from_slice(&motion(sys, &pairs.sample(i).view()));
-    }
+    let out = serve_uncached(pairs.len(), |i| pairs.with_sample(i, |p| motion(sys, p)));
     Tensor::from_vec(out, &[pairs.len(), 6])
 }
 
 thread_local! {
-    static THREAD_CACHE: RefCell<PoseCache> = RefCell::new(PoseCache::new());
+    static THREAD_CACHE: RefCell<PoseCache> = RefCell::new(PoseCache::new(CAP_BYTES));
 }
 
 /// Runs `f` with the calling thread's cache (the one [`frozen_poses`] uses).
 pub fn with_thread_cache<R>(f: impl FnOnce(&mut PoseCache) -> R) -> R {
-    THREAD_CACHE.with(|c| f(&mut c.borrow_mut()))
+    with_local(&THREAD_CACHE, f)
 }
 
 /// The frozen PoseNet's motions `(N,6)` of a batch's pairs, each computed alone, through the
@@ -261,15 +197,13 @@ pub fn frozen_poses(
     pairs: &PairInputs<'_>,
     cfg: &TrainConfig,
     cached: bool,
-    motion: &mut dyn FnMut(&mut ResidualFlowSystem, &PairInputs<'_>) -> [f32; 6],
+    motion: &mut PairMotion<'_>,
 ) -> Tensor<f32> {
     if !cached {
         return frozen_poses_uncached(sys, pairs, motion);
     }
-    // (a re-entrant call, e.g. from a rayon task stolen while the cache is in use on this
-    // thread, computes without it)
-    THREAD_CACHE.with(|c| match c.try_borrow_mut() {
-        Ok(mut c) => c.poses(sys, pairs, cfg, motion),
-        Err(_) => frozen_poses_uncached(sys, pairs, motion),
+    try_with_local(&THREAD_CACHE, |c| match c {
+        Some(c) => c.poses(sys, pairs, cfg, motion),
+        None => frozen_poses_uncached(sys, pairs, motion),
     })
 }
