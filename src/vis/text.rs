@@ -78,11 +78,41 @@ pub fn style(px: u32, colour: [f32; 3]) -> TextStyle<'static> {
     s
 }
 
-/// Draws `text` with its top-left corner at `(x, y)`, size `px`, in `colour`.
-pub fn draw_text(img: &mut ImageF32, x: i32, y: i32, text: &str, px: u32, colour: [f32; 3]) {
-    let s = style(px, colour);
+/// One string to draw: its top-left corner at `(x, y)`, size `px`, in `colour`.
+#[derive(Clone, Copy, Debug)]
+pub struct Label<'a> {
+    /// Left edge, pixels.
+    pub x: i32,
+    /// Top edge, pixels.
+    pub y: i32,
+    /// What is written.
+    pub text: &'a str,
+    /// Size, pixels.
+    pub px: u32,
+    /// `[0,1]` RGB.
+    pub colour: [f32; 3],
+}
+
+impl<'a> Label<'a> {
+    /// `text` in black at size `px`, its top-left corner at `(x, y)`.
+    pub fn black(x: i32, y: i32, text: &'a str, px: u32) -> Self {
+        Label {
+            x,
+            y,
+            text,
+            px,
+            colour: [0.0; 3],
+        }
+    }
+}
+
+/// Draws every label on `img` in one pass (one conversion to 8-bit RGB and back, through
+/// [`draw_on`]), in order.
+pub fn draw_labels(img: &mut ImageF32, labels: &[Label<'_>]) {
     draw_on(img, |root| {
-        let _ = root.draw_text(text, &s, (x, y));
+        for l in labels {
+            let _ = root.draw_text(l.text, &style(l.px, l.colour), (l.x, l.y));
+        }
     });
 }
 
@@ -107,7 +137,7 @@ pub fn titled(tile: &ImageF32, title: &str, px: u32) -> ImageF32 {
     }
     let (tw, _) = text_size(title, px);
     let x = (w as i32 - tw as i32).max(0) / 2;
-    draw_text(&mut out, x, 2, title, px, [0.0; 3]);
+    draw_labels(&mut out, &[Label::black(x, 2, title, px)]);
     out
 }
 
@@ -157,23 +187,14 @@ pub fn colour_bar(
     let (bw, _) = text_size(&b, px);
     let (mw, _) = text_size(&m, px);
     let (tw, _) = text_size(title, px);
-    draw_text(
+    draw_labels(
         &mut img,
-        (w as i32 - tw as i32).max(0) / 2,
-        1,
-        title,
-        px,
-        [0.0; 3],
-    );
-    draw_text(&mut img, x0 as i32, ly, &a, px, [0.0; 3]);
-    draw_text(&mut img, (w as i32 - mw as i32) / 2, ly, &m, px, [0.0; 3]);
-    draw_text(
-        &mut img,
-        (x1 as i32 - bw as i32).max(0),
-        ly,
-        &b,
-        px,
-        [0.0; 3],
+        &[
+            Label::black((w as i32 - tw as i32).max(0) / 2, 1, title, px),
+            Label::black(x0 as i32, ly, &a, px),
+            Label::black((w as i32 - mw as i32) / 2, ly, &m, px),
+            Label::black((x1 as i32 - bw as i32).max(0), ly, &b, px),
+        ],
     );
     img
 }
@@ -212,16 +233,12 @@ pub fn flow_wheel_legend(size: usize, title: &str, rim: &str) -> ImageF32 {
             img.set_pixel(x + 2, y + 2, disk.pixel(x, y));
         }
     }
-    for (k, l) in lines.iter().enumerate() {
-        draw_text(
-            &mut img,
-            (s + 12) as i32,
-            (2 + k * (px as usize + 3)) as i32,
-            l,
-            px,
-            [0.0; 3],
-        );
-    }
+    let labels: Vec<Label<'_>> = lines
+        .iter()
+        .enumerate()
+        .map(|(k, l)| Label::black((s + 12) as i32, (2 + k * (px as usize + 3)) as i32, l, px))
+        .collect();
+    draw_labels(&mut img, &labels);
     img
 }
 
@@ -232,7 +249,7 @@ mod tests {
     #[test]
     fn text_leaves_dark_pixels_where_drawn_and_nowhere_else() {
         let mut img = ImageF32::from_planar(120, 30, vec![1.0; 3 * 120 * 30]).unwrap();
-        draw_text(&mut img, 4, 4, "EPE 1.23", 16, [0.0; 3]);
+        draw_labels(&mut img, &[Label::black(4, 4, "EPE 1.23", 16)]);
         let dark = |x0: usize, x1: usize| {
             (0..img.height)
                 .flat_map(|y| (x0..x1).map(move |x| (x, y)))
@@ -243,6 +260,30 @@ mod tests {
         assert_eq!(dark(100, 120), 0, "ink beyond the text's extent");
         let (w, h) = text_size("EPE 1.23", 16);
         assert!((40..100).contains(&w) && (8..24).contains(&h), "{w}×{h}");
+    }
+
+    /// One pass over a picture's labels gives the pixels of one pass per label (the 8-bit
+    /// round trip loses nothing the second time).
+    #[test]
+    fn labels_drawn_in_one_pass_equal_labels_drawn_one_by_one() {
+        let base = ImageF32::from_fn(90, 40, |x, y| [x as f32 / 89.0, y as f32 / 39.0, 0.3]);
+        let labels = [
+            Label::black(2, 2, "0.0 m", 12),
+            Label {
+                colour: [0.9, 0.1, 0.2],
+                ..Label::black(30, 14, "overlap 12", 14)
+            },
+            Label::black(34, 18, "z", 12),
+        ];
+        let mut once = base.clone();
+        draw_labels(&mut once, &labels);
+        let mut each = base;
+        for l in &labels {
+            draw_labels(&mut each, std::slice::from_ref(l));
+        }
+        assert_eq!(once.to_rgb8(), each.to_rgb8());
+        let bits = |i: &ImageF32| i.data.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&once), bits(&each));
     }
 
     #[test]
