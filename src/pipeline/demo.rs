@@ -474,7 +474,6 @@ pub fn run_demo(opts: &DemoOptions) -> Result<DemoReport> {
                     &format!("phase{phase}"),
                 )?,
             ));
-            let _ = outs;
             Some(e)
         } else {
             None
