@@ -1,6 +1,6 @@
-//! PSMNet's supervised disparity loss (SPEC §2), written once: training calls it through
-//! [`crate::models::psmnet_loss`], which only turns a `PsmNetConfig` into a
-//! [`DisparityLossConfig`].
+//! PSMNet's supervised disparity loss (SPEC §2), written once: stereo pre-training calls
+//! [`disparity_loss`] with its network's `PsmNetConfig::loss_config` and the dataset's
+//! validity map.
 
 use crate::tensor::{Element, Tensor};
 
@@ -55,21 +55,10 @@ pub fn valid_disparity_mask<T: Element>(gt: &Tensor<T>, maxdisp: f64) -> Tensor<
     Tensor::from_vec(mask_values(gt.data(), None, maxdisp), gt.shape())
 }
 
-/// Stereo loss (SPEC §2): `Σ_k w_k · mean_{valid} SmoothL1_β(d̂_k − d_gt)` over the pixels with
-/// `0 < d_gt < maxdisp` (0 if no pixel is valid, still attached to the graph).
-/// `preds`: one disparity map per weight, each the shape of `gt` (e.g. `(N,H,W)` or
-/// `(N,1,H,W)`) → scalar. Differentiable in the predictions. [`disparity_loss_terms`] with
-/// no validity map, keeping only the total.
-pub fn disparity_loss<T: Element>(
-    preds: &[Tensor<T>],
-    gt: &Tensor<T>,
-    cfg: &DisparityLossConfig,
-) -> Tensor<T> {
-    disparity_loss_terms(preds, gt, cfg, None).0
-}
-
-/// The stereo loss of [`disparity_loss`] and its unweighted terms: returns
-/// `(Σ_k w_k · term_k, [term_k])`, `term_k = Σ_valid SmoothL1_β(d̂_k − d_gt) / #valid`.
+/// The stereo loss (SPEC §2) and its unweighted terms: returns
+/// `(Σ_k w_k · term_k, [term_k])`, `term_k = Σ_valid SmoothL1_β(d̂_k − d_gt) / #valid`, one
+/// term per weight of `cfg` (PSMNet's three hourglass outputs). Differentiable in the
+/// predictions.
 ///
 /// The valid pixels are `0 < d_gt < maxdisp`, or with `valid` (a 0/1 map with as many
 /// elements as `gt`, e.g. a dataset's validity channel) `valid ≠ 0 and d_gt < maxdisp`.
@@ -77,7 +66,7 @@ pub fn disparity_loss<T: Element>(
 /// from PSMNet) and is read as `(N, 1, H, W)`. With no valid pixel every term is
 /// `0 · Σ d̂_k`, still attached to the graph. Panics if there are not as many predictions as
 /// weights.
-pub fn disparity_loss_terms<T: Element>(
+pub fn disparity_loss<T: Element>(
     preds: &[Tensor<T>],
     gt: &Tensor<T>,
     cfg: &DisparityLossConfig,

@@ -24,8 +24,7 @@ pub mod ssim;
 pub mod warping;
 
 pub use disparity::{
-    DisparityLossConfig, PSMNET_LOSS_WEIGHTS, disparity_loss, disparity_loss_terms,
-    valid_disparity_mask,
+    DisparityLossConfig, PSMNET_LOSS_WEIGHTS, disparity_loss, valid_disparity_mask,
 };
 pub use multiscale::{
     FramePair, Lambda, LossConfig, MultiScaleLoss, RigidStage, ScaleTerms, TotalMask,

@@ -23,9 +23,7 @@ pub mod torchvision;
 
 pub use posenet::{PoseNet, PoseNetConfig};
 pub use resflownet::{Bottleneck, ResFlowNet, ResFlowNetConfig, UpConv};
-pub use stereo::{
-    HourglassPresqu, PsmNet, PsmNetConfig, PsmTrace, StereoNet, concat_cost_volume, psmnet_loss,
-};
+pub use stereo::{HourglassPresqu, PsmNet, PsmNetConfig, PsmTrace, StereoNet, concat_cost_volume};
 pub use torchvision::{
     TorchvisionReport, load_torchvision_resnet50, load_torchvision_state, torchvision_to_resflownet,
 };

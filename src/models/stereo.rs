@@ -19,7 +19,7 @@
 
 use rand::Rng;
 
-use crate::losses::{DisparityLossConfig, PSMNET_LOSS_WEIGHTS, disparity_loss_terms};
+use crate::losses::{DisparityLossConfig, PSMNET_LOSS_WEIGHTS};
 use crate::nn::{
     BatchNorm, Conv2d, Conv3d, ConvOptions, ConvTranspose3d, Layer, Module, Relu, Sequential,
     Visitor, WeightInit, avg_pool2d_rect, child,
@@ -154,6 +154,17 @@ impl PsmNetConfig {
         match &self.loss_weights {
             Some(w) => w.clone(),
             None => PSMNET_LOSS_WEIGHTS[3 - self.num_hourglasses..].to_vec(),
+        }
+    }
+
+    /// The stereo training loss's settings for this network
+    /// ([`crate::losses::disparity_loss`]): its loss weights ([`Self::weights`]) and
+    /// `maxdisp`, β = 1.
+    pub fn loss_config(&self) -> DisparityLossConfig {
+        DisparityLossConfig {
+            weights: self.weights(),
+            maxdisp: self.maxdisp as f64,
+            beta: 1.0,
         }
     }
 
@@ -784,23 +795,4 @@ impl<T: Element> Module<T> for PsmNet<T> {
         }
         v.training_flag(&mut self.training);
     }
-}
-
-/// The stereo training loss (SPEC §2) with this network's loss weights
-/// ([`PsmNetConfig::weights`]) and `maxdisp`, β = 1: [`disparity_loss_terms`], which holds the
-/// formula — Σ_k w_k · SmoothL1(d̂_k − gt), each a mean over the pixels with 0 < gt < maxdisp
-/// (`valid` overrides `gt > 0`). `preds` (N, 1, H, W) each, `gt` (N, H, W) or (N, 1, H, W).
-/// An empty mask gives 0, still attached to the graph. Returns `(total, unweighted terms)`.
-pub fn psmnet_loss<T: Element>(
-    preds: &[Tensor<T>],
-    gt: &Tensor<T>,
-    config: &PsmNetConfig,
-    valid: Option<&Tensor<T>>,
-) -> (Tensor<T>, Vec<Tensor<T>>) {
-    let cfg = DisparityLossConfig {
-        weights: config.weights(),
-        maxdisp: config.maxdisp as f64,
-        beta: 1.0,
-    };
-    disparity_loss_terms(preds, gt, &cfg, valid)
 }

@@ -29,7 +29,6 @@ use crate::geometry::{DEFAULT_MAX_DEPTH, MaskConfig, disparity_to_depth};
 use crate::losses::{
     FramePair, Lambda, LossConfig, Photometric, Smoothness, multi_scale_loss, resflownet_input,
 };
-use crate::models::psmnet_loss;
 use crate::models::system::ResidualFlowSystem;
 use crate::nn::{Adam, AdamConfig, Module, Optimizer, StepLr, load_checkpoint, save_checkpoint};
 use crate::tensor::{Tensor, no_grad};
@@ -809,7 +808,12 @@ pub fn run_phase(
                 let gt = Tensor::from_vec(gt.clone(), &shape);
                 let valid = Tensor::from_vec(valid.clone(), &shape);
                 let preds = sys.stereo.forward(&t.left_t, &t.right_t);
-                let (l, parts) = psmnet_loss(&preds, &gt, &sys.stereo.config, Some(&valid));
+                let (l, parts) = crate::losses::disparity_loss(
+                    &preds,
+                    &gt,
+                    &sys.stereo.config.loss_config(),
+                    Some(&valid),
+                );
                 let terms = parts
                     .iter()
                     .enumerate()

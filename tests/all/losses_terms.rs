@@ -249,7 +249,7 @@ fn disparity_loss_over_valid_pixels() {
     let p3 = Tensor::<f64>::from_f64s(&[4.0, 5.0, 1.0, 1.0], &[1, 2, 2]).requires_grad();
     let cfg = DisparityLossConfig::psmnet(192.0);
     assert_eq!(cfg.weights, vec![0.5, 0.7, 1.0]);
-    let l = disparity_loss(&[p1.clone(), p2.clone(), p3.clone()], &gt, &cfg);
+    let l = disparity_loss(&[p1.clone(), p2.clone(), p3.clone()], &gt, &cfg, None).0;
     // valid: gt = 1 and gt = 5 (0 is invalid, 200 ≥ maxdisp)
     // smooth-L1 (β = 1): p1: 0.125, 2.5 → 1.3125; p2: 0, 0.02 → 0.01; p3: 2.5, 0 → 1.25
     let want = 0.5 * 1.3125 + 0.7 * 0.01 + 1.0 * 1.25;
@@ -266,7 +266,7 @@ fn disparity_loss_over_valid_pixels() {
     // gradient check in the predictions (away from |d̂ − d| = β)
     let preds = vec![p1.detach(), p2.detach(), p3.detach()];
     gradcheck(
-        |i| disparity_loss(&[i[0].clone(), i[1].clone(), i[2].clone()], &gt, &cfg),
+        |i| disparity_loss(&[i[0].clone(), i[1].clone(), i[2].clone()], &gt, &cfg, None).0,
         &preds,
         &opts(),
     )

@@ -3,9 +3,7 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use resflow::models::{
-    PoseNet, PoseNetConfig, PsmNet, PsmNetConfig, ResFlowNet, ResFlowNetConfig, psmnet_loss,
-};
+use resflow::models::{PoseNet, PoseNetConfig, PsmNet, PsmNetConfig, ResFlowNet, ResFlowNetConfig};
 use resflow::nn::{Adam, AdamConfig, Module, Optimizer};
 use resflow::tensor::Tensor;
 
@@ -122,10 +120,10 @@ fn psmnet_overfits_one_stereo_pair() {
     }
     let right = Tensor::from_vec(r, &[1, 3, h, w]);
     let gt = Tensor::full(&[1, h, w], 4.0f32);
-    let cfg = net.config.clone();
+    let cfg = net.config.loss_config();
     let hist = fit(&mut net, 1e-2, 120, |n| {
         let preds = n.forward(&left, &right);
-        psmnet_loss(&preds, &gt, &cfg, None).0
+        resflow::losses::disparity_loss(&preds, &gt, &cfg, None).0
     });
     check("PSMNet", &hist);
 }

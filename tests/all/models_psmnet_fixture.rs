@@ -8,7 +8,8 @@ use super::models_common;
 use models_common::{fixture, max_abs_diff, max_rel_diff, read_json, tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use resflow::models::{PsmNet, PsmNetConfig, PsmTrace, psmnet_loss};
+use resflow::losses::disparity_loss;
+use resflow::models::{PsmNet, PsmNetConfig, PsmTrace};
 use resflow::nn::{Module, StateEntry, load_module, read_safetensors, state_dict};
 use resflow::tensor::{Element, Tensor};
 
@@ -74,7 +75,7 @@ fn f32_eval_and_train_match_pytorch() {
         assert!(e <= 1e-4, "train head cost {k} max |Δ| {e}");
     }
     let target: Tensor<f32> = tensor(&fx["inputs"]["target"]);
-    let (loss, terms) = psmnet_loss(&preds, &target, &net.config, None);
+    let (loss, terms) = disparity_loss(&preds, &target, &net.config.loss_config(), None);
     let want_loss = fx["loss"]["total"].as_f64().unwrap();
     let got = loss.item() as f64;
     assert!(
@@ -151,10 +152,10 @@ fn f64_matches_pytorchs_f64_run() {
         let r = max_rel_diff(p, &tensor(&f["train_disparities"][k]), 1e-12);
         assert!(r <= 1e-9, "f64 train disparity {k} rel {r}");
     }
-    let (loss, _) = psmnet_loss(
+    let (loss, _) = disparity_loss(
         &preds,
         &f32_to_f64(&fx["inputs"]["target"]),
-        &net.config,
+        &net.config.loss_config(),
         None,
     );
     let w = f["loss"]["total"].as_f64().unwrap();
