@@ -4,13 +4,12 @@
 //! EPE > 3 px **and** EPE > 5% of |d_gt(p)| ([`OutlierRule`], as the devkit's
 //! `disparityErrorsOutlier`).
 
-use std::fmt;
-
 use serde::{Deserialize, Serialize};
 
 use super::resize::{ResizeMode, resize_bilinear};
 use super::stats::{
-    ErrorAccumulator, ImageErrors, OutlierMetrics, OutlierRule, check_object_map, require_dense,
+    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, check_object_map,
+    require_dense,
 };
 use super::{Result, check};
 
@@ -131,69 +130,38 @@ pub fn disparity_errors(
     Ok(errors)
 }
 
-/// Settings of a disparity evaluation.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct DispEvalConfig {
-    /// D1 rule (KITTI: 3 px and 5%).
-    pub rule: OutlierRule,
-    /// How predictions of another size are resized to the ground truth.
-    pub resize: ResizeMode,
-}
+/// Settings of a disparity evaluation (D1 rule, KITTI: 3 px and 5%).
+pub type DispEvalConfig = EvalConfig;
 
 /// The disparity metrics table: EPE and D1, KITTI-pooled and per-image mean, all pixels and
 /// background/foreground.
 pub type DispMetrics = OutlierMetrics;
 
-/// Takes disparity maps one by one and produces [`DispMetrics`].
-#[derive(Clone, Debug)]
-pub struct DispAccumulator {
-    label: String,
-    config: DispEvalConfig,
-    acc: ErrorAccumulator,
-}
+/// Disparity as an [`Accumulator`] scores it: EPE and D1.
+#[derive(Clone, Copy, Debug)]
+pub struct Disparity;
 
-impl DispAccumulator {
-    /// A new accumulator; `label` names the table (e.g. "disp occ 0").
-    pub fn new(label: impl Into<String>, config: DispEvalConfig) -> Self {
-        Self {
-            label: label.into(),
-            config,
-            acc: ErrorAccumulator::default(),
-        }
-    }
+impl Scored for Disparity {
+    type View<'a> = DispView<'a>;
+    const METRIC: &'static str = "D1";
 
-    /// Adds one image (resizing `pred` to the ground-truth size when they differ). Returns that
-    /// image's counts; on error nothing is accumulated.
-    pub fn add(
-        &mut self,
+    /// [`disparity_errors`], `pred` first resized to the ground-truth size when they differ
+    /// (disparity rescaled, [`resize_disparity`]).
+    fn image_errors(
         pred: &DispView<'_>,
         gt: &DispView<'_>,
         obj_map: Option<&[u32]>,
+        config: &EvalConfig,
     ) -> Result<ImageErrors> {
-        let errors = if (pred.width, pred.height) == (gt.width, gt.height) {
-            disparity_errors(pred, gt, obj_map, &self.config.rule)?
+        if (pred.width, pred.height) == (gt.width, gt.height) {
+            disparity_errors(pred, gt, obj_map, &config.rule)
         } else {
             gt.check("ground-truth disparity")?;
-            let resized = resize_disparity(pred, gt.width, gt.height, self.config.resize)?;
-            disparity_errors(&resized.view(), gt, obj_map, &self.config.rule)?
-        };
-        self.acc.add(&errors);
-        Ok(errors)
-    }
-
-    /// Number of images added.
-    pub fn images(&self) -> usize {
-        self.acc.images()
-    }
-
-    /// The metrics table so far.
-    pub fn metrics(&self) -> DispMetrics {
-        self.acc.metrics(&self.label, "D1", self.config.rule)
+            let resized = resize_disparity(pred, gt.width, gt.height, config.resize)?;
+            disparity_errors(&resized.view(), gt, obj_map, &config.rule)
+        }
     }
 }
 
-impl fmt::Display for DispAccumulator {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.metrics().fmt(f)
-    }
-}
+/// Takes disparity maps one by one and produces [`DispMetrics`].
+pub type DispAccumulator = Accumulator<Disparity>;

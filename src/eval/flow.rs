@@ -4,13 +4,12 @@
 //! EPE > 3 px **and** EPE > 5% of ‖F_gt(p)‖ ([`OutlierRule`]). `flow_noc` and `flow_occ` are
 //! just different ground-truth maps: evaluate each with its own [`FlowAccumulator`].
 
-use std::fmt;
-
 use serde::{Deserialize, Serialize};
 
 use super::resize::{ResizeMode, resize_bilinear};
 use super::stats::{
-    ErrorAccumulator, ImageErrors, OutlierMetrics, OutlierRule, check_object_map, require_dense,
+    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, check_object_map,
+    require_dense,
 };
 use super::{Result, check};
 
@@ -145,70 +144,38 @@ pub fn flow_errors(
     Ok(errors)
 }
 
-/// Settings of a flow evaluation.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct FlowEvalConfig {
-    /// Fl rule (KITTI: 3 px and 5%).
-    pub rule: OutlierRule,
-    /// How predictions of another size are resized to the ground truth.
-    pub resize: ResizeMode,
-}
+/// Settings of a flow evaluation (Fl rule, KITTI: 3 px and 5%).
+pub type FlowEvalConfig = EvalConfig;
 
 /// The flow metrics table of a data set: EPE and Fl, KITTI-pooled and per-image mean, for all
 /// pixels and the background/foreground split.
 pub type FlowMetrics = OutlierMetrics;
 
-/// Takes images one by one and produces [`FlowMetrics`].
-#[derive(Clone, Debug)]
-pub struct FlowAccumulator {
-    label: String,
-    config: FlowEvalConfig,
-    acc: ErrorAccumulator,
-}
+/// Optical flow as an [`Accumulator`] scores it: EPE and Fl.
+#[derive(Clone, Copy, Debug)]
+pub struct Flow;
 
-impl FlowAccumulator {
-    /// A new accumulator; `label` names the table (e.g. "flow noc").
-    pub fn new(label: impl Into<String>, config: FlowEvalConfig) -> Self {
-        Self {
-            label: label.into(),
-            config,
-            acc: ErrorAccumulator::default(),
-        }
-    }
+impl Scored for Flow {
+    type View<'a> = FlowView<'a>;
+    const METRIC: &'static str = "Fl";
 
-    /// Adds one image: resizes `pred` to the ground-truth size when they differ (flow
-    /// rescaled), then counts errors over the valid ground-truth pixels. Returns that image's
-    /// counts. On error nothing is accumulated.
-    pub fn add(
-        &mut self,
+    /// [`flow_errors`], `pred` first resized to the ground-truth size when they differ (flow
+    /// rescaled, [`resize_flow`]).
+    fn image_errors(
         pred: &FlowView<'_>,
         gt: &FlowView<'_>,
         obj_map: Option<&[u32]>,
+        config: &EvalConfig,
     ) -> Result<ImageErrors> {
-        let errors = if (pred.width, pred.height) == (gt.width, gt.height) {
-            flow_errors(pred, gt, obj_map, &self.config.rule)?
+        if (pred.width, pred.height) == (gt.width, gt.height) {
+            flow_errors(pred, gt, obj_map, &config.rule)
         } else {
             gt.check("ground-truth flow")?;
-            let resized = resize_flow(pred, gt.width, gt.height, self.config.resize)?;
-            flow_errors(&resized.view(), gt, obj_map, &self.config.rule)?
-        };
-        self.acc.add(&errors);
-        Ok(errors)
-    }
-
-    /// Number of images added.
-    pub fn images(&self) -> usize {
-        self.acc.images()
-    }
-
-    /// The metrics table so far.
-    pub fn metrics(&self) -> FlowMetrics {
-        self.acc.metrics(&self.label, "Fl", self.config.rule)
+            let resized = resize_flow(pred, gt.width, gt.height, config.resize)?;
+            flow_errors(&resized.view(), gt, obj_map, &config.rule)
+        }
     }
 }
 
-impl fmt::Display for FlowAccumulator {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        self.metrics().fmt(f)
-    }
-}
+/// Takes flow images one by one and produces [`FlowMetrics`].
+pub type FlowAccumulator = Accumulator<Flow>;

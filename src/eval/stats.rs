@@ -9,6 +9,7 @@ use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
+use super::resize::ResizeMode;
 use super::{EvalError, Result, check};
 
 /// KITTI's outlier rule (devkit `flowErrorsOutlier` / `disparityErrorsOutlier`): a valid pixel
@@ -211,6 +212,85 @@ impl ErrorAccumulator {
             background: self.background.metrics(),
             foreground: self.foreground.metrics(),
         }
+    }
+}
+
+/// Settings of a flow or disparity evaluation ([`Accumulator`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalConfig {
+    /// The outlier rule, Fl or D1 (KITTI: 3 px and 5%).
+    pub rule: OutlierRule,
+    /// How predictions of another size are resized to the ground truth.
+    pub resize: ResizeMode,
+}
+
+/// A per-pixel quantity scored against its ground truth by end-point error and an outlier
+/// rule: what an [`Accumulator`] needs of it ([`super::flow::Flow`],
+/// [`super::disparity::Disparity`]).
+pub trait Scored {
+    /// A borrowed map of the quantity.
+    type View<'a>;
+    /// The outlier rate's name in the tables ("Fl", "D1").
+    const METRIC: &'static str;
+    /// The counts of one image: `pred` resized to the ground truth's size first when they
+    /// differ (as `config.resize` says), then scored over `gt`'s valid pixels, split by
+    /// `obj_map` (0 = background) when given.
+    fn image_errors(
+        pred: &Self::View<'_>,
+        gt: &Self::View<'_>,
+        obj_map: Option<&[u32]>,
+        config: &EvalConfig,
+    ) -> Result<ImageErrors>;
+}
+
+/// Takes images of a [`Scored`] quantity one by one and produces its [`OutlierMetrics`]
+/// (the flow and disparity accumulators).
+#[derive(Clone, Debug)]
+pub struct Accumulator<S> {
+    label: String,
+    config: EvalConfig,
+    acc: ErrorAccumulator,
+    quantity: std::marker::PhantomData<S>,
+}
+
+impl<S: Scored> Accumulator<S> {
+    /// A new accumulator; `label` names the table (e.g. "flow noc", "disp occ 0").
+    pub fn new(label: impl Into<String>, config: EvalConfig) -> Self {
+        Self {
+            label: label.into(),
+            config,
+            acc: ErrorAccumulator::default(),
+            quantity: std::marker::PhantomData,
+        }
+    }
+
+    /// Adds one image ([`Scored::image_errors`]) and returns its counts. On error nothing is
+    /// accumulated.
+    pub fn add(
+        &mut self,
+        pred: &S::View<'_>,
+        gt: &S::View<'_>,
+        obj_map: Option<&[u32]>,
+    ) -> Result<ImageErrors> {
+        let errors = S::image_errors(pred, gt, obj_map, &self.config)?;
+        self.acc.add(&errors);
+        Ok(errors)
+    }
+
+    /// Number of images added.
+    pub fn images(&self) -> usize {
+        self.acc.images()
+    }
+
+    /// The metrics table so far.
+    pub fn metrics(&self) -> OutlierMetrics {
+        self.acc.metrics(&self.label, S::METRIC, self.config.rule)
+    }
+}
+
+impl<S: Scored> fmt::Display for Accumulator<S> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        self.metrics().fmt(f)
     }
 }
 
