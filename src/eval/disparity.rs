@@ -4,14 +4,13 @@
 //! EPE > 3 px **and** EPE > 5% of |d_gt(p)| ([`OutlierRule`], as the devkit's
 //! `disparityErrorsOutlier`).
 
-use serde::{Deserialize, Serialize};
-
 use super::resize::{ResizeMode, resize_bilinear};
 use super::stats::{
     Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, check_object_map,
     require_dense,
 };
 use super::{Result, check};
+use crate::data::kitti::DispMap;
 
 /// A borrowed disparity map (pixels, left image), row-major `width × height`, with an
 /// optional validity mask (`None` = all valid).
@@ -54,27 +53,9 @@ impl<'a> DispView<'a> {
     }
 }
 
-/// An owned dense disparity map (the result of [`resize_disparity`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct DispMap {
-    /// Width in pixels.
-    pub width: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Disparity in pixels of this width.
-    pub disp: Vec<f32>,
-}
-
-impl DispMap {
-    /// A dense view of this map.
-    pub fn view(&self) -> DispView<'_> {
-        DispView::dense(self.width, self.height, &self.disp)
-    }
-}
-
 /// Resizes a dense predicted disparity to `width × height` by bilinear interpolation
 /// ([`ResizeMode`]) and rescales it to the new pixel units: d' = d·W_gt/W (disparity is a
-/// horizontal displacement).
+/// horizontal displacement). The result is a [`DispMap`] with every pixel valid.
 pub fn resize_disparity(
     pred: &DispView<'_>,
     width: usize,
@@ -93,6 +74,7 @@ pub fn resize_disparity(
         width,
         height,
         disp,
+        valid: vec![true; width * height],
     })
 }
 
@@ -158,7 +140,8 @@ impl Scored for Disparity {
         } else {
             gt.check("ground-truth disparity")?;
             let resized = resize_disparity(pred, gt.width, gt.height, config.resize)?;
-            disparity_errors(&resized.view(), gt, obj_map, &config.rule)
+            let dense = DispView::dense(resized.width, resized.height, &resized.disp);
+            disparity_errors(&dense, gt, obj_map, &config.rule)
         }
     }
 }

@@ -28,8 +28,7 @@ pub mod segment;
 pub mod stats;
 
 pub use disparity::{
-    DispAccumulator, DispEvalConfig, DispMap, DispMetrics, DispView, disparity_errors,
-    resize_disparity,
+    DispAccumulator, DispEvalConfig, DispMetrics, DispView, disparity_errors, resize_disparity,
 };
 pub use flow::{
     FlowAccumulator, FlowEvalConfig, FlowField, FlowMetrics, FlowView, flow_errors, resize_flow,

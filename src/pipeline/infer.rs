@@ -13,7 +13,7 @@ use super::motion::write_labels_png;
 use super::pair::{depth_source_note, inference_settings, run_pair};
 use super::{PipelineError, Result, failed, write_json_atomic};
 use crate::data::kitti::{
-    DispMap, FlowMap, SceneFlowDataset, StereoQuad, read_calib_any, write_disp_png, write_flow_png,
+    FlowMap, SceneFlowDataset, StereoQuad, read_calib_any, write_disp_png, write_flow_png,
 };
 use crate::eval::{
     DispView, FlowView, MotionConfig, MotionEstimate, ResizeMode, SegmentConfig, instance_motions,
@@ -265,19 +265,16 @@ pub fn infer_files(files: &PairFiles, a: &InferOptions) -> Result<InferReport> {
     let file = |name: &str| a.out.join(name);
 
     // Disparity.
-    let disp = resize_disparity(
+    let mut disp_map = resize_disparity(
         &DispView::dense(w, h, &out.disp_t),
         w0,
         h0,
         ResizeMode::default(),
     )
     .map_err(PipelineError::eval_at(&left_t))?;
-    let disp_map = DispMap {
-        width: w0,
-        height: h0,
-        disp: disp.disp.iter().map(|&d| d.max(0.0)).collect(),
-        valid: vec![true; w0 * h0],
-    };
+    for d in &mut disp_map.disp {
+        *d = d.max(0.0);
+    }
     write_disp_png(file("disparity.png"), &disp_map)?;
     crate::vis::disparity_to_image(&disp_map, None).save_png(file("disparity_color.png"))?;
     files.extend([file("disparity.png"), file("disparity_color.png")]);
