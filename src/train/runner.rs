@@ -137,6 +137,7 @@ pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
     sc.resflownet.zero_init_heads = cfg.resflownet_zero_init;
     sc.resflownet.input_norm = cfg.resflownet_input_norm;
     sc.resflownet.coarse_to_fine = cfg.resflownet_coarse_to_fine;
+    sc.resflownet.always_project = cfg.always_project;
     sc.resflownet.in_channels = 12 + cfg.cost_volume().map_or(0, |c| c.channels());
     let mut sys = ResidualFlowSystem::new(&sc, cfg.seed);
     sys.pose_refine = cfg.pose_refinement();
