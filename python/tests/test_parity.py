@@ -1,0 +1,77 @@
+"""Rust -> PyTorch: checkpoints the crate wrote (`cargo test --test all
+torch_handoff::export_for_pytorch -- --ignored`, into $RESFLOW_TORCH_EXPORT or
+<repo>/target/torch_parity) load into this package's networks, built from the file's own
+`config` metadata, and give the crate's outputs within 1e-4 relative. Skipped where the
+files are missing."""
+import os
+
+import pytest
+import torch
+
+from resflow_torch import TrainConfig, load_checkpoint, load_system, model_state
+
+from common import outputs, read_io, rel
+from conftest import REPO
+
+TOL = 1e-4
+EXPORT = os.environ.get("RESFLOW_TORCH_EXPORT", os.path.join(REPO, "target", "torch_parity"))
+CASES = ["cpu_small_tiny", "switches_tiny"]
+
+
+def files(case):
+    ckpt = os.path.join(EXPORT, f"{case}.safetensors")
+    io = os.path.join(EXPORT, f"{case}_io.safetensors")
+    if not (os.path.exists(ckpt) and os.path.exists(io)):
+        pytest.skip(f"no crate export in {EXPORT} (run: cargo test --test all "
+                    f"torch_handoff::export_for_pytorch -- --ignored)")
+    return ckpt, io
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_names_shapes_and_metadata(case):
+    ckpt, _ = files(case)
+    state, meta = load_checkpoint(ckpt)
+    assert meta["case"] == case
+    cfg = TrainConfig.from_toml(meta["config"], ckpt)
+    sys, _ = load_system(ckpt)  # strict: every name of the file is a module name and back
+    ours = sys.state_dict()
+    assert set(ours) == set(state)
+    for k, v in state.items():
+        assert tuple(v.shape) == tuple(ours[k].shape), k
+        if k.endswith("num_batches_tracked"):
+            assert v.dtype == torch.int64 and v.dim() == 0
+        else:
+            assert v.dtype == torch.float32
+    # the BatchNorm statistics are the calibrated ones, not the initial 0 / 1
+    rm = state["resflownet.conv1.1.running_mean"]
+    assert float(rm.abs().max()) > 0
+    assert int(state["resflownet.conv1.1.num_batches_tracked"]) == 2
+    assert cfg.resflownet_preset == "tiny" and cfg.posenet_preset == "tiny"
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_outputs_match_the_crate(case):
+    ckpt, io_path = files(case)
+    sys, meta = load_system(ckpt)
+    io, _ = read_io(io_path)
+    got = outputs(sys, io, stereo=True, cost_volume=TrainConfig.from_toml(meta["config"]).cost_volume())
+    recorded = [k for k in io if not k.startswith("input.")]
+    assert sorted(got) == sorted(recorded)
+    worst = max((rel(got[k], io[k]), k) for k in recorded)
+    for k in recorded:
+        r = rel(got[k], io[k])
+        assert r <= TOL, f"{case} {k}: relative error {r:.3e}"
+    for group in ("eval.pose", "eval.flow", "eval.disp", "train.disp", "train.flow", "after."):
+        keys = [k for k in recorded if k.startswith(group)]
+        print(f"{case} {group}*: {len(keys)} tensors, max relative error "
+              f"{max(rel(got[k], io[k]) for k in keys):.2e}")
+    print(f"{case}: {len(recorded)} outputs, worst relative error {worst[0]:.2e} ({worst[1]})")
+
+
+def test_cpu_small_switches_are_on():
+    ckpt, _ = files("cpu_small_tiny")
+    sys, _ = load_system(ckpt)
+    p, r = sys.posenet.cfg, sys.resflownet.cfg
+    assert p.group_norm == 4 and p.cost_volume is not None and p.cost_volume.channels == 49
+    assert p.output_scale == 1.0
+    assert r.zero_init_heads and r.coarse_to_fine and r.in_channels == 12 + 49
