@@ -45,6 +45,7 @@ mod tensor_pool;
 mod tensor_resize;
 mod tensor_sample;
 mod tensor_softmax;
+mod torch_handoff;
 mod train_demo;
 mod train_depth_cache;
 mod train_phases;

@@ -1,0 +1,269 @@
+//! The crate and the PyTorch package `python/resflow_torch` (issue 17) read each other's
+//! checkpoints and compute the same outputs. No Python runs here:
+//!
+//! - `pytorch_fixture_reproduces_*`: `tests/fixtures/torch_handoff/` was written once by
+//!   `python/tools/write_fixture.py` (seeded PyTorch PoseNets and ResFlowNets of two tiny
+//!   configurations, BatchNorm statistics after two training-mode passes, saved
+//!   with `resflow_torch.save_checkpoint`, the run's TOML in the metadata, plus inputs and
+//!   outputs). The crate builds the networks from that TOML, loads the file with its own
+//!   checkpoint loader and must reproduce every recorded output within 1e-4 relative.
+//! - `python_presets_equal_the_crates`: the package's preset TOMLs
+//!   (`python/resflow_torch/presets/*.toml`) are the crate's `TrainConfig::preset(..).to_toml()`.
+//! - `export_for_pytorch` (ignored; run it to refresh the files `python/tests/test_parity.py`
+//!   reads): the crate writes its own checkpoints and outputs of the same configurations.
+//!
+//! Relative error = max |a − b| / max |b| over a tensor (as `models_common::max_rel_diff`).
+
+use super::models_common::max_rel_diff;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use resflow::geometry::local_cost_volume;
+use resflow::models::system::ResidualFlowSystem;
+use resflow::nn::{
+    Module, StateDict, StateEntry, Visitor, load_module_prefixed, read_safetensors, save_checkpoint, write_safetensors,
+};
+use resflow::tensor::{Tensor, no_grad};
+use resflow::train::TrainConfig;
+use resflow::train::runner::build_system;
+
+const TOL: f64 = 1e-4;
+
+fn manifest() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn fixture_dir() -> PathBuf {
+    manifest().join("tests/fixtures/torch_handoff")
+}
+
+/// The two configurations of both directions: `cpu-small`'s switches (PoseNet group norm
+/// and input cost volume, output scale 1; ResFlowNet zero-init coarse-to-fine heads and 49
+/// cost-volume input channels) on tiny networks, and the other switches (antisymmetric,
+/// CoordConv, leaky, centred PoseNet; input-normalised ResFlowNet without projections on
+/// every block; a stereo `maxdisp` override).
+pub fn case_config(case: &str) -> TrainConfig {
+    let mut c = match case {
+        "cpu_small_tiny" => TrainConfig::cpu_small(),
+        "switches_tiny" => {
+            let mut c = TrainConfig::paper();
+            c.posenet_antisymmetric = true;
+            c.posenet_coord_channels = true;
+            c.posenet_leaky_slope = 0.1;
+            c.posenet_input_centering = true;
+            c.posenet_init = resflow::train::config::PoseNetInit::Kaiming;
+            c.resflownet_input_norm = true;
+            c.always_project = false;
+            c.stereo_maxdisp = 32;
+            c
+        }
+        other => panic!("no case {other}"),
+    };
+    c.posenet_preset = "tiny".into();
+    c.resflownet_preset = "tiny".into();
+    c.stereo_preset = "tiny".into();
+    c
+}
+
+fn float(s: &StateDict<f32>, name: &str) -> Tensor<f32> {
+    match s.get(name) {
+        Some(StateEntry::Float(t)) => t.clone(),
+        _ => panic!("no float tensor {name}"),
+    }
+}
+
+/// Every output both sides record for one system and its inputs (`input.*` in `io`):
+/// eval-mode pose, flows and disparity; training-mode (batch statistics) disparities and
+/// flows (ResFlowNet on `[x, 1 − x]`); the BatchNorm running statistics after that training-mode pass.
+fn outputs(sys: &mut ResidualFlowSystem, io: &StateDict<f32>, stereo: bool, cfg: &TrainConfig) -> StateDict<f32> {
+    let mut out = BTreeMap::new();
+    let mut put = |k: String, t: Tensor<f32>| {
+        out.insert(k, StateEntry::Float(t));
+    };
+    let xp = float(io, "input.posenet");
+    let xr = resflownet_input(io, cfg);
+    no_grad(|| {
+        sys.eval();
+        put("eval.pose".into(), sys.posenet.forward(&xp));
+        for (s, f) in sys.resflownet.forward(&xr).into_iter().enumerate() {
+            put(format!("eval.flow{s}"), f);
+        }
+        if stereo {
+            let (l, r) = (float(io, "input.left"), float(io, "input.right"));
+            put("eval.disp".into(), sys.stereo.forward(&l, &r).remove(0));
+            sys.stereo.train();
+            for (k, d) in sys.stereo.forward(&l, &r).into_iter().enumerate() {
+                put(format!("train.disp{k}"), d);
+            }
+        }
+        // batch 4, `[x, 1 − x]`: with batch 2 the 1×1 deepest maps give BatchNorm two values
+        // per channel, and f32 rounding alone moves the flows by 4e-4 (PyTorch f32 vs f64)
+        sys.resflownet.train();
+        let xt = Tensor::cat(&[&xr, &xr.mul_scalar(-1.0).add_scalar(1.0)], 0);
+        for (s, f) in sys.resflownet.forward(&xt).into_iter().enumerate() {
+            put(format!("train.flow{s}"), f);
+        }
+    });
+    let mut after = Vec::new();
+    sys.resflownet
+        .visit_buffers(&mut |n, t| after.push((format!("after.resflownet.{n}"), t.detach())));
+    if stereo {
+        sys.stereo
+            .visit_buffers(&mut |n, t| after.push((format!("after.stereo.{n}"), t.detach())));
+    }
+    for (k, t) in after {
+        put(k, t);
+    }
+    out
+}
+
+/// ResFlowNet's input: `input.resflownet_lowres` (N, 12, h, w) nearest-upsampled ×4 (a
+/// small file, exact on both sides), then, if the configuration has one, the cost volume of
+/// `I_t` (channels 0–2) against `Î^rig_t` (6–8) appended, as `losses::resflownet_input`.
+fn resflownet_input(io: &StateDict<f32>, cfg: &TrainConfig) -> Tensor<f32> {
+    let low = float(io, "input.resflownet_lowres");
+    let [_, _, h, w] = low.dims::<4>("resflownet_lowres");
+    let x = low.resize_nearest([4 * h, 4 * w]);
+    match cfg.cost_volume() {
+        None => x,
+        Some(cv) => {
+            let c = local_cost_volume(&x.narrow(1, 0, 3), &x.narrow(1, 6, 3), &cv);
+            Tensor::cat(&[&x, &c], 1)
+        }
+    }
+}
+
+fn check_case(case: &str, stereo: bool) {
+    let dir = fixture_dir();
+    let ckpt = dir.join(format!("{case}.safetensors"));
+    let (state, meta) = read_safetensors::<f32>(&ckpt).unwrap();
+    let cfg = TrainConfig::from_toml(&meta["config"], &ckpt.display().to_string()).unwrap();
+    assert_eq!(
+        cfg,
+        case_config(case),
+        "the fixture's TOML is this case's configuration"
+    );
+    let mut sys = build_system(&cfg).unwrap();
+    if stereo {
+        // the crate's own whole-system loader, strict: every name and shape must match
+        resflow::nn::load_checkpoint(&ckpt, &mut sys, None).unwrap();
+    } else {
+        // strict per network; the file holds nothing else
+        load_module_prefixed(&mut sys.posenet, &ckpt, "posenet.").unwrap();
+        load_module_prefixed(&mut sys.resflownet, &ckpt, "resflownet.").unwrap();
+        let n = sys.posenet.param_count() + sys.resflownet.param_count();
+        assert!(
+            state.keys().all(|k| k.starts_with("posenet.") || k.starts_with("resflownet.")),
+            "{n} parameters"
+        );
+    }
+    let (io, _) = read_safetensors::<f32>(dir.join(format!("{case}_io.safetensors"))).unwrap();
+    let got = outputs(&mut sys, &io, stereo, &cfg);
+    let mut worst = (0.0f64, String::new());
+    let mut n = 0;
+    for (k, v) in &got {
+        let StateEntry::Float(v) = v else { continue };
+        let want = float(&io, k);
+        let r = max_rel_diff(v, &want, 1e-12);
+        println!("{case} {k}: rel {r:.2e}");
+        if r > worst.0 {
+            worst = (r, k.clone());
+        }
+        assert!(r <= TOL, "{case} {k}: relative error {r:.3e} > {TOL}");
+        n += 1;
+    }
+    let recorded = io.keys().filter(|k| !k.starts_with("input.")).count();
+    assert_eq!(n, recorded, "{case}: every recorded output is reproduced");
+    println!("{case}: {n} outputs, worst {:.2e} ({})", worst.0, worst.1);
+}
+
+#[test]
+fn pytorch_fixture_reproduces_cpu_small_tiny() {
+    check_case("cpu_small_tiny", false);
+}
+
+#[test]
+fn pytorch_fixture_reproduces_switches_tiny() {
+    check_case("switches_tiny", false);
+}
+
+#[test]
+fn python_presets_equal_the_crates() {
+    let dir = manifest().join("python/resflow_torch/presets");
+    for name in ["demo", "cpu-small", "paper"] {
+        let want = TrainConfig::preset(name).unwrap().to_toml();
+        let path = dir.join(format!("{name}.toml"));
+        if std::env::var_os("RESFLOW_WRITE_PRESETS").is_some() {
+            std::fs::write(&path, &want).unwrap();
+        }
+        let got = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{path:?}: {e}"));
+        assert_eq!(
+            got, want,
+            "{path:?} differs from TrainConfig::preset({name:?}); regenerate with \
+             RESFLOW_WRITE_PRESETS=1 cargo test --test all torch_handoff::python_presets"
+        );
+    }
+}
+
+/// `p += U(−0.05, 0.05)` on every parameter: no zero-initialised head or unit BatchNorm
+/// scale makes an output trivially equal.
+fn perturb(sys: &mut ResidualFlowSystem, seed: u64) {
+    struct P(ChaCha8Rng);
+    impl Visitor<f32> for P {
+        fn param(&mut self, _name: &str, t: &mut Tensor<f32>) {
+            let noise = Tensor::<f32>::rand_uniform(t.shape(), -0.05, 0.05, &mut self.0);
+            let v: Vec<f32> = t.data().iter().zip(noise.data()).map(|(a, b)| a + b).collect();
+            t.assign_values(&v);
+        }
+    }
+    sys.visit("", &mut P(ChaCha8Rng::seed_from_u64(seed)));
+}
+
+fn export_case(case: &str, dir: &Path) {
+    let cfg = case_config(case);
+    let mut sys = build_system(&cfg).unwrap();
+    perturb(&mut sys, 7);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut io: StateDict<f32> = BTreeMap::new();
+    let mut put = |k: &str, t: Tensor<f32>| {
+        io.insert(k.into(), StateEntry::Float(t));
+    };
+    put("input.posenet", Tensor::rand_uniform(&[2, 6, 24, 32], 0.0, 1.0, &mut rng));
+    put("input.resflownet_lowres", Tensor::rand_uniform(&[2, 12, 7, 11], 0.0, 1.0, &mut rng));
+    put("input.left", Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng));
+    put("input.right", Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng));
+    // calibrate the BatchNorm running statistics with two training-mode passes
+    no_grad(|| {
+        sys.train();
+        for _ in 0..2 {
+            let x = resflownet_input(&io, &cfg);
+            sys.resflownet
+                .forward(&Tensor::cat(&[&x, &x.mul_scalar(-1.0).add_scalar(1.0)], 0));
+            sys.stereo
+                .forward(&float(&io, "input.left"), &float(&io, "input.right"));
+        }
+    });
+    let mut meta = BTreeMap::new();
+    meta.insert("config".to_string(), cfg.to_toml());
+    meta.insert("case".to_string(), case.to_string());
+    save_checkpoint(dir.join(format!("{case}.safetensors")), &mut sys, None, &meta).unwrap();
+    let out = outputs(&mut sys, &io, true, &cfg);
+    io.extend(out);
+    write_safetensors(dir.join(format!("{case}_io.safetensors")), &io, &meta).unwrap();
+}
+
+#[test]
+#[ignore = "writes the crate's checkpoints for python/tests/test_parity.py (RESFLOW_TORCH_EXPORT, default target/torch_parity)"]
+fn export_for_pytorch() {
+    let dir = std::env::var_os("RESFLOW_TORCH_EXPORT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| manifest().join("target/torch_parity"));
+    std::fs::create_dir_all(&dir).unwrap();
+    for case in ["cpu_small_tiny", "switches_tiny"] {
+        export_case(case, &dir);
+    }
+    println!("wrote {}", dir.display());
+}
