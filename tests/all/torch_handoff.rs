@@ -24,7 +24,8 @@ use rand_chacha::ChaCha8Rng;
 use resflow::geometry::local_cost_volume;
 use resflow::models::system::ResidualFlowSystem;
 use resflow::nn::{
-    Module, StateDict, StateEntry, Visitor, load_module_prefixed, read_safetensors, save_checkpoint, write_safetensors,
+    Module, StateDict, StateEntry, Visitor, load_module_prefixed, read_safetensors,
+    save_checkpoint, write_safetensors,
 };
 use resflow::tensor::{Tensor, no_grad};
 use resflow::train::TrainConfig;
@@ -78,7 +79,12 @@ fn float(s: &StateDict<f32>, name: &str) -> Tensor<f32> {
 /// Every output both sides record for one system and its inputs (`input.*` in `io`):
 /// eval-mode pose, flows and disparity; training-mode (batch statistics) disparities and
 /// flows (ResFlowNet on `[x, 1 − x]`); the BatchNorm running statistics after that training-mode pass.
-fn outputs(sys: &mut ResidualFlowSystem, io: &StateDict<f32>, stereo: bool, cfg: &TrainConfig) -> StateDict<f32> {
+fn outputs(
+    sys: &mut ResidualFlowSystem,
+    io: &StateDict<f32>,
+    stereo: bool,
+    cfg: &TrainConfig,
+) -> StateDict<f32> {
     let mut out = BTreeMap::new();
     let mut put = |k: String, t: Tensor<f32>| {
         out.insert(k, StateEntry::Float(t));
@@ -156,7 +162,9 @@ fn check_case(case: &str, stereo: bool) {
         load_module_prefixed(&mut sys.resflownet, &ckpt, "resflownet.").unwrap();
         let n = sys.posenet.param_count() + sys.resflownet.param_count();
         assert!(
-            state.keys().all(|k| k.starts_with("posenet.") || k.starts_with("resflownet.")),
+            state
+                .keys()
+                .all(|k| k.starts_with("posenet.") || k.starts_with("resflownet.")),
             "{n} parameters"
         );
     }
@@ -215,7 +223,12 @@ fn perturb(sys: &mut ResidualFlowSystem, seed: u64) {
     impl Visitor<f32> for P {
         fn param(&mut self, _name: &str, t: &mut Tensor<f32>) {
             let noise = Tensor::<f32>::rand_uniform(t.shape(), -0.05, 0.05, &mut self.0);
-            let v: Vec<f32> = t.data().iter().zip(noise.data()).map(|(a, b)| a + b).collect();
+            let v: Vec<f32> = t
+                .data()
+                .iter()
+                .zip(noise.data())
+                .map(|(a, b)| a + b)
+                .collect();
             t.assign_values(&v);
         }
     }
@@ -231,10 +244,22 @@ fn export_case(case: &str, dir: &Path) {
     let mut put = |k: &str, t: Tensor<f32>| {
         io.insert(k.into(), StateEntry::Float(t));
     };
-    put("input.posenet", Tensor::rand_uniform(&[2, 6, 24, 32], 0.0, 1.0, &mut rng));
-    put("input.resflownet_lowres", Tensor::rand_uniform(&[2, 12, 7, 11], 0.0, 1.0, &mut rng));
-    put("input.left", Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng));
-    put("input.right", Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng));
+    put(
+        "input.posenet",
+        Tensor::rand_uniform(&[2, 6, 24, 32], 0.0, 1.0, &mut rng),
+    );
+    put(
+        "input.resflownet_lowres",
+        Tensor::rand_uniform(&[2, 12, 7, 11], 0.0, 1.0, &mut rng),
+    );
+    put(
+        "input.left",
+        Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng),
+    );
+    put(
+        "input.right",
+        Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng),
+    );
     // calibrate the BatchNorm running statistics with two training-mode passes
     no_grad(|| {
         sys.train();
@@ -249,7 +274,13 @@ fn export_case(case: &str, dir: &Path) {
     let mut meta = BTreeMap::new();
     meta.insert("config".to_string(), cfg.to_toml());
     meta.insert("case".to_string(), case.to_string());
-    save_checkpoint(dir.join(format!("{case}.safetensors")), &mut sys, None, &meta).unwrap();
+    save_checkpoint(
+        dir.join(format!("{case}.safetensors")),
+        &mut sys,
+        None,
+        &meta,
+    )
+    .unwrap();
     let out = outputs(&mut sys, &io, true, &cfg);
     io.extend(out);
     write_safetensors(dir.join(format!("{case}_io.safetensors")), &io, &meta).unwrap();
