@@ -1,13 +1,19 @@
 """Photometric error, masked means and the depth-aware smoothness L_das as the crate's
 `src/losses/` computes them at the paper's settings (SPEC sections 6-7): SSIM weight
 alpha (the TOML's `alpha`, 0.7), second-order smoothness guided by D / mean(D)
-(`smoothness_order = "second"`, `smoothness_guide = "depth-mean"`). The multi-scale phase
-objectives are not here yet (issue 17, next slice).
+(`smoothness_order = "second"`, `smoothness_guide = "depth-mean"`), and the multi-scale
+objective of each phase (SPEC Eq. 8) with the TOML's masks (`phase2_mask`, `phase3_mask`),
+lambdas, `num_scales`, `gamma1/2`, `mask_out_of_image` and `smoothness_scale_decay`. The
+crate's further departures (`residual_sparsity`, `residual_unobserved_prior`,
+`photometric_pre_smooth`, other smoothness orders / guides) are refused, not approximated.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+
+from . import geometry as G
+from .models import local_cost_volume
 
 SSIM_C1 = 0.01 ** 2
 SSIM_C2 = 0.03 ** 2
@@ -51,3 +57,83 @@ def depth_aware_smoothness(flow: torch.Tensor, depth: torch.Tensor) -> torch.Ten
     wx = torch.exp(-(dn[..., :, 2:] - 2 * dn[..., :, 1:-1] + dn[..., :, :-2]).abs())
     wy = torch.exp(-(dn[..., 2:, :] - 2 * dn[..., 1:-1, :] + dn[..., :-2, :]).abs())
     return (fxx.abs().sum(1, keepdim=True) * wx).mean() + (fyy.abs().sum(1, keepdim=True) * wy).mean()
+
+
+def resflownet_input(tgt, src, depth_t, depth_s, pose, K, alpha=0.7, cost_volume=None, z_min=G.Z_MIN):
+    """SPEC section 5 (`losses::resflownet_input`): rows [I_t, I_s, warp(I_s, F_rig), F_rig,
+    E_rig] forward and the same backward (inverse pose, depth_s), stacked [fwd; bwd] on the
+    batch axis, with the cost volume of the target against the warped source appended when the
+    configuration has one. Returns (input (2B, C, H, W), dict of the rigid flows / errors)."""
+    fr = G.rigid_flow(depth_t, pose, K, False, z_min)
+    br = G.rigid_flow(depth_s, pose, K, True, z_min)
+    fw, bw = G.flow_warp(src, fr), G.flow_warp(tgt, br)
+    fe, be = photometric_map(tgt, fw, alpha), photometric_map(src, bw, alpha)
+    xf = [tgt, src, fw, fr, fe]
+    xb = [src, tgt, bw, br, be]
+    if cost_volume is not None:
+        xf.append(local_cost_volume(tgt, fw, cost_volume))
+        xb.append(local_cost_volume(src, bw, cost_volume))
+    x = torch.cat([torch.cat(xf, 1), torch.cat(xb, 1)], 0)
+    return x, {"fr": fr, "br": br, "fe": fe, "be": be}
+
+
+_UNSUPPORTED = {"residual_sparsity": 0.0, "photometric_pre_smooth": False, "smoothness_order": "second",
+                "smoothness_guide": "depth-mean"}
+
+
+def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=None, rig0=None,
+                    z_min=G.Z_MIN):
+    """SPEC Eq. 8 for phase 1, 2 or 3 of `cfg` (a `TrainConfig`): per scale s of `num_scales`
+    (images and depths 2^s-averaged, K / 2^s) the rigid flows both ways, L_rig masked by M_rig,
+    and with residual flows (`res_flows[s]` (2B, 2, H_s, W_s) pixels, rows [fwd; bwd])
+    L_tot masked by the phase's mask (`rigid` M_rig, `total` M_tot, `in-image`) and
+    L_das / 2^s (if `smoothness_scale_decay`); loss = sum_s lambda . (L_rig, L_tot, L_das).
+    Returns (loss, parts {rig<s>, tot<s>, das<s>, mask_* (s)})."""
+    for k, ok in _UNSUPPORTED.items():
+        if cfg[k] != ok:
+            raise NotImplementedError(f"phase_objective: {k} = {cfg[k]!r} (only {ok!r} is implemented)")
+    if phase in (2, 3) and cfg.unobserved_prior(phase) != 0.0:
+        raise NotImplementedError("phase_objective: residual_unobserved_prior > 0 is not implemented")
+    lam = cfg.phase(phase)["lambda"]
+    mask_kind = {1: None, 2: cfg.phase2_mask, 3: cfg.phase3_mask}[phase]
+    B = tgt.shape[0]
+    n = cfg.num_scales
+    tp, sp, dtp, dsp = (G.pyramid(x, n) for x in (tgt, src, depth_t, depth_s))
+    fb = dict(gamma1=cfg.gamma1, gamma2=cfg.gamma2, out_of_image=cfg.mask_out_of_image)
+    total = tgt.new_zeros(())
+    parts = {}
+    for s in range(n):
+        if s == 0 and rig0 is not None:
+            fr, br, fe, be = rig0["fr"], rig0["br"], rig0["fe"], rig0["be"]
+        else:
+            Ks = G.scale_intrinsics(K, s)
+            fr = G.rigid_flow(dtp[s], pose, Ks, False, z_min)
+            br = G.rigid_flow(dsp[s], pose, Ks, True, z_min)
+            fe = photometric_map(tp[s], G.flow_warp(sp[s], fr), cfg.alpha)
+            be = photometric_map(sp[s], G.flow_warp(tp[s], br), cfg.alpha)
+        mrf, mrb = G.fb_mask(fr, br, **fb)[0], G.fb_mask(br, fr, **fb)[0]
+        l_rig = 0.5 * (masked_mean(fe, mrf) + masked_mean(be, mrb))
+        parts[f"rig{s}"], parts[f"mask_rig_fwd{s}"], parts[f"mask_rig_bwd{s}"] = l_rig, mrf, mrb
+        total = total + lam["rig"] * l_rig
+        if res_flows is None:
+            continue
+        rf, rb = res_flows[s][:B], res_flows[s][B:]
+        ff, bf = fr + rf, br + rb
+        if mask_kind == "rigid":
+            mf, mb = mrf, mrb
+        elif mask_kind == "total":
+            mf, mb = G.fb_mask(ff, bf, **fb)[0], G.fb_mask(bf, ff, **fb)[0]
+        elif mask_kind == "in-image":
+            mf, mb = G.fb_mask(ff, bf, **fb)[3], G.fb_mask(bf, ff, **fb)[3]
+        else:
+            raise ValueError(f"phase {phase}: unknown mask {mask_kind!r}")
+        pf = photometric_map(tp[s], G.flow_warp(sp[s], ff), cfg.alpha)
+        pb = photometric_map(sp[s], G.flow_warp(tp[s], bf), cfg.alpha)
+        l_tot = 0.5 * (masked_mean(pf, mf) + masked_mean(pb, mb))
+        l_das = 0.5 * (depth_aware_smoothness(rf, dtp[s]) + depth_aware_smoothness(rb, dsp[s]))
+        if cfg.smoothness_scale_decay:
+            l_das = l_das / (2 ** s)
+        parts[f"tot{s}"], parts[f"das{s}"] = l_tot, l_das
+        parts[f"mask_tot_fwd{s}"], parts[f"mask_tot_bwd{s}"] = mf, mb
+        total = total + lam["tot"] * l_tot + lam["das"] * l_das
+    return total, parts

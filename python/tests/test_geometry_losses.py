@@ -94,3 +94,45 @@ def test_pose_matrix_round_trip():
     X = torch.randn(2, 3, 4, 5, dtype=torch.float64)
     assert torch.allclose(G.transform(G.transform(X, v), v, reverse=True), X, atol=1e-12)
     assert P.shape == Pinv.shape == (2, 3, 4)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-10)])
+def test_phase3_objective_vector(dtype, tol):
+    """The `paper` preset's phase-3 objective (4 scales, M_tot, lambdas 0.1 / 1 / 0.2) on the
+    reference's 24x32 pair: the ResFlowNet input, every mask, every term and the loss; in f64
+    also the gradients of the pose and of the residual flows."""
+    from resflow_torch import TrainConfig
+    (c,) = cases("phase3_loss")
+    cfg = TrainConfig.preset("paper")
+    assert cfg.phase(3)["lambda"] == c["params"]["lambda"] and cfg.num_scales == c["params"]["num_scales"]
+    x = {k: t(v, dtype) for k, v in c["inputs"].items()}
+    x["pose"].requires_grad_(True)
+    res = [x[f"res_flow_s{s}"].requires_grad_(True) for s in range(4)]
+    inp, rig0 = L.resflownet_input(x["tgt"], x["src"], x["depth_t"], x["depth_s"], x["pose"], x["K"], cfg.alpha)
+    loss, parts = L.phase_objective(cfg, 3, x["tgt"], x["src"], x["depth_t"], x["depth_s"], x["pose"], x["K"],
+                                    res, rig0)
+    out = c["outputs"]
+    got = {"resflownet_input": inp, "fwd_rigid_flow_s0": rig0["fr"], "bwd_rigid_flow_s0": rig0["br"], "loss": loss}
+    for s in range(4):
+        for k in ("rig", "tot", "das"):
+            got[f"{k}{s}"] = parts[f"{k}{s}"]
+        for k in ("rig_fwd", "rig_bwd", "tot_fwd", "tot_bwd"):
+            got[f"mask_{k}_s{s}"] = parts[f"mask_{k}{s}"]
+    assert sorted(got) == sorted(out)
+    worst = max(rel(got[k], t(out[k], torch.float64)) for k in out)
+    assert worst <= tol, worst
+    print(f"phase3 {dtype}: worst output relative error {worst:.1e}, loss {loss.item():.8f}")
+    if dtype == torch.float64:
+        loss.backward()
+        assert rel(x["pose"].grad, t(c["grads"]["grad_pose"], torch.float64)) <= 1e-9
+        for s in range(4):
+            assert rel(res[s].grad, t(c["grads"][f"grad_res_flow_s{s}"], torch.float64)) <= 1e-9
+
+
+def test_phase_objective_refuses_what_it_does_not_implement():
+    from resflow_torch import TrainConfig
+    cfg = TrainConfig.preset("cpu-small")  # residual_unobserved_prior 0.1
+    z = torch.zeros(1, 3, 16, 16)
+    with pytest.raises(NotImplementedError, match="unobserved"):
+        L.phase_objective(cfg, 2, z, z, z[:, :1] + 5, z[:, :1] + 5, torch.zeros(1, 6), torch.eye(3)[None],
+                          [torch.zeros(2, 2, 16 >> s, 16 >> s) for s in range(3)])
