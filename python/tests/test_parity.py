@@ -75,3 +75,32 @@ def test_cpu_small_switches_are_on():
     assert p.group_norm == 4 and p.cost_volume is not None and p.cost_volume.channels == 49
     assert p.output_scale == 1.0
     assert r.zero_init_heads and r.coarse_to_fine and r.in_channels == 12 + 49
+
+
+def test_phase_losses_match_the_crate():
+    """The crate's phase-1/2/3 objectives of the `paper` preset on one pair (written by the
+    same ignored export test) against `losses.phase_objective`: every term and the loss
+    within 1e-5 relative."""
+    from resflow_torch import losses as L
+    path = os.path.join(EXPORT, "losses_paper.safetensors")
+    if not os.path.exists(path):
+        pytest.skip(f"no {path}")
+    io, meta = load_checkpoint(path)
+    cfg = TrainConfig.from_toml(meta["config"], path)
+    assert cfg == TrainConfig.preset("paper")
+    x = {k[len("input."):]: v for k, v in io.items() if k.startswith("input.")}
+    res = [x[f"res_flow_s{s}"] for s in range(cfg.num_scales)]
+    worst = 0.0
+    for phase in (1, 2, 3):
+        loss, parts = L.phase_objective(cfg, phase, x["tgt"], x["src"], x["depth_t"], x["depth_s"], x["pose"],
+                                        x["K"], res if phase > 1 else None)
+        parts["loss"] = loss
+        names = [k for k in io if k.startswith(f"loss.phase{phase}.")]
+        assert len(names) == 1 + cfg.num_scales * (1 if phase == 1 else 3)
+        for k in names:
+            term = k.split(".")[-1]
+            r = rel(parts[term].reshape(()), io[k].float())
+            assert r <= 1e-5, f"phase {phase} {term}: crate {float(io[k]):.8f}, package {float(parts[term]):.8f}"
+            worst = max(worst, r)
+        print(f"phase {phase}: crate {float(io[f'loss.phase{phase}']):.8f} package {loss.item():.8f}")
+    print(f"phase losses: worst relative error {worst:.2e}")

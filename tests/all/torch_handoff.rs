@@ -286,6 +286,77 @@ fn export_case(case: &str, dir: &Path) {
     write_safetensors(dir.join(format!("{case}_io.safetensors")), &io, &meta).unwrap();
 }
 
+/// The crate's phase-1/2/3 objectives (`train::phases::loss_config`, `photometric`,
+/// `smoothness` of the `paper` preset, `losses::multi_scale_loss`) on one seeded pair:
+/// images, depths in [4, 30] m, a small motion, KITTI-like K at 64×96, residual flows of a few
+/// pixels. Written as `input.*` and `loss.phase<p>`, `loss.phase<p>.<term>`.
+fn export_losses(dir: &Path) {
+    use resflow::losses::{FramePair, multi_scale_loss};
+    use resflow::train::phases::{loss_config, photometric, smoothness};
+    let cfg = TrainConfig::paper();
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let (h, w) = (64usize, 96usize);
+    let u = |shape: &[usize], lo: f64, hi: f64, rng: &mut ChaCha8Rng| {
+        Tensor::<f32>::rand_uniform(shape, lo, hi, rng)
+    };
+    // smooth images and depths (4×4 blocks, nearest ×4 is exact on both sides), so the
+    // losses see structure rather than per-pixel noise
+    let tgt = u(&[1, 3, h / 4, w / 4], 0.0, 1.0, &mut rng).resize_nearest([h, w]);
+    let src = u(&[1, 3, h / 4, w / 4], 0.0, 1.0, &mut rng).resize_nearest([h, w]);
+    let depth_t = u(&[1, 1, h / 4, w / 4], 4.0, 30.0, &mut rng).resize_nearest([h, w]);
+    let depth_s = u(&[1, 1, h / 4, w / 4], 4.0, 30.0, &mut rng).resize_nearest([h, w]);
+    let pose = Tensor::<f32>::from_f64s(&[0.05, -0.02, 0.8, 0.003, -0.01, 0.002], &[1, 6]);
+    let k = Tensor::<f32>::from_f64s(
+        &[88.0, 0.0, 47.5, 0.0, 88.0, 31.5, 0.0, 0.0, 1.0],
+        &[1, 3, 3],
+    );
+    let res: Vec<Tensor<f32>> = (0..cfg.num_scales)
+        .map(|s| u(&[2, 2, h >> s, w >> s], -2.0, 2.0, &mut rng))
+        .collect();
+    let mut io: StateDict<f32> = BTreeMap::new();
+    for (n, t) in [
+        ("tgt", &tgt),
+        ("src", &src),
+        ("depth_t", &depth_t),
+        ("depth_s", &depth_s),
+        ("pose", &pose),
+        ("K", &k),
+    ] {
+        io.insert(format!("input.{n}"), StateEntry::Float(t.clone()));
+    }
+    for (s, r) in res.iter().enumerate() {
+        io.insert(format!("input.res_flow_s{s}"), StateEntry::Float(r.clone()));
+    }
+    let pair = FramePair {
+        tgt: &tgt,
+        src: &src,
+        depth_t: &depth_t,
+        depth_s: &depth_s,
+        pose: &pose,
+        k: &k,
+    };
+    for phase in [1u8, 2, 3] {
+        let lc = loss_config(&cfg, phase);
+        let r = (phase > 1).then_some(&res[..]);
+        let l = no_grad(|| {
+            multi_scale_loss(&pair, r, None, &lc, &photometric(&cfg), &smoothness(&cfg))
+        });
+        io.insert(
+            format!("loss.phase{phase}"),
+            StateEntry::Float(l.loss.clone()),
+        );
+        for (name, v) in l.values() {
+            io.insert(
+                format!("loss.phase{phase}.{name}"),
+                StateEntry::Float(Tensor::from_f64s(&[v], &[])),
+            );
+        }
+    }
+    let mut meta = BTreeMap::new();
+    meta.insert("config".to_string(), cfg.to_toml());
+    write_safetensors(dir.join("losses_paper.safetensors"), &io, &meta).unwrap();
+}
+
 #[test]
 #[ignore = "writes the crate's checkpoints for python/tests/test_parity.py (RESFLOW_TORCH_EXPORT, default target/torch_parity)"]
 fn export_for_pytorch() {
@@ -296,5 +367,6 @@ fn export_for_pytorch() {
     for case in ["cpu_small_tiny", "switches_tiny"] {
         export_case(case, &dir);
     }
+    export_losses(&dir);
     println!("wrote {}", dir.display());
 }
