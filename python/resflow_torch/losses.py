@@ -3,9 +3,11 @@
 alpha (the TOML's `alpha`, 0.7), second-order smoothness guided by D / mean(D)
 (`smoothness_order = "second"`, `smoothness_guide = "depth-mean"`), and the multi-scale
 objective of each phase (SPEC Eq. 8) with the TOML's masks (`phase2_mask`, `phase3_mask`),
-lambdas, `num_scales`, `gamma1/2`, `mask_out_of_image` and `smoothness_scale_decay`. The
-crate's further departures (`residual_sparsity`, `residual_unobserved_prior`,
-`photometric_pre_smooth`, other smoothness orders / guides) are refused, not approximated.
+lambdas, `num_scales`, `gamma1/2`, `mask_out_of_image`, `smoothness_scale_decay`, and the
+residual priors `residual_sparsity` and `residual_unobserved_prior` / `_mask` — what the
+crate's `losses::multi_scale_loss` computes. Not here: `photometric_pre_smooth` and the other
+smoothness orders / guides (refused, not approximated), and the terms the crate's training
+step adds outside that objective (`pose_distill`, `pose_supervision`, the pose replay).
 """
 from __future__ import annotations
 
@@ -77,8 +79,26 @@ def resflownet_input(tgt, src, depth_t, depth_s, pose, K, alpha=0.7, cost_volume
     return x, {"fr": fr, "br": br, "fe": fe, "be": be}
 
 
-_UNSUPPORTED = {"residual_sparsity": 0.0, "photometric_pre_smooth": False, "smoothness_order": "second",
-                "smoothness_guide": "depth-mean"}
+_UNSUPPORTED = {"photometric_pre_smooth": False, "smoothness_order": "second", "smoothness_guide": "depth-mean"}
+
+SPARSITY_EPS = 0.01
+
+
+def _magnitude(flow: torch.Tensor) -> torch.Tensor:
+    """|R|_eps = sqrt(u^2 + v^2 + eps^2), (N,1,H,W)."""
+    return (flow.square().sum(1, keepdim=True) + SPARSITY_EPS ** 2).sqrt()
+
+
+def residual_sparsity(flow: torch.Tensor) -> torch.Tensor:
+    """`losses::residual_sparsity`: mean 2 m sqrt(1 + |R|_eps / m), m = sg(mean |R|_eps) per image."""
+    mag = _magnitude(flow)
+    m = mag.detach().mean(dim=(1, 2, 3), keepdim=True)
+    return ((mag / m + 1.0).sqrt() * m).mean() * 2.0
+
+
+def unobserved_residual(flow: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """`losses::unobserved_residual`: mean (1 - M) |R|_eps, M a constant."""
+    return (_magnitude(flow) * (1.0 - mask.detach())).mean()
 
 
 def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=None, rig0=None,
@@ -92,8 +112,8 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
     for k, ok in _UNSUPPORTED.items():
         if cfg[k] != ok:
             raise NotImplementedError(f"phase_objective: {k} = {cfg[k]!r} (only {ok!r} is implemented)")
-    if phase in (2, 3) and cfg.unobserved_prior(phase) != 0.0:
-        raise NotImplementedError("phase_objective: residual_unobserved_prior > 0 is not implemented")
+    luo = cfg.unobserved_prior(phase) if phase in (2, 3) else 0.0
+    uo_mask = cfg.unobserved_mask(phase) if phase in (2, 3) else None
     lam = cfg.phase(phase)["lambda"]
     mask_kind = {1: None, 2: cfg.phase2_mask, 3: cfg.phase3_mask}[phase]
     B = tgt.shape[0]
@@ -111,7 +131,8 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
             br = G.rigid_flow(dsp[s], pose, Ks, True, z_min)
             fe = photometric_map(tp[s], G.flow_warp(sp[s], fr), cfg.alpha)
             be = photometric_map(sp[s], G.flow_warp(tp[s], br), cfg.alpha)
-        mrf, mrb = G.fb_mask(fr, br, **fb)[0], G.fb_mask(br, fr, **fb)[0]
+        fbf, fbb = G.fb_mask(fr, br, **fb), G.fb_mask(br, fr, **fb)
+        mrf, mrb = fbf[0], fbb[0]
         l_rig = 0.5 * (masked_mean(fe, mrf) + masked_mean(be, mrb))
         parts[f"rig{s}"], parts[f"mask_rig_fwd{s}"], parts[f"mask_rig_bwd{s}"] = l_rig, mrf, mrb
         total = total + lam["rig"] * l_rig
@@ -127,6 +148,15 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
             mf, mb = G.fb_mask(ff, bf, **fb)[3], G.fb_mask(bf, ff, **fb)[3]
         else:
             raise ValueError(f"phase {phase}: unknown mask {mask_kind!r}")
+        if luo != 0.0:
+            if uo_mask == "loss":
+                u = 0.5 * (unobserved_residual(rf, mf) + unobserved_residual(rb, mb))
+            elif uo_mask == "out-of-view":
+                u = 0.5 * (unobserved_residual(rf, fbf[3]) + unobserved_residual(rb, fbb[3]))
+            else:
+                raise ValueError(f"unknown residual_unobserved_mask {uo_mask!r}")
+            parts[f"uo{s}"] = u
+            total = total + luo * u
         pf = photometric_map(tp[s], G.flow_warp(sp[s], ff), cfg.alpha)
         pb = photometric_map(sp[s], G.flow_warp(tp[s], bf), cfg.alpha)
         l_tot = 0.5 * (masked_mean(pf, mf) + masked_mean(pb, mb))
@@ -136,4 +166,8 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
         parts[f"tot{s}"], parts[f"das{s}"] = l_tot, l_das
         parts[f"mask_tot_fwd{s}"], parts[f"mask_tot_bwd{s}"] = mf, mb
         total = total + lam["tot"] * l_tot + lam["das"] * l_das
+        if cfg.residual_sparsity != 0.0:
+            p = 0.5 * (residual_sparsity(rf) + residual_sparsity(rb))
+            parts[f"sp{s}"] = p
+            total = total + cfg.residual_sparsity * p
     return total, parts

@@ -131,8 +131,8 @@ def test_phase3_objective_vector(dtype, tol):
 
 def test_phase_objective_refuses_what_it_does_not_implement():
     from resflow_torch import TrainConfig
-    cfg = TrainConfig.preset("cpu-small")  # residual_unobserved_prior 0.1
+    cfg = TrainConfig.preset("paper")
+    cfg.photometric_pre_smooth = True
     z = torch.zeros(1, 3, 16, 16)
-    with pytest.raises(NotImplementedError, match="unobserved"):
-        L.phase_objective(cfg, 2, z, z, z[:, :1] + 5, z[:, :1] + 5, torch.zeros(1, 6), torch.eye(3)[None],
-                          [torch.zeros(2, 2, 16 >> s, 16 >> s) for s in range(3)])
+    with pytest.raises(NotImplementedError, match="pre_smooth"):
+        L.phase_objective(cfg, 1, z, z, z[:, :1] + 5, z[:, :1] + 5, torch.zeros(1, 6), torch.eye(3)[None])

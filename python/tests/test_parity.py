@@ -77,17 +77,18 @@ def test_cpu_small_switches_are_on():
     assert r.zero_init_heads and r.coarse_to_fine and r.in_channels == 12 + 49
 
 
-def test_phase_losses_match_the_crate():
-    """The crate's phase-1/2/3 objectives of the `paper` preset on one pair (written by the
-    same ignored export test) against `losses.phase_objective`: every term and the loss
-    within 1e-5 relative."""
+@pytest.mark.parametrize("preset", ["paper", "cpu-small", "demo"])
+def test_phase_losses_match_the_crate(preset):
+    """The crate's phase-1/2/3 objectives (`losses::multi_scale_loss` with the preset's
+    settings) on one pair (written by the same ignored export test) against
+    `losses.phase_objective`: every term and the loss within 1e-5 relative."""
     from resflow_torch import losses as L
-    path = os.path.join(EXPORT, "losses_paper.safetensors")
+    path = os.path.join(EXPORT, f"losses_{preset}.safetensors")
     if not os.path.exists(path):
         pytest.skip(f"no {path}")
     io, meta = load_checkpoint(path)
     cfg = TrainConfig.from_toml(meta["config"], path)
-    assert cfg == TrainConfig.preset("paper")
+    assert cfg == TrainConfig.preset(preset)
     x = {k[len("input."):]: v for k, v in io.items() if k.startswith("input.")}
     res = [x[f"res_flow_s{s}"] for s in range(cfg.num_scales)]
     worst = 0.0
@@ -96,11 +97,12 @@ def test_phase_losses_match_the_crate():
                                         x["K"], res if phase > 1 else None)
         parts["loss"] = loss
         names = [k for k in io if k.startswith(f"loss.phase{phase}.")]
-        assert len(names) == 1 + cfg.num_scales * (1 if phase == 1 else 3)
+        extra = (phase > 1) * ((cfg.unobserved_prior(phase) != 0) + (cfg.residual_sparsity != 0))
+        assert len(names) == 1 + cfg.num_scales * (1 if phase == 1 else 3 + extra)
         for k in names:
             term = k.split(".")[-1]
             r = rel(parts[term].reshape(()), io[k].float())
             assert r <= 1e-5, f"phase {phase} {term}: crate {float(io[k]):.8f}, package {float(parts[term]):.8f}"
             worst = max(worst, r)
-        print(f"phase {phase}: crate {float(io[f'loss.phase{phase}']):.8f} package {loss.item():.8f}")
-    print(f"phase losses: worst relative error {worst:.2e}")
+        print(f"{preset} phase {phase}: crate {float(io[f'loss.phase{phase}']):.8f} package {loss.item():.8f}")
+    print(f"{preset} phase losses: worst relative error {worst:.2e}")

@@ -287,13 +287,14 @@ fn export_case(case: &str, dir: &Path) {
 }
 
 /// The crate's phase-1/2/3 objectives (`train::phases::loss_config`, `photometric`,
-/// `smoothness` of the `paper` preset, `losses::multi_scale_loss`) on one seeded pair:
+/// `smoothness` of a preset, `losses::multi_scale_loss`; `cpu-small` and `demo` add the
+/// unobserved-residual prior) on one seeded pair:
 /// images, depths in [4, 30] m, a small motion, KITTI-like K at 64×96, residual flows of a few
 /// pixels. Written as `input.*` and `loss.phase<p>`, `loss.phase<p>.<term>`.
-fn export_losses(dir: &Path) {
+fn export_losses(dir: &Path, preset: &str) {
     use resflow::losses::{FramePair, multi_scale_loss};
     use resflow::train::phases::{loss_config, photometric, smoothness};
-    let cfg = TrainConfig::paper();
+    let cfg = TrainConfig::preset(preset).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(23);
     let (h, w) = (64usize, 96usize);
     let u = |shape: &[usize], lo: f64, hi: f64, rng: &mut ChaCha8Rng| {
@@ -354,7 +355,7 @@ fn export_losses(dir: &Path) {
     }
     let mut meta = BTreeMap::new();
     meta.insert("config".to_string(), cfg.to_toml());
-    write_safetensors(dir.join("losses_paper.safetensors"), &io, &meta).unwrap();
+    write_safetensors(dir.join(format!("losses_{preset}.safetensors")), &io, &meta).unwrap();
 }
 
 #[test]
@@ -367,6 +368,8 @@ fn export_for_pytorch() {
     for case in ["cpu_small_tiny", "switches_tiny"] {
         export_case(case, &dir);
     }
-    export_losses(&dir);
+    for preset in ["paper", "cpu-small", "demo"] {
+        export_losses(&dir, preset);
+    }
     println!("wrote {}", dir.display());
 }
