@@ -39,16 +39,17 @@ OPTIONAL_KEYS = (
     "smoothness_order", "smoothness_guide", "smoothness_scale_decay", "phase2_mask", "phase3_mask",
     "motion_estimator", "resflownet_zero_init", "resflownet_input_norm", "resflownet_coarse_to_fine",
     "resflownet_cost_radius", "residual_sparsity", "residual_unobserved_prior", "residual_unobserved_mask",
-    "resflownet_cost_level", "use_gt_pose", "synth_speed_profile", "frame_skip_max",
+    "residual_occluded_prior", "resflownet_cost_level", "use_gt_pose", "synth_speed_profile", "frame_skip_max",
 )
 PHASE_REQUIRED = ("lambda", "lr", "epochs", "max_steps")
-PHASE_OPTIONAL = ("synth_speed_profile", "residual_unobserved_prior", "residual_unobserved_mask")
+PHASE_OPTIONAL = ("synth_speed_profile", "residual_unobserved_prior", "residual_unobserved_mask",
+                  "residual_occluded_prior")
 LAMBDA_KEYS = ("rig", "tot", "das")
 # the crate's f64 fields: an integer in a file is read as a float
 FLOAT_KEYS = {
     "beta1", "beta2", "alpha", "gamma1", "gamma2", "stereo_lr", "val_fraction", "posenet_output_scale",
     "posenet_leaky_slope", "pose_refine_max_depth", "pose_distill", "pose_supervision", "residual_sparsity",
-    "residual_unobserved_prior", "lr", "rig", "tot", "das",
+    "residual_unobserved_prior", "residual_occluded_prior", "lr", "rig", "tot", "das",
 }
 
 
@@ -178,6 +179,11 @@ class TrainConfig:
     def unobserved_prior(self, n: int) -> float:
         v = self.phase(n).get("residual_unobserved_prior") if n in (1, 2, 3) else None
         return self.residual_unobserved_prior if v is None else v
+
+    def occluded_prior(self, n: int) -> float:
+        v = self.phase(n).get("residual_occluded_prior") if n in (1, 2, 3) else None
+        top = self.values.get("residual_occluded_prior", 0.0)
+        return top if v is None else v
 
     def unobserved_mask(self, n: int) -> str:
         v = self.phase(n).get("residual_unobserved_mask") if n in (1, 2, 3) else None

@@ -114,6 +114,7 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
             raise NotImplementedError(f"phase_objective: {k} = {cfg[k]!r} (only {ok!r} is implemented)")
     luo = cfg.unobserved_prior(phase) if phase in (2, 3) else 0.0
     uo_mask = cfg.unobserved_mask(phase) if phase in (2, 3) else None
+    loc = cfg.occluded_prior(phase) if phase in (2, 3) else 0.0
     lam = cfg.phase(phase)["lambda"]
     mask_kind = {1: None, 2: cfg.phase2_mask, 3: cfg.phase3_mask}[phase]
     B = tgt.shape[0]
@@ -157,6 +158,14 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
                 raise ValueError(f"unknown residual_unobserved_mask {uo_mask!r}")
             parts[f"uo{s}"] = u
             total = total + luo * u
+        if loc != 0.0:
+            # `residual_occluded_prior`: the pixels inside the view (by the rigid flow) that the
+            # mask of L_tot rejects; seen-or-out-of-view = clamp(M + 1 - inside, 0, 1)
+            cf = (mf.detach() + 1.0 - fbf[3].detach()).clamp(0.0, 1.0)
+            cb = (mb.detach() + 1.0 - fbb[3].detach()).clamp(0.0, 1.0)
+            o = 0.5 * (unobserved_residual(rf, cf) + unobserved_residual(rb, cb))
+            parts[f"occ{s}"] = o
+            total = total + loc * o
         pf = photometric_map(tp[s], G.flow_warp(sp[s], ff), cfg.alpha)
         pb = photometric_map(sp[s], G.flow_warp(tp[s], bf), cfg.alpha)
         l_tot = 0.5 * (masked_mean(pf, mf) + masked_mean(pb, mb))

@@ -97,7 +97,8 @@ def test_phase_losses_match_the_crate(preset):
                                         x["K"], res if phase > 1 else None)
         parts["loss"] = loss
         names = [k for k in io if k.startswith(f"loss.phase{phase}.")]
-        extra = (phase > 1) * ((cfg.unobserved_prior(phase) != 0) + (cfg.residual_sparsity != 0))
+        extra = (phase > 1) * ((cfg.unobserved_prior(phase) != 0) + (cfg.residual_sparsity != 0)
+                               + (cfg.occluded_prior(phase) != 0))
         assert len(names) == 1 + cfg.num_scales * (1 if phase == 1 else 3 + extra)
         for k in names:
             term = k.split(".")[-1]
