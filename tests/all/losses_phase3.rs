@@ -591,10 +591,10 @@ fn the_occluded_residual_prior_acts_inside_the_view_where_the_mask_of_l_tot_reje
                 (Some(f), Some(b)) => (f.clone(), b.clone()),
                 _ => (t.mask_rig_fwd.clone(), t.mask_rig_bwd.clone()),
             };
-            let inside_f = forward_backward_check(&t.fwd_rigid_flow, &t.bwd_rigid_flow, &base.mask)
-                .inside;
-            let inside_b = forward_backward_check(&t.bwd_rigid_flow, &t.fwd_rigid_flow, &base.mask)
-                .inside;
+            let inside_f =
+                forward_backward_check(&t.fwd_rigid_flow, &t.bwd_rigid_flow, &base.mask).inside;
+            let inside_b =
+                forward_backward_check(&t.bwd_rigid_flow, &t.fwd_rigid_flow, &base.mask).inside;
             let cover = |m: &Tensor<f64>, inside: &Tensor<f64>| {
                 m.add(&inside.neg().add_scalar(1.0)).clamp(0.0, 1.0)
             };

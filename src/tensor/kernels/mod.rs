@@ -3,6 +3,7 @@
 pub mod conv;
 pub mod direct_conv;
 pub mod norm;
+pub mod par;
 pub mod pool;
 pub mod reference;
 pub mod resize;

@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 
 use crate::tensor::Element;
-use crate::tensor::kernels::pool::{PAR_MIN_WORK, for_each_plane, map_planes};
+use crate::tensor::kernels::par::{PAR_MIN_WORK, for_each_plane, map_planes};
 
 /// The `N × C × S` view of a batch-norm input.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

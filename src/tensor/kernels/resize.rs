@@ -3,7 +3,7 @@
 //! backward kernels are the exact adjoints (scatter-add with the forward weights).
 
 use crate::tensor::Element;
-use crate::tensor::kernels::pool::for_each_plane;
+use crate::tensor::kernels::par::for_each_plane;
 
 /// One output index of a linear resize along one axis: `y[o] = w0·x[i0] + w1·x[i1]`.
 /// When both taps fall on the same element it is stored once (`w1 = 0`, `i1 = i0`).

@@ -18,7 +18,7 @@
 use rayon::prelude::*;
 
 use crate::tensor::Element;
-use crate::tensor::kernels::pool::{PAR_MIN_WORK, for_each_plane};
+use crate::tensor::kernels::par::{PAR_MIN_WORK, for_each_plane};
 
 /// How samples outside the image are read.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]

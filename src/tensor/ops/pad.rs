@@ -3,7 +3,7 @@
 //! only shapes and pad widths.
 
 use super::Op;
-use crate::tensor::kernels::pool::for_each_plane;
+use crate::tensor::kernels::par::for_each_plane;
 use crate::tensor::{Element, Tensor};
 
 /// How [`Tensor::pad2d`] fills the border.

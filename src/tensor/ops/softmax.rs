@@ -22,7 +22,7 @@
 use rayon::prelude::*;
 
 use super::Op;
-use crate::tensor::kernels::pool::PAR_MIN_WORK;
+use crate::tensor::kernels::par::PAR_MIN_WORK;
 use crate::tensor::{Element, Tensor};
 
 /// Flattened `outer × len × inner` view of a tensor around one axis.
