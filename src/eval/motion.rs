@@ -413,19 +413,19 @@ impl Reprojection<'_> {
         Some(m)
     }
 
-    fn inliers(&self, m: &Vector3<f64>, radius: f64) -> (Vec<usize>, f64) {
-        let mut sum = 0.0;
-        let members = (0..self.obs.len())
-            .filter(|&i| {
-                let e = self.error_px(i, m);
-                let ok = e <= radius;
-                if ok {
-                    sum += e;
-                }
-                ok
-            })
-            .collect();
-        (members, sum)
+    /// The observations whose reprojection error under m is ≤ `radius`.
+    fn inliers(&self, m: &Vector3<f64>, radius: f64) -> Vec<usize> {
+        (0..self.obs.len())
+            .filter(|&i| self.error_px(i, m) <= radius)
+            .collect()
+    }
+
+    /// (inlier count, sum of their errors) of hypothesis m, without collecting them.
+    fn score(&self, m: &Vector3<f64>, radius: f64) -> (usize, f64) {
+        (0..self.obs.len())
+            .map(|i| self.error_px(i, m))
+            .filter(|&e| e <= radius)
+            .fold((0, 0.0), |(count, sum), e| (count + 1, sum + e))
     }
 }
 
@@ -503,13 +503,13 @@ pub fn reprojection_motion(
         let Some(h) = model.fit(&[i, j], &zero) else {
             continue;
         };
-        let (members, sum) = model.inliers(&h, config.inlier_px);
+        let (count, sum) = model.score(&h, config.inlier_px);
         let better = match &best {
             None => true,
-            Some((_, count, s)) => members.len() > *count || (members.len() == *count && sum < *s),
+            Some((_, c, s)) => count > *c || (count == *c && sum < *s),
         };
         if better {
-            best = Some((h, members.len(), sum));
+            best = Some((h, count, sum));
         }
     }
     let Some((hypothesis, hypothesis_inliers, _)) = best else {
@@ -520,7 +520,7 @@ pub fn reprojection_motion(
     };
     let (mut motion, mut used) = (hypothesis, hypothesis_inliers);
     for _ in 0..2 {
-        let (members, _) = model.inliers(&motion, config.inlier_px);
+        let members = model.inliers(&motion, config.inlier_px);
         if members.len() < 2 {
             break;
         }
@@ -648,23 +648,12 @@ pub fn instance_motion(
     id: u32,
     config: &MotionConfig,
 ) -> Result<InstanceMotion> {
-    check::positive("frame interval", config.frame_interval_s)?;
-    config.ransac.validate()?;
-    let pixels = mask.iter().filter(|&&m| m).count();
-    match config.estimator {
-        MotionEstimator::Vectors => {
-            estimate_instance(id, pixels, &motion_vectors(scene, mask)?, config)
-        }
-        MotionEstimator::Reprojection => {
-            let (n, k_inv) = scene.check()?;
-            check::len("instance mask", mask.len(), n)?;
-            let obs: Vec<_> = (0..n)
-                .filter(|&i| mask[i])
-                .filter_map(|i| scene.observation_at(&k_inv, i))
-                .collect();
-            estimate_instance_by_reprojection(id, pixels, &obs, scene, config)
-        }
-    }
+    let (n, k_inv) = scene.check()?;
+    check::len("instance mask", mask.len(), n)?;
+    let labels = (0..n).filter(|&i| mask[i]).map(|i| (i, id));
+    Ok(labelled_motions(scene, &k_inv, labels, config)?
+        .pop()
+        .unwrap_or_else(|| finish(id, 0, 0, None, config)))
 }
 
 /// The motion of every instance of `instance_map` (ids > 0; 0 = background), sorted by id.
@@ -675,39 +664,78 @@ pub fn instance_motions(
     instance_map: &[u32],
     config: &MotionConfig,
 ) -> Result<Vec<InstanceMotion>> {
-    check::positive("frame interval", config.frame_interval_s)?;
-    config.ransac.validate()?;
     let (n, k_inv) = scene.check()?;
     check::len("instance map", instance_map.len(), n)?;
-    if config.estimator == MotionEstimator::Reprojection {
-        let mut instances: BTreeMap<u32, (usize, Vec<ReprojectionObservation>)> = BTreeMap::new();
-        for (i, &id) in instance_map.iter().enumerate().filter(|(_, id)| **id > 0) {
-            let entry = instances.entry(id).or_default();
-            entry.0 += 1;
-            if let Some(o) = scene.observation_at(&k_inv, i) {
-                entry.1.push(o);
-            }
+    let labels = instance_map
+        .iter()
+        .enumerate()
+        .filter(|(_, id)| **id > 0)
+        .map(|(i, &id)| (i, id));
+    labelled_motions(scene, &k_inv, labels, config)
+}
+
+/// Groups the `(pixel, id)` pairs by id: per id, its pixel count and the `Some` values of `f`.
+fn group_by_id<O>(
+    labels: impl Iterator<Item = (usize, u32)>,
+    f: impl Fn(usize) -> Option<O>,
+) -> BTreeMap<u32, (usize, Vec<O>)> {
+    let mut groups: BTreeMap<u32, (usize, Vec<O>)> = BTreeMap::new();
+    for (i, id) in labels {
+        let entry = groups.entry(id).or_default();
+        entry.0 += 1;
+        entry.1.extend(f(i));
+    }
+    groups
+}
+
+/// One motion per id of the `(pixel, id)` pairs, sorted by id, by `config.estimator`
+/// (`scene` already checked, `k_inv` its K⁻¹).
+fn labelled_motions(
+    scene: &MotionScene<'_>,
+    k_inv: &Matrix3<f64>,
+    labels: impl Iterator<Item = (usize, u32)>,
+    config: &MotionConfig,
+) -> Result<Vec<InstanceMotion>> {
+    check::positive("frame interval", config.frame_interval_s)?;
+    config.ransac.validate()?;
+    match config.estimator {
+        MotionEstimator::Vectors => {
+            let inverse_motion = scene.camera_motion.inverse();
+            group_by_id(labels, |i| scene.vector_at(k_inv, &inverse_motion, i))
+                .into_iter()
+                .map(|(id, (pixels, vectors))| estimate_instance(id, pixels, &vectors, config))
+                .collect()
         }
-        return instances
+        MotionEstimator::Reprojection => group_by_id(labels, |i| scene.observation_at(k_inv, i))
             .into_iter()
             .map(|(id, (pixels, obs))| {
                 estimate_instance_by_reprojection(id, pixels, &obs, scene, config)
             })
-            .collect();
+            .collect(),
     }
-    let inverse_motion = scene.camera_motion.inverse();
-    let mut instances: BTreeMap<u32, (usize, Vec<Vector3<f64>>)> = BTreeMap::new();
-    for (i, &id) in instance_map.iter().enumerate().filter(|(_, id)| **id > 0) {
-        let entry = instances.entry(id).or_default();
-        entry.0 += 1;
-        if let Some(v) = scene.vector_at(&k_inv, &inverse_motion, i) {
-            entry.1.push(v);
-        }
+}
+
+/// An [`InstanceMotion`] from its counts and the RANSAC result, if any.
+fn finish(
+    id: u32,
+    pixels: usize,
+    vectors: usize,
+    r: Option<RansacMotion>,
+    config: &MotionConfig,
+) -> InstanceMotion {
+    InstanceMotion {
+        id,
+        pixels,
+        vectors,
+        inliers: r.map_or(0, |r| r.inliers),
+        estimate: r.map(|r| MotionEstimate::new(&r.motion, config.frame_interval_s)),
     }
-    instances
-        .into_iter()
-        .map(|(id, (pixels, vectors))| estimate_instance(id, pixels, &vectors, config))
-        .collect()
+}
+
+/// The seed of instance `id`: `config.ransac.seed` plus the id, so that its result does not
+/// depend on the other instances.
+fn instance_seed(id: u32, config: &MotionConfig) -> u64 {
+    config.ransac.seed.wrapping_add(u64::from(id))
 }
 
 /// One instance's motion from its 3D motion vectors: RANSAC (seeded by `config.ransac.seed`
@@ -718,23 +746,16 @@ pub fn estimate_instance(
     vectors: &[Vector3<f64>],
     config: &MotionConfig,
 ) -> Result<InstanceMotion> {
-    let mut motion = InstanceMotion {
-        id,
-        pixels,
-        vectors: vectors.len(),
-        inliers: 0,
-        estimate: None,
-    };
-    if !vectors.is_empty() && vectors.len() >= config.min_vectors {
+    let r = if !vectors.is_empty() && vectors.len() >= config.min_vectors {
         let ransac = RansacConfig {
-            seed: config.ransac.seed.wrapping_add(u64::from(id)),
+            seed: instance_seed(id, config),
             ..config.ransac
         };
-        let r = ransac_motion(vectors, &ransac)?;
-        motion.inliers = r.inliers;
-        motion.estimate = Some(MotionEstimate::new(&r.motion, config.frame_interval_s));
-    }
-    Ok(motion)
+        Some(ransac_motion(vectors, &ransac)?)
+    } else {
+        None
+    };
+    Ok(finish(id, pixels, vectors.len(), r, config))
 }
 
 /// One instance's motion by [`reprojection_motion`] (seeded by `config.ransac.seed` plus the
@@ -746,24 +767,15 @@ pub fn estimate_instance_by_reprojection(
     scene: &MotionScene<'_>,
     config: &MotionConfig,
 ) -> Result<InstanceMotion> {
-    let mut motion = InstanceMotion {
-        id,
-        pixels,
-        vectors: observations.len(),
-        inliers: 0,
-        estimate: None,
-    };
+    let mut r = None;
     if observations.len() >= config.min_vectors.max(2) {
         let rc = ReprojectionConfig {
             iterations: config.ransac.iterations,
             inlier_px: config.reprojection_inlier_px,
-            seed: config.ransac.seed.wrapping_add(u64::from(id)),
+            seed: instance_seed(id, config),
         };
         match reprojection_motion(observations, &scene.camera_motion, scene.focal(), &rc) {
-            Ok(r) => {
-                motion.inliers = r.inliers;
-                motion.estimate = Some(MotionEstimate::new(&r.motion, config.frame_interval_s));
-            }
+            Ok(m) => r = Some(m),
             // every pair degenerate (e.g. all pixels on one ray): no estimate, as too few
             Err(EvalError::Invalid {
                 what: "reprojection observations",
@@ -772,7 +784,7 @@ pub fn estimate_instance_by_reprojection(
             Err(e) => return Err(e),
         }
     }
-    Ok(motion)
+    Ok(finish(id, pixels, observations.len(), r, config))
 }
 
 /// Error of an estimated motion against the ground-truth motion of the object.

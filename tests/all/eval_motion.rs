@@ -153,16 +153,12 @@ fn clean_pixels_give_the_object_motion_exactly() {
     assert!(vectors.iter().all(|v| v.norm() < 1e-4));
 }
 
-/// With 10% of the moving object's flow corrupted, 3 pixels of invalid depth and 3 whose p̂
-/// leaves the image, RANSAC recovers the motion within 2% speed and 1° direction.
-#[test]
-fn ransac_recovers_object_motion_despite_outliers() {
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let obj = objects();
-    let mut s = synthesize(&obj, &mut rng);
+/// Corrupts object 1: every 10th pixel's flow pushed 5–15 px right (p̂ stays inside the
+/// image, on background depth or off the object), 3 pixels of invalid depth, 3 whose p̂
+/// leaves the image.
+fn corrupt_the_moving_car(s: &mut Scene, rng: &mut ChaCha8Rng) {
     let object_pixels: Vec<usize> = (0..W * H).filter(|&i| s.instances[i] == 1).collect();
     for &i in object_pixels.iter().step_by(10) {
-        // Pushed right (p̂ stays inside the image, on background depth or off the object).
         s.u[i] += rng.gen_range(5.0..15.0);
         s.v[i] += rng.gen_range(-8.0..8.0);
     }
@@ -172,6 +168,16 @@ fn ransac_recovers_object_motion_despite_outliers() {
     for &i in &object_pixels[5..8] {
         s.u[i] = -200.0;
     }
+}
+
+/// With 10% of the moving object's flow corrupted, 3 pixels of invalid depth and 3 whose p̂
+/// leaves the image, RANSAC recovers the motion within 2% speed and 1° direction.
+#[test]
+fn ransac_recovers_object_motion_despite_outliers() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let obj = objects();
+    let mut s = synthesize(&obj, &mut rng);
+    corrupt_the_moving_car(&mut s, &mut rng);
     let config = MotionConfig::default();
     let motions = instance_motions(&scene_view(&s), &s.instances, &config).unwrap();
     assert_eq!(motions.len(), 2);
@@ -359,17 +365,7 @@ fn reprojection_ransac_rejects_flow_outliers() {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let obj = objects();
     let mut s = synthesize(&obj, &mut rng);
-    let object_pixels: Vec<usize> = (0..W * H).filter(|&i| s.instances[i] == 1).collect();
-    for &i in object_pixels.iter().step_by(10) {
-        s.u[i] += rng.gen_range(5.0..15.0);
-        s.v[i] += rng.gen_range(-8.0..8.0);
-    }
-    for &i in &object_pixels[1..4] {
-        s.depth_t[i] = 0.0;
-    }
-    for &i in &object_pixels[5..8] {
-        s.u[i] = -200.0;
-    }
+    corrupt_the_moving_car(&mut s, &mut rng);
     let motions = instance_motions(&scene_view(&s), &s.instances, &reprojection_config()).unwrap();
     let car = &motions[0];
     assert_eq!((car.pixels, car.vectors), (400, 394));
