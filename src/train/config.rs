@@ -752,44 +752,38 @@ impl TrainConfig {
         }
     }
 
+    /// A phase section's override of a top-level key: `pick` of phase `n`'s section for
+    /// n = 1..3, `None` otherwise (0 = the stereo pre-training has no section).
+    fn phase_override<V>(&self, n: u8, pick: impl Fn(&PhaseConfig) -> Option<V>) -> Option<V> {
+        matches!(n, 1..=3).then(|| pick(self.phase(n))).flatten()
+    }
+
     /// The synthetic rig's drive for phase `n` (0 = the stereo pre-training, which has no
     /// phase section): the phase's `synth_speed_profile` if set, else the top-level key.
     pub fn speed_profile(&self, n: u8) -> crate::data::synth::SpeedProfile {
-        match n {
-            1..=3 => self.phase(n).synth_speed_profile,
-            _ => None,
-        }
-        .unwrap_or(self.synth_speed_profile)
+        self.phase_override(n, |p| p.synth_speed_profile)
+            .unwrap_or(self.synth_speed_profile)
     }
 
     /// The weight of the zero prior on the unobserved residual in phase `n`: the phase's
     /// `residual_unobserved_prior` if set, else the top-level key.
     pub fn unobserved_prior(&self, n: u8) -> f64 {
-        match n {
-            1..=3 => self.phase(n).residual_unobserved_prior,
-            _ => None,
-        }
-        .unwrap_or(self.residual_unobserved_prior)
+        self.phase_override(n, |p| p.residual_unobserved_prior)
+            .unwrap_or(self.residual_unobserved_prior)
     }
 
     /// The region of that prior in phase `n`: the phase's `residual_unobserved_mask` if set,
     /// else the top-level key.
     pub fn unobserved_mask(&self, n: u8) -> crate::losses::UnobservedMask {
-        match n {
-            1..=3 => self.phase(n).residual_unobserved_mask,
-            _ => None,
-        }
-        .unwrap_or(self.residual_unobserved_mask)
+        self.phase_override(n, |p| p.residual_unobserved_mask)
+            .unwrap_or(self.residual_unobserved_mask)
     }
 
     /// The weight of the zero prior on the occluded residual in phase `n`: the phase's
     /// `residual_occluded_prior` if set, else the top-level key.
     pub fn occluded_prior(&self, n: u8) -> f64 {
-        match n {
-            1..=3 => self.phase(n).residual_occluded_prior,
-            _ => None,
-        }
-        .unwrap_or(self.residual_occluded_prior)
+        self.phase_override(n, |p| p.residual_occluded_prior)
+            .unwrap_or(self.residual_occluded_prior)
     }
 
     /// The phase settings (1, 2 or 3).
