@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::resize::{ResizeMode, resize_bilinear};
 use super::stats::{
     Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, check_object_map,
-    require_dense,
+    near_object_mask, require_dense,
 };
 use super::{Result, check};
 
@@ -133,13 +133,15 @@ pub fn flow_errors(
     )?;
     check_object_map(obj_map, n)?;
     let mut errors = ImageErrors::new(obj_map.is_some());
+    let near = obj_map.map(|m| near_object_mask(m, gt.width));
+    let object = |i: usize| obj_map.zip(near.as_ref()).map(|(m, near)| (m[i], near[i]));
     for i in (0..n).filter(|&i| gt.is_valid(i)) {
         let (ug, vg) = (f64::from(gt.u[i]), f64::from(gt.v[i]));
         let du = f64::from(pred.u[i]) - ug;
         let dv = f64::from(pred.v[i]) - vg;
         let epe = du.hypot(dv);
         let outlier = rule.is_outlier(epe, ug.hypot(vg));
-        errors.push(epe, outlier, obj_map.map(|m| m[i]));
+        errors.push(epe, outlier, object(i));
     }
     Ok(errors)
 }

@@ -50,7 +50,8 @@ pub use segment::{
     segment_residual_flow,
 };
 pub use stats::{
-    ErrorCounts, ImageErrors, OutlierMetrics, OutlierRule, RegionMetrics, mean, median,
+    ErrorCounts, ImageErrors, NEAR_OBJECT_PX, OutlierMetrics, OutlierRule, RegionMetrics, mean,
+    median, near_object_mask,
 };
 
 /// Why a metric could not be computed from the inputs it was given.

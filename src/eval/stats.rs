@@ -81,8 +81,43 @@ impl ErrorCounts {
     }
 }
 
+/// Background pixels within this Chebyshev distance (pixels) of an object pixel form the
+/// "near objects" region of the tables: the pixels a moving object covers or uncovers
+/// between the two frames, where a residual flow that spills over the object's outline
+/// shows up first (the README's "Phase 3" section).
+pub const NEAR_OBJECT_PX: usize = 4;
+
+/// Marks the background pixels (id 0) within [`NEAR_OBJECT_PX`] (Chebyshev distance) of a
+/// pixel with id > 0, in a `width`-wide row-major object map: a separable max filter,
+/// O(n·r).
+pub fn near_object_mask(obj_map: &[u32], width: usize) -> Vec<bool> {
+    let r = NEAR_OBJECT_PX;
+    if width == 0 || obj_map.is_empty() {
+        return vec![false; obj_map.len()];
+    }
+    let height = obj_map.len() / width;
+    let fg: Vec<bool> = obj_map.iter().map(|&id| id > 0).collect();
+    // rows: any object pixel within r columns
+    let mut rows = vec![false; fg.len()];
+    for y in 0..height {
+        let line = &fg[y * width..(y + 1) * width];
+        for x in 0..width {
+            let (a, b) = (x.saturating_sub(r), (x + r).min(width - 1));
+            rows[y * width + x] = line[a..=b].iter().any(|&f| f);
+        }
+    }
+    // columns of the row result, then keep the background only
+    (0..fg.len())
+        .map(|i| {
+            let (x, y) = (i % width, i / width);
+            let (a, b) = (y.saturating_sub(r), (y + r).min(height - 1));
+            !fg[i] && (a..=b).any(|yy| rows[yy * width + x])
+        })
+        .collect()
+}
+
 /// The errors of one image: all valid pixels, and, with an object map, the background
-/// (object id 0) and foreground (id > 0) subsets.
+/// (object id 0) and foreground (id > 0) subsets, and the background near objects.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct ImageErrors {
     /// All valid pixels.
@@ -91,6 +126,10 @@ pub struct ImageErrors {
     pub background: Option<ErrorCounts>,
     /// Valid pixels with object id > 0; `None` without an object map.
     pub foreground: Option<ErrorCounts>,
+    /// The background pixels within [`NEAR_OBJECT_PX`] of an object (a subset of
+    /// `background`); `None` without an object map.
+    #[serde(default)]
+    pub near_objects: Option<ErrorCounts>,
 }
 
 impl ImageErrors {
@@ -100,19 +139,24 @@ impl ImageErrors {
             all: ErrorCounts::default(),
             background: split,
             foreground: split,
+            near_objects: split,
         }
     }
 
-    /// Adds one pixel; `object` is its object id when there is an object map.
-    pub(crate) fn push(&mut self, error: f64, outlier: bool, object: Option<u32>) {
+    /// Adds one pixel; `object` is its object id and whether it is a background pixel near
+    /// an object ([`near_object_mask`]) when there is an object map.
+    pub(crate) fn push(&mut self, error: f64, outlier: bool, object: Option<(u32, bool)>) {
         self.all.push(error, outlier);
         let region = match object {
-            Some(0) => self.background.as_mut(),
+            Some((0, _)) => self.background.as_mut(),
             Some(_) => self.foreground.as_mut(),
             None => None,
         };
         if let Some(counts) = region {
             counts.push(error, outlier);
+        }
+        if let (Some((_, true)), Some(near)) = (object, self.near_objects.as_mut()) {
+            near.push(error, outlier);
         }
     }
 }
@@ -182,6 +226,7 @@ pub(crate) struct ErrorAccumulator {
     all: RegionAccumulator,
     background: RegionAccumulator,
     foreground: RegionAccumulator,
+    near_objects: RegionAccumulator,
     images: usize,
     images_with_object_map: usize,
 }
@@ -194,6 +239,9 @@ impl ErrorAccumulator {
             self.images_with_object_map += 1;
             self.background.add(bg);
             self.foreground.add(fg);
+            if let Some(near) = &errors.near_objects {
+                self.near_objects.add(near);
+            }
         }
     }
 
@@ -211,6 +259,7 @@ impl ErrorAccumulator {
             all: self.all.metrics(),
             background: self.background.metrics(),
             foreground: self.foreground.metrics(),
+            near_objects: self.near_objects.metrics(),
         }
     }
 }
@@ -313,6 +362,10 @@ pub struct OutlierMetrics {
     pub background: Option<RegionMetrics>,
     /// Object id > 0; `None` without object maps or pixels.
     pub foreground: Option<RegionMetrics>,
+    /// Background within [`NEAR_OBJECT_PX`] of an object (part of `background`); `None`
+    /// without object maps or such pixels.
+    #[serde(default)]
+    pub near_objects: Option<RegionMetrics>,
 }
 
 impl fmt::Display for OutlierMetrics {
@@ -342,6 +395,7 @@ impl fmt::Display for OutlierMetrics {
             ("all", &self.all),
             ("background", &self.background),
             ("foreground", &self.foreground),
+            ("near-object", &self.near_objects),
         ];
         for (name, region) in rows {
             match region {
@@ -364,7 +418,7 @@ impl fmt::Display for OutlierMetrics {
         }
         write!(
             f,
-            "pooled = KITTI devkit (counts summed over images); per-image = GeoNet (mean of per-image values)"
+            "pooled = KITTI devkit (counts summed over images); per-image = GeoNet (mean of per-image values); near-object = background within {NEAR_OBJECT_PX} px of an object (part of background)"
         )
     }
 }

@@ -298,3 +298,74 @@ fn bad_inputs_are_typed_errors_and_leave_the_accumulator_untouched() {
     assert!(acc.metrics().all.is_none());
     assert!(acc.to_string().contains('-'));
 }
+
+/// The near-object region: background pixels within `NEAR_OBJECT_PX` (Chebyshev) of an
+/// object pixel, clipped at the image border, never the object itself.
+#[test]
+fn near_object_mask_is_the_chebyshev_ring_around_objects() {
+    use resflow::eval::{NEAR_OBJECT_PX, near_object_mask};
+    let r = NEAR_OBJECT_PX as i64;
+    let (w, h) = (15usize, 12usize);
+    let mut obj = vec![0u32; w * h];
+    obj[5 * w + 7] = 3; // an interior object pixel
+    obj[11 * w] = 1; // one in the bottom-left corner
+    let mask = near_object_mask(&obj, w);
+    for y in 0..h as i64 {
+        for x in 0..w as i64 {
+            let i = (y as usize) * w + x as usize;
+            let cheb = |(ox, oy): (i64, i64)| (x - ox).abs().max((y - oy).abs());
+            let expect = obj[i] == 0 && (cheb((7, 5)) <= r || cheb((0, 11)) <= r);
+            assert_eq!(mask[i], expect, "pixel ({x}, {y})");
+        }
+    }
+    assert!(near_object_mask(&[0; 6], 3).iter().all(|&m| !m));
+}
+
+/// The flow table's near-object row counts exactly the background pixels of the mask, and
+/// their outliers, as a subset of the background row.
+#[test]
+fn near_object_row_is_the_masked_part_of_the_background() {
+    use resflow::eval::near_object_mask;
+    let (w, h) = (20usize, 10usize);
+    let mut obj = vec![0u32; w * h];
+    for y in 3..6 {
+        for x in 8..11 {
+            obj[y * w + x] = 1;
+        }
+    }
+    let near = near_object_mask(&obj, w);
+    let ug = vec![10.0f32; w * h];
+    let vg = vec![0.0f32; w * h];
+    // outliers exactly on the even columns
+    let up: Vec<f32> = (0..w * h)
+        .map(|i| if i % 2 == 0 { 20.0 } else { 10.0 })
+        .collect();
+    let e = flow_errors(
+        &FlowView::dense(w, h, &up, &vg),
+        &FlowView::dense(w, h, &ug, &vg),
+        Some(&obj),
+        &OutlierRule::default(),
+    )
+    .unwrap();
+    let n = e.near_objects.unwrap();
+    let expect_px = near.iter().filter(|&&m| m).count() as u64;
+    let expect_out = (0..w * h).filter(|&i| near[i] && i % 2 == 0).count() as u64;
+    assert_eq!((n.pixels, n.outliers), (expect_px, expect_out));
+    assert!(n.pixels > 0 && n.pixels < e.background.unwrap().pixels);
+    let mut acc = FlowAccumulator::new("flow", FlowEvalConfig::default());
+    acc.add(
+        &FlowView::dense(w, h, &up, &vg),
+        &FlowView::dense(w, h, &ug, &vg),
+        Some(&obj),
+    )
+    .unwrap();
+    let m = acc.metrics();
+    let row = m.near_objects.unwrap();
+    assert_eq!(row.pixels, expect_px);
+    assert!(close(
+        row.kitti_pooled.outlier_percent,
+        100.0 * expect_out as f64 / expect_px as f64,
+        1e-9
+    ));
+    assert!(m.to_string().contains("near-object"));
+}
