@@ -44,8 +44,45 @@ def photometric_map(tgt: torch.Tensor, warped: torch.Tensor, alpha: float = 0.7)
     return (1 - alpha) * l1 + alpha * dssim(tgt, warped).mean(1, keepdim=True)
 
 
+class BatchPool:
+    """How the batch-pooled counts of a loss are summed when the batch is split over
+    processes (`train.py` under DistributedDataParallel): `count(t)` returns the sum of the
+    constant `t` over the ranks, `world` their number. A masked mean pooled over the whole
+    batch, sum(M e) / max(sum(M), 1), is then computed on each rank as
+    world * sum_local(M e) / max(sum_all(M), 1): the mean of the ranks' values is the loss of
+    the whole batch, and DDP's gradient average is its gradient. The plain means of the
+    objective (L_das, the residual priors) need nothing: the ranks hold equal shares."""
+
+    def __init__(self, count, world: int):
+        self.count, self.world = count, world
+
+
+_POOL: "BatchPool | None" = None
+
+
+class pooled_over:
+    """`with pooled_over(pool):` the masked means of this module use `pool`."""
+
+    def __init__(self, pool: "BatchPool | None"):
+        self.pool = pool
+
+    def __enter__(self):
+        global _POOL
+        self.prev, _POOL = _POOL, self.pool
+        return self.pool
+
+    def __exit__(self, *exc):
+        global _POOL
+        _POOL = self.prev
+        return False
+
+
 def masked_mean(err: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """sum(mask err) / max(sum(mask), 1), the mask a constant."""
+    """sum(mask err) / max(sum(mask), 1), the mask a constant (pooled over the ranks inside
+    `pooled_over`)."""
+    if _POOL is not None:
+        n = _POOL.count(mask.detach().sum())
+        return (err * mask).sum() * _POOL.world / n.clamp(min=1.0)
     return (err * mask).sum() / mask.sum().clamp(min=1.0)
 
 

@@ -1,0 +1,601 @@
+"""Stereo pre-training (phase 0) and the paper's phases 1-3 with torch.distributed
+DistributedDataParallel, on the crate's data folders, writing the crate's run folder
+(`RUN/config.toml`, `RUN/stereo|phaseN/{latest,best}.safetensors`, `RUN/metrics.jsonl`) that
+`resflow eval` / `infer` read unchanged.
+
+    python -m resflow_torch.train --preset demo --data DIR --run RUN --phase 0,1,2,3
+    python -m resflow_torch.train --config my.toml --data DIR --run RUN --phase all --nproc 2
+    torchrun --nproc_per_node 8 -m resflow_torch.train --config my.toml --data DIR --run RUN
+
+As `src/train/phases.rs` and `runner.rs`:
+- phase 0 trains the stereo network (PSMNet's smooth-L1 on ground-truth disparity); phase 1
+  PoseNet ({0.2, 0, 0}); phase 2 ResFlowNet, PoseNet frozen (its pose a constant, the
+  ResFlowNet input detached); phase 3 both (PoseNet only with `phase3_train_posenet`). The
+  stereo network is frozen (evaluation mode) in phases 1-3; its depth, or the ground-truth
+  disparity's with `use_gt_depth`, is `B fx / max(d, B fx / 80)`.
+- Each phase starts from the best checkpoint of the latest earlier phase that has one (the
+  stereo pre-training: its `stereo.` weights only), with a fresh Adam (beta1, beta2 of the
+  config, eps 1e-8) whose learning rate is `lr * 0.5^(epoch // lr_halve_every)`
+  (`StepLr::halving`); the phase's `epochs` x (pairs // batch_size) steps, capped by
+  `max_steps` (or `--max-steps`).
+- After every epoch (and at the cap) validation on the held-out groups (`val_fraction`):
+  pooled flow EPE / Fl against the ground truth (the stereo EPE in phase 0) and the phase's
+  loss; the best by `checkpoint_metric` is `best.safetensors`; `latest.safetensors` every
+  time. Checkpoints: all three networks, Adam's state under `adam.` (step, m, v of every
+  trained parameter), metadata phase / step / epoch / batch / seed / best_val_epe / config.
+
+Data parallelism: `batch_size` is the global batch; each of the `world` processes takes
+`batch_size / world` pairs of it (a DistributedSampler over the same seeded order). So that
+the result is the crate's objective on the global batch, not a mean of per-process
+objectives, the batch-pooled parts are pooled over the processes: the masked means
+(`losses.pooled_over`), the stereo loss's pixel count, and the BatchNorm statistics of the
+trained networks (`PooledBatchNorm`, a synchronised BatchNorm that also runs on CPU/gloo);
+`python/tests/test_train.py` checks that 2 processes give the single-process losses and
+weights.
+
+Not implemented, refused with an error naming the key (never ignored): the direct
+photometric alignment of the pose (`pose_refine_iterations > 0`; with it go the PoseNet
+replay `pose_replay_steps`, `pose_refine_from`, and a non-zero `pose_distill`), and the keys
+that need ground-truth camera motion, which the crate's folder readers do not give
+(`use_gt_pose`, `pose_supervision`); `photometric_pre_smooth` and the other smoothness
+orders / guides (see losses.py). `pose_distill` without refinement is computed (it is
+|PoseNet - sg(PoseNet)| = 0, as in the crate). `stereo_cache_mb` / `pose_cache` are exact
+caches of the crate and change no value; the synth_* keys concern the crate's on-the-fly
+generator (train on `resflow synth --out DIR` output here).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import socket
+import sys
+import time
+import types
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import torch
+import torch.distributed as dist
+import torch.nn as nn
+import torch.nn.functional as F
+
+from . import geometry as G
+from . import losses as L
+from .checkpoint import load_checkpoint, load_into, save_checkpoint
+from .config import ConfigError, TrainConfig
+from .data import DataError, FolderDataset, PairSet, collate
+from .models import ResidualFlowSystem
+
+MAX_DEPTH = 80.0
+POSE_TERM_WEIGHTS = (1.0, 1.0, 1.0, 10.0, 10.0, 10.0)
+
+
+# --------------------------------------------------------------------------
+# what is not implemented
+# --------------------------------------------------------------------------
+def check_supported(cfg: TrainConfig, phases: Sequence[int], origin: str = "config") -> None:
+    """Refuses, naming the key, every setting whose effect train.py does not reproduce."""
+    def no(key, why):
+        raise ConfigError(f"{origin}: {key} = {cfg[key]!r}: {why}")
+    if cfg.pose_refine_iterations > 0:
+        no("pose_refine_iterations", "the direct photometric alignment of the pose (geometry::direct_align) and "
+           "what acts with it (pose_replay_steps, pose_refine_from, a non-zero pose_distill) are not implemented "
+           "in train.py; set pose_refine_iterations = 0 or train with the crate")
+    if cfg.use_gt_pose:
+        no("use_gt_pose", "the crate's folder readers give no ground-truth camera motion (only its on-the-fly "
+           "generator does), so the crate would stop too")
+    if cfg.pose_supervision != 0.0 and any(cfg.trains_posenet(p) for p in phases if p > 0):
+        no("pose_supervision", "needs ground-truth camera motion, which the folder readers do not give")
+    if cfg.photometric_pre_smooth:
+        no("photometric_pre_smooth", "not implemented in losses.py")
+    if cfg.smoothness_order != "second":
+        no("smoothness_order", "only \"second\" is implemented in losses.py")
+    if cfg.smoothness_guide != "depth-mean":
+        no("smoothness_guide", "only \"depth-mean\" is implemented in losses.py")
+
+
+# --------------------------------------------------------------------------
+# processes
+# --------------------------------------------------------------------------
+class Dist:
+    """The process group of a run (world 1: no torch.distributed at all)."""
+
+    def __init__(self, rank: int = 0, world: int = 1, device: torch.device = torch.device("cpu"), group=None):
+        self.rank, self.world, self.device, self.group = rank, world, device, group
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+    def sum(self, t: torch.Tensor) -> torch.Tensor:
+        """Sum over the ranks of a constant (no gradient)."""
+        if not self.active:
+            return t
+        t = t.detach().clone()
+        dist.all_reduce(t, group=self.group)
+        return t
+
+    def sum_grad(self, t: torch.Tensor) -> torch.Tensor:
+        """Sum over the ranks, differentiable (the gradient is summed back)."""
+        if not self.active:
+            return t
+        from torch.distributed.nn.functional import all_reduce
+        return all_reduce(t, group=self.group)
+
+    def barrier(self) -> None:
+        if self.active:
+            dist.barrier()
+
+    def pool(self) -> Optional[L.BatchPool]:
+        return L.BatchPool(self.sum, self.world) if self.active else None
+
+
+def _pooled_bn_forward(self, x: torch.Tensor) -> torch.Tensor:
+    """BatchNorm over the whole batch of all ranks (training mode; evaluation as before)."""
+    d: Dist = self._resflow_dist
+    if not (self.training and d.active):
+        return type(self).forward(self, x)
+    dims = [0] + list(range(2, x.dim()))
+    c = x.shape[1]
+    shape = [1, c] + [1] * (x.dim() - 2)
+    s = d.sum_grad(torch.cat([x.sum(dims), x.new_tensor([x.numel() // c])]))
+    n = s[c].detach()
+    mean = s[:c] / n
+    xc = x - mean.view(shape)
+    var = d.sum_grad((xc * xc).sum(dims)) / n
+    y = xc * torch.rsqrt(var + self.eps).view(shape)
+    if self.affine:
+        y = y * self.weight.view(shape) + self.bias.view(shape)
+    if self.track_running_stats:
+        with torch.no_grad():
+            self.num_batches_tracked.add_(1)
+            f = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
+            self.running_mean.mul_(1 - f).add_(mean.detach() * f)
+            self.running_var.mul_(1 - f).add_(var.detach() * (n / max(float(n) - 1, 1.0)) * f)
+    return y
+
+
+def pool_batch_norm(module: nn.Module, d: Dist) -> int:
+    """Makes every BatchNorm of `module` a pooled one over `d` (same parameters, buffers and
+    names; the state dict is unchanged). Returns how many."""
+    k = 0
+    for m in module.modules():
+        if isinstance(m, nn.modules.batchnorm._BatchNorm):
+            m._resflow_dist = d
+            m.forward = types.MethodType(_pooled_bn_forward, m)
+            k += 1
+    return k
+
+
+# --------------------------------------------------------------------------
+# one step
+# --------------------------------------------------------------------------
+def set_trainable(sys_: ResidualFlowSystem, phase: int, cfg: TrainConfig) -> None:
+    """`train::phases::set_trainable`."""
+    pose = cfg.trains_posenet(phase) if phase > 0 else False
+    res = phase in (2, 3)
+    for net, on in ((sys_.stereo, phase == 0), (sys_.posenet, pose), (sys_.resflownet, res)):
+        net.requires_grad_(on)
+        net.train(on)
+
+
+def depths(sys_: ResidualFlowSystem, b: Dict[str, torch.Tensor], cfg: TrainConfig) -> Tuple[torch.Tensor, torch.Tensor]:
+    """`batch_depths`: D_t, D_t+1 from the frozen stereo network, or ground-truth disparity."""
+    fb = (b["baseline"] * b["k"][:, 0, 0]).view(-1, 1, 1, 1)
+    dmin = fb / MAX_DEPTH
+    if cfg.use_gt_depth:
+        if "disp" not in b or "disp_t1" not in b:
+            raise DataError("use_gt_depth: the data gives no ground-truth disparity for t and t+1 "
+                            "(disp_occ_0 and disp_occ_1)")
+        return fb / torch.maximum(b["disp"], dmin), fb / torch.maximum(b["disp_t1"], dmin)
+    with torch.no_grad():
+        was = sys_.stereo.training
+        sys_.stereo.eval()
+        out = []
+        for left, right in ((b["left_t"], b["right_t"]), (b["left_t1"], b["right_t1"])):
+            disp = sys_.stereo(left, right).reshape(left.shape[0], 1, *left.shape[-2:])
+            out.append(fb / torch.maximum(disp, dmin))
+        sys_.stereo.train(was)
+    return out[0], out[1]
+
+
+def phase_parts(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, b, d_t, d_s):
+    """`phase_objective_parts`: (loss, parts, pose, rigid stage, residual flows)."""
+    tgt, src, K = b["left_t"], b["left_t1"], b["k"]
+    x = torch.cat([tgt, src], 1)
+    trains_pose = cfg.trains_posenet(phase)
+    if trains_pose:
+        net = sys_.posenet(x)
+        pose = net
+    else:
+        with torch.no_grad():
+            pose = sys_.posenet(x).detach()
+        net = None
+    rig0, res = None, None
+    if phase >= 2:
+        inp, rig0 = L.resflownet_input(tgt, src, d_t, d_s, pose, K, cfg.alpha, cfg.cost_volume())
+        if cfg.detach_input or phase == 2:
+            inp = inp.detach()
+        res = sys_.resflownet(inp)
+    loss, parts = L.phase_objective(cfg, phase, tgt, src, d_t, d_s, pose, K, res, rig0)
+    if trains_pose and net is not None and cfg.pose_distill > 0.0:
+        w = net.new_tensor(POSE_TERM_WEIGHTS).view(1, 6)
+        dd = ((net - pose.detach()) * w).abs().mean()
+        parts["pose_distill"] = dd
+        loss = loss + cfg.pose_distill * dd
+    return loss, parts, pose, rig0, res
+
+
+def stereo_loss(sys_: ResidualFlowSystem, b, d: Dist):
+    """PSMNet's loss (`losses::disparity_loss`): sum_k w_k sum_mask smoothL1(pred_k - gt) /
+    |mask|, mask = valid & gt < maxdisp, |mask| pooled over the ranks."""
+    if "disp" not in b:
+        raise DataError("stereo pre-training needs ground-truth disparity (disp_occ_0)")
+    preds = sys_.stereo(b["left_t"], b["right_t"])
+    cfg = sys_.stereo.cfg
+    gt, valid = b["disp"], b["disp_valid"]
+    mask = ((valid != 0) & (gt < cfg.maxdisp)).to(gt.dtype)
+    count = d.sum(mask.sum())
+    scale = d.world if d.active else 1
+    terms = []
+    for p in preds:
+        p = p.reshape(gt.shape)
+        if float(count) > 0:
+            terms.append(F.smooth_l1_loss(p, gt, reduction="none", beta=1.0).mul(mask).sum() * scale / count)
+        else:
+            terms.append(p.sum() * 0.0)
+    loss = sum(w * t for w, t in zip(cfg.weights, terms))
+    return loss, {f"disp{i}": t for i, t in enumerate(terms)}
+
+
+class PhaseStep(nn.Module):
+    """The step's forward, for DistributedDataParallel: the loss of a (local) batch."""
+
+    def __init__(self, system: ResidualFlowSystem, cfg: TrainConfig, phase: int, d: Dist):
+        super().__init__()
+        self.system, self.cfg, self.phase, self.d = system, cfg, phase, d
+
+    def forward(self, b, d_t=None, d_s=None):
+        with L.pooled_over(self.d.pool()):
+            if self.phase == 0:
+                loss, parts = stereo_loss(self.system, b, self.d)
+            else:
+                loss, parts, *_ = phase_parts(self.system, self.cfg, self.phase, b, d_t, d_s)
+        return loss, parts
+
+
+# --------------------------------------------------------------------------
+# run folder
+# --------------------------------------------------------------------------
+def phase_dir(run: str, phase: int) -> str:
+    return os.path.join(run, "stereo" if phase == 0 else f"phase{phase}")
+
+
+def best_checkpoint(run: str, phase: int) -> str:
+    return os.path.join(phase_dir(run, phase), "best.safetensors")
+
+
+def latest_checkpoint(run: str, phase: int) -> str:
+    return os.path.join(phase_dir(run, phase), "latest.safetensors")
+
+
+def load_phase_checkpoint(sys_: ResidualFlowSystem, run: str, phase: int) -> str:
+    """`runner::load_phase_checkpoint`: phase 0 gives the stereo weights only."""
+    path = best_checkpoint(run, phase)
+    state, _ = load_checkpoint(path)
+    if phase == 0:
+        load_into(sys_.stereo, state, prefix="stereo.")
+    else:
+        load_into(sys_, state)
+    return path
+
+
+def load_previous(sys_: ResidualFlowSystem, run: str, phase: int) -> Optional[str]:
+    for prev in range(phase - 1, -1, -1):
+        if os.path.exists(best_checkpoint(run, prev)):
+            return load_phase_checkpoint(sys_, run, prev)
+    return None
+
+
+def _f64(x: float) -> str:
+    """A float as the crate's metadata holds it (`f64::to_string`; Rust's parser reads
+    Python's repr too)."""
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return "NaN" if math.isnan(x) else repr(float(x))
+
+
+def checkpoint_state(sys_: ResidualFlowSystem, opt: torch.optim.Optimizer, names: Dict[int, str]):
+    state = dict(sys_.state_dict())
+    for group in opt.param_groups:
+        for p in group["params"]:
+            s = opt.state.get(p)
+            if not s:
+                continue
+            n = names[id(p)]
+            state[f"adam.step.{n}"] = torch.tensor(int(float(s["step"])), dtype=torch.int64)
+            state[f"adam.m.{n}"] = s["exp_avg"]
+            state[f"adam.v.{n}"] = s["exp_avg_sq"]
+    return state
+
+
+def save(path, sys_, opt, names, cfg_text, phase, step, epoch, batch, best, seed):
+    meta = {"phase": str(phase), "step": str(step), "epoch": str(epoch), "batch": str(batch), "seed": str(seed),
+            "best_val_epe": _f64(best), "config": cfg_text}
+    save_checkpoint(path, checkpoint_state(sys_, opt, names), meta)
+
+
+# --------------------------------------------------------------------------
+# validation (`train::phases::validate`)
+# --------------------------------------------------------------------------
+@torch.no_grad()
+def validate(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, val: PairSet, device) -> Dict[str, float]:
+    B = cfg.batch_size
+    n = len(val)
+    epe_sum = out_n = pix = 0.0
+    rig_sum = 0.0
+    disp_err, disp_n = 0.0, 0
+    loss_sum, batches = 0.0, 0
+    for s in range(0, n, B):
+        b = {k: v.to(device) for k, v in collate([val[i] for i in range(s, min(s + B, n))]).items()}
+        if phase == 0:
+            sys_.stereo.eval()
+            disp = sys_.stereo(b["left_t"], b["right_t"]).reshape(b["disp"].shape) if "disp" in b else None
+            if disp is not None:
+                m = b["disp_valid"] > 0.5
+                disp_err += float((disp - b["disp"]).abs()[m].double().sum())
+                disp_n += int(m.sum())
+            continue
+        d_t, d_s = depths(sys_, b, cfg)
+        sys_.posenet.eval()
+        sys_.resflownet.eval()
+        loss, _, pose, rig0, res = phase_parts(sys_, cfg, phase, b, d_t, d_s)
+        rigid = rig0["fr"] if rig0 is not None else G.rigid_flow(d_t, pose, b["k"])
+        total = rigid + res[0][: rigid.shape[0]] if phase >= 2 else rigid
+        loss_sum += float(loss)
+        batches += 1
+        if "flow" in b:
+            m = b["flow_valid"][:, 0] > 0.5
+            gt = b["flow"].double()
+            for f, acc in ((total, "tot"), (rigid, "rig")):
+                e = (f.double() - gt).norm(dim=1)[m]
+                if acc == "tot":
+                    mag = gt.norm(dim=1)[m]
+                    epe_sum += float(e.sum())
+                    out_n += float(((e > 3.0) & (e > 0.05 * mag)).sum())
+                    pix += float(m.sum())
+                else:
+                    rig_sum += float(e.sum())
+    if phase == 0:
+        return {"disp_epe": disp_err / disp_n if disp_n else 0.0}
+    return {"epe": epe_sum / pix if pix else float("nan"), "fl": 100.0 * out_n / pix if pix else float("nan"),
+            "epe_rigid": rig_sum / pix if pix else float("nan"), "loss": loss_sum / batches if batches else 0.0}
+
+
+# --------------------------------------------------------------------------
+# a phase
+# --------------------------------------------------------------------------
+def _log(run: str, rec: dict) -> None:
+    with open(os.path.join(run, "metrics.jsonl"), "a", encoding="utf-8") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: int, train: PairSet,
+              val: Optional[PairSet], run: str, d: Dist, max_steps: int = 0, quiet: bool = False) -> dict:
+    os.makedirs(phase_dir(run, phase), exist_ok=True)
+    if phase == 0:
+        lr0, epochs, cap = cfg.stereo_lr, cfg.stereo_epochs, cfg.stereo_max_steps
+    else:
+        p = cfg.phase(phase)
+        lr0, epochs, cap = p["lr"], p["epochs"], p["max_steps"]
+    cap = max_steps if max_steps > 0 else cap
+    B = cfg.batch_size
+    if B % d.world:
+        raise ConfigError(f"batch_size = {B} is the global batch and must be divisible by the {d.world} processes")
+    per_epoch = len(train) // B
+    if per_epoch == 0:
+        raise DataError(f"{train.ds.root}: {len(train)} training pairs make no batch of {B}")
+    total = epochs * per_epoch
+    total = min(total, cap) if cap > 0 else total
+    set_trainable(sys_, phase, cfg)
+    names = {id(p): n for n, p in sys_.named_parameters()}
+    params = [p for p in sys_.parameters() if p.requires_grad]
+    step_module = PhaseStep(sys_, cfg, phase, d)
+    if d.active:
+        kw = {"device_ids": [d.device.index]} if d.device.type == "cuda" else {}
+        model = nn.parallel.DistributedDataParallel(step_module, broadcast_buffers=False, **kw)
+    else:
+        model = step_module
+    opt = torch.optim.Adam(params, lr=lr0, betas=(cfg.beta1, cfg.beta2), eps=1e-8, foreach=False)
+    sampler = torch.utils.data.distributed.DistributedSampler(
+        train, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed, drop_last=True)
+    loader = torch.utils.data.DataLoader(train, batch_size=B // d.world, sampler=sampler, drop_last=True,
+                                         collate_fn=collate, num_workers=0)
+    step, best, losses = 0, float("inf"), []
+    latest, bestp = latest_checkpoint(run, phase), best_checkpoint(run, phase)
+    t0 = time.time()
+    label = "stereo" if phase == 0 else f"phase {phase}"
+    dtype = next(sys_.parameters()).dtype
+    for epoch in range(epochs):
+        if step >= total:
+            break
+        lr = lr0 * 0.5 ** (epoch // max(cfg.lr_halve_every, 1))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        sampler.set_epoch(epoch)
+        train.set_epoch(epoch)
+        for bi, b in enumerate(loader):
+            if step >= total:
+                break
+            b = {k: (v.to(d.device, dtype) if v.is_floating_point() else v.to(d.device)) for k, v in b.items()}
+            d_t = d_s = None
+            if phase > 0:
+                d_t, d_s = depths(sys_, b, cfg)
+            loss, parts = model(b, d_t, d_s)
+            value = float(d.sum(loss.detach())) / d.world
+            if not math.isfinite(value):
+                bad = [k for k, v in parts.items() if v.dim() == 0 and not math.isfinite(float(v))]
+                raise FloatingPointError(f"{label} step {step}: non-finite loss term {bad[0] if bad else 'loss'} "
+                                         f"({value}); last checkpoint {latest}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            for n_, p in sys_.named_parameters():
+                if p.grad is not None and not torch.isfinite(p.grad).all():
+                    raise FloatingPointError(f"{label} step {step}: non-finite gradient of {n_}; last checkpoint {latest}")
+            opt.step()
+            step += 1
+            losses.append(value)
+            terms = [[k, float(d.sum(v.detach())) / d.world] for k, v in parts.items() if v.dim() == 0]
+            if d.rank == 0:
+                _log(run, {"phase": phase, "epoch": epoch, "step": step, "lr": lr, "loss": value, "terms": terms,
+                           "seconds": time.time() - t0, "world": d.world})
+                if not quiet:
+                    print(f"{label} epoch {epoch} step {step}/{total}: loss {value:.6f}", flush=True)
+            last_of_epoch = bi + 1 == per_epoch
+            nxt = (epoch + 1, 0) if last_of_epoch else (epoch, bi + 1)
+            if step >= total or last_of_epoch:
+                if d.rank == 0:
+                    if val is not None:
+                        v = validate(sys_, cfg, phase, val, d.device)
+                        set_trainable(sys_, phase, cfg)
+                        score = v["disp_epe"] if phase == 0 else (v["epe"] if cfg.checkpoint_metric == "epe" else v["loss"])
+                        _log(run, {"phase": phase, "epoch": epoch, "step": step, "validation": v})
+                        if not quiet:
+                            print(f"{label} epoch {epoch}: validation " + ", ".join(f"{k} {x:.4f}" for k, x in v.items()),
+                                  flush=True)
+                        if score < best:
+                            best = score
+                            save(bestp, sys_, opt, names, cfg_text, phase, step, *nxt, best, cfg.seed)
+                    save(latest, sys_, opt, names, cfg_text, phase, step, *nxt, best, cfg.seed)
+                d.barrier()
+    if d.rank == 0 and not os.path.exists(bestp) and os.path.exists(latest):
+        shutil.copyfile(latest, bestp)
+    d.barrier()
+    return {"phase": phase, "steps": step, "losses": losses, "checkpoint": latest}
+
+
+def run_phases(cfg: TrainConfig, cfg_text: str, data: str, run: str, phases: Sequence[int], d: Dist,
+               max_steps: int = 0, no_validation: bool = False, dtype=torch.float32, quiet: bool = False) -> List[dict]:
+    """`runner::run_phases`."""
+    check_supported(cfg, phases)
+    if d.rank == 0:
+        os.makedirs(run, exist_ok=True)
+        with open(os.path.join(run, "config.toml"), "w", encoding="utf-8") as f:
+            f.write(cfg_text)
+    d.barrier()
+    ds = FolderDataset(data)
+    tr, va = ds.split(cfg.val_fraction, cfg.seed) if cfg.val_fraction > 0 else (ds, ds)
+    train = PairSet(tr, cfg.width, cfg.height, cfg.seed, 0.5 if cfg.flip else 0.0, 0.5 if cfg.time_reversal else 0.0,
+                    cfg.frame_skip_max)
+    val = None if no_validation else PairSet(va, cfg.width, cfg.height, cfg.seed)
+    torch.manual_seed(cfg.seed)
+    sys_ = ResidualFlowSystem(cfg.system_config()).to(d.device, dtype)
+    pool_batch_norm(sys_, d)
+    reports = []
+    for phase in phases:
+        load_previous(sys_, run, phase)
+        if phase > 0 and not cfg.use_gt_depth and not os.path.exists(best_checkpoint(run, 0)):
+            raise DataError(f"{run}: no stereo checkpoint (train phase 0 first, or set use_gt_depth = true)")
+        reports.append(run_phase(sys_, cfg, cfg_text, phase, train, val, run, d, max_steps, quiet))
+    return reports
+
+
+# --------------------------------------------------------------------------
+# command line
+# --------------------------------------------------------------------------
+def parse_phases(s: str) -> List[int]:
+    if s == "all":
+        return [1, 2, 3]
+    try:
+        out = [int(x) for x in s.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--phase {s!r}: expected all or a list like 0,1,2,3") from None
+    if any(p not in (0, 1, 2, 3) for p in out):
+        raise argparse.ArgumentTypeError(f"--phase {s!r}: phases are 0 (stereo), 1, 2, 3")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m resflow_torch.train", description=__doc__.split("\n\n")[0])
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--config", help="a run configuration (the crate's TOML keys)")
+    src.add_argument("--preset", help="demo, cpu-small or paper")
+    ap.add_argument("--data", required=True, help="data folder (KITTI raw, odometry `sequences/`, KITTI-2015 layout, "
+                                                  "or `resflow synth --out` output)")
+    ap.add_argument("--run", required=True, help="run folder (created)")
+    ap.add_argument("--phase", type=parse_phases, default=[1, 2, 3], help="all (= 1,2,3) or a list, 0 = stereo")
+    ap.add_argument("--max-steps", type=int, default=0, help="cap every phase at this many steps (0: the config's)")
+    ap.add_argument("--no-validation", action="store_true")
+    ap.add_argument("--nproc", type=int, default=1, help="spawn this many local processes (loopback; "
+                                                          "under torchrun leave it at 1)")
+    ap.add_argument("--backend", default="auto", choices=["auto", "gloo", "nccl"])
+    ap.add_argument("--threads", type=int, default=0, help="torch threads per process (0: torch's default)")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"],
+                    help="float64 only for checks: the crate's checkpoints are f32")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def load_config(args) -> Tuple[TrainConfig, str]:
+    if args.config:
+        cfg = TrainConfig.load(args.config)
+        return cfg, cfg.to_toml()
+    cfg = TrainConfig.preset(args.preset)
+    return cfg, cfg.to_toml()
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def worker(rank: int, world: int, args, local_rank: Optional[int] = None) -> List[dict]:
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    backend = args.backend if args.backend != "auto" else ("nccl" if torch.cuda.is_available() else "gloo")
+    lr = rank if local_rank is None else local_rank
+    device = torch.device(f"cuda:{lr}") if backend == "nccl" else torch.device("cpu")
+    if backend == "nccl":
+        torch.cuda.set_device(device)
+    group = None
+    if world > 1:
+        dist.init_process_group(backend, rank=rank, world_size=world)
+        group = dist.new_group(backend=backend)  # the loss / BatchNorm pooling, apart from DDP's buckets
+    d = Dist(rank, world, device, group)
+    try:
+        cfg, text = load_config(args)
+        return run_phases(cfg, text, args.data, args.run, args.phase, d, args.max_steps, args.no_validation,
+                          getattr(torch, args.dtype), args.quiet)
+    finally:
+        if world > 1:
+            dist.destroy_process_group()
+
+
+def _spawned(rank: int, world: int, args) -> None:
+    worker(rank, world, args)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        cfg, _ = load_config(args)  # errors before any process starts
+        check_supported(cfg, args.phase, args.config or f"preset {args.preset}")
+        if "WORLD_SIZE" in os.environ and int(os.environ["WORLD_SIZE"]) > 1:  # torchrun
+            worker(int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), args, int(os.environ.get("LOCAL_RANK", 0)))
+        elif args.nproc > 1:
+            os.environ["MASTER_ADDR"] = "127.0.0.1"
+            os.environ["MASTER_PORT"] = str(free_port())
+            torch.multiprocessing.spawn(_spawned, args=(args.nproc, args), nprocs=args.nproc, join=True)
+        else:
+            worker(0, 1, args)
+    except (ConfigError, DataError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
