@@ -490,14 +490,15 @@ GT_KEYS = (("disp", 1), ("disp_t1", 1), ("flow", 2))
 
 
 def collate(samples: Sequence[Dict[str, torch.Tensor]]) -> Dict[str, torch.Tensor]:
-    """`Batch::from_samples` with ground truth: maps a sample lacks are zeros with validity
-    0; `obj_map` only when every sample has one."""
+    """`Batch::from_samples` with ground truth: maps a sample lacks (a flipped KITTI pair has
+    no right-eye ground truth, a frame sequence none at all) are zeros with validity 0, as
+    in the crate (so `use_gt_depth` then sees the far clamp, 80 m); `obj_map` only when
+    every sample has one."""
     out = {k: torch.stack([s[k] for s in samples]) for k in ("left_t", "right_t", "left_t1", "right_t1", "k", "baseline")}
     h, w = out["left_t"].shape[-2:]
     for key, c in GT_KEYS:
-        if any(key in s for s in samples):
-            out[key] = torch.stack([s.get(key, torch.zeros(c, h, w)) for s in samples])
-            out[key + "_valid"] = torch.stack([s.get(key + "_valid", torch.zeros(1, h, w)) for s in samples])
+        out[key] = torch.stack([s.get(key, torch.zeros(c, h, w)) for s in samples])
+        out[key + "_valid"] = torch.stack([s.get(key + "_valid", torch.zeros(1, h, w)) for s in samples])
     if all("obj_map" in s for s in samples):
         out["obj_map"] = torch.stack([s["obj_map"] for s in samples])
     out["item"] = torch.tensor([int(s["item"]) for s in samples])

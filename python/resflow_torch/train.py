@@ -104,6 +104,8 @@ class Dist:
 
     def __init__(self, rank: int = 0, world: int = 1, device: torch.device = torch.device("cpu"), group=None):
         self.rank, self.world, self.device, self.group = rank, world, device, group
+        # plain DDP (each rank's own objective and BatchNorm statistics): only to show the checks see it
+        self.per_rank = False
 
     @property
     def active(self) -> bool:
@@ -121,21 +123,24 @@ class Dist:
         """Sum over the ranks, differentiable (the gradient is summed back)."""
         if not self.active:
             return t
+        import warnings
         from torch.distributed.nn.functional import all_reduce
-        return all_reduce(t, group=self.group)
+        with warnings.catch_warnings():  # deprecated, but the differentiable one of every torch 2.x
+            warnings.simplefilter("ignore", FutureWarning)
+            return all_reduce(t, group=self.group)
 
     def barrier(self) -> None:
         if self.active:
             dist.barrier()
 
     def pool(self) -> Optional[L.BatchPool]:
-        return L.BatchPool(self.sum, self.world) if self.active else None
+        return L.BatchPool(self.sum, self.world) if self.active and not self.per_rank else None
 
 
 def _pooled_bn_forward(self, x: torch.Tensor) -> torch.Tensor:
     """BatchNorm over the whole batch of all ranks (training mode; evaluation as before)."""
     d: Dist = self._resflow_dist
-    if not (self.training and d.active):
+    if not (self.training and d.active and not d.per_rank):
         return type(self).forward(self, x)
     dims = [0] + list(range(2, x.dim()))
     c = x.shape[1]
@@ -184,11 +189,8 @@ def set_trainable(sys_: ResidualFlowSystem, phase: int, cfg: TrainConfig) -> Non
 def depths(sys_: ResidualFlowSystem, b: Dict[str, torch.Tensor], cfg: TrainConfig) -> Tuple[torch.Tensor, torch.Tensor]:
     """`batch_depths`: D_t, D_t+1 from the frozen stereo network, or ground-truth disparity."""
     fb = (b["baseline"] * b["k"][:, 0, 0]).view(-1, 1, 1, 1)
-    dmin = fb / MAX_DEPTH
+    dmin = fb * (1.0 / MAX_DEPTH)
     if cfg.use_gt_depth:
-        if "disp" not in b or "disp_t1" not in b:
-            raise DataError("use_gt_depth: the data gives no ground-truth disparity for t and t+1 "
-                            "(disp_occ_0 and disp_occ_1)")
         return fb / torch.maximum(b["disp"], dmin), fb / torch.maximum(b["disp_t1"], dmin)
     with torch.no_grad():
         was = sys_.stereo.training
@@ -237,8 +239,9 @@ def stereo_loss(sys_: ResidualFlowSystem, b, d: Dist):
     cfg = sys_.stereo.cfg
     gt, valid = b["disp"], b["disp_valid"]
     mask = ((valid != 0) & (gt < cfg.maxdisp)).to(gt.dtype)
-    count = d.sum(mask.sum())
-    scale = d.world if d.active else 1
+    pooled = d.active and not d.per_rank
+    count = d.sum(mask.sum()) if pooled else mask.sum()
+    scale = d.world if pooled else 1
     terms = []
     for p in preds:
         p = p.reshape(gt.shape)
@@ -405,7 +408,10 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
     step_module = PhaseStep(sys_, cfg, phase, d)
     if d.active:
         kw = {"device_ids": [d.device.index]} if d.device.type == "cuda" else {}
-        model = nn.parallel.DistributedDataParallel(step_module, broadcast_buffers=False, **kw)
+        try:  # the BatchNorm statistics are pooled, so equal on every rank: no buffer sync needed
+            model = nn.parallel.DistributedDataParallel(step_module, forward_sync_buffers=False, **kw)
+        except TypeError:  # torch before forward_sync_buffers
+            model = nn.parallel.DistributedDataParallel(step_module, broadcast_buffers=False, **kw)
     else:
         model = step_module
     opt = torch.optim.Adam(params, lr=lr0, betas=(cfg.beta1, cfg.beta2), eps=1e-8, foreach=False)
@@ -535,6 +541,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"],
                     help="float64 only for checks: the crate's checkpoints are f32")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--per-rank-objective", action="store_true",
+                    help="for checks only: plain DDP, each rank's own batch-pooled terms and BatchNorm statistics "
+                         "(not the crate's objective of the global batch)")
     return ap
 
 
@@ -565,6 +574,7 @@ def worker(rank: int, world: int, args, local_rank: Optional[int] = None) -> Lis
         dist.init_process_group(backend, rank=rank, world_size=world)
         group = dist.new_group(backend=backend)  # the loss / BatchNorm pooling, apart from DDP's buckets
     d = Dist(rank, world, device, group)
+    d.per_rank = args.per_rank_objective
     try:
         cfg, text = load_config(args)
         return run_phases(cfg, text, args.data, args.run, args.phase, d, args.max_steps, args.no_validation,
@@ -587,6 +597,8 @@ def main(argv=None) -> int:
             worker(int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"]), args, int(os.environ.get("LOCAL_RANK", 0)))
         elif args.nproc > 1:
             os.environ["MASTER_ADDR"] = "127.0.0.1"
+            if os.path.exists("/sys/class/net/lo"):
+                os.environ.setdefault("GLOO_SOCKET_IFNAME", "lo")  # loopback only
             os.environ["MASTER_PORT"] = str(free_port())
             torch.multiprocessing.spawn(_spawned, args=(args.nproc, args), nprocs=args.nproc, join=True)
         else:

@@ -1,0 +1,151 @@
+"""train.py: the data-parallel run agrees with the single-process run on the same global
+batch, the unimplemented settings are refused by key, and the run folder is the crate's.
+Needs no crate binary (the data is written by tinydata.py)."""
+import json
+import os
+
+import pytest
+import torch
+
+from resflow_torch import ConfigError, TrainConfig, load_checkpoint
+from resflow_torch import train as T
+from resflow_torch.models import ResidualFlowSystem
+
+from tinydata import write_tiny_kitti
+
+STEPS = 3
+
+
+def tiny_config(**kw):
+    """The demo preset with tiny networks at 64x32, ground-truth depth (no stereo phase
+    needed), no pose refinement (not implemented in train.py), random ResFlowNet heads (so
+    every BatchNorm of ResFlowNet sees a gradient from the first step)."""
+    c = TrainConfig.preset("demo")
+    base = dict(width=64, height=32, posenet_preset="tiny", resflownet_preset="tiny", batch_size=4,
+                pose_refine_iterations=0, pose_distill=0.0, pose_replay_steps=0, val_fraction=0.0,
+                resflownet_zero_init=False, use_gt_depth=True)
+    base.update(kw)
+    for k, v in base.items():
+        c[k] = v
+    return c
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ddp")
+    data = write_tiny_kitti(str(root / "data"), pairs=8, width=64, height=32)
+    cfg = root / "cfg.toml"
+    cfg.write_text(tiny_config().to_toml())
+    return root, data, str(cfg)
+
+
+def run(setup, name, nproc, dtype, *extra):
+    root, data, cfg = setup
+    out = str(root / name)
+    if not os.path.exists(out):
+        rc = T.main(["--config", cfg, "--data", data, "--run", out, "--phase", "3", "--max-steps", str(STEPS),
+                     "--nproc", str(nproc), "--threads", "1", "--dtype", dtype, "--no-validation", "--quiet", *extra])
+        assert rc == 0
+    losses = [json.loads(l)["loss"] for l in open(os.path.join(out, "metrics.jsonl"))]
+    state, meta = load_checkpoint(os.path.join(out, "phase3", "latest.safetensors"))
+    return losses, state, meta
+
+
+def max_rel(a, b):
+    return max(abs(x - y) / abs(y) for x, y in zip(a, b))
+
+
+def max_abs(sa, sb):
+    """The largest relative difference of a checkpoint's tensors, max |a - b| / max |b| per
+    tensor (every tensor, weights, BatchNorm statistics, Adam's state), and its name."""
+    assert sorted(sa) == sorted(sb)
+    return max((float((sa[k].double() - sb[k].double()).abs().max() / sb[k].double().abs().max().clamp(min=1e-30)), k)
+               for k in sa)
+
+
+def test_two_processes_equal_one_float64(setup):
+    """2 gloo processes on loopback, 2 pairs each, against 1 process with the 4: every
+    step's loss and every tensor of the checkpoint (weights, BatchNorm statistics, Adam's
+    moments) after 3 phase-3 steps. f64, so that what is compared is the algorithm, not
+    the summation order: tolerance 1e-9 relative per tensor (measured: losses 1.7e-15; checkpoint 7.9e-12, an Adam
+    moment of a bias whose gradient nearly cancels; weights and statistics 3.5e-12)."""
+    l1, s1, m1 = run(setup, "one64", 1, "float64")
+    l2, s2, m2 = run(setup, "two64", 2, "float64")
+    assert len(l1) == len(l2) == STEPS
+    r = max_rel(l2, l1)
+    w, where = max_abs(s2, s1)
+    wp, wk = max_abs({k: v for k, v in s2.items() if not k.startswith("adam.")},
+                     {k: v for k, v in s1.items() if not k.startswith("adam.")})
+    print(f"\nDDP 2 vs 1 process, f64: losses {l1}, max relative difference {r:.1e}; checkpoint max relative "
+          f"difference {w:.1e} ({where}), of the weights and statistics {wp:.1e} ({wk})")
+    assert r <= 1e-9 and w <= 1e-9
+    assert m1["step"] == m2["step"] == str(STEPS)
+
+
+def test_plain_ddp_would_not_agree(setup):
+    """Without pooling the masked means and BatchNorm over the ranks (each rank's own
+    objective, what DDP gives by itself) the same run differs by percents: the check above
+    can fail."""
+    l1, s1, _ = run(setup, "one64", 1, "float64")
+    l2, s2, _ = run(setup, "two64_per_rank", 2, "float64", "--per-rank-objective")
+    r = max_rel(l2, l1)
+    w, _ = max_abs(s2, s1)
+    print(f"\nper-rank objective: losses {l2}, max relative difference {r:.1e}, weights {w:.1e}")
+    assert l2[0] != l1[0] and r > 1e-3
+
+
+def test_two_processes_equal_one_float32(setup):
+    """The same in f32, what training runs: losses within 1e-5 relative (measured 2.7e-7);
+    the weight updates (after - initial) within 5 % of their norm (measured 0.6 %: Adam's
+    first steps are about lr sign(g), so elements whose gradient is near zero flip with the
+    summation order)."""
+    l1, s1, _ = run(setup, "one32", 1, "float32")
+    l2, s2, _ = run(setup, "two32", 2, "float32")
+    r = max_rel(l2, l1)
+    cfg = TrainConfig.load(setup[2])
+    torch.manual_seed(cfg.seed)
+    s0 = ResidualFlowSystem(cfg.system_config()).state_dict()
+    num = den = 0.0
+    for k, v in s0.items():
+        if v.is_floating_point() and "running" not in k:
+            da, db = s1[k].double() - v.double(), s2[k].double() - v.double()
+            num += float(((da - db) ** 2).sum())
+            den += float((da ** 2).sum())
+    u = (num / den) ** 0.5
+    print(f"\nDDP f32: losses max relative difference {r:.1e}; weight updates relative difference {u:.1e}")
+    assert r <= 1e-5 and 0 < den and u <= 5e-2
+
+
+def test_checkpoint_is_the_crates_layout(setup):
+    _, state, meta = run(setup, "one64", 1, "float64")
+    assert set(meta) == {"phase", "step", "epoch", "batch", "seed", "best_val_epe", "config"}
+    assert meta["phase"] == "3" and (meta["epoch"], meta["batch"]) == ("1", "1")  # 2 batches an epoch, 3 steps
+    assert TrainConfig.from_toml(meta["config"]) == TrainConfig.load(setup[2])
+    trained = [k for k in state if k.startswith("adam.step.")]
+    assert trained and all(state[k].dtype == torch.int64 and int(state[k]) == STEPS for k in trained)
+    # phase 3 of the demo preset trains PoseNet and ResFlowNet, never the stereo network
+    assert any(".posenet." in k for k in trained) and any(".resflownet." in k for k in trained)
+    assert not any(".stereo." in k for k in trained)
+    for k in trained:
+        n = k[len("adam.step."):]
+        assert state[f"adam.m.{n}"].shape == state[n].shape == state[f"adam.v.{n}"].shape
+
+
+@pytest.mark.parametrize("key,value", [("pose_refine_iterations", 5), ("use_gt_pose", True),
+                                       ("pose_supervision", 0.5), ("photometric_pre_smooth", True)])
+def test_unimplemented_settings_are_refused_by_key(setup, tmp_path, key, value, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(tiny_config(**{key: value}).to_toml())
+    with pytest.raises(ConfigError, match=key):
+        T.check_supported(TrainConfig.load(str(cfg)), [1, 2, 3])
+    rc = T.main(["--config", str(cfg), "--data", setup[1], "--run", str(tmp_path / "r"), "--phase", "3"])
+    assert rc == 2 and key in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "r")
+
+
+def test_pooled_batch_norm_keeps_the_names():
+    cfg = tiny_config()
+    a = ResidualFlowSystem(cfg.system_config())
+    keys = list(a.state_dict())
+    assert T.pool_batch_norm(a, T.Dist()) > 0
+    assert list(a.state_dict()) == keys
