@@ -333,16 +333,21 @@ def save(path, sys_, opt, names, cfg_text, phase, step, epoch, batch, best, seed
 # --------------------------------------------------------------------------
 # validation (`train::phases::validate`)
 # --------------------------------------------------------------------------
+def _to(b, device, dtype):
+    return {k: (v.to(device, dtype) if v.is_floating_point() else v.to(device)) for k, v in b.items()}
+
+
 @torch.no_grad()
 def validate(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, val: PairSet, device) -> Dict[str, float]:
     B = cfg.batch_size
     n = len(val)
+    dtype = next(sys_.parameters()).dtype
     epe_sum = out_n = pix = 0.0
     rig_sum = 0.0
     disp_err, disp_n = 0.0, 0
     loss_sum, batches = 0.0, 0
     for s in range(0, n, B):
-        b = {k: v.to(device) for k, v in collate([val[i] for i in range(s, min(s + B, n))]).items()}
+        b = _to(collate([val[i] for i in range(s, min(s + B, n))]), device, dtype)
         if phase == 0:
             sys_.stereo.eval()
             disp = sys_.stereo(b["left_t"], b["right_t"]).reshape(b["disp"].shape) if "disp" in b else None
@@ -435,7 +440,7 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
         for bi, b in enumerate(loader):
             if step >= total:
                 break
-            b = {k: (v.to(d.device, dtype) if v.is_floating_point() else v.to(d.device)) for k, v in b.items()}
+            b = _to(b, d.device, dtype)
             d_t = d_s = None
             if phase > 0:
                 d_t, d_s = depths(sys_, b, cfg)

@@ -39,15 +39,15 @@ def setup(tmp_path_factory):
     return root, data, str(cfg)
 
 
-def run(setup, name, nproc, dtype, *extra):
+def run(setup, name, nproc, dtype, *extra, phases="3", phase_dir="phase3"):
     root, data, cfg = setup
     out = str(root / name)
     if not os.path.exists(out):
-        rc = T.main(["--config", cfg, "--data", data, "--run", out, "--phase", "3", "--max-steps", str(STEPS),
+        rc = T.main(["--config", cfg, "--data", data, "--run", out, "--phase", phases, "--max-steps", str(STEPS),
                      "--nproc", str(nproc), "--threads", "1", "--dtype", dtype, "--no-validation", "--quiet", *extra])
         assert rc == 0
     losses = [json.loads(l)["loss"] for l in open(os.path.join(out, "metrics.jsonl"))]
-    state, meta = load_checkpoint(os.path.join(out, "phase3", "latest.safetensors"))
+    state, meta = load_checkpoint(os.path.join(out, phase_dir, "latest.safetensors"))
     return losses, state, meta
 
 
@@ -65,28 +65,34 @@ def max_abs(sa, sb):
 
 def test_two_processes_equal_one_float64(setup):
     """2 gloo processes on loopback, 2 pairs each, against 1 process with the 4: every
-    step's loss and every tensor of the checkpoint (weights, BatchNorm statistics, Adam's
-    moments) after 3 phase-3 steps. f64, so that what is compared is the algorithm, not
-    the summation order: tolerance 1e-9 relative per tensor (measured: losses 1.7e-15; checkpoint 7.9e-12, an Adam
-    moment of a bias whose gradient nearly cancels; weights and statistics 3.5e-12)."""
-    l1, s1, m1 = run(setup, "one64", 1, "float64")
-    l2, s2, m2 = run(setup, "two64", 2, "float64")
-    assert len(l1) == len(l2) == STEPS
+    step's loss and every tensor of each phase's checkpoint (weights, BatchNorm statistics,
+    Adam's moments) after 3 steps of each of phases 0 (PSMNet, 2-D and 3-D BatchNorm), 1, 2
+    and 3. f64, so that what is compared is the algorithm, not the summation order: tolerance 1e-8
+    relative per tensor (measured: losses 6.3e-13; checkpoints 2.9e-13 after phase 0,
+    6.8e-12 after phase 2, 1.5e-10 after phase 3, Adam amplifying rounding step by step)."""
+    l1, _, _ = run(setup, "one64", 1, "float64", phases="0,1,2,3")
+    l2, _, _ = run(setup, "two64", 2, "float64", phases="0,1,2,3")
+    assert len(l1) == len(l2) == 4 * STEPS
     r = max_rel(l2, l1)
-    w, where = max_abs(s2, s1)
-    wp, wk = max_abs({k: v for k, v in s2.items() if not k.startswith("adam.")},
-                     {k: v for k, v in s1.items() if not k.startswith("adam.")})
-    print(f"\nDDP 2 vs 1 process, f64: losses {l1}, max relative difference {r:.1e}; checkpoint max relative "
-          f"difference {w:.1e} ({where}), of the weights and statistics {wp:.1e} ({wk})")
-    assert r <= 1e-9 and w <= 1e-9
-    assert m1["step"] == m2["step"] == str(STEPS)
+    print(f"\nDDP 2 vs 1 process, f64: losses {l1}, max relative difference {r:.1e}")
+    assert r <= 1e-8
+    for phase in ("stereo", "phase1", "phase2", "phase3"):
+        _, s1, m1 = run(setup, "one64", 1, "float64", phase_dir=phase)
+        _, s2, m2 = run(setup, "two64", 2, "float64", phase_dir=phase)
+        w, where = max_abs(s2, s1)
+        wp, wk = max_abs({k: v for k, v in s2.items() if not k.startswith("adam.")},
+                         {k: v for k, v in s1.items() if not k.startswith("adam.")})
+        print(f"{phase}: checkpoint max relative difference {w:.1e} ({where}), of the weights and statistics "
+              f"{wp:.1e} ({wk})")
+        assert w <= 1e-8
+        assert m1["step"] == m2["step"] == str(STEPS)
 
 
 def test_plain_ddp_would_not_agree(setup):
     """Without pooling the masked means and BatchNorm over the ranks (each rank's own
     objective, what DDP gives by itself) the same run differs by percents: the check above
     can fail."""
-    l1, s1, _ = run(setup, "one64", 1, "float64")
+    l1, s1, _ = run(setup, "one64_p3", 1, "float64")
     l2, s2, _ = run(setup, "two64_per_rank", 2, "float64", "--per-rank-objective")
     r = max_rel(l2, l1)
     w, _ = max_abs(s2, s1)
@@ -117,7 +123,7 @@ def test_two_processes_equal_one_float32(setup):
 
 
 def test_checkpoint_is_the_crates_layout(setup):
-    _, state, meta = run(setup, "one64", 1, "float64")
+    _, state, meta = run(setup, "one64_p3", 1, "float64")
     assert set(meta) == {"phase", "step", "epoch", "batch", "seed", "best_val_epe", "config"}
     assert meta["phase"] == "3" and (meta["epoch"], meta["batch"]) == ("1", "1")  # 2 batches an epoch, 3 steps
     assert TrainConfig.from_toml(meta["config"]) == TrainConfig.load(setup[2])
