@@ -40,6 +40,7 @@ OPTIONAL_KEYS = (
     "motion_estimator", "resflownet_zero_init", "resflownet_input_norm", "resflownet_coarse_to_fine",
     "resflownet_cost_radius", "residual_sparsity", "residual_unobserved_prior", "residual_unobserved_mask",
     "residual_occluded_prior", "resflownet_cost_level", "use_gt_pose", "synth_speed_profile", "frame_skip_max",
+    "stereo_refinement",
 )
 PHASE_REQUIRED = ("lambda", "lr", "epochs", "max_steps")
 PHASE_OPTIONAL = ("synth_speed_profile", "residual_unobserved_prior", "residual_unobserved_mask",
@@ -228,6 +229,8 @@ class TrainConfig:
             bad("posenet_output_scale", "must be positive")
         if self.stereo_maxdisp % 16 != 0:
             bad("stereo_maxdisp", "must be a multiple of 16 (0 = the preset's)")
+        if self.stereo_refinement != "none":
+            bad("stereo_refinement", "only `none` is built in this package so far (the crate's `edge` is not)")
         for key in ("resflownet_cost_radius", "posenet_cost_radius"):
             if self[key] > 6:
                 bad(key, "must be at most 6 (169 channels)")

@@ -23,7 +23,10 @@ pub mod torchvision;
 
 pub use posenet::{PoseNet, PoseNetConfig};
 pub use resflownet::{Bottleneck, ResFlowNet, ResFlowNetConfig, UpConv};
-pub use stereo::{HourglassPresqu, PsmNet, PsmNetConfig, PsmTrace, StereoNet, concat_cost_volume};
+pub use stereo::{
+    DisparityRefinement, HourglassPresqu, PsmNet, PsmNetConfig, PsmTrace, RefinementBlock,
+    RefinementConfig, StereoNet, concat_cost_volume,
+};
 pub use torchvision::{
     TorchvisionReport, load_torchvision_resnet50, load_torchvision_state, torchvision_to_resflownet,
 };

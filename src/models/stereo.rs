@@ -13,7 +13,9 @@
 //! - regression: trilinear upsampling to (D, H, W) (`align_corners`), softmax of +cost over
 //!   D, d̂ = Σ d·p(d) → (N, 1, H, W).
 //!
-//! Training mode returns one disparity per hourglass (first to last), eval mode the last.
+//! Training mode returns one disparity per hourglass (first to last), eval mode the last;
+//! with [`PsmNetConfig::refinement`] (not PSMNet; StereoNet's refinement, a named departure)
+//! the refined disparity comes after them, and is the one eval mode returns.
 //! No conv has a bias; convs are initialised N(0, 2/(Πk·C_out)), transposed convs keep
 //! PyTorch's default, BN γ = 1, β = 0. Inputs must have H and W divisible by 16.
 
@@ -24,7 +26,7 @@ use crate::nn::{
     BatchNorm, Conv2d, Conv3d, ConvOptions, ConvTranspose3d, Layer, Module, Relu, Sequential,
     Visitor, WeightInit, avg_pool2d_rect, child,
 };
-use crate::tensor::{CustomOp, Element, Tensor};
+use crate::tensor::{CustomOp, Element, Padding, Tensor};
 
 /// Which `pre` the hourglasses after the first receive.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -74,8 +76,31 @@ pub struct PsmNetConfig {
     /// BatchNorm momentum.
     pub bn_momentum: f64,
     /// Loss weight per output, first to last; `None` = the last n of
-    /// [`PSMNET_LOSS_WEIGHTS`] (0.5, 0.7, 1.0).
+    /// [`PSMNET_LOSS_WEIGHTS`] (0.5, 0.7, 1.0), then 1.0 for the refined disparity.
     pub loss_weights: Option<Vec<f64>>,
+    /// A full-resolution refinement of the last disparity ([`DisparityRefinement`]); `None`
+    /// = PSMNet as released (every preset; switched on by the training key
+    /// `stereo_refinement`).
+    pub refinement: Option<RefinementConfig>,
+}
+
+/// Sizes of [`DisparityRefinement`] (StereoNet's edge-aware refinement, Khamis et al. 2018).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RefinementConfig {
+    /// Width of every layer.
+    pub channels: usize,
+    /// Dilation of each residual block (StereoNet: 1, 2, 4, 8, 1, 1).
+    pub dilations: Vec<usize>,
+}
+
+impl RefinementConfig {
+    /// StereoNet's six dilated residual blocks at the CPU width 16.
+    pub fn edge() -> Self {
+        RefinementConfig {
+            channels: 16,
+            dilations: vec![1, 2, 4, 8, 1, 1],
+        }
+    }
 }
 
 impl PsmNetConfig {
@@ -100,6 +125,7 @@ impl PsmNetConfig {
             bn_eps: 1e-5,
             bn_momentum: 0.1,
             loss_weights: None,
+            refinement: None,
         }
     }
 
@@ -149,11 +175,22 @@ impl PsmNetConfig {
         self.stage_channels[1] + self.stage_channels[3] + self.spp_pools.len() * self.spp_channels
     }
 
+    /// Outputs in training mode: one per hourglass, and the refined disparity.
+    pub fn num_outputs(&self) -> usize {
+        self.num_hourglasses + usize::from(self.refinement.is_some())
+    }
+
     /// The loss weight of each output, first to last.
     pub fn weights(&self) -> Vec<f64> {
         match &self.loss_weights {
             Some(w) => w.clone(),
-            None => PSMNET_LOSS_WEIGHTS[3 - self.num_hourglasses..].to_vec(),
+            None => {
+                let mut w = PSMNET_LOSS_WEIGHTS[3 - self.num_hourglasses..].to_vec();
+                if self.refinement.is_some() {
+                    w.push(1.0);
+                }
+                w
+            }
         }
     }
 
@@ -195,8 +232,8 @@ impl PsmNetConfig {
             ),
             Some(w) => assert_eq!(
                 w.len(),
-                self.num_hourglasses,
-                "PsmNetConfig: one loss weight per hourglass output"
+                self.num_outputs(),
+                "PsmNetConfig: one loss weight per output (hourglasses, then the refinement)"
             ),
         }
     }
@@ -612,6 +649,102 @@ impl<T: Element> Module<T> for Hourglass<T> {
     }
 }
 
+/// One dilated residual block of [`DisparityRefinement`]: `LReLU(x + convbn(LReLU(convbn(x))))`
+/// (names `conv1.{0,1}`, `conv2.{0,1}`).
+pub struct RefinementBlock<T: Element = f32> {
+    /// convbn(dilation).
+    pub conv1: Sequential<T>,
+    /// convbn(dilation).
+    pub conv2: Sequential<T>,
+}
+
+/// The negative slope of the refinement's leaky ReLUs (StereoNet's 0.2).
+const REFINE_SLOPE: f64 = 0.2;
+
+impl<T: Element> Module<T> for RefinementBlock<T> {
+    fn visit(&mut self, prefix: &str, v: &mut dyn Visitor<T>) {
+        self.conv1.visit(&child(prefix, "conv1"), v);
+        self.conv2.visit(&child(prefix, "conv2"), v);
+    }
+}
+
+impl<T: Element> Layer<T> for RefinementBlock<T> {
+    fn forward(&mut self, x: &Tensor<T>) -> Tensor<T> {
+        let y = self.conv1.forward(x).leaky_relu(REFINE_SLOPE);
+        self.conv2.forward(&y).add(x).leaky_relu(REFINE_SLOPE)
+    }
+}
+
+/// StereoNet's edge-aware refinement (Khamis et al., ECCV 2018), a departure from PSMNet
+/// switched on by the training key `stereo_refinement = "edge"`: at full resolution, from
+/// the disparity d̂ (N, 1, H, W), the left image I_l and the photometric residual
+/// I_l − I_r(u − d̂, v) (each (N, 3, H, W)),
+///
+/// r = conv3×3(blocks(LReLU(convbn([4·d̂/D, I_l, I_l − I_r(u − d̂)])))),  d̂′ = ReLU(d̂ + r),
+///
+/// with six dilated residual blocks ([`RefinementBlock`], dilations 1, 2, 4, 8, 1, 1). The
+/// gradient reaches PSMNet through the sum, the features and the warp (exact, checked in
+/// f64); the last conv starts at zero, so d̂′ = ReLU(d̂) before training. At 208×64 the cost volume is
+/// 52×16 cells and a car is a few of them: the refinement restores what the 1/4-resolution
+/// regression blurs across its outline (README, "Stereo refinement").
+pub struct DisparityRefinement<T: Element = f32> {
+    /// convbn 7 → C (+ leaky ReLU).
+    pub conv0: Sequential<T>,
+    /// The dilated residual blocks.
+    pub blocks: Vec<RefinementBlock<T>>,
+    /// 3×3 conv C → 1 with bias, zero-initialised.
+    pub head: Conv2d<T>,
+    maxdisp: f64,
+}
+
+impl<T: Element> DisparityRefinement<T> {
+    fn new(cfg: &PsmNetConfig, r: &RefinementConfig, rng: &mut impl Rng) -> Self {
+        let c = r.channels;
+        let blocks = r
+            .dilations
+            .iter()
+            .map(|&d| RefinementBlock {
+                conv1: conv_bn_2d(cfg, c, c, 3, 1, 1, d, rng),
+                conv2: conv_bn_2d(cfg, c, c, 3, 1, 1, d, rng),
+            })
+            .collect();
+        let head = ConvOptions::default()
+            .padding(1)
+            .bias(true)
+            .init(WeightInit::Zeros);
+        DisparityRefinement {
+            conv0: conv_bn_2d(cfg, 7, c, 3, 1, 1, 1, rng),
+            blocks,
+            head: Conv2d::new(c, 1, 3, head, rng),
+            maxdisp: cfg.maxdisp as f64,
+        }
+    }
+
+    /// d̂′ (N, 1, H, W) from d̂ (N, 1, H, W) and the images (N, 3, H, W) (see the type's docs).
+    pub fn forward(&mut self, disp: &Tensor<T>, left: &Tensor<T>, right: &Tensor<T>) -> Tensor<T> {
+        let [n, _, h, w] = disp.dims::<4>("DisparityRefinement::forward");
+        let d = disp;
+        let flow = Tensor::cat(&[&d.neg(), &Tensor::zeros(&[n, 1, h, w])], 1);
+        let residual = left.sub(&right.flow_warp(&flow, Padding::Zeros));
+        let x = Tensor::cat(&[&d.mul_scalar(4.0 / self.maxdisp), left, &residual], 1);
+        let mut x = self.conv0.forward(&x).leaky_relu(REFINE_SLOPE);
+        for b in &mut self.blocks {
+            x = b.forward(&x);
+        }
+        disp.add(&self.head.forward(&x)).relu()
+    }
+}
+
+impl<T: Element> Module<T> for DisparityRefinement<T> {
+    fn visit(&mut self, prefix: &str, v: &mut dyn Visitor<T>) {
+        self.conv0.visit(&child(prefix, "conv0"), v);
+        for (k, b) in self.blocks.iter_mut().enumerate() {
+            b.visit(&child(prefix, &format!("blocks.{k}")), v);
+        }
+        self.head.visit(&child(prefix, "head"), v);
+    }
+}
+
 /// Intermediate tensors of one forward (for conformance tests and inspection).
 #[derive(Clone, Debug, Default)]
 pub struct PsmTrace<T: Element = f32> {
@@ -643,6 +776,8 @@ pub struct PsmNet<T: Element = f32> {
     pub hourglasses: Vec<Hourglass<T>>,
     /// `classif1` … `classifn`: convbn3d, ReLU, Conv3d V → 1.
     pub classifiers: Vec<Sequential<T>>,
+    /// The full-resolution refinement (`refinement.*`), if the config asks for one.
+    pub refinement: Option<DisparityRefinement<T>>,
     /// Training mode: return every hourglass's disparity.
     pub training: bool,
 }
@@ -681,7 +816,12 @@ impl<T: Element> PsmNet<T> {
                     .push(Conv3d::new(v, 1, 3, head, rng))
             })
             .collect();
+        let refinement = cfg
+            .refinement
+            .as_ref()
+            .map(|r| DisparityRefinement::new(cfg, r, rng));
         PsmNet {
+            refinement,
             config,
             feature_extraction,
             dres0,
@@ -773,11 +913,21 @@ impl<T: Element> PsmNet<T> {
             t.hourglass_outs = outs.clone();
             t.head_costs = costs.clone();
         }
-        if self.training {
+        let mut disps: Vec<Tensor<T>> = if self.training {
             costs.iter().map(|c| self.regress(c, h, w)).collect()
         } else {
             vec![self.regress(costs.last().expect("at least one hourglass"), h, w)]
+        };
+        if let Some(r) = &mut self.refinement {
+            let last = disps.last().expect("at least one hourglass");
+            let refined = r.forward(last, left, right);
+            if self.training {
+                disps.push(refined);
+            } else {
+                disps = vec![refined];
+            }
         }
+        disps
     }
 }
 
@@ -792,6 +942,9 @@ impl<T: Element> Module<T> for PsmNet<T> {
         }
         for (k, c) in self.classifiers.iter_mut().enumerate() {
             c.visit(&child(prefix, &format!("classif{}", k + 1)), v);
+        }
+        if let Some(r) = &mut self.refinement {
+            r.visit(&child(prefix, "refinement"), v);
         }
         v.training_flag(&mut self.training);
     }

@@ -40,6 +40,28 @@ pub enum ConfigError {
     UnknownPreset(String),
 }
 
+/// The stereo network's full-resolution refinement (`stereo_refinement`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StereoRefinement {
+    /// PSMNet as released: the last hourglass's regression is the disparity (the paper).
+    #[default]
+    None,
+    /// StereoNet's edge-aware refinement after it ([`crate::models::DisparityRefinement`],
+    /// [`crate::models::RefinementConfig::edge`]). **(departure)**
+    Edge,
+}
+
+impl StereoRefinement {
+    /// The refinement's sizes, `None` for PSMNet as released.
+    pub fn config(self) -> Option<crate::models::RefinementConfig> {
+        match self {
+            StereoRefinement::None => None,
+            StereoRefinement::Edge => Some(crate::models::RefinementConfig::edge()),
+        }
+    }
+}
+
 /// Loss weights Λ = {λ_rig, λ_tot, λ_das} of one phase (SPEC Eq. 8).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -332,6 +354,11 @@ pub struct TrainConfig {
     /// far ones up (depths short). **(choice)** Omitted in a file: 0.
     #[serde(default)]
     pub stereo_maxdisp: usize,
+    /// A full-resolution refinement after PSMNet's regression: `none` (the paper) or `edge`
+    /// (StereoNet's edge-aware refinement, [`StereoRefinement::Edge`]; README, "Stereo
+    /// refinement"). **(departure when not `none`)** Omitted in a file: `none`.
+    #[serde(default)]
+    pub stereo_refinement: StereoRefinement,
     /// Stereo pre-training epochs.
     pub stereo_epochs: usize,
     /// Stereo pre-training step cap (0 = none).
@@ -508,6 +535,7 @@ impl TrainConfig {
             always_project: true,
             stereo_preset: "full".into(),
             stereo_maxdisp: 0,
+            stereo_refinement: StereoRefinement::None,
             stereo_epochs: 300,
             stereo_max_steps: 0,
             stereo_lr: 1e-3,
@@ -1126,6 +1154,7 @@ mod tests {
                 "residual_sparsity",
                 "residual_unobserved_prior",
                 "residual_unobserved_mask",
+                "stereo_refinement",
             ];
             if !new.contains(&key) {
                 text += line;

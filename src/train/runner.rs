@@ -134,6 +134,7 @@ pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
     if cfg.stereo_maxdisp > 0 {
         sc.stereo.maxdisp = cfg.stereo_maxdisp;
     }
+    sc.stereo.refinement = cfg.stereo_refinement.config();
     sc.resflownet.zero_init_heads = cfg.resflownet_zero_init;
     sc.resflownet.input_norm = cfg.resflownet_input_norm;
     sc.resflownet.coarse_to_fine = cfg.resflownet_coarse_to_fine;

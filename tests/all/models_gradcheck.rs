@@ -93,6 +93,39 @@ fn psmnet_input_gradient() {
     .unwrap();
 }
 
+/// PSMNet with StereoNet's refinement (`stereo_refinement = "edge"`): the gradient through
+/// the refinement's convs, the warp of the right image by d̂ and the residual sum. Its last
+/// conv is set away from zero (it starts at zero) so that every refinement layer is on the
+/// path.
+#[test]
+fn psmnet_with_refinement_input_gradient() {
+    use resflow::models::RefinementConfig;
+    let cfg = PsmNetConfig {
+        refinement: Some(RefinementConfig {
+            channels: 3,
+            dilations: vec![1, 2],
+        }),
+        ..PsmNetConfig::tiny()
+    };
+    let mut n = PsmNet::<f64>::new(cfg, &mut ChaCha8Rng::seed_from_u64(0));
+    n.eval();
+    let head = &mut n.refinement.as_mut().unwrap().head;
+    let k = head.weight.shape().to_vec();
+    head.weight
+        .assign_values(rand(&k, 9).mul_scalar(0.2).data());
+    // the refined disparity stays positive (away from the output ReLU's kink): + 2 px bias
+    head.bias.as_mut().unwrap().assign_values(&[2.0]);
+    let net = RefCell::new(n);
+    let l = rand(&[1, 3, 32, 64], 5);
+    let r = rand(&[1, 3, 32, 64], 6);
+    gradcheck(
+        |x| net.borrow_mut().forward(&x[0], &x[1])[0].clone(),
+        &[l, r],
+        &opts(),
+    )
+    .unwrap();
+}
+
 /// The PoseNet departures that keep its features alive (README, "Why PoseNet predicts a
 /// constant"): group norm, leaky ReLU, centred input, coordinate channels and the
 /// antisymmetric form, through the whole network. (The cost-volume input is a constant of

@@ -90,6 +90,43 @@ fn psmnet_gives_one_disparity_per_hourglass_in_training_and_one_in_eval() {
     assert!(d.iter().all(|x| x.shape() == [2, 1, 32, 64]));
 }
 
+/// The refinement (`stereo_refinement = "edge"`): one more output in training mode, the
+/// refined one alone in eval mode, `refinement.*` names, and — its last conv at zero — the
+/// refined disparity equal to ReLU of the unrefined one before training.
+#[test]
+fn psmnet_refinement_adds_one_output_and_starts_as_the_identity() {
+    use resflow::models::RefinementConfig;
+    let plain_cfg = PsmNetConfig::tiny();
+    let cfg = PsmNetConfig {
+        refinement: Some(RefinementConfig {
+            channels: 4,
+            dilations: vec![1, 2],
+        }),
+        ..plain_cfg.clone()
+    };
+    assert_eq!(cfg.weights(), vec![0.5, 0.7, 1.0, 1.0]);
+    let mut net = PsmNet::<f32>::new(cfg, &mut rng());
+    // the same seed builds the same PSMNet part: the refinement is made after it
+    let mut plain = PsmNet::<f32>::new(plain_cfg, &mut rng());
+    let names: Vec<String> = net.named_parameters().into_iter().map(|(n, _)| n).collect();
+    assert!(names.contains(&"refinement.conv0.0.weight".to_string()));
+    assert!(names.contains(&"refinement.blocks.1.conv2.1.weight".to_string()));
+    assert!(names.contains(&"refinement.head.bias".to_string()));
+    let (l, r) = (input(&[2, 3, 32, 64]), input(&[2, 3, 32, 64]));
+    // eval first: a training-mode forward moves the BatchNorm statistics
+    net.eval();
+    plain.eval();
+    let d = no_grad(|| net.forward(&l, &r));
+    let p = no_grad(|| plain.forward(&l, &r));
+    assert_eq!(d.len(), 1);
+    assert_eq!(d[0].data(), p[0].relu().data());
+    net.train();
+    let d = no_grad(|| net.forward(&l, &r));
+    assert_eq!(d.len(), 4);
+    assert!(d.iter().all(|x| x.shape() == [2, 1, 32, 64]));
+    assert_eq!(d[3].data(), d[2].relu().data());
+}
+
 #[test]
 fn psmnet_small_preset_runs_at_208x64() {
     let mut net = PsmNet::<f32>::new(PsmNetConfig::small(), &mut rng());
