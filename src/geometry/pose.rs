@@ -14,7 +14,7 @@
 //! coordinates at `t+1` (the source frame): `X_src = R·X_tgt + T`.
 //!
 //! Everything on tensors is batched over a leading `N` and differentiable (through the
-//! engine's ops and [`sin`]/[`cos`]).
+//! engine's ops and [`Tensor::sin`](crate::tensor::Tensor::sin)/[`Tensor::cos`](crate::tensor::Tensor::cos)).
 
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 

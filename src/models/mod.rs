@@ -11,7 +11,7 @@
 //! (the reference's PoseNet, ResFlowNet and PSMNet definitions; `tests/fixtures/` holds the
 //! weights and outputs the tests compare against), so reference weights load by
 //! name with [`crate::nn::load_module`]. Every forward is generic over the element type, so
-//! whole tiny networks run in `f64` for gradient checks. [`bench`] builds and times the
+//! whole tiny networks run in `f64` for gradient checks. [`bench`](mod@bench) builds and times the
 //! reference benchmark workloads.
 
 pub mod bench;

@@ -63,7 +63,7 @@ pub struct ResidualFlowSystem {
     /// then the rigid flow (F^res = 0). Not a parameter; set by whoever loads the weights.
     pub use_residual: bool,
     /// Refine PoseNet's camera motion by direct photometric alignment
-    /// ([`direct_align`]) in [`predict`](Self::predict) (`None`: PoseNet's output is the
+    /// ([`direct_align`](fn@crate::geometry::direct_align)) in [`predict`](Self::predict) (`None`: PoseNet's output is the
     /// motion, the paper). Not a parameter; set from the run's configuration.
     pub pose_refine: Option<DirectAlignConfig>,
 }

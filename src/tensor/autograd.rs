@@ -1,7 +1,7 @@
 //! The reverse-mode tape.
 //!
-//! Every differentiable op that has an input needing gradient appends one [`Node`] — a typed
-//! [`Op`] with the ids of its inputs — to the thread-local tape of its element type (a Wengert
+//! Every differentiable op that has an input needing gradient appends one `Node` — a typed
+//! `Op` with the ids of its inputs — to the thread-local tape of its element type (a Wengert
 //! list). [`Tensor::backward`] takes the whole tape, walks it once in reverse, calls each op's
 //! backward (an exhaustive `match`), and frees each node's saved tensors and its upstream
 //! gradient as soon as they are consumed. No graph outlives its step: after `backward()` the

@@ -4,7 +4,7 @@
 //! through it, and the disparity softmax of the stereo network spent more time in `expf`
 //! than in arithmetic. [`exp_f32`] is branch-free arithmetic on `f32` and `u32` only (range
 //! reduction, a degree-6 polynomial, the exponent assembled from bits), so the compiler
-//! inlines it and turns a loop of it into vector code. [`Element::fast_exp`]
+//! inlines it and turns a loop of it into vector code. [`Element::fast_exp`](crate::tensor::Element::fast_exp)
 //! (crate::tensor::Element::fast_exp) uses it for `f32`; `f64` — the gradient checks — keeps
 //! libm's `exp`.
 

@@ -620,6 +620,10 @@ impl TrainConfig {
         c.height = 64;
         c.resflownet_preset = "small".into();
         c.stereo_preset = "small".into();
+        // (departure) StereoNet's refinement after PSMNet at full resolution: at 208×64 the
+        // cost volume is 52×16 cells; the cars' disparity error 0.55 → 0.45 px and their 3D
+        // speed error 37 → 19 % (README, "Stereo refinement")
+        c.stereo_refinement = StereoRefinement::Edge;
         c.stereo_epochs = 20;
         // (choice) a longer stereo pre-training: the cars' 3D motion and the refined camera
         // motion are limited by the depth (README, "The `cpu-small` run")
@@ -1112,6 +1116,13 @@ mod tests {
             assert_eq!(p.posenet_leaky_slope, 0.0);
         }
         assert!(!cs.trains_posenet(3) && cs.trains_posenet(1));
+        // the stereo refinement is cpu-small's departure; the paper and the demo keep PSMNet
+        assert_eq!(cs.stereo_refinement, StereoRefinement::Edge);
+        assert_eq!(c.stereo_refinement, StereoRefinement::None);
+        assert_eq!(
+            TrainConfig::demo().stereo_refinement,
+            StereoRefinement::None
+        );
         assert_eq!(
             c.residual_unobserved_mask,
             crate::losses::UnobservedMask::Loss

@@ -197,7 +197,7 @@ pub fn smoothness(cfg: &TrainConfig) -> Smoothness {
 ///   configuration's `pose_cache` is on (the same values either way; no PoseNet output);
 /// - otherwise PoseNet on `cat(I_t, I_{t+1})`; with `pose_refine_iterations > 0` the motion
 ///   is then the direct photometric alignment started from it
-///   ([`crate::geometry::direct_align`] on `depth_t`), entering as
+///   ([`crate::geometry::direct_align`](fn@crate::geometry::direct_align) on `depth_t`), entering as
 ///   `refined + (PoseNet − sg(PoseNet))`: its value is the refined pose and PoseNet still
 ///   receives every gradient the losses send to the pose (straight-through).
 pub fn batch_pose(
@@ -670,7 +670,7 @@ fn scale_range(scales: &BTreeMap<String, f64>) -> String {
 
 /// Trains phase `phase` (0 = stereo pre-training, 1–3 the paper's phases) of `sys` on `train`,
 /// validating on `val` after every epoch. Phase `p > 1` starts from the best checkpoint of
-/// phase `p − 1` if the run folder has one (the caller loads it; see [`run_all`]).
+/// phase `p − 1` if the run folder has one (the caller loads it; see [`run_phases`](super::runner::run_phases)).
 pub fn run_phase(
     sys: &mut ResidualFlowSystem,
     phase: Phase,

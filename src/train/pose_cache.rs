@@ -4,7 +4,7 @@
 //! In phase 2 (and in phase 3 when `phase3_train_posenet = false`) PoseNet is frozen, yet every
 //! step needs the camera motion of its pairs: PoseNet's forward and, with
 //! `pose_refine_iterations > 0`, the direct photometric alignment started from it
-//! ([`crate::geometry::direct_align`], Gauss–Newton on every level) — about a fifth of a
+//! ([`crate::geometry::direct_align`](fn@crate::geometry::direct_align), Gauss–Newton on every level) — about a fifth of a
 //! `cpu-small` phase-2 step, nearly all of it the alignment. Neither changes while PoseNet is
 //! frozen: the motion of a pair is a pure function of the two left images, the frozen stereo
 //! network's depths, K, PoseNet's weights and the refinement's settings. [`PoseCache`] keeps

@@ -336,7 +336,7 @@ fn point_error(
 /// Gauss–Newton on the reprojection residuals of `corr` (forward, and backward when
 /// `symmetric`), from `motion`, for `iterations` steps: with the left perturbation
 /// [R|T] ← exp(ξ)·[R|T], ξ = (δt, δω), the Jacobians are
-/// ∂r_f/∂ξ = Dπ(K·Y)·K·[I | −[Y]×] with Y = R·X_t + T, and
+/// ∂r_f/∂ξ = Dπ(K·Y)·K·\[I | −\[Y\]×\] with Y = R·X_t + T, and
 /// ∂r_b/∂ξ = Dπ(K·W)·K·[−Rᵀ | Rᵀ·[X_{t+1}]×] with W = Rᵀ·(X_{t+1} − T);
 /// each step solves (Σ ρ·JᵀJ)·ξ = −Σ ρ·Jᵀr with Huber weights ρ = min(1, `huber_px`/‖r‖)
 /// (no weighting when `huber_px` is infinite) and stops early when ‖ξ‖ < 1e-12.

@@ -1,5 +1,5 @@
 //! Every differentiable op, grouped by family. Each family file holds its forwards and one
-//! `backward` with an exhaustive `match` over its variants, side by side; [`Op::backward`]
+//! `backward` with an exhaustive `match` over its variants, side by side; `Op::backward`
 //! dispatches with an exhaustive `match` over the families, so an op without a backward does
 //! not compile.
 
