@@ -18,7 +18,7 @@ import tomllib
 from dataclasses import replace
 from typing import Any, Dict, Optional
 
-from .models import (PoseNetConfig, ResFlowNetConfig, SystemConfig, input_cost_volume)
+from .models import (PoseNetConfig, RefinementConfig, ResFlowNetConfig, SystemConfig, input_cost_volume)
 
 PRESETS = ("demo", "cpu-small", "paper")
 _PRESET_DIR = os.path.join(os.path.dirname(__file__), "presets")
@@ -204,6 +204,7 @@ class TrainConfig:
         p.cost_volume = self.posenet_cost_volume()
         if self.stereo_maxdisp > 0:
             sc.stereo = replace(sc.stereo, maxdisp=self.stereo_maxdisp)
+        sc.stereo = replace(sc.stereo, refinement=_REFINEMENTS[self.stereo_refinement]())
         r = sc.resflownet
         r.zero_init_heads = self.resflownet_zero_init
         r.input_norm = self.resflownet_input_norm
@@ -229,8 +230,8 @@ class TrainConfig:
             bad("posenet_output_scale", "must be positive")
         if self.stereo_maxdisp % 16 != 0:
             bad("stereo_maxdisp", "must be a multiple of 16 (0 = the preset's)")
-        if self.stereo_refinement != "none":
-            bad("stereo_refinement", "only `none` is built in this package so far (the crate's `edge` is not)")
+        if self.stereo_refinement not in _REFINEMENTS:
+            bad("stereo_refinement", f"must be one of {', '.join(_REFINEMENTS)}, got {self.stereo_refinement!r}")
         for key in ("resflownet_cost_radius", "posenet_cost_radius"):
             if self[key] > 6:
                 bad(key, "must be at most 6 (169 channels)")
@@ -256,6 +257,10 @@ class TrainConfig:
             lr = self.phase(n)["lr"]
             if not (lr > 0 and math.isfinite(lr)):
                 bad(f"phase{n}.lr", "must be positive")
+
+
+# `stereo_refinement` -> the stereo network's refinement (`StereoRefinement::config`)
+_REFINEMENTS = {"none": lambda: None, "edge": RefinementConfig.edge}
 
 
 def _toml_value(v: Any) -> str:

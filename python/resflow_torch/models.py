@@ -23,7 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from . import psmnet
-from .psmnet import PSMNet, PSMNetConfig
+from .psmnet import DisparityRefinement, PSMNet, PSMNetConfig, RefinementConfig
 
 StereoNet = PSMNet
 
@@ -382,5 +382,5 @@ def param_count(m: nn.Module) -> int:
 __all__ = [
     "CostVolumeConfig", "input_cost_volume", "local_cost_volume", "coordinate_planes",
     "PoseNetConfig", "PoseNet", "ResFlowNetConfig", "ResFlowNet", "Bottleneck", "UpConv",
-    "PSMNetConfig", "PSMNet", "StereoNet", "SystemConfig", "ResidualFlowSystem", "param_count",
+    "PSMNetConfig", "PSMNet", "StereoNet", "RefinementConfig", "DisparityRefinement", "SystemConfig", "ResidualFlowSystem", "param_count",
 ]

@@ -15,7 +15,7 @@ from conftest import REPO
 
 TOL = 1e-4
 EXPORT = os.environ.get("RESFLOW_TORCH_EXPORT", os.path.join(REPO, "target", "torch_parity"))
-CASES = ["cpu_small_tiny", "switches_tiny"]
+CASES = ["cpu_small_tiny", "switches_tiny", "refine_tiny"]
 
 
 def files(case):
@@ -47,6 +47,16 @@ def test_names_shapes_and_metadata(case):
     assert float(rm.abs().max()) > 0
     assert int(state["resflownet.conv1.1.num_batches_tracked"]) == 2
     assert cfg.resflownet_preset == "tiny" and cfg.posenet_preset == "tiny"
+    refined = cfg.stereo_refinement == "edge"
+    assert (case == "refine_tiny") == refined
+    ref = [k for k in state if k.startswith("stereo.refinement.")]
+    assert bool(ref) == refined
+    if refined:  # the crate's names: conv0, six dilated blocks, a biased head (perturbed, so not zero)
+        for k in ("stereo.refinement.conv0.0.weight", "stereo.refinement.blocks.5.conv2.1.running_var",
+                  "stereo.refinement.head.weight", "stereo.refinement.head.bias"):
+            assert k in state, k
+        assert float(state["stereo.refinement.head.weight"].abs().max()) > 0
+        assert int(state["stereo.refinement.conv0.1.num_batches_tracked"]) == 2
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -57,15 +67,53 @@ def test_outputs_match_the_crate(case):
     got = outputs(sys, io, stereo=True, cost_volume=TrainConfig.from_toml(meta["config"]).cost_volume())
     recorded = [k for k in io if not k.startswith("input.")]
     assert sorted(got) == sorted(recorded)
+    if case == "refine_tiny":
+        # the case is there for the stereo refinement: its PoseNet / ResFlowNet are cpu_small_tiny's
+        # networks with other weights (the refinement draws from the same seeded stream), and
+        # this PoseNet draw is ill-conditioned in f32 (eval.pose: PyTorch f32 vs f64 7e-5, the
+        # crate's f32 vs f64 3e-4), so only the stereo outputs are compared
+        recorded = [k for k in recorded if "disp" in k or k.startswith("after.stereo.")]
+        assert any(k.startswith("after.stereo.refinement.") for k in recorded)
     worst = max((rel(got[k], io[k]), k) for k in recorded)
     for k in recorded:
         r = rel(got[k], io[k])
         assert r <= TOL, f"{case} {k}: relative error {r:.3e}"
     for group in ("eval.pose", "eval.flow", "eval.disp", "train.disp", "train.flow", "after."):
         keys = [k for k in recorded if k.startswith(group)]
+        if not keys:
+            continue
         print(f"{case} {group}*: {len(keys)} tensors, max relative error "
               f"{max(rel(got[k], io[k]) for k in keys):.2e}")
     print(f"{case}: {len(recorded)} outputs, worst relative error {worst[0]:.2e} ({worst[1]})")
+
+
+def test_refinement_outputs_and_init():
+    """Without the export: the refinement adds one training output (weight 1.0) and is the
+    only eval output; PyTorch's init follows the crate (head weight and bias zero), so the
+    refined disparity starts as ReLU of PSMNet's."""
+    from dataclasses import replace
+    from resflow_torch import psmnet
+    cfg = replace(psmnet.tiny(), refinement=psmnet.RefinementConfig(channels=4, dilations=(1, 2)))
+    assert cfg.weights == (0.5, 0.7, 1.0, 1.0) and cfg.num_outputs == 4
+    torch.manual_seed(0)
+    net = psmnet.PSMNet(cfg)
+    assert float(net.refinement.head.weight.abs().max()) == 0 and float(net.refinement.head.bias.abs().max()) == 0
+    left, right = torch.rand(2, 3, 32, 64), torch.rand(2, 3, 32, 64)
+    with torch.no_grad():
+        net.train()
+        d = net(left, right)
+        assert len(d) == 4 and torch.equal(d[3], d[2].relu())
+        net.eval()
+        assert net(left, right).shape == (2, 1, 32, 64)
+    with pytest.raises(ValueError, match="one loss weight per output"):
+        replace(cfg, loss_weights=(0.5, 0.7, 1.0))
+    c = TrainConfig.preset("cpu-small")
+    c.stereo_refinement = "edge"
+    c.validate()
+    assert c.system_config().stereo.refinement == psmnet.RefinementConfig.edge()
+    c.stereo_refinement = "sharp"
+    with pytest.raises(Exception, match="stereo_refinement"):
+        c.validate()
 
 
 def test_cpu_small_switches_are_on():

@@ -61,6 +61,12 @@ pub fn case_config(case: &str) -> TrainConfig {
             c.stereo_maxdisp = 32;
             c
         }
+        // `cpu-small` with the stereo network's edge-aware refinement (`stereo_refinement`)
+        "refine_tiny" => {
+            let mut c = TrainConfig::cpu_small();
+            c.stereo_refinement = resflow::train::config::StereoRefinement::Edge;
+            c
+        }
         other => panic!("no case {other}"),
     };
     c.posenet_preset = "tiny".into();
@@ -365,7 +371,7 @@ fn export_for_pytorch() {
         .map(PathBuf::from)
         .unwrap_or_else(|| manifest().join("target/torch_parity"));
     std::fs::create_dir_all(&dir).unwrap();
-    for case in ["cpu_small_tiny", "switches_tiny"] {
+    for case in ["cpu_small_tiny", "switches_tiny", "refine_tiny"] {
         export_case(case, &dir);
     }
     for preset in ["paper", "cpu-small", "demo"] {
