@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from . import geometry as G
+from . import direct_align as DA
 from . import losses as L
 from .checkpoint import load_checkpoint, load_into
 from .config import ConfigError, load_run_config
@@ -123,9 +124,6 @@ def latest_phase(run: str) -> int:
 
 def load_run(run: str, phase: Optional[int]):
     cfg = load_run_config(run)
-    if cfg.pose_refine_iterations > 0:
-        raise ConfigError(f"{run}/config.toml: pose_refine_iterations = {cfg.pose_refine_iterations}: the direct "
-                          "alignment of the pose is not implemented here")
     if cfg.use_gt_pose:
         raise ConfigError(f"{run}/config.toml: use_gt_pose = true is not implemented here")
     phase = latest_phase(run) if phase is None else phase
@@ -167,6 +165,9 @@ def evaluate_flow(run: str, data: str, phase: Optional[int] = None) -> dict:
         fbt = torch.tensor(fb, dtype=torch.float64).float()
         d_t, d_s = (fbt / torch.maximum(d, fbt * (1.0 / MAX_DEPTH)) for d in ds)
         pose = sys_.posenet(torch.cat([lt, lt1], 1))
+        rc = DA.config_of(cfg)
+        if rc is not None:  # `ResidualFlowSystem::predict` with `pose_refine`
+            pose = DA.direct_align(lt, lt1, d_t, K, pose, rc).pose
         inp, rig = L.resflownet_input(lt, lt1, d_t, d_s, pose, K, cfg.alpha, cfg.cost_volume())
         rigid = rig["fr"]
         total = rigid + sys_.resflownet(inp)[0][:1] if phase >= 2 else rigid

@@ -33,14 +33,21 @@ trained networks (`PooledBatchNorm`, a synchronised BatchNorm that also runs on 
 `python/tests/test_train.py` checks that 2 processes give the single-process losses and
 weights.
 
-Not implemented, refused with an error naming the key (never ignored): the direct
-photometric alignment of the pose (`pose_refine_iterations > 0`; with it go the PoseNet
-replay `pose_replay_steps`, `pose_refine_from`, and a non-zero `pose_distill`), and the keys
-that need ground-truth camera motion, which the crate's folder readers do not give
-(`use_gt_pose`, `pose_supervision`); `photometric_pre_smooth` and the other smoothness
-orders / guides (see losses.py). `pose_distill` without refinement is computed (it is
-|PoseNet - sg(PoseNet)| = 0, as in the crate). `stereo_cache_mb` / `pose_cache` are exact
-caches of the crate and change no value; the synth_* keys concern the crate's on-the-fly
+The direct alignment of the pose (`pose_refine_iterations > 0`, `direct_align.py`, the
+crate's `geometry::direct_align` step for step, no gradient): the losses see the refined pose
+with PoseNet's gradient (`refined + (PoseNet - sg(PoseNet))`), a frozen PoseNet's motion is
+refined too, `pose_distill` adds |PoseNet - refined| (weights 1 per metre, 10 per radian), and
+the PoseNet replay (`pose_replay_steps / capacity / reverse`, `PoseReplay`) makes that many
+PoseNet-only Adam steps after each training step on pairs drawn from the buffer of the pairs
+seen and their refined motion (gathered over the processes; its draws come from torch's
+generator of the crate's seed, not from the crate's ChaCha8 stream).
+
+Not implemented, refused with an error naming the key (never ignored): the stereo-PnP start
+of the alignment (`pose_refine_from = "posenet-and-stereo-pnp"`), and the keys that need
+ground-truth camera motion, which the crate's folder readers do not give (`use_gt_pose`,
+`pose_supervision`); `photometric_pre_smooth` and the other smoothness orders / guides (see
+losses.py). `stereo_cache_mb` / `pose_cache` are exact caches of the crate and change no
+value; the synth_* keys concern the crate's on-the-fly
 generator (train on `resflow synth --out DIR` output here).
 """
 from __future__ import annotations
@@ -61,6 +68,7 @@ import torch.distributed as dist
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import direct_align as DA
 from . import geometry as G
 from . import losses as L
 from .checkpoint import load_checkpoint, load_into, save_checkpoint
@@ -79,10 +87,9 @@ def check_supported(cfg: TrainConfig, phases: Sequence[int], origin: str = "conf
     """Refuses, naming the key, every setting whose effect train.py does not reproduce."""
     def no(key, why):
         raise ConfigError(f"{origin}: {key} = {cfg[key]!r}: {why}")
-    if cfg.pose_refine_iterations > 0:
-        no("pose_refine_iterations", "the direct photometric alignment of the pose (geometry::direct_align) and "
-           "what acts with it (pose_replay_steps, pose_refine_from, a non-zero pose_distill) are not implemented "
-           "in train.py; set pose_refine_iterations = 0 or train with the crate")
+    if cfg.pose_refine_iterations > 0 and cfg.pose_refine_from != "posenet":
+        no("pose_refine_from", "the stereo-PnP start of the alignment (train::pnp_start: Lucas-Kanade tracks, "
+           "RANSAC PnP) is not implemented in train.py; use \"posenet\" or train with the crate")
     if cfg.use_gt_pose:
         no("use_gt_pose", "the crate's folder readers give no ground-truth camera motion (only its on-the-fly "
            "generator does), so the crate would stop too")
@@ -208,12 +215,20 @@ def phase_parts(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, b, d_t, 
     tgt, src, K = b["left_t"], b["left_t1"], b["k"]
     x = torch.cat([tgt, src], 1)
     trains_pose = cfg.trains_posenet(phase)
+    rc = DA.config_of(cfg)
     if trains_pose:
         net = sys_.posenet(x)
-        pose = net
+        if rc is None:
+            pose = net
+        else:
+            # `batch_pose`: the value is the refined pose, the gradient PoseNet's (straight-through)
+            refined = DA.direct_align(tgt, src, d_t, K, net.detach(), rc).pose
+            pose = refined + (net - net.detach())
     else:
         with torch.no_grad():
             pose = sys_.posenet(x).detach()
+            if rc is not None:  # the frozen PoseNet's refined motion, each pair on its own
+                pose = DA.direct_align(tgt, src, d_t, K, pose, rc).pose
         net = None
     rig0, res = None, None
     if phase >= 2:
@@ -253,6 +268,106 @@ def stereo_loss(sys_: ResidualFlowSystem, b, d: Dist):
     return loss, {f"disp{i}": t for i, t in enumerate(terms)}
 
 
+class PoseReplay:
+    """`train::pose_replay::PoseReplay`: a ring buffer of (PoseNet input cat(I_t, I_t+1) (6,H,W),
+    the pose the losses used (the refined motion)) of `capacity` pairs, the oldest replaced when
+    full; `draws(n)` picks n entries uniformly with replacement and, with `reverse`, reverses
+    each with probability 1/2 (frames swapped, target the inverse motion). The draws come from a
+    torch generator of the crate's seed (`seed ^ (0x5eed0000 + phase)`), not its ChaCha8 stream:
+    the same rule, not the same picks."""
+
+    def __init__(self, capacity: int, reverse: bool, seed: int):
+        if capacity <= 0:
+            raise ConfigError("pose_replay_capacity: must be > 0")
+        self.capacity, self.reverse = capacity, reverse
+        self.inputs: List[torch.Tensor] = []
+        self.targets: List[torch.Tensor] = []
+        self.next = 0
+        self.gen = torch.Generator().manual_seed(seed & ((1 << 63) - 1))
+
+    def __len__(self) -> int:
+        return len(self.inputs)
+
+    def push(self, left_t: torch.Tensor, left_t1: torch.Tensor, pose: torch.Tensor) -> None:
+        x = torch.cat([left_t, left_t1], 1).detach().cpu()
+        pose = pose.detach().cpu()
+        if x.shape[1] != 6 or tuple(pose.shape) != (x.shape[0], 6):
+            raise ValueError(f"PoseReplay.push: frames {tuple(left_t.shape)} / {tuple(left_t1.shape)}, pose {tuple(pose.shape)}")
+        if self.inputs and self.inputs[0].shape != x.shape[1:]:
+            raise ValueError(f"PoseReplay.push: pairs of {tuple(x.shape[2:])} after pairs of {tuple(self.inputs[0].shape[1:])}")
+        for i in range(x.shape[0]):
+            if len(self.inputs) < self.capacity:
+                self.inputs.append(x[i].clone())
+                self.targets.append(pose[i].clone())
+            else:
+                self.inputs[self.next] = x[i].clone()
+                self.targets[self.next] = pose[i].clone()
+            self.next = (self.next + 1) % self.capacity
+
+    def draws(self, n: int) -> List[Tuple[int, bool]]:
+        if not self.inputs:
+            raise ValueError("PoseReplay.draws: the buffer is empty")
+        out = []
+        for _ in range(n):
+            i = int(torch.randint(len(self.inputs), (1,), generator=self.gen))
+            rev = self.reverse and bool(torch.rand(1, generator=self.gen) < 0.5)
+            out.append((i, rev))
+        return out
+
+    def batch(self, draws: Sequence[Tuple[int, bool]]) -> Tuple[torch.Tensor, torch.Tensor]:
+        xs, ys = [], []
+        for i, rev in draws:
+            x, y = self.inputs[i], self.targets[i]
+            if rev:
+                x = torch.cat([x[3:], x[:3]], 0)
+                y = DA.reverse_motion(y.view(1, 6)).view(6)
+            xs.append(x)
+            ys.append(y)
+        return torch.stack(xs), torch.stack(ys)
+
+
+def gather_batch(d: "Dist", *tensors: torch.Tensor) -> List[torch.Tensor]:
+    """The global batch in the single process's order from each rank's share
+    (DistributedSampler: rank r holds global positions r, r + world, ...)."""
+    if not d.active:
+        return list(tensors)
+    out = []
+    for t in tensors:
+        parts = [torch.empty_like(t) for _ in range(d.world)]
+        dist.all_gather(parts, t.detach().contiguous(), group=d.group)
+        out.append(torch.stack(parts, 1).reshape(-1, *t.shape[1:]))
+    return out
+
+
+def replay_steps(sys_: ResidualFlowSystem, opt: torch.optim.Optimizer, replay: PoseReplay, steps: int, n: int,
+                 d: "Dist") -> float:
+    """`phases::replay_steps`: `steps` PoseNet-only Adam steps, each on n pairs drawn from the
+    buffer, on |PoseNet - target| weighted (1, 1, 1, 10, 10, 10), mean; returns the mean of the
+    losses. Only PoseNet gets gradients (the others' stay None, so Adam leaves them and their
+    moments alone). With several processes every rank holds the whole buffer and the same draws,
+    takes its n / world of them, and the gradients are averaged (the mean over the n draws)."""
+    total = 0.0
+    dtype = next(sys_.posenet.parameters()).dtype
+    w = torch.tensor(POSE_TERM_WEIGHTS, dtype=dtype, device=d.device).view(1, 6)
+    for _ in range(steps):
+        draws = replay.draws(n)
+        share = n // d.world
+        x, target = replay.batch(draws[d.rank * share:(d.rank + 1) * share])
+        x, target = x.to(d.device, dtype), target.to(d.device, dtype)
+        opt.zero_grad(set_to_none=True)
+        loss = ((sys_.posenet(x) - target) * w).abs().mean()
+        loss.backward()
+        if d.active:
+            for p in sys_.posenet.parameters():
+                if p.grad is not None:
+                    dist.all_reduce(p.grad, group=d.group)
+                    p.grad.div_(d.world)
+        opt.step()
+        total += float(d.sum(loss.detach())) / d.world
+    opt.zero_grad(set_to_none=True)
+    return total / max(steps, 1)
+
+
 class PhaseStep(nn.Module):
     """The step's forward, for DistributedDataParallel: the loss of a (local) batch."""
 
@@ -265,7 +380,8 @@ class PhaseStep(nn.Module):
             if self.phase == 0:
                 loss, parts = stereo_loss(self.system, b, self.d)
             else:
-                loss, parts, *_ = phase_parts(self.system, self.cfg, self.phase, b, d_t, d_s)
+                loss, parts, pose, *_ = phase_parts(self.system, self.cfg, self.phase, b, d_t, d_s)
+                self.last_pose = pose.detach()   # what the replay remembers (`parts.pose`)
         return loss, parts
 
 
@@ -424,6 +540,10 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
         train, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed, drop_last=True)
     loader = torch.utils.data.DataLoader(train, batch_size=B // d.world, sampler=sampler, drop_last=True,
                                          collate_fn=collate, num_workers=0)
+    replay = None
+    if phase > 0 and cfg.pose_replay_steps > 0 and cfg.trains_posenet(phase) and DA.config_of(cfg) is not None \
+            and not cfg.use_gt_pose:
+        replay = PoseReplay(cfg.pose_replay_capacity, cfg.pose_replay_reverse, cfg.seed ^ (0x5EED0000 + phase))
     step, best, losses = 0, float("inf"), []
     latest, bestp = latest_checkpoint(run, phase), best_checkpoint(run, phase)
     t0 = time.time()
@@ -456,9 +576,16 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
                 if p.grad is not None and not torch.isfinite(p.grad).all():
                     raise FloatingPointError(f"{label} step {step}: non-finite gradient of {n_}; last checkpoint {latest}")
             opt.step()
+            terms = [[k, float(d.sum(v.detach())) / d.world] for k, v in parts.items() if v.dim() == 0]
+            if replay is not None:
+                replay.push(*gather_batch(d, b["left_t"], b["left_t1"], step_module.last_pose))
+                mean = replay_steps(sys_, opt, replay, cfg.pose_replay_steps, B, d)
+                if not math.isfinite(mean):
+                    raise FloatingPointError(f"{label} step {step}: non-finite loss term pose_replay ({mean}); "
+                                             f"last checkpoint {latest}")
+                terms.append(["pose_replay", mean])
             step += 1
             losses.append(value)
-            terms = [[k, float(d.sum(v.detach())) / d.world] for k, v in parts.items() if v.dim() == 0]
             if d.rank == 0:
                 _log(run, {"phase": phase, "epoch": epoch, "step": step, "lr": lr, "loss": value, "terms": terms,
                            "seconds": time.time() - t0, "world": d.world})

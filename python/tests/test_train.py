@@ -18,7 +18,7 @@ STEPS = 3
 
 def tiny_config(**kw):
     """The demo preset with tiny networks at 64x32, ground-truth depth (no stereo phase
-    needed), no pose refinement (not implemented in train.py), random ResFlowNet heads (so
+    needed), no pose refinement (`setup_refine` has it), random ResFlowNet heads (so
     every BatchNorm of ResFlowNet sees a gradient from the first step)."""
     c = TrainConfig.preset("demo")
     base = dict(width=64, height=32, posenet_preset="tiny", resflownet_preset="tiny", batch_size=4,
@@ -137,16 +137,62 @@ def test_checkpoint_is_the_crates_layout(setup):
         assert state[f"adam.m.{n}"].shape == state[n].shape == state[f"adam.v.{n}"].shape
 
 
-@pytest.mark.parametrize("key,value", [("pose_refine_iterations", 5), ("use_gt_pose", True),
-                                       ("pose_supervision", 0.5), ("photometric_pre_smooth", True)])
-def test_unimplemented_settings_are_refused_by_key(setup, tmp_path, key, value, capsys):
+@pytest.mark.parametrize("key,kw", [("pose_refine_from", {"pose_refine_iterations": 5}), ("use_gt_pose", {}),
+                                    ("pose_supervision", {}), ("photometric_pre_smooth", {})])
+def test_unimplemented_settings_are_refused_by_key(setup, tmp_path, key, kw, capsys):
+    value = {"pose_refine_from": "posenet-and-stereo-pnp", "use_gt_pose": True, "pose_supervision": 0.5,
+             "photometric_pre_smooth": True}[key]
     cfg = tmp_path / "c.toml"
-    cfg.write_text(tiny_config(**{key: value}).to_toml())
+    cfg.write_text(tiny_config(**{key: value}, **kw).to_toml())
     with pytest.raises(ConfigError, match=key):
         T.check_supported(TrainConfig.load(str(cfg)), [1, 2, 3])
     rc = T.main(["--config", str(cfg), "--data", setup[1], "--run", str(tmp_path / "r"), "--phase", "3"])
     assert rc == 2 and key in capsys.readouterr().err
     assert not os.path.exists(tmp_path / "r")
+
+
+@pytest.fixture(scope="module")
+def setup_refine(tmp_path_factory):
+    """The demo preset's pose machinery on the tiny folder: the direct alignment (5
+    iterations, 3 levels), pose_distill 1.0 and 2 replay steps a step from a buffer of 16."""
+    root = tmp_path_factory.mktemp("ddp_refine")
+    data = write_tiny_kitti(str(root / "data"), pairs=8, width=64, height=32)
+    cfg = root / "cfg.toml"
+    cfg.write_text(tiny_config(pose_refine_iterations=5, pose_distill=1.0, pose_replay_steps=2,
+                               pose_replay_capacity=16, pose_replay_reverse=True).to_toml())
+    return root, data, str(cfg)
+
+
+def test_two_processes_equal_one_with_pose_refinement_and_replay(setup_refine):
+    """Phases 1 and 3 (demo trains PoseNet in both) with the refinement, pose_distill and the
+    replay, 2 processes against 1 in f64: the replay buffer is gathered in the single
+    process's order and every rank makes the same draws. f64; the alignment (a per-pair
+    optimisation with an accept threshold) amplifies the rounding differences of PoseNet's
+    batch-of-2 vs batch-of-4 convolutions step by step, so the tolerances are wider than
+    without it: losses 1e-7 relative (measured 2.8e-9, pose_distill of the first step 2.6e-13),
+    checkpoints 1e-8 after phase 1 (measured 3.7e-12) and 1e-5 after phase 3 (measured 1.4e-6,
+    the deepest ResFlowNet BatchNorm biases, 1x1 maps). PoseNet's Adam step counts show the
+    2 replay steps per step; the logged terms have pose_distill and pose_replay."""
+    l1, _, _ = run(setup_refine, "one64r", 1, "float64", phases="1,3", phase_dir="phase1")
+    l2, _, _ = run(setup_refine, "two64r", 2, "float64", phases="1,3", phase_dir="phase1")
+    assert len(l1) == len(l2) == 2 * STEPS
+    r = max_rel(l2, l1)
+    print(f"\nrefinement + replay, 2 vs 1 process, f64: losses {l1}, max relative difference {r:.1e}")
+    assert r <= 1e-7
+    for phase, tol in (("phase1", 1e-8), ("phase3", 1e-5)):
+        _, s1, _ = run(setup_refine, "one64r", 1, "float64", phase_dir=phase)
+        _, s2, _ = run(setup_refine, "two64r", 2, "float64", phase_dir=phase)
+        w, where = max_abs(s2, s1)
+        print(f"{phase}: checkpoint max relative difference {w:.1e} ({where})")
+        assert w <= tol
+        # PoseNet took 1 + 2 Adam steps a training step (the replay's), ResFlowNet 1
+        steps = {k: int(v) for k, v in s1.items() if k.startswith("adam.step.")}
+        assert {v for k, v in steps.items() if ".posenet." in k} == {3 * STEPS}
+        assert {v for k, v in steps.items() if ".resflownet." in k} <= {STEPS}
+    recs = [json.loads(l) for l in open(os.path.join(setup_refine[0], "one64r", "metrics.jsonl"))]
+    terms = [dict(t["terms"]) for t in recs if "terms" in t]
+    assert all("pose_replay" in t and "pose_distill" in t for t in terms)
+    assert all(t["pose_distill"] > 0 for t in terms)
 
 
 def test_pooled_batch_norm_keeps_the_names():

@@ -364,6 +364,225 @@ fn export_losses(dir: &Path, preset: &str) {
     write_safetensors(dir.join(format!("losses_{preset}.safetensors")), &io, &meta).unwrap();
 }
 
+/// A smooth image `(n, 3, h, w)` in [0.1, 0.9]: a sum of seeded sinusoids per channel (the
+/// alignment needs gradients everywhere, not 4×4 blocks).
+fn smooth_image(n: usize, h: usize, w: usize, rng: &mut ChaCha8Rng) -> Tensor<f32> {
+    use rand::Rng;
+    let mut v = Vec::with_capacity(n * 3 * h * w);
+    for _ in 0..n * 3 {
+        let waves: Vec<[f64; 4]> = (0..4)
+            .map(|_| {
+                [
+                    rng.gen_range(0.05..0.35),
+                    rng.gen_range(0.05..0.35),
+                    rng.gen_range(0.0..6.3),
+                    rng.gen_range(0.05..0.1),
+                ]
+            })
+            .collect();
+        for y in 0..h {
+            for x in 0..w {
+                let s: f64 = waves
+                    .iter()
+                    .map(|[a, b, p, amp]| amp * (a * x as f64 + b * y as f64 + p).sin())
+                    .sum();
+                v.push((0.5 + s) as f32);
+            }
+        }
+    }
+    Tensor::from_vec(v, &[n, 3, h, w])
+}
+
+/// The direct alignment of the pose (`geometry::direct_align`, `pose_refine_*`) and the
+/// terms that act with it (`pose_distill`; the frozen, refined pose of phase 2; the replay's
+/// reversed motion), for `python/tests/test_pose_refine.py`. Two pairs at 64×96 whose target
+/// is the source warped by the rigid flow of a known motion on a blocky depth (so that motion
+/// makes the residual zero inside the image):
+/// - `align.*`, `align_md.*`: `direct_align` with `cpu-small`'s settings (3 levels, 5
+///   iterations) on 5 starts per pair (zero, the true motion — which cannot improve and is
+///   kept —, two perturbed ones, a far one), and the same with `max_depth` = 15 m;
+/// - `phase1.*` / `phase2.*`: `phase_objective_parts` of `cpu-small` (tiny networks, perturbed
+///   weights in `pose_refine_tiny.safetensors`) on the pairs: every term, the total, the pose
+///   the losses used, PoseNet's own output, and (phase 1) the gradient of every PoseNet
+///   parameter (straight-through pose plus `pose_distill`);
+/// - `replay.reverse`: `pose_replay::reverse_motion` of the starts.
+fn export_pose_refinement(dir: &Path) {
+    use resflow::data::loader::BatchTensors;
+    use resflow::geometry::{
+        DirectAlignConfig, RigidTransform, Z_MIN, direct_align, rigid_flow_from_transform, warp,
+    };
+    use resflow::train::phases::{phase_objective_parts, set_trainable};
+    let mut cfg = case_config("cpu_small_tiny");
+    cfg.pose_replay_steps = 0;
+    let mut rng = ChaCha8Rng::seed_from_u64(31);
+    let (n, h, w) = (2usize, 64usize, 96usize);
+    let src = smooth_image(n, h, w, &mut rng);
+    let depth_t = Tensor::<f32>::rand_uniform(&[n, 1, h / 8, w / 8], 5.0, 30.0, &mut rng)
+        .resize_nearest([h, w]);
+    let depth_s = Tensor::<f32>::rand_uniform(&[n, 1, h / 8, w / 8], 5.0, 30.0, &mut rng)
+        .resize_nearest([h, w]);
+    let truth = Tensor::<f32>::from_f64s(
+        &[
+            0.03, -0.01, 0.6, 0.004, -0.008, 0.002, //
+            -0.05, 0.02, 0.9, -0.003, 0.01, -0.004,
+        ],
+        &[n, 6],
+    );
+    let kv: Vec<f64> = (0..n)
+        .flat_map(|_| [88.0, 0.0, 47.5, 0.0, 88.0, 31.5, 0.0, 0.0, 1.0])
+        .collect();
+    let k = Tensor::<f32>::from_f64s(&kv, &[n, 3, 3]);
+    let flow =
+        rigid_flow_from_transform(&depth_t, &RigidTransform::from_pose_vec(&truth), &k, Z_MIN);
+    let tgt = warp(&src, &flow);
+    let mut io: StateDict<f32> = BTreeMap::new();
+    let put = |io: &mut StateDict<f32>, key: String, t: Tensor<f32>| {
+        io.insert(key, StateEntry::Float(t));
+    };
+    for (name, t) in [
+        ("tgt", &tgt),
+        ("src", &src),
+        ("depth_t", &depth_t),
+        ("depth_s", &depth_s),
+        ("pose", &truth),
+        ("K", &k),
+    ] {
+        put(&mut io, format!("input.{name}"), t.clone());
+    }
+    // 5 starts per pair: zero, the truth, two perturbations, a far one
+    let tv = truth.to_vec();
+    let mut starts = Vec::new();
+    let mut pairs = Vec::new();
+    for (j, scale) in [0.0f32, 1.0, 1.0, 1.0, 1.0].iter().enumerate() {
+        for i in 0..n {
+            let mut p: [f32; 6] = std::array::from_fn(|a| tv[6 * i + a] * scale);
+            let noise: [f32; 6] = match j {
+                2 => [0.02, -0.01, 0.1, 0.002, 0.003, -0.001],
+                3 => [-0.03, 0.02, -0.15, -0.004, 0.002, 0.002],
+                4 => [0.2, 0.1, 0.5, 0.02, -0.03, 0.01],
+                _ => [0.0; 6],
+            };
+            for a in 0..6 {
+                p[a] += noise[a];
+            }
+            starts.extend(p);
+            pairs.push(i);
+        }
+    }
+    let m = pairs.len();
+    let pick = |t: &Tensor<f32>| {
+        let parts: Vec<Tensor<f32>> = pairs.iter().map(|&i| t.narrow(0, i, 1)).collect();
+        Tensor::cat(&parts.iter().collect::<Vec<_>>(), 0)
+    };
+    let start = Tensor::from_vec(starts, &[m, 6]);
+    put(&mut io, "align.start".into(), start.clone());
+    put(
+        &mut io,
+        "align.pair".into(),
+        Tensor::from_vec(pairs.iter().map(|&i| i as f32).collect(), &[m]),
+    );
+    let (bt, bs, bd, bk) = (pick(&tgt), pick(&src), pick(&depth_t), pick(&k));
+    let base = cfg.pose_refinement().expect("cpu-small refines the pose");
+    assert_eq!(
+        (base.levels, base.iterations),
+        (3, 5),
+        "cpu-small's alignment settings"
+    );
+    for (prefix, rc) in [
+        ("align", base),
+        (
+            "align_md",
+            DirectAlignConfig {
+                max_depth: 15.0,
+                ..base
+            },
+        ),
+    ] {
+        let a = direct_align(&bt, &bs, &bd, &bk, &start, &rc);
+        put(&mut io, format!("{prefix}.pose"), a.pose);
+        put(
+            &mut io,
+            format!("{prefix}.cost_init"),
+            Tensor::from_f64s(&a.cost_init, &[m]),
+        );
+        put(
+            &mut io,
+            format!("{prefix}.cost_final"),
+            Tensor::from_f64s(&a.cost_final, &[m]),
+        );
+    }
+    let rev: Vec<f32> = start
+        .to_vec()
+        .chunks(6)
+        .flat_map(|p| resflow::train::pose_replay::reverse_motion(&std::array::from_fn(|a| p[a])))
+        .collect();
+    put(
+        &mut io,
+        "replay.reverse".into(),
+        Tensor::from_vec(rev, &[m, 6]),
+    );
+    // the phase objectives with the refinement, on a perturbed tiny system
+    let mut sys = build_system(&cfg).unwrap();
+    perturb(&mut sys, 5);
+    let t = BatchTensors {
+        left_t: tgt.clone(),
+        right_t: tgt.clone(),
+        left_t1: src.clone(),
+        right_t1: src.clone(),
+        k: k.clone(),
+        baseline: Tensor::from_f64s(&[0.54, 0.54], &[n]),
+        disp: None,
+        disp_valid: None,
+        flow: None,
+        flow_valid: None,
+        pose: None,
+    };
+    for phase in [1u8, 2] {
+        set_trainable(&mut sys, phase, &cfg);
+        let parts = phase_objective_parts(&mut sys, phase, &t, (&depth_t, &depth_s), &cfg);
+        // the terms (`loss` among them is the multi-scale objective alone), then the total
+        // with the pose terms under its own name
+        for (name, v) in &parts.terms {
+            put(
+                &mut io,
+                format!("phase{phase}.{name}"),
+                Tensor::from_f64s(&[*v], &[]),
+            );
+        }
+        put(&mut io, format!("phase{phase}.total"), parts.loss.detach());
+        put(&mut io, format!("phase{phase}.pose"), parts.pose.detach());
+        let net = no_grad(|| {
+            sys.posenet
+                .forward(&Tensor::cat(&[&t.left_t, &t.left_t1], 1))
+        });
+        put(&mut io, format!("phase{phase}.net"), net);
+        if phase == 1 {
+            parts.loss.backward();
+            let mut grads = Vec::new();
+            sys.posenet.visit_params(&mut |name, p| {
+                grads.push((
+                    format!("phase1.grad.posenet.{name}"),
+                    p.grad().expect("PoseNet trains"),
+                ));
+            });
+            for (key, g) in grads {
+                put(&mut io, key, g);
+            }
+        }
+    }
+    let mut meta = BTreeMap::new();
+    meta.insert("config".to_string(), cfg.to_toml());
+    meta.insert("case".to_string(), "pose_refine_tiny".to_string());
+    save_checkpoint(
+        dir.join("pose_refine_tiny.safetensors"),
+        &mut sys,
+        None,
+        &meta,
+    )
+    .unwrap();
+    write_safetensors(dir.join("pose_refine_tiny_io.safetensors"), &io, &meta).unwrap();
+}
+
 #[test]
 #[ignore = "writes the crate's checkpoints for python/tests/test_parity.py (RESFLOW_TORCH_EXPORT, default target/torch_parity)"]
 fn export_for_pytorch() {
@@ -374,6 +593,7 @@ fn export_for_pytorch() {
     for case in ["cpu_small_tiny", "switches_tiny", "refine_tiny"] {
         export_case(case, &dir);
     }
+    export_pose_refinement(&dir);
     for preset in ["paper", "cpu-small", "demo"] {
         export_losses(&dir, preset);
     }
