@@ -34,6 +34,8 @@ CASES = ("cpu_small_tiny", "switches_tiny")
 def case_config(case: str) -> TrainConfig:
     if case == "cpu_small_tiny":
         cfg = TrainConfig.preset("cpu-small")
+        # as the committed fixture was written (the crate's case pins it the same way)
+        cfg.stereo_refinement = "none"
     elif case == "switches_tiny":
         cfg = TrainConfig.preset("paper")
         cfg.posenet_antisymmetric = True

@@ -48,7 +48,14 @@ fn fixture_dir() -> PathBuf {
 /// every block; a stereo `maxdisp` override).
 pub fn case_config(case: &str) -> TrainConfig {
     let mut c = match case {
-        "cpu_small_tiny" => TrainConfig::cpu_small(),
+        // the preset as the committed PyTorch fixture was written (before cpu-small's stereo
+        // refinement; this case has no stereo network in the fixture, and the refinement has
+        // its own case below)
+        "cpu_small_tiny" => {
+            let mut c = TrainConfig::cpu_small();
+            c.stereo_refinement = resflow::train::config::StereoRefinement::None;
+            c
+        }
         "switches_tiny" => {
             let mut c = TrainConfig::paper();
             c.posenet_antisymmetric = true;
