@@ -23,7 +23,7 @@ from typing import List, Tuple
 import torch
 import torch.nn.functional as F
 
-from .geometry import Z_MIN
+from .geometry import Z_MIN, euler2mat
 
 # the least decrease of the mean cost that counts as an improvement (MIN_GAIN)
 MIN_GAIN = 1e-10
@@ -48,17 +48,6 @@ def config_of(cfg) -> "DirectAlignConfig | None":
     md = cfg.pose_refine_max_depth
     return DirectAlignConfig(levels=cfg.num_scales, iterations=cfg.pose_refine_iterations,
                              max_depth=md if md > 0.0 else float("inf"))
-
-
-def _rotation(v: torch.Tensor) -> torch.Tensor:
-    """(N,6) f64 -> R = Rx(rx) Ry(ry) Rz(rz), (N,3,3) f64."""
-    rx, ry, rz = v[:, 3], v[:, 4], v[:, 5]
-    o, z = torch.ones_like(rx), torch.zeros_like(rx)
-    cx, sx, cy, sy, cz, sz = rx.cos(), rx.sin(), ry.cos(), ry.sin(), rz.cos(), rz.sin()
-    Rx = torch.stack([o, z, z, z, cx, -sx, z, sx, cx], 1).view(-1, 3, 3)
-    Ry = torch.stack([cy, z, sy, z, o, z, -sy, z, cy], 1).view(-1, 3, 3)
-    Rz = torch.stack([cz, -sz, z, sz, cz, z, z, z, o], 1).view(-1, 3, 3)
-    return Rx @ Ry @ Rz
 
 
 def bilinear_zeros(img: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -93,7 +82,7 @@ def warp_residual(tgt, src, depth, K, pose: torch.Tensor, border: float, max_dep
     at least `border` pixels inside). `pose` (N,6) f64."""
     n, c, h, w = tgt.shape
     Kd = K.double()
-    R = _rotation(pose)
+    R = euler2mat(pose[:, 3:])
     rk = R @ torch.linalg.inv(Kd)
     yy, xx = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
                             indexing="ij")

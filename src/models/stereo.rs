@@ -723,10 +723,10 @@ impl<T: Element> DisparityRefinement<T> {
     /// d̂′ (N, 1, H, W) from d̂ (N, 1, H, W) and the images (N, 3, H, W) (see the type's docs).
     pub fn forward(&mut self, disp: &Tensor<T>, left: &Tensor<T>, right: &Tensor<T>) -> Tensor<T> {
         let [n, _, h, w] = disp.dims::<4>("DisparityRefinement::forward");
-        let d = disp;
-        let flow = Tensor::cat(&[&d.neg(), &Tensor::zeros(&[n, 1, h, w])], 1);
+        // the right image read at (u − d̂, v): a flow of (−d̂, 0)
+        let flow = Tensor::cat(&[&disp.neg(), &Tensor::zeros(&[n, 1, h, w])], 1);
         let residual = left.sub(&right.flow_warp(&flow, Padding::Zeros));
-        let x = Tensor::cat(&[&d.mul_scalar(4.0 / self.maxdisp), left, &residual], 1);
+        let x = Tensor::cat(&[&disp.mul_scalar(4.0 / self.maxdisp), left, &residual], 1);
         let mut x = self.conv0.forward(&x).leaky_relu(REFINE_SLOPE);
         for b in &mut self.blocks {
             x = b.forward(&x);
