@@ -29,6 +29,16 @@ def synth(bin_, out, w, h):
     return out
 
 
+def _train_two_steps(c, root, data, phases: str) -> str:
+    """Writes `c` to root/cfg.toml and trains `phases` for 2 steps each into root/run."""
+    cfg = root / "cfg.toml"
+    cfg.write_text(c.to_toml())
+    run = str(root / "run")
+    assert T.main(["--config", str(cfg), "--data", data, "--run", run, "--phase", phases, "--max-steps", "2",
+                   "--threads", "1", "--quiet"]) == 0
+    return run
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     b = binary()
@@ -40,12 +50,7 @@ def trained(tmp_path_factory):
     for k, v in dict(posenet_preset="tiny", resflownet_preset="tiny", batch_size=2, pose_refine_iterations=0,
                      pose_distill=0.0, pose_replay_steps=0, val_fraction=0.25).items():
         c[k] = v
-    cfg = root / "cfg.toml"
-    cfg.write_text(c.to_toml())
-    run = str(root / "run")
-    assert T.main(["--config", str(cfg), "--data", data, "--run", run, "--phase", "0,2,3", "--max-steps", "2",
-                   "--threads", "1", "--quiet"]) == 0
-    return b, root, data, run
+    return b, root, data, _train_two_steps(c, root, data, "0,2,3")
 
 
 def crate_eval(b, data, run, phase, out):
@@ -105,12 +110,7 @@ def trained_refined(trained, tmp_path_factory):
                      stereo_refinement="edge").items():
         c[k] = v
     assert c.pose_refine_iterations > 0 and c.pose_distill > 0 and c.pose_replay_steps > 0
-    cfg = root / "cfg.toml"
-    cfg.write_text(c.to_toml())
-    run = str(root / "run")
-    assert T.main(["--config", str(cfg), "--data", data, "--run", run, "--phase", "0,1,3", "--max-steps", "2",
-                   "--threads", "1", "--quiet"]) == 0
-    return b, root, data, run
+    return b, root, data, _train_two_steps(c, root, data, "0,1,3")
 
 
 def test_crate_scores_a_refined_pose_run_as_pytorch_does(trained_refined):

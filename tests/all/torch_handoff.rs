@@ -257,22 +257,14 @@ fn export_case(case: &str, dir: &Path) {
     let mut put = |k: &str, t: Tensor<f32>| {
         io.insert(k.into(), StateEntry::Float(t));
     };
-    put(
-        "input.posenet",
-        Tensor::rand_uniform(&[2, 6, 24, 32], 0.0, 1.0, &mut rng),
-    );
-    put(
-        "input.resflownet_lowres",
-        Tensor::rand_uniform(&[2, 12, 7, 11], 0.0, 1.0, &mut rng),
-    );
-    put(
-        "input.left",
-        Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng),
-    );
-    put(
-        "input.right",
-        Tensor::rand_uniform(&[1, 3, 32, 64], 0.0, 1.0, &mut rng),
-    );
+    for (name, shape) in [
+        ("input.posenet", [2, 6, 24, 32]),
+        ("input.resflownet_lowres", [2, 12, 7, 11]),
+        ("input.left", [1, 3, 32, 64]),
+        ("input.right", [1, 3, 32, 64]),
+    ] {
+        put(name, Tensor::rand_uniform(&shape, 0.0, 1.0, &mut rng));
+    }
     // calibrate the BatchNorm running statistics with two training-mode passes
     no_grad(|| {
         sys.train();
