@@ -248,6 +248,13 @@ pub struct EvalMotionArgs {
     /// Segmentation rule: depth band of one object, relative to its depth (0 = off).
     #[arg(long, default_value_t = crate::eval::SegmentConfig::default().depth_band_rel)]
     pub seg_depth_band: f64,
+    /// Segmentation rule: weak threshold of the growth in the depth band, pixels (0 = off).
+    #[arg(long, default_value_t = crate::eval::SegmentConfig::default().grow_min_flow_px)]
+    pub seg_grow: f64,
+    /// Segmentation rule: box of the photometric evidence (rigid minus total warp error),
+    /// pixels (0 = off).
+    #[arg(long, default_value_t = crate::eval::SegmentConfig::default().evidence_window)]
+    pub seg_evidence_window: usize,
     /// RANSAC of each object's motion: absolute inlier radius, metres per frame.
     #[arg(long, default_value_t = crate::eval::RansacConfig::default().inlier_abs_m)]
     pub ransac_inlier_m: f64,

@@ -149,6 +149,8 @@ pub fn eval_motion(m: &EvalMotionArgs) -> Result<MotionEval, CliError> {
             min_flow_px: m.seg_min_flow,
             min_region_px: m.seg_min_region,
             depth_band_rel: m.seg_depth_band,
+            grow_min_flow_px: m.seg_grow,
+            evidence_window: m.seg_evidence_window,
             ..crate::eval::SegmentConfig::default()
         },
         ransac: crate::eval::RansacConfig {

@@ -46,8 +46,8 @@ pub use odometry::{
 };
 pub use resize::ResizeMode;
 pub use segment::{
-    Connectivity, PrecisionRecall, SegmentConfig, SegmentInstance, Segmentation, precision_recall,
-    segment_residual_flow,
+    Connectivity, PrecisionRecall, SegmentConfig, SegmentInstance, Segmentation, WarpErrors,
+    photometric_evidence, precision_recall, segment_residual_flow,
 };
 pub use stats::{
     ErrorCounts, ImageErrors, NEAR_OBJECT_PX, OutlierMetrics, OutlierRule, RegionMetrics, mean,

@@ -17,6 +17,16 @@
 //!    ‖F^res‖), pixels with |D − d₀| > `depth_band_rel`·d₀ stop being moving, and the
 //!    components are taken again. A learned residual is smooth across an object's outline,
 //!    so it spills onto the background beside and behind the object; the depth there differs.
+//!    **Photometric evidence** (when the warp errors are given): a pixel stays moving only where
+//!    the total flow explains its neighbourhood better than the rigid flow,
+//!    g(p) = mean over a `evidence_window`² box of e_rig − e_tot > `evidence_min`, with
+//!    e(p) = |I_t(p) − I_{t+1}(p + F(p))| (channel mean). On background the residual spilled
+//!    onto, the rigid warp is the right one and g < 0; inside a uniform object both errors are
+//!    small and the box picks up the object's edges and texture. Then **hysteresis**: each
+//!    component grows into 8-neighbours with ‖F^res‖ ≥ `grow_min_flow_px` (the weak threshold;
+//!    `min_flow_px` is the strong one) that lie in its depth band and pass the evidence test —
+//!    the learned residual fades towards an object's outline, and the depth band, not the
+//!    residual, says where the object ends.
 //! 4. **Merge** two components when some pixels of each lie within `merge_radius_px`
 //!    (Chebyshev distance) of each other and their mean motions agree:
 //!    ‖m̄_a − m̄_b‖ ≤ max(`merge_abs_m`, `merge_rel`·max(‖m̄_a‖, ‖m̄_b‖)) (union-find, means of
@@ -69,8 +79,17 @@ pub struct SegmentConfig {
     /// Depth band of one object, relative to its reference depth (step 3; default 0.1, 0 =
     /// off). On 24 generated pairs at 208×64 with a trained `cpu-small`-style residual it
     /// raised the cars found at IoU 0.5 from 2 to 12 of 43 (pixel precision 0.20 → 0.35)
-    /// (README, "The smoothness weight at 208×64").
+    /// (README, "The smoothness weight at 208×64"); 0.15 with the evidence test and the
+    /// growth (README, "Segmentation").
     pub depth_band_rel: f64,
+    /// Weak threshold of step 3's growth, pixels (default 0.2; 0 = no growth).
+    pub grow_min_flow_px: f64,
+    /// Side of the box of the photometric evidence g(p), pixels (default 5; 0 = the evidence
+    /// test is off even when warp errors are given). Odd sizes centre the box.
+    pub evidence_window: usize,
+    /// Smallest g(p) of a moving pixel, in the images' units (default 0: the total flow must
+    /// do strictly better than the rigid flow).
+    pub evidence_min: f64,
 }
 
 impl Default for SegmentConfig {
@@ -79,11 +98,14 @@ impl Default for SegmentConfig {
             min_motion_m: 0.05,
             min_flow_px: 0.5,
             connectivity: Connectivity::Eight,
-            min_region_px: 30,
+            min_region_px: 50,
             merge_radius_px: 2,
             merge_abs_m: 0.1,
             merge_rel: 0.2,
-            depth_band_rel: 0.1,
+            depth_band_rel: 0.15,
+            grow_min_flow_px: 0.2,
+            evidence_window: 5,
+            evidence_min: 0.0,
         }
     }
 }
@@ -94,7 +116,9 @@ impl SegmentConfig {
         check::non_negative("min_flow_px", self.min_flow_px)?;
         check::non_negative("merge_abs_m", self.merge_abs_m)?;
         check::non_negative("merge_rel", self.merge_rel)?;
-        check::non_negative("depth_band_rel", self.depth_band_rel)
+        check::non_negative("depth_band_rel", self.depth_band_rel)?;
+        check::non_negative("grow_min_flow_px", self.grow_min_flow_px)?;
+        check::finite_f64("evidence_min", [self.evidence_min])
     }
 }
 
@@ -245,19 +269,136 @@ fn one_depth_per_object(
     kept
 }
 
+/// Per-pixel photometric errors of the two warps of I_{t+1} onto I_t, row-major like the flow:
+/// `rigid[p] = |I_t(p) − I_{t+1}(p + F^rig(p))|` and `total[p]` the same with F^tot (channel
+/// means; any photometric error works as long as both use the same one).
+#[derive(Clone, Copy, Debug)]
+pub struct WarpErrors<'a> {
+    /// Error of the rigid warp.
+    pub rigid: &'a [f32],
+    /// Error of the total warp.
+    pub total: &'a [f32],
+}
+
+/// The photometric evidence of step 3: g(p) = the mean of `rigid − total` over the
+/// `window × window` box around p (clipped to the image: the mean of the pixels inside),
+/// `width × height` row-major. Positive where the total flow explains p's neighbourhood better
+/// than the rigid flow.
+///
+/// Errors: mis-sized or non-finite errors, an empty image, `window` 0.
+pub fn photometric_evidence(
+    errors: &WarpErrors<'_>,
+    width: usize,
+    height: usize,
+    window: usize,
+) -> Result<Vec<f64>> {
+    let n = check::pixel_count("warp errors", width, height)?;
+    check::len("rigid warp error", errors.rigid.len(), n)?;
+    check::len("total warp error", errors.total.len(), n)?;
+    check::finite("rigid warp error", errors.rigid)?;
+    check::finite("total warp error", errors.total)?;
+    check::positive("evidence_window", window as f64)?;
+    // Summed-area table of the difference, (W+1) × (H+1).
+    let stride = width + 1;
+    let mut sat = vec![0.0f64; stride * (height + 1)];
+    for y in 0..height {
+        let mut row = 0.0;
+        for x in 0..width {
+            let i = y * width + x;
+            row += f64::from(errors.rigid[i]) - f64::from(errors.total[i]);
+            sat[(y + 1) * stride + x + 1] = sat[y * stride + x + 1] + row;
+        }
+    }
+    let (before, after) = ((window - 1) / 2, window / 2);
+    Ok((0..n)
+        .map(|i| {
+            let (x, y) = (i % width, i / width);
+            let (x0, y0) = (x.saturating_sub(before), y.saturating_sub(before));
+            let (x1, y1) = ((x + after + 1).min(width), (y + after + 1).min(height));
+            let sum = sat[y1 * stride + x1] - sat[y0 * stride + x1] - sat[y1 * stride + x0]
+                + sat[y0 * stride + x0];
+            sum / ((x1 - x0) * (y1 - y0)) as f64
+        })
+        .collect())
+}
+
+/// Step 3's hysteresis: grows each component of `components` (labels 1…, 0 = none) into
+/// 8-neighbours where `weak` holds and whose depth lies within `band` of the component's
+/// reference depth (the median depth of its pixels, the depth band already applied). A pixel
+/// two components reach goes to the first; returns the grown mask.
+fn grow_in_depth_band(
+    components: &[u32],
+    count: u32,
+    (width, height): (usize, usize),
+    depth: &[f32],
+    weak: &[bool],
+    band: f64,
+) -> Vec<bool> {
+    let mut pixels: Vec<Vec<usize>> = vec![Vec::new(); count as usize + 1];
+    for (i, &l) in components.iter().enumerate().filter(|(_, l)| **l > 0) {
+        pixels[l as usize].push(i);
+    }
+    let mut owner = components.to_vec();
+    for (label, members) in pixels.iter().enumerate().skip(1) {
+        if members.is_empty() {
+            continue;
+        }
+        let mut d: Vec<f64> = members.iter().map(|&i| f64::from(depth[i])).collect();
+        d.sort_by(f64::total_cmp);
+        let d0 = d[d.len() / 2];
+        let mut stack = members.clone();
+        while let Some(i) = stack.pop() {
+            let (x, y) = ((i % width) as isize, (i / width) as isize);
+            for (dx, dy) in [
+                (-1, -1),
+                (0, -1),
+                (1, -1),
+                (-1, 0),
+                (1, 0),
+                (-1, 1),
+                (0, 1),
+                (1, 1),
+            ] {
+                let (nx, ny) = (x + dx, y + dy);
+                if nx < 0 || ny < 0 || nx >= width as isize || ny >= height as isize {
+                    continue;
+                }
+                let j = ny as usize * width + nx as usize;
+                if owner[j] == 0 && weak[j] && (f64::from(depth[j]) - d0).abs() <= band * d0 {
+                    owner[j] = label as u32;
+                    stack.push(j);
+                }
+            }
+        }
+    }
+    owner.iter().map(|&l| l > 0).collect()
+}
+
 /// Segments moving objects from the residual flow F^res_{t,t+1} and the depth D_t (module doc:
-/// steps 1–5).
+/// steps 1–5); with `warp_errors`, step 3's photometric evidence restricts the moving pixels and
+/// the growth (without them, or with `evidence_window` 0, no pixel is tested).
 ///
 /// Errors: mis-sized or non-finite inputs, invalid K or config.
 pub fn segment_residual_flow(
     residual_flow: &FlowView<'_>,
     depth: &[f32],
     intrinsics: &Matrix3<f64>,
+    warp_errors: Option<&WarpErrors<'_>>,
     config: &SegmentConfig,
 ) -> Result<Segmentation> {
     config.validate()?;
     let motion = residual_motion_3d(residual_flow, depth, intrinsics)?;
     let (width, height) = (residual_flow.width, residual_flow.height);
+    let evidence = match warp_errors {
+        Some(e) if config.evidence_window > 0 => Some(photometric_evidence(
+            e,
+            width,
+            height,
+            config.evidence_window,
+        )?),
+        _ => None,
+    };
+    let explained = |i: usize| evidence.as_ref().is_none_or(|g| g[i] > config.evidence_min);
     // ‖F^res(p)‖, used by steps 2 and 3
     let flow: Vec<f64> = (0..motion.len())
         .map(|i| f64::from(residual_flow.u[i]).hypot(f64::from(residual_flow.v[i])))
@@ -265,14 +406,33 @@ pub fn segment_residual_flow(
     let moving: Vec<bool> = motion
         .iter()
         .zip(&flow)
-        .map(|(m, &f)| {
+        .enumerate()
+        .map(|(i, (m, &f))| {
             m.is_some_and(|m| m.norm() >= config.min_motion_m && f >= config.min_flow_px)
+                && explained(i)
         })
         .collect();
     let (components, count) = connected_components(&moving, width, height, config.connectivity)?;
     let (components, count) = if config.depth_band_rel > 0.0 {
         let kept = one_depth_per_object(&components, count, depth, &flow, config.depth_band_rel);
-        connected_components(&kept, width, height, config.connectivity)?
+        let (kept_components, kept_count) =
+            connected_components(&kept, width, height, config.connectivity)?;
+        if config.grow_min_flow_px > 0.0 {
+            let weak: Vec<bool> = (0..flow.len())
+                .map(|i| motion[i].is_some() && flow[i] >= config.grow_min_flow_px && explained(i))
+                .collect();
+            let grown = grow_in_depth_band(
+                &kept_components,
+                kept_count,
+                (width, height),
+                depth,
+                &weak,
+                config.depth_band_rel,
+            );
+            connected_components(&grown, width, height, config.connectivity)?
+        } else {
+            (kept_components, kept_count)
+        }
     } else {
         (components, count)
     };

@@ -334,8 +334,14 @@ pub fn infer_files(files: &PairFiles, a: &InferOptions) -> Result<InferReport> {
     // Moving regions and their 3D motion.
     let seg_config = SegmentConfig::default();
     let residual = FlowView::dense(w, h, &out.residual[0], &out.residual[1]);
-    let seg = segment_residual_flow(&residual, &out.depth_t, &out.calib.k(), &seg_config)
-        .map_err(PipelineError::eval_at(&left_t))?;
+    let seg = segment_residual_flow(
+        &residual,
+        &out.depth_t,
+        &out.calib.k(),
+        Some(&out.warp_errors()),
+        &seg_config,
+    )
+    .map_err(PipelineError::eval_at(&left_t))?;
     let config = MotionConfig {
         frame_interval_s: a.dt,
         estimator: cfg.motion_estimator,

@@ -532,7 +532,7 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
                 v: &v,
                 valid: Some(&valid),
             };
-            let seg = segment_residual_flow(&view, &depth, &sample.calib.k(), &m.segment)
+            let seg = segment_residual_flow(&view, &depth, &sample.calib.k(), None, &m.segment)
                 .map_err(PipelineError::eval_at(&image_path))?;
             let ids: Vec<u32> = obj.ids.iter().map(|&i| u32::from(i)).collect();
             let pr = precision_recall(&seg.labels, &ids, obj.width, obj.height, None, 0.5)
@@ -540,8 +540,14 @@ pub fn eval_motion(m: &MotionOptions) -> Result<MotionEval> {
             oracle_segmentation.add(&pr);
         }
         let residual = FlowView::dense(w, h, &out.residual[0], &out.residual[1]);
-        let seg = segment_residual_flow(&residual, &out.depth_t, &out.calib.k(), &m.segment)
-            .map_err(PipelineError::eval_at(&image_path))?;
+        let seg = segment_residual_flow(
+            &residual,
+            &out.depth_t,
+            &out.calib.k(),
+            Some(&out.warp_errors()),
+            &m.segment,
+        )
+        .map_err(PipelineError::eval_at(&image_path))?;
         let pr = precision_recall(&seg.labels, &ids, w, h, None, 0.5)
             .map_err(PipelineError::eval_at(&image_path))?;
         segmentation.add(&pr);

@@ -8,8 +8,8 @@ use super::input::{
 use super::{Result, failed};
 use crate::data::image::ImageF32;
 use crate::data::kitti::{Calib, DispMap, StereoQuad};
-use crate::eval::MotionScene;
-use crate::geometry::pose_vec_to_isometry;
+use crate::eval::{MotionScene, WarpErrors};
+use crate::geometry::{Padding, flow_warp, pose_vec_to_isometry};
 use crate::losses::{LossConfig, Photometric};
 use crate::models::system::{Prediction, ResidualFlowSystem};
 use crate::tensor::Tensor;
@@ -37,9 +37,21 @@ pub struct PairOutputs {
     pub residual: [Vec<f32>; 2],
     /// Total flow `(u, v)`.
     pub total: [Vec<f32>; 2],
+    /// `|I_t − I_{t+1}(p + F^rig)|`, channel mean, at the network size (border padding).
+    pub warp_error_rigid: Vec<f32>,
+    /// The same with the total flow.
+    pub warp_error_total: Vec<f32>,
 }
 
 impl PairOutputs {
+    /// The two warp errors, for the segmentation's photometric evidence.
+    pub fn warp_errors(&self) -> WarpErrors<'_> {
+        WarpErrors {
+            rigid: &self.warp_error_rigid,
+            total: &self.warp_error_total,
+        }
+    }
+
     /// The inputs of the 3D-motion estimate (Eq. 10): depths, total flow, intrinsics, camera
     /// motion.
     pub fn scene(&self) -> MotionScene<'_> {
@@ -115,6 +127,20 @@ pub fn run_pair(
 ) -> Result<PairOutputs> {
     let (p, calib) = predict_pair(sys, quad, calib, (w, h), settings, gt_disp, None);
     let n = w * h;
+    let network = |img: &ImageF32| images_tensor(&[&to_network_size(img, w, h)]);
+    let (left_t, left_t1) = (network(&quad.left_t), network(&quad.left_t1));
+    let warp_error = |flow: &Tensor<f32>| {
+        let warped = flow_warp(&left_t1, flow, Padding::Border);
+        let (a, b) = (left_t.data(), warped.data());
+        (0..n)
+            .map(|i| {
+                (0..3)
+                    .map(|c| (a[c * n + i] - b[c * n + i]).abs())
+                    .sum::<f32>()
+                    / 3.0
+            })
+            .collect::<Vec<f32>>()
+    };
     let plane = |x: &Tensor<f32>, c: usize| x.data()[c * n..(c + 1) * n].to_vec();
     let pose = p.pose.to_f64_vec();
     if pose.len() != 6 || pose.iter().any(|v| !v.is_finite()) {
@@ -133,6 +159,8 @@ pub fn run_pair(
         rigid: [plane(&p.rigid_flow, 0), plane(&p.rigid_flow, 1)],
         residual: [plane(&p.residual_flow, 0), plane(&p.residual_flow, 1)],
         total: [plane(&p.total_flow, 0), plane(&p.total_flow, 1)],
+        warp_error_rigid: warp_error(&p.rigid_flow),
+        warp_error_total: warp_error(&p.total_flow),
     })
 }
 

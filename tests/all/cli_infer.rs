@@ -234,6 +234,8 @@ fn eval_motion_and_eval_odom_run_with_an_untrained_run() {
         seg_min_flow: 0.5,
         seg_min_region: 30,
         seg_depth_band: 0.1,
+        seg_grow: 0.2,
+        seg_evidence_window: 5,
         ransac_inlier_m: 0.1,
         ransac_inlier_rel: 0.1,
         ransac_refine: resflow::eval::Refinement::Mean,

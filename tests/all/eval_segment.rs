@@ -4,9 +4,10 @@ use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use resflow::eval::segment::{
-    connected_components, precision_recall, residual_motion_3d, segment_residual_flow,
+    connected_components, photometric_evidence, precision_recall, residual_motion_3d,
+    segment_residual_flow,
 };
-use resflow::eval::{Connectivity, EvalError, FlowView, SegmentConfig};
+use resflow::eval::{Connectivity, EvalError, FlowView, SegmentConfig, WarpErrors};
 
 const W: usize = 120;
 const H: usize = 80;
@@ -27,13 +28,13 @@ fn residual_motion_is_depth_times_normalised_flow() {
 
 /// Blob 1: a disc of radius 12 at (30, 30), F^res = (4, 0.5) px at ≈ 10 m (≈ 0.4 m/frame).
 /// Blob 2: a 30×25 rectangle, F^res = (−3, 1) px at ≈ 15 m (≈ 0.47 m/frame).
-/// Everywhere ±0.3 px of noise (up to 0.13 m at 30 m, but below 0.5 px), plus 25 isolated
-/// impulses of (6, 6) px that the minimum region size removes.
+/// Everywhere ±0.14 px of noise (below the growth's weak threshold of 0.2 px, and below 0.05 m
+/// up to 30 m), plus 25 isolated impulses of (6, 6) px that the minimum region size removes.
 #[test]
 fn two_moving_blobs_are_found() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let mut u: Vec<f32> = (0..W * H).map(|_| rng.gen_range(-0.3..0.3)).collect();
-    let mut v: Vec<f32> = (0..W * H).map(|_| rng.gen_range(-0.3..0.3)).collect();
+    let mut u: Vec<f32> = (0..W * H).map(|_| rng.gen_range(-0.14..0.14)).collect();
+    let mut v: Vec<f32> = (0..W * H).map(|_| rng.gen_range(-0.14..0.14)).collect();
     let mut depth: Vec<f32> = (0..W * H).map(|_| rng.gen_range(8.0..30.0)).collect();
     let mut gt = vec![0u32; W * H];
     for y in 0..H {
@@ -64,6 +65,7 @@ fn two_moving_blobs_are_found() {
         &FlowView::dense(W, H, &u, &v),
         &depth,
         &intrinsics(),
+        None,
         &SegmentConfig::default(),
     )
     .unwrap();
@@ -121,7 +123,7 @@ fn nearby_regions_with_agreeing_motion_merge() {
         ..SegmentConfig::default()
     };
     let flow = FlowView::dense(W, H, &u, &v);
-    let seg = segment_residual_flow(&flow, &depth, &intrinsics(), &config).unwrap();
+    let seg = segment_residual_flow(&flow, &depth, &intrinsics(), None, &config).unwrap();
     let sizes: Vec<usize> = seg.instances.iter().map(|r| r.pixels).collect();
     // Columns 20…59 without 39, 40: 38 × 20 = 760; columns 62…79: 18 × 20 = 360.
     assert_eq!(sizes, vec![760, 360]);
@@ -129,7 +131,7 @@ fn nearby_regions_with_agreeing_motion_merge() {
         merge_radius_px: 0,
         ..config
     };
-    let seg = segment_residual_flow(&flow, &depth, &intrinsics(), &none).unwrap();
+    let seg = segment_residual_flow(&flow, &depth, &intrinsics(), None, &none).unwrap();
     assert_eq!(seg.instances.len(), 3);
 }
 
@@ -202,13 +204,13 @@ fn bad_segmentation_inputs_are_typed_errors() {
     let mut depth = vec![1.0f32; 6];
     let flow = FlowView::dense(3, 2, &u, &v);
     let cfg = SegmentConfig::default();
-    let r = segment_residual_flow(&flow, &depth[..5], &intrinsics(), &cfg);
+    let r = segment_residual_flow(&flow, &depth[..5], &intrinsics(), None, &cfg);
     assert!(
         matches!(r, Err(EvalError::SizeMismatch { what: "depth", .. })),
         "{r:?}"
     );
     depth[3] = f32::NAN;
-    let r = segment_residual_flow(&flow, &depth, &intrinsics(), &cfg);
+    let r = segment_residual_flow(&flow, &depth, &intrinsics(), None, &cfg);
     assert_eq!(
         r.unwrap_err(),
         EvalError::NonFinite {
@@ -221,11 +223,17 @@ fn bad_segmentation_inputs_are_typed_errors() {
         ..cfg
     };
     assert!(matches!(
-        segment_residual_flow(&flow, &[1.0; 6], &intrinsics(), &bad),
+        segment_residual_flow(&flow, &[1.0; 6], &intrinsics(), None, &bad),
         Err(EvalError::Invalid { .. })
     ));
     assert!(matches!(
-        segment_residual_flow(&FlowView::dense(0, 0, &[], &[]), &[], &intrinsics(), &cfg),
+        segment_residual_flow(
+            &FlowView::dense(0, 0, &[], &[]),
+            &[],
+            &intrinsics(),
+            None,
+            &cfg
+        ),
         Err(EvalError::Empty { .. })
     ));
     assert!(matches!(
@@ -264,14 +272,164 @@ fn the_depth_band_trims_a_residual_that_spills_onto_the_background() {
         depth_band_rel: 0.0,
         ..SegmentConfig::default()
     };
-    let seg = segment_residual_flow(&flow, &depth, &intrinsics(), &off).unwrap();
+    let seg = segment_residual_flow(&flow, &depth, &intrinsics(), None, &off).unwrap();
     assert_eq!(seg.instances.len(), 1);
     assert_eq!(seg.instances[0].pixels, 28 * 28, "object and ring");
-    let seg =
-        segment_residual_flow(&flow, &depth, &intrinsics(), &SegmentConfig::default()).unwrap();
+    let seg = segment_residual_flow(
+        &flow,
+        &depth,
+        &intrinsics(),
+        None,
+        &SegmentConfig::default(),
+    )
+    .unwrap();
     assert_eq!(seg.instances.len(), 1);
     assert_eq!(seg.instances[0].pixels, 400, "the object alone");
     let labelled: Vec<bool> = seg.labels.iter().map(|&l| l > 0).collect();
     let truth: Vec<bool> = object.iter().map(|&l| l > 0).collect();
     assert_eq!(labelled, truth);
+}
+
+/// g(p) is the box mean of e_rig − e_tot, the box clipped to the image: on a 4×3 image with
+/// the difference 1 at (0, 0) and 0 elsewhere, a 3×3 box gives 1/4 at the corners' 2×2
+/// neighbourhood, 1/6 on the edge next to it, 0 beyond; the 1×1 box is the difference itself.
+#[test]
+fn photometric_evidence_is_a_clipped_box_mean() {
+    let (w, h) = (4usize, 3usize);
+    let mut rigid = vec![0.5f32; w * h];
+    rigid[0] = 1.5;
+    let total = vec![0.5f32; w * h];
+    let errors = WarpErrors {
+        rigid: &rigid,
+        total: &total,
+    };
+    let g = photometric_evidence(&errors, w, h, 3).unwrap();
+    let expected = [
+        1.0 / 4.0,
+        1.0 / 6.0,
+        0.0,
+        0.0,
+        1.0 / 6.0,
+        1.0 / 9.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ];
+    for (i, (a, b)) in g.iter().zip(expected).enumerate() {
+        assert!((a - b).abs() < 1e-12, "pixel {i}: {a} vs {b}");
+    }
+    let one = photometric_evidence(&errors, w, h, 1).unwrap();
+    assert_eq!(one[0], 1.0);
+    assert!(one[1..].iter().all(|&x| x == 0.0));
+    assert!(matches!(
+        photometric_evidence(&errors, w, h, 0),
+        Err(EvalError::Invalid { .. })
+    ));
+    assert!(matches!(
+        photometric_evidence(&errors, w, h + 1, 3),
+        Err(EvalError::SizeMismatch { .. })
+    ));
+}
+
+/// The spill the depth band cannot trim: a 20×20 object at 10 m moves 3 px and the residual
+/// spills (2 px) onto a 4-pixel ring of background *at the same depth* (the road at a car's
+/// wheels). There the rigid warp is right (error 0) and the total warp wrong (error 0.3); on
+/// the object the other way round. With the warp errors the region is the object; without
+/// them, object and ring.
+#[test]
+fn the_photometric_evidence_trims_a_spill_at_the_objects_depth() {
+    let (w, h) = (60usize, 40usize);
+    let mut u = vec![0.0f32; w * h];
+    let v = vec![0.0f32; w * h];
+    let depth = vec![10.0f32; w * h];
+    let (mut rigid, mut total) = (vec![0.0f32; w * h], vec![0.0f32; w * h]);
+    let mut object = vec![false; w * h];
+    for y in 6..34 {
+        for x in 16..44 {
+            let i = y * w + x;
+            let inside = (10..30).contains(&y) && (20..40).contains(&x);
+            u[i] = if inside { 3.0 } else { 2.0 };
+            object[i] = inside;
+            if inside {
+                rigid[i] = 0.3;
+            } else {
+                total[i] = 0.3;
+            }
+        }
+    }
+    let flow = FlowView::dense(w, h, &u, &v);
+    let config = SegmentConfig {
+        evidence_window: 1,
+        ..SegmentConfig::default()
+    };
+    let without = segment_residual_flow(&flow, &depth, &intrinsics(), None, &config).unwrap();
+    assert_eq!(without.instances.len(), 1);
+    assert_eq!(without.instances[0].pixels, 28 * 28, "object and ring");
+    let errors = WarpErrors {
+        rigid: &rigid,
+        total: &total,
+    };
+    let with = segment_residual_flow(&flow, &depth, &intrinsics(), Some(&errors), &config).unwrap();
+    let labelled: Vec<bool> = with.labels.iter().map(|&l| l > 0).collect();
+    assert_eq!(labelled, object, "the object alone");
+    // The default box of 5 × 5 blurs g across the outline by 2 px either way (the object's
+    // corners see more ring than object): the region is still the object to IoU ≥ 0.9.
+    let boxed = segment_residual_flow(
+        &flow,
+        &depth,
+        &intrinsics(),
+        Some(&errors),
+        &SegmentConfig::default(),
+    )
+    .unwrap();
+    let ids: Vec<u32> = object.iter().map(|&o| u32::from(o)).collect();
+    let pr = precision_recall(&boxed.labels, &ids, w, h, None, 0.5).unwrap();
+    assert_eq!(pr.instance.matched, 1, "{pr:?}");
+    assert!(pr.instance.mean_matched_iou.unwrap() >= 0.9, "{pr:?}");
+}
+
+/// Step 3's growth: a 20×20 object at 10 m whose residual is 3 px in its central 10×10 and
+/// fades to 0.3 px at its outline (between the weak 0.2 px and the strong 0.5 px), on a
+/// background at 25 m where the residual also spills at 0.3 px. Without growth the region is
+/// the core; with it, exactly the object (the background is outside the depth band).
+#[test]
+fn hysteresis_grows_a_faded_residual_to_the_objects_outline() {
+    let (w, h) = (60usize, 40usize);
+    let mut u = vec![0.0f32; w * h];
+    let v = vec![0.0f32; w * h];
+    let mut depth = vec![25.0f32; w * h];
+    let mut object = vec![false; w * h];
+    for y in 4..36 {
+        for x in 14..46 {
+            let i = y * w + x;
+            let inside = (10..30).contains(&y) && (20..40).contains(&x);
+            let core = (15..25).contains(&y) && (25..35).contains(&x);
+            u[i] = if core { 3.0 } else { 0.3 };
+            object[i] = inside;
+            if inside {
+                depth[i] = 10.0;
+            }
+        }
+    }
+    let flow = FlowView::dense(w, h, &u, &v);
+    let off = SegmentConfig {
+        grow_min_flow_px: 0.0,
+        ..SegmentConfig::default()
+    };
+    let core = segment_residual_flow(&flow, &depth, &intrinsics(), None, &off).unwrap();
+    assert_eq!(core.instances.len(), 1);
+    assert_eq!(core.instances[0].pixels, 100, "the core alone");
+    let grown = segment_residual_flow(
+        &flow,
+        &depth,
+        &intrinsics(),
+        None,
+        &SegmentConfig::default(),
+    )
+    .unwrap();
+    let labelled: Vec<bool> = grown.labels.iter().map(|&l| l > 0).collect();
+    assert_eq!(labelled, object, "the whole object, not the background");
 }
