@@ -35,7 +35,7 @@ OPTIONAL_KEYS = (
     "posenet_init", "posenet_leaky_slope", "posenet_group_norm", "posenet_cost_radius", "posenet_cost_level",
     "checkpoint_metric", "pose_refine_iterations", "pose_refine_max_depth", "pose_distill", "pose_supervision",
     "pose_replay_steps", "pose_replay_capacity", "pose_replay_reverse", "phase3_train_posenet",
-    "pose_refine_from", "stereo_maxdisp", "stereo_cache_mb", "pose_cache", "photometric_pre_smooth",
+    "pose_replay_frozen", "pose_refine_from", "stereo_maxdisp", "stereo_cache_mb", "pose_cache", "photometric_pre_smooth",
     "smoothness_order", "smoothness_guide", "smoothness_scale_decay", "phase2_mask", "phase3_mask",
     "motion_estimator", "resflownet_zero_init", "resflownet_input_norm", "resflownet_coarse_to_fine",
     "resflownet_cost_radius", "residual_sparsity", "residual_unobserved_prior", "residual_unobserved_mask",
@@ -176,6 +176,12 @@ class TrainConfig:
 
     def trains_posenet(self, phase: int) -> bool:
         return phase == 1 or (phase == 3 and self.phase3_train_posenet)
+
+    def replays_pose(self, phase: int, refinement_on: bool) -> bool:
+        """`TrainConfig::replays_pose`: the pose replay runs in the phases that train PoseNet and,
+        with `pose_replay_frozen`, in phases 2 and 3 as well (refinement on, no true pose)."""
+        return (self.pose_replay_steps > 0 and refinement_on and not self.use_gt_pose
+                and (self.trains_posenet(phase) or (self.pose_replay_frozen and phase >= 2)))
 
     def unobserved_prior(self, n: int) -> float:
         v = self.phase(n).get("residual_unobserved_prior") if n in (1, 2, 3) else None

@@ -526,6 +526,9 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
     set_trainable(sys_, phase, cfg)
     names = {id(p): n for n, p in sys_.named_parameters()}
     params = [p for p in sys_.parameters() if p.requires_grad]
+    frozen_replay = phase > 0 and not cfg.trains_posenet(phase) and cfg.replays_pose(phase, DA.config_of(cfg) is not None)
+    if frozen_replay:  # `pose_replay_frozen`: the replay's own steps train the otherwise frozen PoseNet
+        params += list(sys_.posenet.parameters())
     step_module = PhaseStep(sys_, cfg, phase, d)
     if d.active:
         kw = {"device_ids": [d.device.index]} if d.device.type == "cuda" else {}
@@ -541,8 +544,7 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
     loader = torch.utils.data.DataLoader(train, batch_size=B // d.world, sampler=sampler, drop_last=True,
                                          collate_fn=collate, num_workers=0)
     replay = None
-    if phase > 0 and cfg.pose_replay_steps > 0 and cfg.trains_posenet(phase) and DA.config_of(cfg) is not None \
-            and not cfg.use_gt_pose:
+    if phase > 0 and cfg.replays_pose(phase, DA.config_of(cfg) is not None):
         replay = PoseReplay(cfg.pose_replay_capacity, cfg.pose_replay_reverse, cfg.seed ^ (0x5EED0000 + phase))
     step, best, losses = 0, float("inf"), []
     latest, bestp = latest_checkpoint(run, phase), best_checkpoint(run, phase)
@@ -579,7 +581,11 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
             terms = [[k, float(d.sum(v.detach())) / d.world] for k, v in parts.items() if v.dim() == 0]
             if replay is not None:
                 replay.push(*gather_batch(d, b["left_t"], b["left_t1"], step_module.last_pose))
+                if frozen_replay:
+                    sys_.posenet.requires_grad_(True)
                 mean = replay_steps(sys_, opt, replay, cfg.pose_replay_steps, B, d)
+                if frozen_replay:
+                    sys_.posenet.requires_grad_(False)
                 if not math.isfinite(mean):
                     raise FloatingPointError(f"{label} step {step}: non-finite loss term pose_replay ({mean}); "
                                              f"last checkpoint {latest}")

@@ -336,6 +336,13 @@ pub struct TrainConfig {
     /// that phase 3 trains ResFlowNet alone under `M^tot`. **(choice)** Omitted in a file: true.
     #[serde(default = "default_true")]
     pub phase3_train_posenet: bool,
+    /// Whether the pose replay (`pose_replay_steps`) also runs in the phases whose objective
+    /// does not train PoseNet (2, and 3 with `phase3_train_posenet = false`): PoseNet keeps
+    /// learning the refined motion of the pairs those phases see, from the replay's term alone
+    /// (the objective's gradient still does not reach it). No labels. **(choice)** Omitted in a
+    /// file: false (the paper trains PoseNet in phases 1 and 3 only).
+    #[serde(default)]
+    pub pose_replay_frozen: bool,
     /// Where the direct alignment (`pose_refine_iterations > 0`) starts during training:
     /// `posenet`, or `posenet-and-stereo-pnp` (also from a classical stereo-PnP estimate, the
     /// lower-cost result kept per sample; [`PoseRefineFrom`]). **(choice)** Omitted in a file:
@@ -530,6 +537,7 @@ impl TrainConfig {
             pose_replay_capacity: 512,
             pose_replay_reverse: false,
             phase3_train_posenet: true,
+            pose_replay_frozen: false,
             pose_refine_from: PoseRefineFrom::Posenet,
             resflownet_preset: "full".into(),
             always_project: true,
@@ -867,6 +875,16 @@ impl TrainConfig {
         phase == 1 || (phase == 3 && self.phase3_train_posenet)
     }
 
+    /// Whether phase `phase` (0–3) runs the pose replay: `pose_replay_steps > 0` with the
+    /// direct refinement on and PoseNet's own motion in use, in the phases that train PoseNet,
+    /// and with `pose_replay_frozen` in phases 2 and 3 as well.
+    pub fn replays_pose(&self, phase: u8) -> bool {
+        self.pose_replay_steps > 0
+            && (self.trains_posenet(phase) || (self.pose_replay_frozen && phase >= 2))
+            && self.pose_refinement().is_some()
+            && !self.use_gt_pose
+    }
+
     /// The direct photometric refinement of PoseNet's motion, if enabled
     /// (`pose_refine_iterations > 0`): that many iterations on each of `num_scales` levels.
     pub fn pose_refinement(&self) -> Option<crate::geometry::DirectAlignConfig> {
@@ -1161,6 +1179,7 @@ mod tests {
                 "pose_replay_capacity",
                 "pose_replay_reverse",
                 "phase3_train_posenet",
+                "pose_replay_frozen",
                 "pose_refine_from",
                 "residual_sparsity",
                 "residual_unobserved_prior",

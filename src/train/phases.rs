@@ -759,17 +759,13 @@ pub fn run_phase(
         });
     }
     // PoseNet-only replay steps towards the refined motion of pairs seen before
-    let mut replay = (cfg.pose_replay_steps > 0
-        && cfg.trains_posenet(phase)
-        && cfg.pose_refinement().is_some()
-        && !cfg.use_gt_pose)
-        .then(|| {
-            PoseReplay::new(
-                cfg.pose_replay_capacity,
-                cfg.pose_replay_reverse,
-                cfg.seed ^ (0x5eed_0000 + u64::from(phase)) ^ step as u64,
-            )
-        });
+    let mut replay = cfg.replays_pose(phase).then(|| {
+        PoseReplay::new(
+            cfg.pose_replay_capacity,
+            cfg.pose_replay_reverse,
+            cfg.seed ^ (0x5eed_0000 + u64::from(phase)) ^ step as u64,
+        )
+    });
     let start = Instant::now();
     let mut losses = Vec::new();
     let mut interrupted = false;
@@ -858,7 +854,16 @@ pub fn run_phase(
             adam.step(sys);
             let mut terms = terms;
             if let Some(r) = replay.as_mut() {
+                // in a phase whose objective leaves PoseNet frozen (`pose_replay_frozen`), only
+                // the replay's own steps see its gradient
+                let frozen = !cfg.trains_posenet(phase);
+                if frozen {
+                    sys.posenet.set_requires_grad(true);
+                }
                 let mean = replay_steps(sys, &mut adam, r, cfg.pose_replay_steps, b.batch_size);
+                if frozen {
+                    sys.posenet.set_requires_grad(false);
+                }
                 if !mean.is_finite() {
                     return Err(RunError::NonFinite {
                         phase,
