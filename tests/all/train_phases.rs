@@ -474,6 +474,50 @@ fn phase3_can_keep_posenet_frozen() {
     assert!(!log.contains("pose_replay"), "{log}");
 }
 
+/// `pose_replay_frozen`: in phase 2 (and in a phase 3 that keeps PoseNet) the replay's own
+/// steps train PoseNet — which the objective leaves frozen — while the stereo network stays
+/// as it was and ResFlowNet still learns; without the key PoseNet is bit for bit unchanged.
+#[test]
+fn the_pose_replay_can_train_posenet_in_the_frozen_phases() {
+    let mut cfg = tiny_config();
+    cfg.pose_refine_iterations = 2;
+    cfg.pose_distill = 1.0;
+    cfg.pose_replay_steps = 1;
+    cfg.pose_replay_capacity = 4;
+    cfg.phase3_train_posenet = false;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
+    let run = |cfg: &TrainConfig, phase| {
+        let mut sys = build_system(cfg).unwrap();
+        let nets = |sys: &mut ResidualFlowSystem| {
+            (
+                params(&mut sys.posenet),
+                params(&mut sys.resflownet),
+                params(&mut sys.stereo),
+            )
+        };
+        let before = nets(&mut sys);
+        let dir = tempfile::tempdir().unwrap();
+        run_phase(&mut sys, phase, cfg, &train, None, dir.path(), &quiet(2)).unwrap();
+        let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+        (before, nets(&mut sys), log)
+    };
+    for phase in [2, 3] {
+        cfg.pose_replay_frozen = false;
+        let (before, after, log) = run(&cfg, phase);
+        assert_eq!(after.0, before.0, "phase {phase} keeps PoseNet");
+        assert!(!log.contains("pose_replay"), "{log}");
+        cfg.pose_replay_frozen = true;
+        let (before, after, log) = run(&cfg, phase);
+        assert_ne!(
+            after.0, before.0,
+            "phase {phase}: the replay trains PoseNet"
+        );
+        assert_ne!(after.1, before.1, "phase {phase} trains ResFlowNet");
+        assert_eq!(after.2, before.2, "phase {phase} keeps the stereo network");
+        assert!(log.contains("pose_replay"), "{log}");
+    }
+}
+
 /// `pose_refine_from = "posenet-and-stereo-pnp"`: the stereo-PnP start recovers the camera
 /// motion from true depth without PoseNet, and the refined pose of each sample is one of the
 /// two alignments — the PnP-started one wherever an untrained PoseNet's guess is far off.
