@@ -506,8 +506,49 @@ def _log(run: str, rec: dict) -> None:
         f.write(json.dumps(rec) + "\n")
 
 
+def load_resume(sys_: ResidualFlowSystem, opt: torch.optim.Optimizer, names: Dict[int, str], path: str
+                ) -> Tuple[int, int, int, float]:
+    """`load_checkpoint(latest, sys, Some(adam))` of `phases::run_phase` with `--resume`: every
+    tensor of the system (weights, BatchNorm statistics and counters), Adam's step / m / v of
+    each parameter of `opt` that the file has (a parameter without entries starts fresh, as in
+    the crate, whose Adam state is replaced by the file's), and (step, epoch, batch,
+    best_val_epe) of the metadata (0, 0, 0, inf when absent)."""
+    state, meta = load_checkpoint(path)
+    load_into(sys_, state)
+    for group in opt.param_groups:
+        for p in group["params"]:
+            n = names[id(p)]
+            if f"adam.step.{n}" not in state:
+                opt.state.pop(p, None)
+                continue
+            m, v = state[f"adam.m.{n}"], state[f"adam.v.{n}"]
+            if m.shape != p.shape or v.shape != p.shape:
+                raise DataError(f"{path}: adam.m/v.{n} of shape {tuple(m.shape)} / {tuple(v.shape)}, "
+                                f"the parameter's is {tuple(p.shape)}")
+            # torch's Adam reads the step with .item() (non-capturable): exact as a float up to 2^24
+            opt.state[p] = {"step": torch.tensor(float(int(state[f"adam.step.{n}"])), dtype=torch.float32),
+                            "exp_avg": m.to(p.device, p.dtype).clone(),
+                            "exp_avg_sq": v.to(p.device, p.dtype).clone()}
+
+    def num(k: str) -> float:
+        try:
+            return float(meta[k])
+        except (KeyError, ValueError):
+            return 0.0
+    try:
+        best = float(meta["best_val_epe"])
+    except (KeyError, ValueError):
+        best = float("inf")
+    return int(num("step")), int(num("epoch")), int(num("batch")), best
+
+
 def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: int, train: PairSet,
-              val: Optional[PairSet], run: str, d: Dist, max_steps: int = 0, quiet: bool = False) -> dict:
+              val: Optional[PairSet], run: str, d: Dist, max_steps: int = 0, quiet: bool = False,
+              resume: bool = False) -> dict:
+    """`phases::run_phase`. With `resume` and the phase's `latest.safetensors`, continues from it
+    (weights, BatchNorm statistics, Adam's state, the step, the epoch and batch position in the
+    seeded order, the best score so far); a phase already at its step count trains nothing and
+    writes nothing (`already_finished` in the report)."""
     os.makedirs(phase_dir(run, phase), exist_ok=True)
     if phase == 0:
         lr0, epochs, cap = cfg.stereo_lr, cfg.stereo_epochs, cfg.stereo_max_steps
@@ -529,6 +570,17 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
     frozen_replay = phase > 0 and not cfg.trains_posenet(phase) and cfg.replays_pose(phase, DA.config_of(cfg) is not None)
     if frozen_replay:  # `pose_replay_frozen`: the replay's own steps train the otherwise frozen PoseNet
         params += list(sys_.posenet.parameters())
+    opt = torch.optim.Adam(params, lr=lr0, betas=(cfg.beta1, cfg.beta2), eps=1e-8, foreach=False)
+    step, start_epoch, start_batch, best, losses = 0, 0, 0, float("inf"), []
+    latest, bestp = latest_checkpoint(run, phase), best_checkpoint(run, phase)
+    label = "stereo" if phase == 0 else f"phase {phase}"
+    if resume and os.path.exists(latest):
+        step, start_epoch, start_batch, best = load_resume(sys_, opt, names, latest)
+    if resume and step > 0 and step >= total:
+        # a finished phase: resuming it trains nothing and writes nothing
+        if d.rank == 0:
+            print(f"{label}: already finished ({step} steps); --resume changed nothing ({latest})", flush=True)
+        return {"phase": phase, "steps": step, "losses": [], "checkpoint": latest, "already_finished": True}
     step_module = PhaseStep(sys_, cfg, phase, d)
     if d.active:
         kw = {"device_ids": [d.device.index]} if d.device.type == "cuda" else {}
@@ -538,20 +590,20 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
             model = nn.parallel.DistributedDataParallel(step_module, broadcast_buffers=False, **kw)
     else:
         model = step_module
-    opt = torch.optim.Adam(params, lr=lr0, betas=(cfg.beta1, cfg.beta2), eps=1e-8, foreach=False)
+    # each epoch's order is a function of (seed, epoch) (the sampler's permutation, PairSet's
+    # draws), so a resumed phase sees the batches the uninterrupted one would have
     sampler = torch.utils.data.distributed.DistributedSampler(
         train, num_replicas=d.world, rank=d.rank, shuffle=True, seed=cfg.seed, drop_last=True)
-    loader = torch.utils.data.DataLoader(train, batch_size=B // d.world, sampler=sampler, drop_last=True,
-                                         collate_fn=collate, num_workers=0)
+    local = B // d.world
     replay = None
     if phase > 0 and cfg.replays_pose(phase, DA.config_of(cfg) is not None):
-        replay = PoseReplay(cfg.pose_replay_capacity, cfg.pose_replay_reverse, cfg.seed ^ (0x5EED0000 + phase))
-    step, best, losses = 0, float("inf"), []
-    latest, bestp = latest_checkpoint(run, phase), best_checkpoint(run, phase)
+        # the buffer is not in the checkpoint: a resumed phase starts it empty, its draws seeded
+        # with the step too (as the crate)
+        replay = PoseReplay(cfg.pose_replay_capacity, cfg.pose_replay_reverse,
+                            cfg.seed ^ (0x5EED0000 + phase) ^ step)
     t0 = time.time()
-    label = "stereo" if phase == 0 else f"phase {phase}"
     dtype = next(sys_.parameters()).dtype
-    for epoch in range(epochs):
+    for epoch in range(start_epoch, epochs):
         if step >= total:
             break
         lr = lr0 * 0.5 ** (epoch // max(cfg.lr_halve_every, 1))
@@ -559,10 +611,11 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
             g["lr"] = lr
         sampler.set_epoch(epoch)
         train.set_epoch(epoch)
-        for bi, b in enumerate(loader):
+        order = list(sampler)
+        for bi in range(start_batch if epoch == start_epoch else 0, per_epoch):
             if step >= total:
                 break
-            b = _to(b, d.device, dtype)
+            b = _to(collate([train[i] for i in order[bi * local:(bi + 1) * local]]), d.device, dtype)
             d_t = d_s = None
             if phase > 0:
                 d_t, d_s = depths(sys_, b, cfg)
@@ -617,17 +670,25 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
     if d.rank == 0 and not os.path.exists(bestp) and os.path.exists(latest):
         shutil.copyfile(latest, bestp)
     d.barrier()
-    return {"phase": phase, "steps": step, "losses": losses, "checkpoint": latest}
+    return {"phase": phase, "steps": step, "losses": losses, "checkpoint": latest, "already_finished": False}
 
 
 def run_phases(cfg: TrainConfig, cfg_text: str, data: str, run: str, phases: Sequence[int], d: Dist,
-               max_steps: int = 0, no_validation: bool = False, dtype=torch.float32, quiet: bool = False) -> List[dict]:
-    """`runner::run_phases`."""
+               max_steps: int = 0, no_validation: bool = False, dtype=torch.float32, quiet: bool = False,
+               resume: bool = False) -> List[dict]:
+    """`runner::run_phases`: each phase from the best checkpoint of the latest earlier phase that
+    has one or, with `resume` and its own `latest.safetensors`, from that."""
     check_supported(cfg, phases)
     if d.rank == 0:
         os.makedirs(run, exist_ok=True)
-        with open(os.path.join(run, "config.toml"), "w", encoding="utf-8") as f:
-            f.write(cfg_text)
+        cpath = os.path.join(run, "config.toml")
+        old = None
+        if os.path.exists(cpath):
+            with open(cpath, encoding="utf-8") as f:
+                old = f.read()
+        if old != cfg_text:  # the same text is not rewritten: a resume that trains nothing touches no file
+            with open(cpath, "w", encoding="utf-8") as f:
+                f.write(cfg_text)
     d.barrier()
     ds = FolderDataset(data)
     tr, va = ds.split(cfg.val_fraction, cfg.seed) if cfg.val_fraction > 0 else (ds, ds)
@@ -639,10 +700,11 @@ def run_phases(cfg: TrainConfig, cfg_text: str, data: str, run: str, phases: Seq
     pool_batch_norm(sys_, d)
     reports = []
     for phase in phases:
-        load_previous(sys_, run, phase)
-        if phase > 0 and not cfg.use_gt_depth and not os.path.exists(best_checkpoint(run, 0)):
-            raise DataError(f"{run}: no stereo checkpoint (train phase 0 first, or set use_gt_depth = true)")
-        reports.append(run_phase(sys_, cfg, cfg_text, phase, train, val, run, d, max_steps, quiet))
+        if not (resume and os.path.exists(latest_checkpoint(run, phase))):
+            load_previous(sys_, run, phase)
+            if phase > 0 and not cfg.use_gt_depth and not os.path.exists(best_checkpoint(run, 0)):
+                raise DataError(f"{run}: no stereo checkpoint (train phase 0 first, or set use_gt_depth = true)")
+        reports.append(run_phase(sys_, cfg, cfg_text, phase, train, val, run, d, max_steps, quiet, resume))
     return reports
 
 
@@ -672,6 +734,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--phase", type=parse_phases, default=[1, 2, 3], help="all (= 1,2,3) or a list, 0 = stereo")
     ap.add_argument("--max-steps", type=int, default=0, help="cap every phase at this many steps (0: the config's)")
     ap.add_argument("--no-validation", action="store_true")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue each phase from its latest.safetensors (weights, BatchNorm statistics, Adam, "
+                         "step and data position, best so far); a finished phase trains and writes nothing")
     ap.add_argument("--nproc", type=int, default=1, help="spawn this many local processes (loopback; "
                                                           "under torchrun leave it at 1)")
     ap.add_argument("--backend", default="auto", choices=["auto", "gloo", "nccl"])
@@ -716,7 +781,7 @@ def worker(rank: int, world: int, args, local_rank: Optional[int] = None) -> Lis
     try:
         cfg, text = load_config(args)
         return run_phases(cfg, text, args.data, args.run, args.phase, d, args.max_steps, args.no_validation,
-                          getattr(torch, args.dtype), args.quiet)
+                          getattr(torch, args.dtype), args.quiet, args.resume)
     finally:
         if world > 1:
             dist.destroy_process_group()

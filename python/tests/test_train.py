@@ -201,3 +201,95 @@ def test_pooled_batch_norm_keeps_the_names():
     keys = list(a.state_dict())
     assert T.pool_batch_norm(a, T.Dist()) > 0
     assert list(a.state_dict()) == keys
+
+
+# --------------------------------------------------------------------------
+# --resume
+# --------------------------------------------------------------------------
+RESUME_STEPS = 6  # 3 epochs of 2 batches; the split run stops after 3, in the middle of epoch 1
+
+
+@pytest.fixture(scope="module")
+def setup_resume(tmp_path_factory):
+    """The tiny folder and config with validation on (every pair, so best-so-far is exercised)
+    and the learning rate halving every epoch (so the resumed epoch's rate matters)."""
+    root = tmp_path_factory.mktemp("resume")
+    data = write_tiny_kitti(str(root / "data"), pairs=8, width=64, height=32)
+    cfg = root / "cfg.toml"
+    cfg.write_text(tiny_config(lr_halve_every=1).to_toml())
+    return root, data, str(cfg)
+
+
+def train_resume(setup, out, phase, steps, *extra):
+    root, data, cfg = setup
+    rc = T.main(["--config", cfg, "--data", data, "--run", str(out), "--phase", phase, "--max-steps", str(steps),
+                 "--threads", "1", "--quiet", *extra])
+    assert rc == 0
+
+
+def files_of(folder):
+    """Every file under `folder`: its bytes and its modification time."""
+    out = {}
+    for d, _, names in os.walk(folder):
+        for n in names:
+            p = os.path.join(d, n)
+            with open(p, "rb") as f:
+                out[os.path.relpath(p, folder)] = (f.read(), os.stat(p).st_mtime_ns)
+    return out
+
+
+@pytest.mark.parametrize("phase,sub", [("0", "stereo"), ("3", "phase3")])
+def test_resume_continues_exactly(setup_resume, phase, sub, capsys):
+    """6 steps straight against 3 steps, stop, `--resume` to 6, in f32 with validation after
+    every epoch: the same losses step by step and the same latest checkpoint (every weight,
+    BatchNorm statistic and counter, Adam's step / m / v), bit for bit: tolerance 0. Nothing
+    is approximate: the checkpoint holds the f32 state exactly, each epoch's batches are a
+    function of (seed, epoch) (DistributedSampler's permutation, PairSet's draws), the resumed
+    run skips to the saved (epoch, batch), sets that epoch's learning rate and continues the
+    step count; one thread, so the same operations in the same order. The straight run is
+    itself started with `--resume` on an empty folder: a missing checkpoint starts fresh.
+    Then (b): `--resume` of the finished phase prints one line and changes no file (bytes and
+    modification times of the whole run folder)."""
+    root = setup_resume[0]
+    straight, split = root / f"straight{phase}", root / f"split{phase}"
+    train_resume(setup_resume, straight, phase, RESUME_STEPS, "--resume")
+    train_resume(setup_resume, split, phase, RESUME_STEPS // 2)
+    _, mid = load_checkpoint(os.path.join(split, sub, "latest.safetensors"))
+    assert (mid["step"], mid["epoch"], mid["batch"]) == ("3", "1", "1")
+    train_resume(setup_resume, split, phase, RESUME_STEPS, "--resume")
+
+    recs = {name: [json.loads(l) for l in open(os.path.join(root, name, "metrics.jsonl"))]
+            for name in (f"straight{phase}", f"split{phase}")}
+    steps = {k: [r for r in v if "terms" in r] for k, v in recs.items()}
+    for k in steps:
+        assert [r["step"] for r in steps[k]] == list(range(1, RESUME_STEPS + 1))
+    a, b = steps[f"straight{phase}"], steps[f"split{phase}"]
+    assert [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in a] == \
+        [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in b]
+    assert b[3]["epoch"] == 1 and b[5]["lr"] == b[0]["lr"] / 4
+
+    sa, ma = load_checkpoint(os.path.join(straight, sub, "latest.safetensors"))
+    sb, mb = load_checkpoint(os.path.join(split, sub, "latest.safetensors"))
+    assert sorted(sa) == sorted(sb)
+    diff = [k for k in sa if not torch.equal(sa[k], sb[k])]
+    with capsys.disabled():
+        print(f"\nresume, phase {phase}: {len(sa)} tensors, {len(diff)} differ; losses {[r['loss'] for r in a]}")
+    assert not diff
+    assert any(k.startswith("adam.m.") for k in sa)
+    assert {k: v for k, v in ma.items() if k != "best_val_epe"} == {k: v for k, v in mb.items() if k != "best_val_epe"}
+    assert (mb["step"], mb["epoch"], mb["batch"]) == (str(RESUME_STEPS), "3", "0")
+    # best so far survives the stop: the split run validated after step 3 too (its cap then)
+    key = "disp_epe" if phase == "0" else "loss"  # demo's checkpoint_metric is the loss
+    scores = [r["validation"][key] for r in recs[f"split{phase}"] if "validation" in r]
+    assert len(scores) == 4
+    _, best_meta = load_checkpoint(os.path.join(split, sub, "best.safetensors"))
+    assert float(mb["best_val_epe"]) == float(best_meta["best_val_epe"]) == min(scores)
+
+    # (b) a finished phase: one line, no file touched
+    capsys.readouterr()
+    before = files_of(straight)
+    train_resume(setup_resume, straight, phase, RESUME_STEPS, "--resume")
+    out = capsys.readouterr().out.strip().splitlines()
+    label = "stereo" if phase == "0" else f"phase {phase}"
+    assert len(out) == 1 and out[0].startswith(f"{label}: already finished ({RESUME_STEPS} steps)")
+    assert files_of(straight) == before
