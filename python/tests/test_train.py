@@ -293,3 +293,78 @@ def test_resume_continues_exactly(setup_resume, phase, sub, capsys):
     label = "stereo" if phase == "0" else f"phase {phase}"
     assert len(out) == 1 and out[0].startswith(f"{label}: already finished ({RESUME_STEPS} steps)")
     assert files_of(straight) == before
+
+
+# --------------------------------------------------------------------------
+# pose_replay_frozen
+# --------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def setup_frozen(tmp_path_factory):
+    """Phases 0 and 1 (3 steps each) of the tiny folder with the stereo network's depth (not
+    the ground truth, so that phase 2 runs the stereo network), the alignment (5 iterations)
+    and 2 replay steps a step; phase 2 of each test starts from a copy of this run."""
+    root = tmp_path_factory.mktemp("frozen")
+    data = write_tiny_kitti(str(root / "data"), pairs=8, width=64, height=32)
+    cfgs = {}
+    for frozen in (True, False):
+        c = root / f"cfg_{frozen}.toml"
+        c.write_text(tiny_config(use_gt_depth=False, pose_refine_iterations=5, pose_replay_steps=2,
+                                 pose_replay_capacity=16, pose_replay_frozen=frozen).to_toml())
+        cfgs[frozen] = str(c)
+    base = root / "base"
+    assert T.main(["--config", cfgs[True], "--data", data, "--run", str(base), "--phase", "0,1",
+                   "--max-steps", str(STEPS), "--threads", "1", "--no-validation", "--quiet"]) == 0
+    return root, data, cfgs, base
+
+
+@pytest.mark.parametrize("frozen", [True, False])
+def test_pose_replay_frozen_trains_posenet_in_phase_2_only_by_replay(setup_frozen, frozen, monkeypatch):
+    """Phase 2 (PoseNet frozen by the objective), 3 steps from phase 1's best checkpoint. With
+    `pose_replay_frozen = true`: PoseNet's weights change, by the replay alone (its Adam counts 2
+    steps per training step, not 3: no gradient from the phase's objective), the stereo network's
+    are bit-identical, and the buffer holds the aligned motion (each pushed pose is the
+    direct alignment's output of that step, not PoseNet's start). With `false`: no replay, and
+    PoseNet's weights are bit-identical before and after the phase."""
+    import shutil
+    root, data, cfgs, base = setup_frozen
+    out = root / f"run_{frozen}"
+    shutil.copytree(base, out)
+    aligned, pushed = [], []
+    orig_align, orig_push = T.DA.direct_align, T.PoseReplay.push
+
+    def align(tgt, src, d_t, K, pose, rc, *a, **k):
+        r = orig_align(tgt, src, d_t, K, pose, rc, *a, **k)
+        aligned.append((pose.detach().clone(), r.pose.detach().clone()))
+        return r
+
+    def push(self, left_t, left_t1, pose):
+        pushed.append((pose.detach().clone(), aligned[-1]))
+        return orig_push(self, left_t, left_t1, pose)
+    monkeypatch.setattr(T.DA, "direct_align", align)
+    monkeypatch.setattr(T.PoseReplay, "push", push)
+    assert T.main(["--config", cfgs[frozen], "--data", data, "--run", str(out), "--phase", "2",
+                   "--max-steps", str(STEPS), "--threads", "1", "--no-validation", "--quiet"]) == 0
+    before, _ = load_checkpoint(os.path.join(out, "phase1", "best.safetensors"))
+    after, meta = load_checkpoint(os.path.join(out, "phase2", "latest.safetensors"))
+    assert meta["step"] == str(STEPS)
+
+    def changed(prefix):
+        return [k for k in before if k.startswith(prefix) and not torch.equal(before[k], after[k])]
+    steps = {k[len("adam.step."):]: int(v) for k, v in after.items() if k.startswith("adam.step.")}
+    terms = [dict(json.loads(l)["terms"]) for l in open(os.path.join(out, "metrics.jsonl"))
+             if json.loads(l).get("phase") == 2]
+    assert len(terms) == STEPS and not changed("stereo.") and changed("resflownet.")
+    assert {v for k, v in steps.items() if k.startswith("resflownet.")} == {STEPS}
+    assert not any(k.startswith("stereo.") for k in steps)
+    if frozen:
+        n_pose = sum(1 for k in before if k.startswith("posenet."))
+        assert changed("posenet.") and len(changed("posenet.")) == n_pose
+        assert {v for k, v in steps.items() if k.startswith("posenet.")} == {2 * STEPS}
+        assert all("pose_replay" in t for t in terms)
+        assert len(pushed) == STEPS
+        assert all(torch.equal(p, refined) for p, (_, refined) in pushed)
+        assert any(not torch.equal(start, refined) for _, (start, refined) in pushed)  # the alignment moved it
+    else:
+        assert not changed("posenet.")
+        assert not any(k.startswith("posenet.") for k in steps)
+        assert not any("pose_replay" in t for t in terms) and not pushed
