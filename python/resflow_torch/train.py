@@ -23,6 +23,13 @@ As `src/train/phases.rs` and `runner.rs`:
   loss; the best by `checkpoint_metric` is `best.safetensors`; `latest.safetensors` every
   time. Checkpoints: all three networks, Adam's state under `adam.` (step, m, v of every
   trained parameter), metadata phase / step / epoch / batch / seed / best_val_epe / config.
+- `--resume`: a phase with a `latest.safetensors` continues from it (weights, BatchNorm
+  statistics, Adam's state, step, epoch / batch position, best score so far) instead of the
+  previous phase's best, and gives the uninterrupted run's weights bit for bit (each epoch's
+  order is a function of the seed and the epoch); the replay buffer is not saved, so a
+  resumed phase with the replay starts it empty (its draws seeded with the step too, as the
+  crate). A finished phase prints `phase N: already finished (S steps)` and writes nothing;
+  without a checkpoint the phase starts fresh.
 
 Data parallelism: `batch_size` is the global batch; each of the `world` processes takes
 `batch_size / world` pairs of it (a DistributedSampler over the same seeded order). So that
@@ -40,7 +47,10 @@ refined too, `pose_distill` adds |PoseNet - refined| (weights 1 per metre, 10 pe
 the PoseNet replay (`pose_replay_steps / capacity / reverse`, `PoseReplay`) makes that many
 PoseNet-only Adam steps after each training step on pairs drawn from the buffer of the pairs
 seen and their refined motion (gathered over the processes; its draws come from torch's
-generator of the crate's seed, not from the crate's ChaCha8 stream).
+generator of the crate's seed, not from the crate's ChaCha8 stream). With `pose_replay_frozen`
+the replay also runs in phases 2 and 3 when they leave PoseNet frozen: PoseNet is in the
+phase's Adam but gets gradients only from the replay steps (the objective's pose stays a
+constant), fitted to the aligned motion of the frozen PoseNet.
 
 Not implemented, refused with an error naming the key (never ignored): the stereo-PnP start
 of the alignment (`pose_refine_from = "posenet-and-stereo-pnp"`), and the keys that need
