@@ -201,3 +201,170 @@ def test_pooled_batch_norm_keeps_the_names():
     keys = list(a.state_dict())
     assert T.pool_batch_norm(a, T.Dist()) > 0
     assert list(a.state_dict()) == keys
+
+
+# --------------------------------------------------------------------------
+# --resume
+# --------------------------------------------------------------------------
+RESUME_STEPS = 6  # 3 epochs of 2 batches; the split run stops after 3, in the middle of epoch 1
+
+
+@pytest.fixture(scope="module")
+def setup_resume(tmp_path_factory):
+    """The tiny folder and config with validation on (every pair, so best-so-far is exercised)
+    and the learning rate halving every epoch (so the resumed epoch's rate matters)."""
+    root = tmp_path_factory.mktemp("resume")
+    data = write_tiny_kitti(str(root / "data"), pairs=8, width=64, height=32)
+    cfg = root / "cfg.toml"
+    cfg.write_text(tiny_config(lr_halve_every=1).to_toml())
+    return root, data, str(cfg)
+
+
+def train_resume(setup, out, phase, steps, *extra):
+    root, data, cfg = setup
+    rc = T.main(["--config", cfg, "--data", data, "--run", str(out), "--phase", phase, "--max-steps", str(steps),
+                 "--threads", "1", "--quiet", *extra])
+    assert rc == 0
+
+
+def files_of(folder):
+    """Every file under `folder`: its bytes and its modification time."""
+    out = {}
+    for d, _, names in os.walk(folder):
+        for n in names:
+            p = os.path.join(d, n)
+            with open(p, "rb") as f:
+                out[os.path.relpath(p, folder)] = (f.read(), os.stat(p).st_mtime_ns)
+    return out
+
+
+@pytest.mark.parametrize("phase,sub", [("0", "stereo"), ("3", "phase3")])
+def test_resume_continues_exactly(setup_resume, phase, sub, capsys):
+    """6 steps straight against 3 steps, stop, `--resume` to 6, in f32 with validation after
+    every epoch: the same losses step by step and the same latest checkpoint (every weight,
+    BatchNorm statistic and counter, Adam's step / m / v), bit for bit: tolerance 0. Nothing
+    is approximate: the checkpoint holds the f32 state exactly, each epoch's batches are a
+    function of (seed, epoch) (DistributedSampler's permutation, PairSet's draws), the resumed
+    run skips to the saved (epoch, batch), sets that epoch's learning rate and continues the
+    step count; one thread, so the same operations in the same order. The straight run is
+    itself started with `--resume` on an empty folder: a missing checkpoint starts fresh.
+    Then (b): `--resume` of the finished phase prints one line and changes no file (bytes and
+    modification times of the whole run folder)."""
+    root = setup_resume[0]
+    straight, split = root / f"straight{phase}", root / f"split{phase}"
+    train_resume(setup_resume, straight, phase, RESUME_STEPS, "--resume")
+    train_resume(setup_resume, split, phase, RESUME_STEPS // 2)
+    _, mid = load_checkpoint(os.path.join(split, sub, "latest.safetensors"))
+    assert (mid["step"], mid["epoch"], mid["batch"]) == ("3", "1", "1")
+    train_resume(setup_resume, split, phase, RESUME_STEPS, "--resume")
+
+    recs = {name: [json.loads(l) for l in open(os.path.join(root, name, "metrics.jsonl"))]
+            for name in (f"straight{phase}", f"split{phase}")}
+    steps = {k: [r for r in v if "terms" in r] for k, v in recs.items()}
+    for k in steps:
+        assert [r["step"] for r in steps[k]] == list(range(1, RESUME_STEPS + 1))
+    a, b = steps[f"straight{phase}"], steps[f"split{phase}"]
+    assert [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in a] == \
+        [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in b]
+    assert b[3]["epoch"] == 1 and b[5]["lr"] == b[0]["lr"] / 4
+
+    sa, ma = load_checkpoint(os.path.join(straight, sub, "latest.safetensors"))
+    sb, mb = load_checkpoint(os.path.join(split, sub, "latest.safetensors"))
+    assert sorted(sa) == sorted(sb)
+    diff = [k for k in sa if not torch.equal(sa[k], sb[k])]
+    with capsys.disabled():
+        print(f"\nresume, phase {phase}: {len(sa)} tensors, {len(diff)} differ; losses {[r['loss'] for r in a]}")
+    assert not diff
+    assert any(k.startswith("adam.m.") for k in sa)
+    assert {k: v for k, v in ma.items() if k != "best_val_epe"} == {k: v for k, v in mb.items() if k != "best_val_epe"}
+    assert (mb["step"], mb["epoch"], mb["batch"]) == (str(RESUME_STEPS), "3", "0")
+    # best so far survives the stop: the split run validated after step 3 too (its cap then)
+    key = "disp_epe" if phase == "0" else "loss"  # demo's checkpoint_metric is the loss
+    scores = [r["validation"][key] for r in recs[f"split{phase}"] if "validation" in r]
+    assert len(scores) == 4
+    _, best_meta = load_checkpoint(os.path.join(split, sub, "best.safetensors"))
+    assert float(mb["best_val_epe"]) == float(best_meta["best_val_epe"]) == min(scores)
+
+    # (b) a finished phase: one line, no file touched
+    capsys.readouterr()
+    before = files_of(straight)
+    train_resume(setup_resume, straight, phase, RESUME_STEPS, "--resume")
+    out = capsys.readouterr().out.strip().splitlines()
+    label = "stereo" if phase == "0" else f"phase {phase}"
+    assert len(out) == 1 and out[0].startswith(f"{label}: already finished ({RESUME_STEPS} steps)")
+    assert files_of(straight) == before
+
+
+# --------------------------------------------------------------------------
+# pose_replay_frozen
+# --------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def setup_frozen(tmp_path_factory):
+    """Phases 0 and 1 (3 steps each) of the tiny folder with the stereo network's depth (not
+    the ground truth, so that phase 2 runs the stereo network), the alignment (5 iterations)
+    and 2 replay steps a step; phase 2 of each test starts from a copy of this run."""
+    root = tmp_path_factory.mktemp("frozen")
+    data = write_tiny_kitti(str(root / "data"), pairs=8, width=64, height=32)
+    cfgs = {}
+    for frozen in (True, False):
+        c = root / f"cfg_{frozen}.toml"
+        c.write_text(tiny_config(use_gt_depth=False, pose_refine_iterations=5, pose_replay_steps=2,
+                                 pose_replay_capacity=16, pose_replay_frozen=frozen).to_toml())
+        cfgs[frozen] = str(c)
+    base = root / "base"
+    assert T.main(["--config", cfgs[True], "--data", data, "--run", str(base), "--phase", "0,1",
+                   "--max-steps", str(STEPS), "--threads", "1", "--no-validation", "--quiet"]) == 0
+    return root, data, cfgs, base
+
+
+@pytest.mark.parametrize("frozen", [True, False])
+def test_pose_replay_frozen_trains_posenet_in_phase_2_only_by_replay(setup_frozen, frozen, monkeypatch):
+    """Phase 2 (PoseNet frozen by the objective), 3 steps from phase 1's best checkpoint. With
+    `pose_replay_frozen = true`: PoseNet's weights change, by the replay alone (its Adam counts 2
+    steps per training step, not 3: no gradient from the phase's objective), the stereo network's
+    are bit-identical, and the buffer holds the aligned motion (each pushed pose is the
+    direct alignment's output of that step, not PoseNet's start). With `false`: no replay, and
+    PoseNet's weights are bit-identical before and after the phase."""
+    import shutil
+    root, data, cfgs, base = setup_frozen
+    out = root / f"run_{frozen}"
+    shutil.copytree(base, out)
+    aligned, pushed = [], []
+    orig_align, orig_push = T.DA.direct_align, T.PoseReplay.push
+
+    def align(tgt, src, d_t, K, pose, rc, *a, **k):
+        r = orig_align(tgt, src, d_t, K, pose, rc, *a, **k)
+        aligned.append((pose.detach().clone(), r.pose.detach().clone()))
+        return r
+
+    def push(self, left_t, left_t1, pose):
+        pushed.append((pose.detach().clone(), aligned[-1]))
+        return orig_push(self, left_t, left_t1, pose)
+    monkeypatch.setattr(T.DA, "direct_align", align)
+    monkeypatch.setattr(T.PoseReplay, "push", push)
+    assert T.main(["--config", cfgs[frozen], "--data", data, "--run", str(out), "--phase", "2",
+                   "--max-steps", str(STEPS), "--threads", "1", "--no-validation", "--quiet"]) == 0
+    before, _ = load_checkpoint(os.path.join(out, "phase1", "best.safetensors"))
+    after, meta = load_checkpoint(os.path.join(out, "phase2", "latest.safetensors"))
+    assert meta["step"] == str(STEPS)
+
+    def changed(prefix):
+        return [k for k in before if k.startswith(prefix) and not torch.equal(before[k], after[k])]
+    steps = {k[len("adam.step."):]: int(v) for k, v in after.items() if k.startswith("adam.step.")}
+    terms = [dict(json.loads(l)["terms"]) for l in open(os.path.join(out, "metrics.jsonl"))
+             if json.loads(l).get("phase") == 2]
+    assert len(terms) == STEPS and not changed("stereo.") and changed("resflownet.")
+    assert {v for k, v in steps.items() if k.startswith("resflownet.")} == {STEPS}
+    assert not any(k.startswith("stereo.") for k in steps)
+    if frozen:
+        n_pose = sum(1 for k in before if k.startswith("posenet."))
+        assert changed("posenet.") and len(changed("posenet.")) == n_pose
+        assert {v for k, v in steps.items() if k.startswith("posenet.")} == {2 * STEPS}
+        assert all("pose_replay" in t for t in terms)
+        assert len(pushed) == STEPS
+        assert all(torch.equal(p, refined) for p, (_, refined) in pushed)
+        assert any(not torch.equal(start, refined) for _, (start, refined) in pushed)  # the alignment moved it
+    else:
+        assert not changed("posenet.")
+        assert not any(k.startswith("posenet.") for k in steps)
+        assert not any("pose_replay" in t for t in terms) and not pushed
