@@ -618,8 +618,8 @@ impl TrainConfig {
         }
     }
 
-    /// 208×64, narrow ResFlowNet, small StereoNet with the stereo refinement: 51 min on the
-    /// 2-core development VM before the refinement (README, "The `cpu-small` run").
+    /// 208×64, narrow ResFlowNet, small StereoNet with the stereo refinement: 65 min on the
+    /// 2-core development VM (51 min before the refinement; README, "The `cpu-small` run").
     pub fn cpu_small() -> Self {
         let mut c = Self::paper();
         c.preset = "cpu-small".into();
