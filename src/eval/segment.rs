@@ -23,7 +23,7 @@
 //!    e(p) = |I_t(p) − I_{t+1}(p + F(p))| (channel mean). On background the residual spilled
 //!    onto, the rigid warp is the right one and g < 0; inside a uniform object both errors are
 //!    small and the box picks up the object's edges and texture. Then **hysteresis**: each
-//!    component grows into 8-neighbours with ‖F^res‖ ≥ `grow_min_flow_px` (the weak threshold;
+//!    component grows into its neighbours (the rule's connectivity) with ‖F^res‖ ≥ `grow_min_flow_px` (the weak threshold;
 //!    `min_flow_px` is the strong one) that lie in its depth band and pass the evidence test —
 //!    the learned residual fades towards an object's outline, and the depth band, not the
 //!    residual, says where the object ends.
@@ -51,6 +51,25 @@ pub enum Connectivity {
     /// The 4 neighbours and the diagonals. The default.
     #[default]
     Eight,
+}
+
+impl Connectivity {
+    /// The `(dx, dy)` of a pixel's neighbours.
+    fn offsets(self) -> &'static [(isize, isize)] {
+        match self {
+            Connectivity::Four => &[(-1, 0), (1, 0), (0, -1), (0, 1)],
+            Connectivity::Eight => &[
+                (-1, -1),
+                (0, -1),
+                (1, -1),
+                (-1, 0),
+                (1, 0),
+                (-1, 1),
+                (0, 1),
+                (1, 1),
+            ],
+        }
+    }
 }
 
 /// Settings of [`segment_residual_flow`] (see the module doc for the rule).
@@ -187,19 +206,7 @@ pub fn connected_components(
 ) -> Result<(Vec<u32>, u32)> {
     let n = check::pixel_count("mask", width, height)?;
     check::len("mask", mask.len(), n)?;
-    let offsets: &[(isize, isize)] = match connectivity {
-        Connectivity::Four => &[(-1, 0), (1, 0), (0, -1), (0, 1)],
-        Connectivity::Eight => &[
-            (-1, -1),
-            (0, -1),
-            (1, -1),
-            (-1, 0),
-            (1, 0),
-            (-1, 1),
-            (0, 1),
-            (1, 1),
-        ],
-    };
+    let offsets = connectivity.offsets();
     let mut labels = vec![0u32; mask.len()];
     let mut count = 0;
     let mut stack = Vec::new();
@@ -323,13 +330,14 @@ pub fn photometric_evidence(
 }
 
 /// Step 3's hysteresis: grows each component of `components` (labels 1…, 0 = none) into
-/// 8-neighbours where `weak` holds and whose depth lies within `band` of the component's
+/// neighbours (`connectivity`) where `weak` holds and whose depth lies within `band` of the component's
 /// reference depth (the median depth of its pixels, the depth band already applied). A pixel
 /// two components reach goes to the first; returns the grown mask.
 fn grow_in_depth_band(
     components: &[u32],
     count: u32,
     (width, height): (usize, usize),
+    connectivity: Connectivity,
     depth: &[f32],
     weak: &[bool],
     band: f64,
@@ -349,16 +357,7 @@ fn grow_in_depth_band(
         let mut stack = members.clone();
         while let Some(i) = stack.pop() {
             let (x, y) = ((i % width) as isize, (i / width) as isize);
-            for (dx, dy) in [
-                (-1, -1),
-                (0, -1),
-                (1, -1),
-                (-1, 0),
-                (1, 0),
-                (-1, 1),
-                (0, 1),
-                (1, 1),
-            ] {
+            for &(dx, dy) in connectivity.offsets() {
                 let (nx, ny) = (x + dx, y + dy);
                 if nx < 0 || ny < 0 || nx >= width as isize || ny >= height as isize {
                     continue;
@@ -425,6 +424,7 @@ pub fn segment_residual_flow(
                 &kept_components,
                 kept_count,
                 (width, height),
+                config.connectivity,
                 depth,
                 &weak,
                 config.depth_band_rel,
