@@ -12,7 +12,7 @@ use crate::eval::{MotionScene, WarpErrors};
 use crate::geometry::{Padding, flow_warp, pose_vec_to_isometry};
 use crate::losses::{LossConfig, Photometric};
 use crate::models::system::{Prediction, ResidualFlowSystem};
-use crate::tensor::Tensor;
+use crate::tensor::{Tensor, no_grad};
 use crate::train::TrainConfig;
 
 /// What one inference pass gives, as plain row-major arrays at the network resolution.
@@ -92,6 +92,34 @@ pub fn predict_pair(
     gt_disp: Option<(&DispMap, &DispMap)>,
     gt_pose: Option<&Tensor<f32>>,
 ) -> (Prediction, Calib) {
+    let (p, calib, _) =
+        predict_pair_with_images(sys, quad, calib, (w, h), settings, gt_disp, gt_pose);
+    (p, calib)
+}
+
+/// The four images of `quad` at the network size, `(1,3,h,w)` each, in the order
+/// left t, right t, left t+1, right t+1 (the loader's resize rule, [`to_network_size`]).
+fn network_images(quad: &StereoQuad, w: usize, h: usize) -> [Tensor<f32>; 4] {
+    let t = |img: &ImageF32| images_tensor(&[&to_network_size(img, w, h)]);
+    [
+        t(&quad.left_t),
+        t(&quad.right_t),
+        t(&quad.left_t1),
+        t(&quad.right_t1),
+    ]
+}
+
+/// [`predict_pair`], also returning the four images at the network size (`(1,3,h,w)` each:
+/// left t, right t, left t+1, right t+1).
+fn predict_pair_with_images(
+    sys: &mut ResidualFlowSystem,
+    quad: &StereoQuad,
+    calib: &Calib,
+    (w, h): (usize, usize),
+    settings: &(LossConfig, Photometric),
+    gt_disp: Option<(&DispMap, &DispMap)>,
+    gt_pose: Option<&Tensor<f32>>,
+) -> (Prediction, Calib, [Tensor<f32>; 4]) {
     let calib = network_calib(calib, quad.size(), (w, h));
     let depth = gt_disp.map(|(d0, d1)| {
         (
@@ -99,12 +127,12 @@ pub fn predict_pair(
             gt_depth_tensor(d1, &calib, w, h),
         )
     });
-    let t = |img: &ImageF32| images_tensor(&[&to_network_size(img, w, h)]);
+    let [left_t, right_t, left_t1, right_t1] = network_images(quad, w, h);
     let p = sys.predict_with_pose(
-        &t(&quad.left_t),
-        &t(&quad.right_t),
-        &t(&quad.left_t1),
-        &t(&quad.right_t1),
+        &left_t,
+        &right_t,
+        &left_t1,
+        &right_t1,
         &intrinsics_tensor(&calib),
         &[calib.fx * calib.baseline],
         depth.as_ref().map(|(a, b)| (a, b)),
@@ -112,7 +140,7 @@ pub fn predict_pair(
         &settings.0,
         &settings.1,
     );
-    (p, calib)
+    (p, calib, [left_t, right_t, left_t1, right_t1])
 }
 
 /// [`predict_pair`] (with PoseNet's pose) as plain arrays. Errors when PoseNet's pose is not
@@ -125,12 +153,11 @@ pub fn run_pair(
     settings: &(LossConfig, Photometric),
     gt_disp: Option<(&DispMap, &DispMap)>,
 ) -> Result<PairOutputs> {
-    let (p, calib) = predict_pair(sys, quad, calib, (w, h), settings, gt_disp, None);
+    let (p, calib, [left_t, _, left_t1, _]) =
+        predict_pair_with_images(sys, quad, calib, (w, h), settings, gt_disp, None);
     let n = w * h;
-    let network = |img: &ImageF32| images_tensor(&[&to_network_size(img, w, h)]);
-    let (left_t, left_t1) = (network(&quad.left_t), network(&quad.left_t1));
     let warp_error = |flow: &Tensor<f32>| {
-        let warped = flow_warp(&left_t1, flow, Padding::Border);
+        let warped = no_grad(|| flow_warp(&left_t1, flow, Padding::Border));
         let (a, b) = (left_t.data(), warped.data());
         (0..n)
             .map(|i| {
