@@ -243,6 +243,15 @@ fn find(parent: &mut [usize], mut a: usize) -> usize {
     a
 }
 
+/// The pixel indices of each label 1…`count` of `components` (index 0 stays empty).
+fn members_by_label(components: &[u32], count: u32) -> Vec<Vec<usize>> {
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); count as usize + 1];
+    for (i, &l) in components.iter().enumerate().filter(|(_, l)| **l > 0) {
+        members[l as usize].push(i);
+    }
+    members
+}
+
 /// Step 3's depth band: the pixels of each component (labels 1…`count`, 0 = none) whose depth
 /// lies within `band`·d₀ of the component's reference depth d₀ (the median depth of its pixels
 /// in the top 30 % by `flow[i]` = ‖F^res‖).
@@ -253,10 +262,7 @@ fn one_depth_per_object(
     flow: &[f64],
     band: f64,
 ) -> Vec<bool> {
-    let mut members: Vec<Vec<usize>> = vec![Vec::new(); count as usize + 1];
-    for (i, &l) in components.iter().enumerate().filter(|(_, l)| **l > 0) {
-        members[l as usize].push(i);
-    }
+    let members = members_by_label(components, count);
     let mut kept = vec![false; components.len()];
     for pixels in members.iter().filter(|m| !m.is_empty()) {
         let mut mags: Vec<f64> = pixels.iter().map(|&i| flow[i]).collect();
@@ -342,10 +348,7 @@ fn grow_in_depth_band(
     weak: &[bool],
     band: f64,
 ) -> Vec<bool> {
-    let mut pixels: Vec<Vec<usize>> = vec![Vec::new(); count as usize + 1];
-    for (i, &l) in components.iter().enumerate().filter(|(_, l)| **l > 0) {
-        pixels[l as usize].push(i);
-    }
+    let pixels = members_by_label(components, count);
     let mut owner = components.to_vec();
     for (label, members) in pixels.iter().enumerate().skip(1) {
         if members.is_empty() {
