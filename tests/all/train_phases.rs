@@ -442,6 +442,34 @@ fn pose_replay_adds_posenet_steps_towards_the_refined_motion() {
     );
 }
 
+type NetParams = Vec<(String, Vec<f32>)>;
+
+/// Two steps of `phase` from fresh networks: (PoseNet, ResFlowNet, StereoNet) parameters
+/// before and after, and the run's `metrics.jsonl`.
+fn two_steps_of_phase(
+    cfg: &TrainConfig,
+    phase: u8,
+    train: &resflow::data::loader::Loader,
+) -> (
+    (NetParams, NetParams, NetParams),
+    (NetParams, NetParams, NetParams),
+    String,
+) {
+    let mut sys = build_system(cfg).unwrap();
+    let nets = |sys: &mut ResidualFlowSystem| {
+        (
+            params(&mut sys.posenet),
+            params(&mut sys.resflownet),
+            params(&mut sys.stereo),
+        )
+    };
+    let before = nets(&mut sys);
+    let dir = tempfile::tempdir().unwrap();
+    run_phase(&mut sys, phase, cfg, train, None, dir.path(), &quiet(2)).unwrap();
+    let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    (before, nets(&mut sys), log)
+}
+
 /// `phase3_train_posenet = false`: phase 3 trains ResFlowNet and leaves PoseNet exactly as
 /// phase 1 left it (no pose replay either); the default (the paper) changes PoseNet.
 #[test]
@@ -452,15 +480,7 @@ fn phase3_can_keep_posenet_frozen() {
     cfg.pose_replay_steps = 1;
     cfg.pose_replay_capacity = 4;
     let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
-    let run = |cfg: &TrainConfig| {
-        let mut sys = build_system(cfg).unwrap();
-        let before = (params(&mut sys.posenet), params(&mut sys.resflownet));
-        let dir = tempfile::tempdir().unwrap();
-        run_phase(&mut sys, 3, cfg, &train, None, dir.path(), &quiet(2)).unwrap();
-        let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
-        let after = (params(&mut sys.posenet), params(&mut sys.resflownet));
-        (before, after, log)
-    };
+    let run = |cfg: &TrainConfig| two_steps_of_phase(cfg, 3, &train);
     let (before, after, log) = run(&cfg);
     assert_ne!(after.0, before.0, "the paper's phase 3 trains PoseNet");
     assert!(log.contains("pose_replay"), "{log}");
@@ -486,21 +506,7 @@ fn the_pose_replay_can_train_posenet_in_the_frozen_phases() {
     cfg.pose_replay_capacity = 4;
     cfg.phase3_train_posenet = false;
     let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
-    let run = |cfg: &TrainConfig, phase| {
-        let mut sys = build_system(cfg).unwrap();
-        let nets = |sys: &mut ResidualFlowSystem| {
-            (
-                params(&mut sys.posenet),
-                params(&mut sys.resflownet),
-                params(&mut sys.stereo),
-            )
-        };
-        let before = nets(&mut sys);
-        let dir = tempfile::tempdir().unwrap();
-        run_phase(&mut sys, phase, cfg, &train, None, dir.path(), &quiet(2)).unwrap();
-        let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
-        (before, nets(&mut sys), log)
-    };
+    let run = |cfg: &TrainConfig, phase| two_steps_of_phase(cfg, phase, &train);
     for phase in [2, 3] {
         cfg.pose_replay_frozen = false;
         let (before, after, log) = run(&cfg, phase);
