@@ -10,7 +10,7 @@ use super::smoothness::{DepthAwareSmoothness, SmoothnessFn};
 use super::sparsity::{residual_sparsity, unobserved_residual};
 use super::warping::{total_flow, warp_error};
 use crate::geometry::{
-    CostVolumeConfig, MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN,
+    CostVolumeConfig, ForwardBackward, MaskConfig, Padding, RigidTransform, WARP_PADDING, Z_MIN,
     forward_backward_check, local_cost_volume, pyramid, rigid_flow_from_transform,
     scale_intrinsics, validity_mask,
 };
@@ -110,6 +110,14 @@ pub struct LossConfig {
     /// pixels inside the view that `L_tot`'s mask `M` rejects (occluded, or failing the
     /// forward–backward test), which `OutOfView` leaves free. 0 = off. (choice)
     pub residual_occluded_prior: f64,
+    /// Evaluate the residual flow's terms of every scale at full resolution (Monodepth2's
+    /// "full-resolution multi-scale"): at scale `s > 0`, `L_tot` and the zero priors warp the
+    /// full-resolution images with `F^rig_0 + up(R_s)·2^s` (bilinear, half-pixel centres),
+    /// masked as at scale 0; `L_das` and `L_sp` stay on `R_s` at its own scale. At coarse
+    /// scales the rigid warp of area-averaged images and depths is wrong near every depth edge
+    /// even with the true depth and motion, and the residual learns to patch that static error
+    /// instead of the moving objects. `false` = the paper's per-scale losses. (choice)
+    pub residual_loss_full_resolution: bool,
 }
 
 impl LossConfig {
@@ -144,6 +152,7 @@ impl LossConfig {
             residual_unobserved_prior: 0.0,
             residual_unobserved_mask: UnobservedMask::Loss,
             residual_occluded_prior: 0.0,
+            residual_loss_full_resolution: false,
         }
     }
     /// The settings of training phase `1`, `2` or `3`.
@@ -412,6 +421,10 @@ where
         }
     };
     let mut scales = Vec::with_capacity(cfg.num_scales);
+    // (the sparsity term's `sp` below shadows the pyramid's name)
+    let src_pyramid = &sp;
+    // scale 0's rigid flows and forward–backward tests, for `residual_loss_full_resolution`
+    let mut full_res: Option<(Tensor<T>, Tensor<T>, ForwardBackward<T>, ForwardBackward<T>)> = None;
     for s in 0..cfg.num_scales {
         let (tgt, src) = (&tp[s], &sp[s]);
         let (fr, br, fe, be) = match (s, rigid0) {
@@ -449,6 +462,14 @@ where
         let (mut tot, mut das, mut sp, mut uo, mut occ, mut mask_tot_fwd, mut mask_tot_bwd) =
             (None, None, None, None, None, None, None);
         let mut tot_maps = None;
+        if s == 0 && cfg.residual_loss_full_resolution && residual_flows.is_some() {
+            full_res = Some((
+                fr.clone(),
+                br.clone(),
+                fb_rig_fwd.clone(),
+                fb_rig_bwd.clone(),
+            ));
+        }
         if let Some(res) = residual_flows {
             let r = &res[s];
             let [h, w] = [tgt.shape()[2], tgt.shape()[3]];
@@ -457,8 +478,40 @@ where
                 &[2 * n, 2, h, w],
                 "multi_scale_loss: residual flow of scale {s} must be (2N,2,H/2^s,W/2^s)"
             );
-            let (rf, rb) = (r.narrow(0, 0, n), r.narrow(0, n, n));
-            let (ff, bf) = (total_flow(&fr, &rf), total_flow(&br, &rb));
+            let (rf_s, rb_s) = (r.narrow(0, 0, n), r.narrow(0, n, n));
+            // the frame the residual's photometric terms and priors are evaluated in: this
+            // scale's, or scale 0's with the residual upsampled
+            let (tgt, src, fr, br, fb_rig_fwd, fb_rig_bwd, rf, rb) = match &full_res {
+                Some((fr0, br0, fbf0, fbb0)) if s > 0 => {
+                    let size = [tp[0].shape()[2], tp[0].shape()[3]];
+                    let up = |x: &Tensor<T>| {
+                        x.resize_bilinear(size, false)
+                            .mul_scalar(2f64.powi(s as i32))
+                    };
+                    (
+                        &tp[0],
+                        &src_pyramid[0],
+                        fr0,
+                        br0,
+                        fbf0,
+                        fbb0,
+                        up(&rf_s),
+                        up(&rb_s),
+                    )
+                }
+                _ => (
+                    tgt,
+                    src,
+                    &fr,
+                    &br,
+                    &fb_rig_fwd,
+                    &fb_rig_bwd,
+                    rf_s.clone(),
+                    rb_s.clone(),
+                ),
+            };
+            let (mask_rig_fwd, mask_rig_bwd) = (&fb_rig_fwd.mask, &fb_rig_bwd.mask);
+            let (ff, bf) = (total_flow(fr, &rf), total_flow(br, &rb));
             let (mf, mb) = match cfg.total_mask {
                 TotalMask::Rigid => (mask_rig_fwd.clone(), mask_rig_bwd.clone()),
                 TotalMask::Total => {
@@ -520,15 +573,15 @@ where
             };
             let d = weighted(lam.das, || {
                 both(
-                    smoothness.smoothness(&rf, &dtp[s], tgt),
-                    smoothness.smoothness(&rb, &dsp[s], src),
+                    smoothness.smoothness(&rf_s, &dtp[s], &tp[s]),
+                    smoothness.smoothness(&rb_s, &dsp[s], &src_pyramid[s]),
                 ) * decay
             });
             add(lam.das, &d);
             das = Some(d);
             let lsp = cfg.residual_sparsity;
             if lsp != 0.0 {
-                let p = both(residual_sparsity(&rf), residual_sparsity(&rb));
+                let p = both(residual_sparsity(&rf_s), residual_sparsity(&rb_s));
                 add(lsp, &p);
                 sp = Some(p);
             }

@@ -412,6 +412,12 @@ pub struct TrainConfig {
     /// Divide L_das at scale `s` by `2^s` (GeoNet). Omitted in a file: true.
     #[serde(default = "default_true")]
     pub smoothness_scale_decay: bool,
+    /// Phases 2–3: evaluate the residual flow's photometric term and zero priors of every
+    /// scale at full resolution, with the scale's residual upsampled (Monodepth2's
+    /// full-resolution multi-scale; `losses::LossConfig::residual_loss_full_resolution`).
+    /// **(departure)** Omitted in a file: false (the paper's per-scale losses).
+    #[serde(default)]
+    pub residual_loss_full_resolution: bool,
     /// Mask of L_tot in phase 2: `rigid` (M^rig, the paper), `total` (M^tot) or `in-image`
     /// (only the out-of-image test). **(choice)** Omitted in a file: `rigid`.
     #[serde(default = "default_phase2_mask")]
@@ -558,6 +564,7 @@ impl TrainConfig {
             smoothness_order: SmoothnessOrder::Second,
             smoothness_guide: SmoothnessGuide::DepthMean,
             smoothness_scale_decay: true,
+            residual_loss_full_resolution: false,
             phase2_mask: TotalMask::Rigid,
             phase3_mask: TotalMask::Total,
             motion_estimator: crate::eval::MotionEstimator::Vectors,
@@ -1154,6 +1161,7 @@ mod tests {
                 "smoothness_order",
                 "smoothness_guide",
                 "smoothness_scale_decay",
+                "residual_loss_full_resolution",
                 "phase2_mask",
                 "resflownet_zero_init",
                 "resflownet_input_norm",

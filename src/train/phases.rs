@@ -165,6 +165,7 @@ pub fn loss_config(cfg: &TrainConfig, phase: Phase) -> LossConfig {
             cfg.phase2_mask
         },
         smoothness_scale_decay: cfg.smoothness_scale_decay,
+        residual_loss_full_resolution: cfg.residual_loss_full_resolution,
         // the residual priors act only where there are residual flows (phases 2 and 3)
         residual_sparsity: cfg.residual_sparsity,
         residual_unobserved_prior: cfg.unobserved_prior(phase),

@@ -113,6 +113,19 @@ pub struct PoseScaleProbe {
     pub loss: Vec<f64>,
 }
 
+/// The objective at the oracle residual scaled by α (`F^res = α·(F_gt − F^rig)`), per phase:
+/// does its minimum along that ray lie at α = 1? A minimum at α < 1 means the objective
+/// itself shrinks the moving objects' flow (smoothness and priors outweigh the photometric
+/// gain of the last part of the displacement), and a network trained on it will under-estimate
+/// their motion by about that factor.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ResidualScaleProbe {
+    /// The factors α.
+    pub factors: Vec<f64>,
+    /// Per phase (2, 3): the objective at each factor (mean over pairs).
+    pub loss: Vec<(u8, Vec<f64>)>,
+}
+
 /// Everything the probe measured.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct ProbeReport {
@@ -126,6 +139,8 @@ pub struct ProbeReport {
     pub verdicts: Vec<ProbeVerdict>,
     /// Phase 1's `L_rig` against the translation's scale.
     pub pose_scale: PoseScaleProbe,
+    /// Phases 2 and 3 along the oracle's ray (empty when a network replaces the oracle).
+    pub residual_scale: ResidualScaleProbe,
     /// What the "oracle" columns hold: `"oracle"` (F_gt − F^rig) or `"network"` (a trained
     /// ResFlowNet's residual).
     pub compared: String,
@@ -262,6 +277,16 @@ pub fn probe_loss_against(
         ..ProbeReport::default()
     };
     let phases = [2u8, 3u8];
+    let alphas = vec![0.0, 0.25, 0.5, 0.75, 0.9, 1.0, 1.1, 1.25, 1.5];
+    if network.is_none() {
+        report.residual_scale = ResidualScaleProbe {
+            factors: alphas.clone(),
+            loss: phases
+                .iter()
+                .map(|&p| (p, vec![0.0; alphas.len()]))
+                .collect(),
+        };
+    }
     let ns = cfg.num_scales;
     // accumulators [phase][scale][term]
     let mut acc = vec![vec![[ProbeTerm::default(), ProbeTerm::default()]; ns]; phases.len()];
@@ -313,6 +338,21 @@ pub fn probe_loss_against(
                 let lc: LossConfig = loss_config(cfg, phase);
                 let lz = multi_scale_loss(&fp, Some(&zero), Some(&stage), &lc, &photo, &smooth);
                 let lo = multi_scale_loss(&fp, Some(&orc), Some(&stage), &lc, &photo, &smooth);
+                if network.is_none() {
+                    for (ai, &a) in alphas.iter().enumerate() {
+                        let scaled: Vec<Tensor<f32>> =
+                            orc.iter().map(|r| r.mul_scalar(a)).collect();
+                        let l = multi_scale_loss(
+                            &fp,
+                            Some(&scaled),
+                            Some(&stage),
+                            &lc,
+                            &photo,
+                            &smooth,
+                        );
+                        report.residual_scale.loss[pi].1[ai] += l.loss.item() as f64;
+                    }
+                }
                 totals[pi].0 += lz.loss.item() as f64;
                 totals[pi].1 += lo.loss.item() as f64;
                 let dtp = pyramid(&pt.depth_t, ns);
@@ -333,7 +373,13 @@ pub fn probe_loss_against(
                         for (d, (e, m)) in maps.iter().enumerate() {
                             let count = m.data().iter().map(|v| *v as f64).sum::<f64>().max(1.0);
                             let em = e.mul(m);
-                            let on_moving = dot(&em, &regions[d]) / count;
+                            // at full resolution with `residual_loss_full_resolution`
+                            let region = if e.shape() == regions[d].shape() {
+                                regions[d].clone()
+                            } else {
+                                region_at(&pt.moving[d], 0)
+                            };
+                            let on_moving = dot(&em, &region) / count;
                             let all = em.data().iter().map(|v| *v as f64).sum::<f64>() / count;
                             mv += 0.5 * lc.lambda.tot * on_moving;
                             stc += 0.5 * lc.lambda.tot * (all - on_moving);
@@ -397,6 +443,11 @@ pub fn probe_loss_against(
     report.moving_fraction = moving_px / all_px.max(1.0);
     for v in report.pose_scale.loss.iter_mut() {
         *v /= np;
+    }
+    for (_, l) in report.residual_scale.loss.iter_mut() {
+        for v in l.iter_mut() {
+            *v /= np;
+        }
     }
     for (pi, &phase) in phases.iter().enumerate() {
         let mut gain = 0.0;
@@ -475,28 +526,37 @@ pub fn format_report(r: &ProbeReport) -> String {
             v.smoothness_cost / v.moving_photometric_gain.max(1e-12)
         );
     }
+    let rs = &r.residual_scale;
+    for (phase, l) in &rs.loss {
+        let best = argmin_factor(&rs.factors, l);
+        s += &format!(
+            "phase {phase}: L at F^res = α·oracle for α = {}: {} → minimum at α = {best}\n",
+            join(&rs.factors, |f| format!("{f}")),
+            join(l, |v| format!("{v:.5}"))
+        );
+    }
     let p = &r.pose_scale;
-    let best = p
-        .loss
-        .iter()
-        .enumerate()
-        .min_by(|a, b| a.1.total_cmp(b.1))
-        .map(|(i, _)| p.factors[i])
-        .unwrap_or(f64::NAN);
     s += &format!(
-        "phase 1: L_rig (Σ scales) at the true rotation and translation × {}: {} → minimum at ×{best}\n",
-        p.factors
-            .iter()
-            .map(|f| format!("{f}"))
-            .collect::<Vec<_>>()
-            .join(", "),
-        p.loss
-            .iter()
-            .map(|l| format!("{l:.5}"))
-            .collect::<Vec<_>>()
-            .join(", ")
+        "phase 1: L_rig (Σ scales) at the true rotation and translation × {}: {} → minimum at ×{}\n",
+        join(&p.factors, |f| format!("{f}")),
+        join(&p.loss, |l| format!("{l:.5}")),
+        argmin_factor(&p.factors, &p.loss)
     );
     s
+}
+
+/// The values of `v` formatted by `f`, comma-separated.
+fn join(v: &[f64], f: impl Fn(f64) -> String) -> String {
+    v.iter().map(|x| f(*x)).collect::<Vec<_>>().join(", ")
+}
+
+/// The factor at which `loss` is smallest (NaN when empty).
+fn argmin_factor(factors: &[f64], loss: &[f64]) -> f64 {
+    loss.iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(i, _)| factors[i])
+        .unwrap_or(f64::NAN)
 }
 
 /// What free-form optimisation of the residual reached on one pair.
