@@ -36,7 +36,7 @@ OPTIONAL_KEYS = (
     "checkpoint_metric", "pose_refine_iterations", "pose_refine_max_depth", "pose_distill", "pose_supervision",
     "pose_replay_steps", "pose_replay_capacity", "pose_replay_reverse", "phase3_train_posenet",
     "pose_replay_frozen", "pose_refine_from", "stereo_maxdisp", "stereo_cache_mb", "pose_cache", "photometric_pre_smooth",
-    "smoothness_order", "smoothness_guide", "smoothness_scale_decay", "phase2_mask", "phase3_mask",
+    "smoothness_order", "smoothness_guide", "smoothness_scale_decay", "residual_loss_full_resolution", "phase2_mask", "phase3_mask",
     "motion_estimator", "resflownet_zero_init", "resflownet_input_norm", "resflownet_coarse_to_fine",
     "resflownet_cost_radius", "residual_sparsity", "residual_unobserved_prior", "residual_unobserved_mask",
     "residual_occluded_prior", "resflownet_cost_level", "use_gt_pose", "synth_speed_profile", "frame_skip_max",

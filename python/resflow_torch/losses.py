@@ -176,7 +176,19 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
         total = total + lam["rig"] * l_rig
         if res_flows is None:
             continue
-        rf, rb = res_flows[s][:B], res_flows[s][B:]
+        rf_s, rb_s = res_flows[s][:B], res_flows[s][B:]
+        if s == 0:
+            full = (tp[0], sp[0], fr, br, fbf, fbb)
+        if cfg.residual_loss_full_resolution and s > 0:
+            # `residual_loss_full_resolution`: L_tot and the zero priors of scale s at full
+            # resolution, with F_rig_0 + up(R_s) 2^s (bilinear, half-pixel centres) and scale
+            # 0's masks; L_das and L_sp stay on R_s at its own scale
+            ti, si, fr, br, fbf, fbb = full
+            mrf, mrb = fbf[0], fbb[0]
+            up = lambda x: F.interpolate(x, size=ti.shape[-2:], mode="bilinear", align_corners=False) * 2 ** s
+            rf, rb = up(rf_s), up(rb_s)
+        else:
+            ti, si, rf, rb = tp[s], sp[s], rf_s, rb_s
         ff, bf = fr + rf, br + rb
         if mask_kind == "rigid":
             mf, mb = mrf, mrb
@@ -203,17 +215,17 @@ def phase_objective(cfg, phase, tgt, src, depth_t, depth_s, pose, K, res_flows=N
             o = 0.5 * (unobserved_residual(rf, cf) + unobserved_residual(rb, cb))
             parts[f"occ{s}"] = o
             total = total + loc * o
-        pf = photometric_map(tp[s], G.flow_warp(sp[s], ff), cfg.alpha)
-        pb = photometric_map(sp[s], G.flow_warp(tp[s], bf), cfg.alpha)
+        pf = photometric_map(ti, G.flow_warp(si, ff), cfg.alpha)
+        pb = photometric_map(si, G.flow_warp(ti, bf), cfg.alpha)
         l_tot = 0.5 * (masked_mean(pf, mf) + masked_mean(pb, mb))
-        l_das = 0.5 * (depth_aware_smoothness(rf, dtp[s]) + depth_aware_smoothness(rb, dsp[s]))
+        l_das = 0.5 * (depth_aware_smoothness(rf_s, dtp[s]) + depth_aware_smoothness(rb_s, dsp[s]))
         if cfg.smoothness_scale_decay:
             l_das = l_das / (2 ** s)
         parts[f"tot{s}"], parts[f"das{s}"] = l_tot, l_das
         parts[f"mask_tot_fwd{s}"], parts[f"mask_tot_bwd{s}"] = mf, mb
         total = total + lam["tot"] * l_tot + lam["das"] * l_das
         if cfg.residual_sparsity != 0.0:
-            p = 0.5 * (residual_sparsity(rf) + residual_sparsity(rb))
+            p = 0.5 * (residual_sparsity(rf_s) + residual_sparsity(rb_s))
             parts[f"sp{s}"] = p
             total = total + cfg.residual_sparsity * p
     return total, parts

@@ -125,18 +125,24 @@ def test_cpu_small_switches_are_on():
     assert r.zero_init_heads and r.coarse_to_fine and r.in_channels == 12 + 49
 
 
-@pytest.mark.parametrize("preset", ["paper", "cpu-small", "demo"])
-def test_phase_losses_match_the_crate(preset):
+@pytest.mark.parametrize("name,preset,keys", [
+    ("paper", "paper", {}), ("cpu-small", "cpu-small", {}), ("demo", "demo", {}),
+    ("cpu-small-full-res", "cpu-small", {"residual_loss_full_resolution": True}),
+])
+def test_phase_losses_match_the_crate(name, preset, keys):
     """The crate's phase-1/2/3 objectives (`losses::multi_scale_loss` with the preset's
-    settings) on one pair (written by the same ignored export test) against
-    `losses.phase_objective`: every term and the loss within 1e-5 relative."""
+    settings, or a variant with `keys` changed) on one pair (written by the same ignored export
+    test) against `losses.phase_objective`: every term and the loss within 1e-5 relative."""
     from resflow_torch import losses as L
-    path = os.path.join(EXPORT, f"losses_{preset}.safetensors")
+    path = os.path.join(EXPORT, f"losses_{name}.safetensors")
     if not os.path.exists(path):
         pytest.skip(f"no {path}")
     io, meta = load_checkpoint(path)
     cfg = TrainConfig.from_toml(meta["config"], path)
-    assert cfg == TrainConfig.preset(preset)
+    want = TrainConfig.preset(preset)
+    for k, v in keys.items():
+        want[k] = v
+    assert cfg == want
     x = {k[len("input."):]: v for k, v in io.items() if k.startswith("input.")}
     res = [x[f"res_flow_s{s}"] for s in range(cfg.num_scales)]
     worst = 0.0

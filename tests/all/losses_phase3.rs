@@ -612,3 +612,136 @@ fn the_occluded_residual_prior_acts_inside_the_view_where_the_mask_of_l_tot_reje
         assert!((got - extra).abs() < 1e-10, "{got} vs {extra}");
     }
 }
+
+// ----- residual terms at full resolution (a departure) -----------------------------------
+
+/// `residual_loss_full_resolution`: at every scale `s > 0`, `L_tot` is the scale-0 warping
+/// loss of `F^rig_0 + up(R_s)·2^s` (bilinear, half-pixel centres) under the scale-0 mask, and
+/// `L_das` is unchanged (it stays on `R_s` at its own scale). With zero residuals every
+/// scale's `L_tot` is then scale 0's `L_rig`.
+#[test]
+fn full_resolution_residual_terms_warp_scale_zero_with_the_upsampled_residual() {
+    use resflow::losses::warp_error;
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let pose = inp.pose.detach();
+    let pair = inp.pair(&pose);
+    let (h, w) = (inp.tgt.shape()[2], inp.tgt.shape()[3]);
+    let photo = Photometric::default();
+    let ms = |cfg: &LossConfig, res: &[Tensor<f64>]| {
+        multi_scale_loss(&pair, Some(res), None, cfg, &photo, &DepthAwareSmoothness)
+    };
+    let base = LossConfig::phase2();
+    let full = LossConfig {
+        residual_loss_full_resolution: true,
+        ..base.clone()
+    };
+    // zero residuals: L_tot,s = L_rig,0 with the key, L_rig,s without
+    let zeros: Vec<Tensor<f64>> = inp.res.iter().map(|r| Tensor::zeros(r.shape())).collect();
+    let (z_full, z_base) = (ms(&full, &zeros), ms(&base, &zeros));
+    let rig0 = z_full.scales[0].rig.item();
+    for s in 0..base.num_scales {
+        let tot = z_full.scales[s].tot.as_ref().unwrap().item();
+        assert!((tot - rig0).abs() < 1e-12, "scale {s}: {tot} vs {rig0}");
+        let tot_b = z_base.scales[s].tot.as_ref().unwrap().item();
+        let rig_s = z_base.scales[s].rig.item();
+        assert!(
+            (tot_b - rig_s).abs() < 1e-12,
+            "scale {s}: {tot_b} vs {rig_s}"
+        );
+    }
+    assert!(
+        (z_base.scales[2].rig.item() - rig0).abs() > 1e-6,
+        "the fixture's coarse rigid loss differs from scale 0's"
+    );
+    // the fixture's residuals: scale s by hand at full resolution; L_das as without the key
+    let (with, without) = (ms(&full, &inp.res), ms(&base, &inp.res));
+    let s0 = &with.scales[0];
+    for s in 1..base.num_scales {
+        let r = &inp.res[s];
+        let up = |x: Tensor<f64>| {
+            x.resize_bilinear([h, w], false)
+                .mul_scalar(2f64.powi(s as i32))
+        };
+        let (rf, rb) = (up(r.narrow(0, 0, 1)), up(r.narrow(0, 1, 1)));
+        let ef = warp_error(
+            &inp.tgt,
+            &inp.src,
+            &total_flow(&s0.fwd_rigid_flow, &rf),
+            &photo,
+            base.padding,
+        )
+        .1;
+        let eb = warp_error(
+            &inp.src,
+            &inp.tgt,
+            &total_flow(&s0.bwd_rigid_flow, &rb),
+            &photo,
+            base.padding,
+        )
+        .1;
+        let want = 0.5
+            * (masked_mean(&ef, &s0.mask_rig_fwd).item()
+                + masked_mean(&eb, &s0.mask_rig_bwd).item());
+        let t = &with.scales[s];
+        assert!(
+            (t.tot.as_ref().unwrap().item() - want).abs() < 1e-12,
+            "scale {s}"
+        );
+        let maps = t.tot_maps.as_ref().unwrap();
+        assert_eq!(
+            maps[0].0.shape(),
+            &[1, 1, h, w],
+            "scale {s}'s error map is full-size"
+        );
+        let (d, d0) = (
+            t.das.as_ref().unwrap().item(),
+            without.scales[s].das.as_ref().unwrap().item(),
+        );
+        assert!((d - d0).abs() < 1e-14, "scale {s}: L_das {d} vs {d0}");
+    }
+}
+
+/// The objective with the residual terms at full resolution (phase 2), w.r.t. the residual
+/// flow of every scale (f64 central differences, 6 random directions each) and the pose.
+/// Kinks: `M^rig`'s decisions are ≥ 5e-4 from flipping on the fixture (as in
+/// `phase3_objective_gradient`), but the bilinear warp has a kink wherever a sample position
+/// `p + F^rig_0 + up(R_s)·2^s` crosses a pixel line, and the fixture keeps only the per-scale
+/// positions away from those. A pose entry moves every position of the four scales by about
+/// 1e2·ε pixels, so at ε = 1e-6 some cross one (relative error 6e-4 on the rotation); at
+/// ε = 1e-9 none does, and the tolerance 1e-5 then covers the f64 rounding of the
+/// difference quotient (≈ 1e-6) while a wrong gradient (≥ 1e-3) still fails.
+#[test]
+fn full_resolution_residual_objective_gradient() {
+    let c = fixture();
+    let inp = Inputs::<f64>::load(&c);
+    let cfg = LossConfig {
+        residual_loss_full_resolution: true,
+        ..LossConfig::phase2()
+    };
+    let f = |pose: &Tensor<f64>, res: &[Tensor<f64>]| run(&inp, pose, res, &cfg).loss;
+    for s in 0..cfg.num_scales {
+        let one = |x: &[Tensor<f64>]| {
+            let mut res = inp.res.clone();
+            res[s] = x[0].clone();
+            f(&inp.pose, &res)
+        };
+        gradcheck(
+            one,
+            std::slice::from_ref(&inp.res[s]),
+            &GradcheckOptions::directional(6),
+        )
+        .unwrap_or_else(|e| panic!("residual of scale {s}: {e:?}"));
+    }
+    let pose_opts = GradcheckOptions {
+        eps: 1e-9,
+        tol: 1e-5,
+        ..GradcheckOptions::default()
+    };
+    gradcheck(
+        |x| f(&x[0], &inp.res),
+        std::slice::from_ref(&inp.pose),
+        &pose_opts,
+    )
+    .unwrap_or_else(|e| panic!("pose: {e:?}"));
+}

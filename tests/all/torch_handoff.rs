@@ -296,10 +296,13 @@ fn export_case(case: &str, dir: &Path) {
 /// unobserved-residual prior) on one seeded pair:
 /// images, depths in [4, 30] m, a small motion, KITTI-like K at 64×96, residual flows of a few
 /// pixels. Written as `input.*` and `loss.phase<p>`, `loss.phase<p>.<term>`.
-fn export_losses(dir: &Path, preset: &str) {
+/// `name` is the file's (`losses_<name>.safetensors`): the preset's, or a variant with keys
+/// changed by `tweak`.
+fn export_losses(dir: &Path, name: &str, preset: &str, tweak: impl Fn(&mut TrainConfig)) {
     use resflow::losses::{FramePair, multi_scale_loss};
     use resflow::train::phases::{loss_config, photometric, smoothness};
-    let cfg = TrainConfig::preset(preset).unwrap();
+    let mut cfg = TrainConfig::preset(preset).unwrap();
+    tweak(&mut cfg);
     let mut rng = ChaCha8Rng::seed_from_u64(23);
     let (h, w) = (64usize, 96usize);
     let u = |shape: &[usize], lo: f64, hi: f64, rng: &mut ChaCha8Rng| {
@@ -360,7 +363,7 @@ fn export_losses(dir: &Path, preset: &str) {
     }
     let mut meta = BTreeMap::new();
     meta.insert("config".to_string(), cfg.to_toml());
-    write_safetensors(dir.join(format!("losses_{preset}.safetensors")), &io, &meta).unwrap();
+    write_safetensors(dir.join(format!("losses_{name}.safetensors")), &io, &meta).unwrap();
 }
 
 /// A smooth image `(n, 3, h, w)` in [0.1, 0.9]: a sum of seeded sinusoids per channel (the
@@ -594,7 +597,10 @@ fn export_for_pytorch() {
     }
     export_pose_refinement(&dir);
     for preset in ["paper", "cpu-small", "demo"] {
-        export_losses(&dir, preset);
+        export_losses(&dir, preset, preset, |_| {});
     }
+    export_losses(&dir, "cpu-small-full-res", "cpu-small", |c| {
+        c.residual_loss_full_resolution = true
+    });
     println!("wrote {}", dir.display());
 }
