@@ -625,8 +625,9 @@ impl TrainConfig {
         }
     }
 
-    /// 208×64, narrow ResFlowNet, small StereoNet with the stereo refinement: 65 min on the
-    /// 2-core development VM (51 min before the refinement; README, "The `cpu-small` run").
+    /// 208×64, narrow ResFlowNet, small StereoNet with the stereo refinement: about 70 min on
+    /// the 2-core development VM (65 min measured with 1 000 phase-2 steps, 51 min before the
+    /// refinement; README, "The `cpu-small` run").
     pub fn cpu_small() -> Self {
         let mut c = Self::paper();
         c.preset = "cpu-small".into();
@@ -661,7 +662,11 @@ impl TrainConfig {
         // motion (not the flow: phase 1's validation flow is flat from its 225th step) keeps
         // learning from the replay
         c.phase1.max_steps = 1000;
-        c.phase2.max_steps = 1000;
+        // (choice) phase 2 at 1 500 steps: at 1 000 its validation outliers on the cars were
+        // still falling by 3–5 points an epoch; 500 more steps took the held-out Fl-fg from
+        // 0.53× to 0.49× of the rigid flow's and let phase 3 end below phase 2's Fl-all on all
+        // four held-out sets, for ~8 more minutes (README, "The `cpu-small` run")
+        c.phase2.max_steps = 1500;
         c.phase3.max_steps = 400;
         c.small_scale_residual_flow();
         // (choices) at 208×64 the cars move up to ~12 px: the cost volume at 1/4 (±12 px), and
