@@ -52,8 +52,13 @@ the replay also runs in phases 2 and 3 when they leave PoseNet frozen: PoseNet i
 phase's Adam but gets gradients only from the replay steps (the objective's pose stays a
 constant), fitted to the aligned motion of the frozen PoseNet.
 
-Not implemented, refused with an error naming the key (never ignored): the stereo-PnP start
-of the alignment (`pose_refine_from = "posenet-and-stereo-pnp"`), and the keys that need
+`pose_refine_from = "posenet-and-stereo-pnp"` (`train::pnp_start`, `stereo_pnp.py`): per
+pair the alignment also starts from a stereo-PnP pose (Lucas-Kanade tracks of the left images,
+D_t and D_t+1, the crate's seeded RANSAC: sample i of the global batch seeded `seed + i`, each
+pair of a frozen PoseNet on its own, so `seed + 0`) and the result of lower photometric cost
+wins (`better_of_two_starts`), in training and validation as the crate's `batch_pose`.
+
+Not implemented, refused with an error naming the key (never ignored): the keys that need
 ground-truth camera motion, which the crate's folder readers do not give (`use_gt_pose`,
 `pose_supervision`); `photometric_pre_smooth` and the other smoothness orders / guides (see
 losses.py). `stereo_cache_mb` / `pose_cache` are exact caches of the crate and change no
@@ -81,6 +86,7 @@ import torch.nn.functional as F
 from . import direct_align as DA
 from . import geometry as G
 from . import losses as L
+from . import stereo_pnp as SP
 from .checkpoint import load_checkpoint, load_into, save_checkpoint
 from .config import ConfigError, TrainConfig
 from .data import DataError, FolderDataset, PairSet, collate
@@ -97,9 +103,10 @@ def check_supported(cfg: TrainConfig, phases: Sequence[int], origin: str = "conf
     """Refuses, naming the key, every setting whose effect train.py does not reproduce."""
     def no(key, why):
         raise ConfigError(f"{origin}: {key} = {cfg[key]!r}: {why}")
-    if cfg.pose_refine_iterations > 0 and cfg.pose_refine_from != "posenet":
-        no("pose_refine_from", "the stereo-PnP start of the alignment (train::pnp_start: Lucas-Kanade tracks, "
-           "RANSAC PnP) is not implemented in train.py; use \"posenet\" or train with the crate")
+    if cfg.pose_refine_from not in ("posenet", "posenet-and-stereo-pnp"):
+        no("pose_refine_from", "must be \"posenet\" or \"posenet-and-stereo-pnp\"")
+    if cfg.pose_refine_from != "posenet" and cfg.pose_refine_iterations <= 0:
+        no("pose_refine_from", "needs pose_refine_iterations > 0 (it chooses where the alignment starts)")
     if cfg.use_gt_pose:
         no("use_gt_pose", "the crate's folder readers give no ground-truth camera motion (only its on-the-fly "
            "generator does), so the crate would stop too")
@@ -220,8 +227,45 @@ def depths(sys_: ResidualFlowSystem, b: Dict[str, torch.Tensor], cfg: TrainConfi
     return out[0], out[1]
 
 
-def phase_parts(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, b, d_t, d_s):
-    """`phase_objective_parts`: (loss, parts, pose, rigid stage, residual flows)."""
+def better_of_two_starts(tgt, src, d_t, K, net: torch.Tensor, pnp: Sequence[Optional[object]],
+                         rc: DA.DirectAlignConfig) -> torch.Tensor:
+    """`phases::better_of_two_starts`: per sample, the direct alignment of lower final cost,
+    started from PoseNet's `net` (N,6) or from the stereo-PnP pose where that fit succeeded
+    (both alignments as one batch of 2N; each sample's alignment is independent of the
+    others')."""
+    if all(q is None for q in pnp):
+        return DA.direct_align(tgt, src, d_t, K, net, rc).pose
+    n = net.shape[0]
+    start = torch.cat([net, net], 0).clone()
+    for i, q in enumerate(pnp):
+        if q is not None:
+            start[n + i] = torch.as_tensor(q, dtype=torch.float32).to(net.dtype)
+    two = lambda x: torch.cat([x, x], 0)  # noqa: E731
+    both = DA.direct_align(two(tgt), two(src), two(d_t), two(K), start, rc)
+    out = both.pose[:n].clone()
+    for i, q in enumerate(pnp):
+        if q is not None and bool(both.cost_final[n + i] < both.cost_final[i]):
+            out[i] = both.pose[n + i]
+    return out
+
+
+def refine_motion(tgt, src, d_t, d_s, K, net: torch.Tensor, rc: DA.DirectAlignConfig, cfg: TrainConfig,
+                  sample_index: Optional[Sequence[int]] = None) -> torch.Tensor:
+    """`phases::posenet_motion`'s refinement of PoseNet's `net` (N,6, detached): the direct
+    alignment from PoseNet, or with `pose_refine_from = "posenet-and-stereo-pnp"` the better
+    of the alignments from PoseNet and from the stereo-PnP pose (`stereo_pnp.stereo_pnp_poses`
+    on D_t, D_t+1, RANSAC of sample i seeded `seed + sample_index[i]`)."""
+    if cfg.pose_refine_from != "posenet-and-stereo-pnp":
+        return DA.direct_align(tgt, src, d_t, K, net, rc).pose
+    pnp = SP.stereo_pnp_poses(tgt, src, d_t, d_s, K, cfg.seed, sample_index)
+    return better_of_two_starts(tgt, src, d_t, K, net, pnp, rc)
+
+
+def phase_parts(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, b, d_t, d_s,
+                sample_index: Optional[Sequence[int]] = None):
+    """`phase_objective_parts`: (loss, parts, pose, rigid stage, residual flows).
+    `sample_index`: the positions of the batch's samples in the global batch (a rank's share;
+    default 0..N), which seed the stereo-PnP start as the crate's batch position does."""
     tgt, src, K = b["left_t"], b["left_t1"], b["k"]
     x = torch.cat([tgt, src], 1)
     trains_pose = cfg.trains_posenet(phase)
@@ -232,13 +276,19 @@ def phase_parts(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, b, d_t, 
             pose = net
         else:
             # `batch_pose`: the value is the refined pose, the gradient PoseNet's (straight-through)
-            refined = DA.direct_align(tgt, src, d_t, K, net.detach(), rc).pose
+            refined = refine_motion(tgt, src, d_t, d_s, K, net.detach(), rc, cfg, sample_index)
             pose = refined + (net - net.detach())
     else:
         with torch.no_grad():
             pose = sys_.posenet(x).detach()
-            if rc is not None:  # the frozen PoseNet's refined motion, each pair on its own
-                pose = DA.direct_align(tgt, src, d_t, K, pose, rc).pose
+            if rc is not None:
+                # the frozen PoseNet's refined motion, each pair on its own (`pose_cache::frozen_poses`
+                # calls `posenet_motion` per sample: a batch of one, so every stereo-PnP start is
+                # seeded `seed + 0`)
+                pose = torch.cat([refine_motion(tgt[i:i + 1], src[i:i + 1], d_t[i:i + 1], d_s[i:i + 1],
+                                                K[i:i + 1], pose[i:i + 1], rc, cfg)
+                                  for i in range(pose.shape[0])], 0) \
+                    if cfg.pose_refine_from != "posenet" else DA.direct_align(tgt, src, d_t, K, pose, rc).pose
         net = None
     rig0, res = None, None
     if phase >= 2:
@@ -390,7 +440,10 @@ class PhaseStep(nn.Module):
             if self.phase == 0:
                 loss, parts = stereo_loss(self.system, b, self.d)
             else:
-                loss, parts, pose, *_ = phase_parts(self.system, self.cfg, self.phase, b, d_t, d_s)
+                # rank r's sample j is sample world*j + r of the global batch (DistributedSampler)
+                n = b["left_t"].shape[0]
+                index = [self.d.world * j + self.d.rank for j in range(n)]
+                loss, parts, pose, *_ = phase_parts(self.system, self.cfg, self.phase, b, d_t, d_s, index)
                 self.last_pose = pose.detach()   # what the replay remembers (`parts.pose`)
         return loss, parts
 
