@@ -183,3 +183,37 @@ def test_phase_step_seeds_each_sample_by_its_global_position(monkeypatch):
         T.PhaseStep(None, TrainConfig.preset("cpu-small"), 1, T.Dist(rank=rank, world=2))(b)
     T.PhaseStep(None, TrainConfig.preset("cpu-small"), 1, T.Dist())({"left_t": torch.zeros(4, 3, 8, 8)})
     assert seen == [[0, 2], [1, 3], [0, 1, 2, 3]]
+
+
+def test_train_py_uses_the_pnp_start(tmp_path, monkeypatch):
+    """train.py with `pose_refine_from = "posenet-and-stereo-pnp"` (2 steps of phases 1 and 2,
+    tiny networks, ground-truth depth): phase 1 (PoseNet trained) asks for the stereo-PnP
+    poses of each batch of 4 with the batch positions 0..3, phase 2 (PoseNet frozen) of each
+    pair alone (the crate's per-sample frozen path: position 0); most fits succeed on this
+    data (a blocky 64x32 texture), the losses are finite."""
+    from tinydata import write_tiny_kitti
+    data = write_tiny_kitti(str(tmp_path / "data"), pairs=8, width=64, height=32)
+    c = TrainConfig.preset("demo")
+    for k, v in dict(width=64, height=32, posenet_preset="tiny", resflownet_preset="tiny", batch_size=4,
+                     pose_refine_iterations=3, pose_distill=0.1, pose_replay_steps=0, val_fraction=0.0,
+                     use_gt_depth=True, pose_refine_from="posenet-and-stereo-pnp").items():
+        c[k] = v
+    (tmp_path / "cfg.toml").write_text(c.to_toml())
+    calls = []
+    real = SP.stereo_pnp_poses
+
+    def spy(lt, lt1, dt, dt1, K, seed, sample_index=None):
+        out = real(lt, lt1, dt, dt1, K, seed, sample_index)
+        calls.append((lt.shape[0], sample_index, seed, sum(q is not None for q in out)))
+        return out
+    monkeypatch.setattr(SP, "stereo_pnp_poses", spy)
+    run = str(tmp_path / "run")
+    assert T.main(["--config", str(tmp_path / "cfg.toml"), "--data", data, "--run", run, "--phase", "1,2",
+                   "--max-steps", "2", "--threads", "1", "--no-validation", "--quiet"]) == 0
+    print(f"\nstereo-PnP calls (batch, positions, seed, fits): {calls}")
+    assert [x[:3] for x in calls[:2]] == [(4, [0, 1, 2, 3], c.seed)] * 2
+    assert [x[:3] for x in calls[2:]] == [(1, None, c.seed)] * 8
+    # most fits succeed (measured 12 of the 16 pairs): the PnP start is not a path never taken
+    assert 2 * sum(x[3] for x in calls) >= sum(x[0] for x in calls)
+    losses = [json.loads(ln)["loss"] for ln in open(os.path.join(run, "metrics.jsonl"))]
+    assert len(losses) == 4 and all(np.isfinite(losses))

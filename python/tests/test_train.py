@@ -295,6 +295,44 @@ def test_resume_continues_exactly(setup_resume, phase, sub, capsys):
     assert files_of(straight) == before
 
 
+def test_two_process_resume_continues_exactly(setup_resume):
+    """Data parallel and `--resume` together: 2 processes (gloo, loopback) train phase 3 for 6
+    steps straight, against 2 processes for 3 steps, stop (in the middle of epoch 1), and 2
+    processes `--resume` to 6. The same loss step by step, and the same latest checkpoint:
+    every weight, BatchNorm statistic (pooled over the ranks) and counter, Adam's step / m / v,
+    the step, epoch and batch position, bit for bit (tolerance 0). Exact because every rank
+    restores the same f32 state from the one file rank 0 wrote, the DistributedSampler's
+    split of each epoch is a function of (seed, epoch, rank), and gloo's sum of the 2 ranks'
+    values is the same operation in the same order in both runs."""
+    root = setup_resume[0]
+    straight, split = root / "ddp_straight", root / "ddp_split"
+    train_resume(setup_resume, straight, "3", RESUME_STEPS, "--nproc", "2")
+    train_resume(setup_resume, split, "3", RESUME_STEPS // 2, "--nproc", "2")
+    _, mid = load_checkpoint(os.path.join(split, "phase3", "latest.safetensors"))
+    assert (mid["step"], mid["epoch"], mid["batch"]) == ("3", "1", "1")
+    train_resume(setup_resume, split, "3", RESUME_STEPS, "--nproc", "2", "--resume")
+    steps = {}
+    for name in ("ddp_straight", "ddp_split"):
+        recs = [json.loads(l) for l in open(os.path.join(root, name, "metrics.jsonl"))]
+        steps[name] = [r for r in recs if "terms" in r]
+        assert [r["step"] for r in steps[name]] == list(range(1, RESUME_STEPS + 1))
+        assert all(r["world"] == 2 for r in steps[name])
+    a, b = steps["ddp_straight"], steps["ddp_split"]
+    assert [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in a] == \
+        [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in b]
+    sa, ma = load_checkpoint(os.path.join(straight, "phase3", "latest.safetensors"))
+    sb, mb = load_checkpoint(os.path.join(split, "phase3", "latest.safetensors"))
+    assert sorted(sa) == sorted(sb)
+    assert any(k.startswith("adam.m.") for k in sa) and any(k.endswith("running_var") for k in sa)
+    diff = [k for k in sa if not torch.equal(sa[k], sb[k])]
+    worst = max((float((sa[k].double() - sb[k].double()).abs().max()) for k in diff), default=0.0)
+    print(f"\n2-process resume: {len(sa)} tensors, {len(diff)} differ (max |diff| {worst:.1e}); "
+          f"losses {[r['loss'] for r in a]}")
+    assert not diff
+    assert {k: v for k, v in ma.items() if k != "best_val_epe"} == {k: v for k, v in mb.items() if k != "best_val_epe"}
+    assert (mb["step"], mb["epoch"], mb["batch"]) == (str(RESUME_STEPS), "3", "0")
+
+
 # --------------------------------------------------------------------------
 # pose_replay_frozen
 # --------------------------------------------------------------------------
