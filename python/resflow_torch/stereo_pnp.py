@@ -221,9 +221,13 @@ def resize_area(img: np.ndarray, nw: int, nh: int) -> np.ndarray:
 
 @dataclass
 class PyramidLevel:
-    image: np.ndarray
+    image: np.ndarray     # f32, as the crate's
     grad_x: np.ndarray
     grad_y: np.ndarray
+
+    def __post_init__(self):
+        # the f64 widening the sampler reads (exact)
+        self.image64, self.gx64, self.gy64 = (a.astype(np.float64) for a in (self.image, self.grad_x, self.grad_y))
 
     @property
     def width(self) -> int:
@@ -267,16 +271,18 @@ def _min_eigenvalue(a, b, c):
 
 
 def _sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """`lk::sample`: bilinear, coordinates clamped to the image, f64."""
+    """`lk::sample`: bilinear, coordinates clamped to the image, f64 (`img` f64: the f32
+    values widened, exactly as the crate's `f64::from`)."""
     h, w = img.shape
+    flat = img.reshape(-1)
     x = np.clip(x, 0.0, float(w - 1))
     y = np.clip(y, 0.0, float(h - 1))
-    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    x0, y0 = x.astype(np.int64), y.astype(np.int64)     # floor: x, y >= 0
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
     fx, fy = x - x0, y - y0
-    v = lambda xx, yy: img[yy, xx].astype(np.float64)  # noqa: E731
-    top = v(x0, y0) * (1.0 - fx) + v(x1, y0) * fx
-    bottom = v(x0, y1) * (1.0 - fx) + v(x1, y1) * fx
+    r0, r1 = y0 * w, y1 * w
+    top = flat[r0 + x0] * (1.0 - fx) + flat[r0 + x1] * fx
+    bottom = flat[r1 + x0] * (1.0 - fx) + flat[r1 + x1] * fx
     return top * (1.0 - fy) + bottom * fy
 
 
@@ -358,7 +364,7 @@ def track_one_way(prev: LkPyramid, nxt: LkPyramid, points: np.ndarray, initial: 
         inside = lambda x, y: (x >= 0.0) & (x <= w - 1) & (y >= 0.0) & (y <= h - 1)  # noqa: E731
         X, Y = px[:, None] + dxs[None, :], py[:, None] + dys[None, :]      # (P, window)
         tin = inside(X, Y)
-        it, ix, iy = _sample(li.image, X, Y), _sample(li.grad_x, X, Y), _sample(li.grad_y, X, Y)
+        it, ix, iy = _sample(li.image64, X, Y), _sample(li.gx64, X, Y), _sample(li.gy64, X, Y)
         d = np.zeros((P, 2))
         tracked = np.zeros(P, dtype=bool)
         running = ok.copy()
@@ -369,13 +375,10 @@ def track_one_way(prev: LkPyramid, nxt: LkPyramid, points: np.ndarray, initial: 
             x = X[a] + g[a, 0:1] + d[a, 0:1]
             y = Y[a] + g[a, 1:2] + d[a, 1:2]
             use = tin[a] & inside(x, y)
-            e = it[a] - _sample(lj.image, x, y)
+            e = it[a] - _sample(lj.image64, x, y)
             ia, ja = ix[a], iy[a]
-            gxx = seq(np.where(use, ia * ia, 0.0))
-            gxy = seq(np.where(use, ia * ja, 0.0))
-            gyy = seq(np.where(use, ja * ja, 0.0))
-            bx = seq(np.where(use, e * ia, 0.0))
-            by = seq(np.where(use, e * ja, 0.0))
+            terms = np.stack([ia * ia, ia * ja, ja * ja, e * ia, e * ja])
+            gxx, gxy, gyy, bx, by = np.cumsum(np.where(use[None], terms, 0.0), axis=2)[:, :, -1]
             used = use.sum(1)
             det = gxx * gyy - gxy * gxy
             with np.errstate(divide="ignore", invalid="ignore"):

@@ -4,7 +4,6 @@ texture fixed to the world, seen by a pinhole camera at t and after the motion
 X_t+1 = R X_t + T (R = Rx Ry Rz of the pose vector's angles, the crate's convention).
 Rendering is exact ray casting (one sample per pixel centre), the depth the hit's z."""
 import numpy as np
-from scipy.ndimage import map_coordinates
 
 W, H = 128, 64
 K = np.array([[100.0, 0.0, 63.5], [0.0, 100.0, 31.5], [0.0, 0.0, 1.0]])
@@ -25,14 +24,26 @@ def euler(rx, ry, rz):
 
 
 class Texture:
+    """Smooth value noise fixed to each plane: a random lattice (0.25 m and 0.125 m cells),
+    interpolated with smoothstep weights (C1, not periodic within the scene)."""
+
     def __init__(self, seed, cell=0.25, size=256):
         rng = np.random.default_rng(seed)
-        self.grids = [rng.random((size, size)) for _ in PLANES]
+        self.grids = [(rng.random((size, size)), rng.random((size, size))) for _ in PLANES]
         self.cell, self.size = cell, size
 
+    def _noise(self, g, a, b):
+        u, v = a + self.size / 2, b + self.size / 2
+        i, j = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        s = lambda t: t * t * (3.0 - 2.0 * t)  # noqa: E731
+        fu, fv = s(u - i), s(v - j)
+        at = lambda di, dj: g[(i + di) % self.size, (j + dj) % self.size]  # noqa: E731
+        return (at(0, 0) * (1 - fu) + at(1, 0) * fu) * (1 - fv) + (at(0, 1) * (1 - fu) + at(1, 1) * fu) * fv
+
     def __call__(self, k, a, b):
-        c = np.stack([a / self.cell + self.size / 2, b / self.cell + self.size / 2])
-        return map_coordinates(self.grids[k], c, order=3, mode="wrap")
+        g1, g2 = self.grids[k]
+        return 0.65 * self._noise(g1, a / self.cell, b / self.cell) + 0.35 * self._noise(g2, 2 * a / self.cell,
+                                                                                         2 * b / self.cell)
 
 
 def render(tex, R=np.eye(3), T=np.zeros(3)):

@@ -137,7 +137,9 @@ def test_checkpoint_is_the_crates_layout(setup):
         assert state[f"adam.m.{n}"].shape == state[n].shape == state[f"adam.v.{n}"].shape
 
 
-@pytest.mark.parametrize("key,kw", [("pose_refine_from", {"pose_refine_iterations": 5}), ("use_gt_pose", {}),
+# pose_refine_from = "posenet-and-stereo-pnp" is implemented (test_stereo_pnp.py); without the
+# alignment (pose_refine_iterations = 0) it is refused, as the crate's config validation does
+@pytest.mark.parametrize("key,kw", [("pose_refine_from", {"pose_refine_iterations": 0}), ("use_gt_pose", {}),
                                     ("pose_supervision", {}), ("photometric_pre_smooth", {})])
 def test_unimplemented_settings_are_refused_by_key(setup, tmp_path, key, kw, capsys):
     value = {"pose_refine_from": "posenet-and-stereo-pnp", "use_gt_pose": True, "pose_supervision": 0.5,
