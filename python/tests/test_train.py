@@ -197,6 +197,34 @@ def test_two_processes_equal_one_with_pose_refinement_and_replay(setup_refine):
     assert all(t["pose_distill"] > 0 for t in terms)
 
 
+def test_two_processes_equal_one_with_the_stereo_pnp_start(tmp_path):
+    """`pose_refine_from = "posenet-and-stereo-pnp"` under data parallelism: phase 1, 3 steps,
+    2 processes against 1 in f64. Each pair's PnP fit depends on the pair and its global batch
+    position only (rank r's j-th pair seeded `seed + world·j + r`), so the losses agree as with
+    the PoseNet start alone: within 1e-7 relative, the checkpoint within 1e-8 (the tolerances
+    of the refinement test above); the PoseNet start alone gives other losses (the PnP start
+    wins somewhere)."""
+    data = write_tiny_kitti(str(tmp_path / "data"), pairs=8, width=64, height=32)
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(tiny_config(pose_refine_iterations=5, pose_distill=1.0,
+                               pose_refine_from="posenet-and-stereo-pnp").to_toml())
+    setup_ = (tmp_path, data, str(cfg))
+    l1, s1, _ = run(setup_, "one", 1, "float64", phases="1", phase_dir="phase1")
+    l2, s2, _ = run(setup_, "two", 2, "float64", phases="1", phase_dir="phase1")
+    assert len(l1) == len(l2) == STEPS
+    r = max_rel(l2, l1)
+    w, where = max_abs(s2, s1)
+    print(f"\nstereo-PnP start, 2 vs 1 process, f64: losses {l1}, max relative difference {r:.1e}; "
+          f"checkpoint {w:.1e} ({where})")
+    assert r <= 1e-7 and w <= 1e-8
+    # and the PnP start is not idle here: from PoseNet alone the losses are others
+    (tmp_path / "cfg0.toml").write_text(tiny_config(pose_refine_iterations=5, pose_distill=1.0).to_toml())
+    l0, _, _ = run((tmp_path, data, str(tmp_path / "cfg0.toml")), "posenet_start", 1, "float64", phases="1",
+                   phase_dir="phase1")
+    print(f"from PoseNet alone: losses {l0}")
+    assert max_rel(l0, l1) > 1e-6
+
+
 def test_pooled_batch_norm_keeps_the_names():
     cfg = tiny_config()
     a = ResidualFlowSystem(cfg.system_config())
