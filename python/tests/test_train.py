@@ -137,7 +137,9 @@ def test_checkpoint_is_the_crates_layout(setup):
         assert state[f"adam.m.{n}"].shape == state[n].shape == state[f"adam.v.{n}"].shape
 
 
-@pytest.mark.parametrize("key,kw", [("pose_refine_from", {"pose_refine_iterations": 5}), ("use_gt_pose", {}),
+# pose_refine_from = "posenet-and-stereo-pnp" is implemented (test_stereo_pnp.py); without the
+# alignment (pose_refine_iterations = 0) it is refused, as the crate's config validation does
+@pytest.mark.parametrize("key,kw", [("pose_refine_from", {"pose_refine_iterations": 0}), ("use_gt_pose", {}),
                                     ("pose_supervision", {}), ("photometric_pre_smooth", {})])
 def test_unimplemented_settings_are_refused_by_key(setup, tmp_path, key, kw, capsys):
     value = {"pose_refine_from": "posenet-and-stereo-pnp", "use_gt_pose": True, "pose_supervision": 0.5,
@@ -193,6 +195,34 @@ def test_two_processes_equal_one_with_pose_refinement_and_replay(setup_refine):
     terms = [dict(t["terms"]) for t in recs if "terms" in t]
     assert all("pose_replay" in t and "pose_distill" in t for t in terms)
     assert all(t["pose_distill"] > 0 for t in terms)
+
+
+def test_two_processes_equal_one_with_the_stereo_pnp_start(tmp_path):
+    """`pose_refine_from = "posenet-and-stereo-pnp"` under data parallelism: phase 1, 3 steps,
+    2 processes against 1 in f64. Each pair's PnP fit depends on the pair and its global batch
+    position only (rank r's j-th pair seeded `seed + world·j + r`), so the losses agree as with
+    the PoseNet start alone: within 1e-7 relative, the checkpoint within 1e-8 (the tolerances
+    of the refinement test above); the PoseNet start alone gives other losses (the PnP start
+    wins somewhere)."""
+    data = write_tiny_kitti(str(tmp_path / "data"), pairs=8, width=64, height=32)
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(tiny_config(pose_refine_iterations=5, pose_distill=1.0,
+                               pose_refine_from="posenet-and-stereo-pnp").to_toml())
+    setup_ = (tmp_path, data, str(cfg))
+    l1, s1, _ = run(setup_, "one", 1, "float64", phases="1", phase_dir="phase1")
+    l2, s2, _ = run(setup_, "two", 2, "float64", phases="1", phase_dir="phase1")
+    assert len(l1) == len(l2) == STEPS
+    r = max_rel(l2, l1)
+    w, where = max_abs(s2, s1)
+    print(f"\nstereo-PnP start, 2 vs 1 process, f64: losses {l1}, max relative difference {r:.1e}; "
+          f"checkpoint {w:.1e} ({where})")
+    assert r <= 1e-7 and w <= 1e-8
+    # and the PnP start is not idle here: from PoseNet alone the losses are others
+    (tmp_path / "cfg0.toml").write_text(tiny_config(pose_refine_iterations=5, pose_distill=1.0).to_toml())
+    l0, _, _ = run((tmp_path, data, str(tmp_path / "cfg0.toml")), "posenet_start", 1, "float64", phases="1",
+                   phase_dir="phase1")
+    print(f"from PoseNet alone: losses {l0}")
+    assert max_rel(l0, l1) > 1e-6
 
 
 def test_pooled_batch_norm_keeps_the_names():
@@ -293,6 +323,44 @@ def test_resume_continues_exactly(setup_resume, phase, sub, capsys):
     label = "stereo" if phase == "0" else f"phase {phase}"
     assert len(out) == 1 and out[0].startswith(f"{label}: already finished ({RESUME_STEPS} steps)")
     assert files_of(straight) == before
+
+
+def test_two_process_resume_continues_exactly(setup_resume):
+    """Data parallel and `--resume` together: 2 processes (gloo, loopback) train phase 3 for 6
+    steps straight, against 2 processes for 3 steps, stop (in the middle of epoch 1), and 2
+    processes `--resume` to 6. The same loss step by step, and the same latest checkpoint:
+    every weight, BatchNorm statistic (pooled over the ranks) and counter, Adam's step / m / v,
+    the step, epoch and batch position, bit for bit (tolerance 0). Exact because every rank
+    restores the same f32 state from the one file rank 0 wrote, the DistributedSampler's
+    split of each epoch is a function of (seed, epoch, rank), and gloo's sum of the 2 ranks'
+    values is the same operation in the same order in both runs."""
+    root = setup_resume[0]
+    straight, split = root / "ddp_straight", root / "ddp_split"
+    train_resume(setup_resume, straight, "3", RESUME_STEPS, "--nproc", "2")
+    train_resume(setup_resume, split, "3", RESUME_STEPS // 2, "--nproc", "2")
+    _, mid = load_checkpoint(os.path.join(split, "phase3", "latest.safetensors"))
+    assert (mid["step"], mid["epoch"], mid["batch"]) == ("3", "1", "1")
+    train_resume(setup_resume, split, "3", RESUME_STEPS, "--nproc", "2", "--resume")
+    steps = {}
+    for name in ("ddp_straight", "ddp_split"):
+        recs = [json.loads(l) for l in open(os.path.join(root, name, "metrics.jsonl"))]
+        steps[name] = [r for r in recs if "terms" in r]
+        assert [r["step"] for r in steps[name]] == list(range(1, RESUME_STEPS + 1))
+        assert all(r["world"] == 2 for r in steps[name])
+    a, b = steps["ddp_straight"], steps["ddp_split"]
+    assert [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in a] == \
+        [(r["epoch"], r["lr"], r["loss"], r["terms"]) for r in b]
+    sa, ma = load_checkpoint(os.path.join(straight, "phase3", "latest.safetensors"))
+    sb, mb = load_checkpoint(os.path.join(split, "phase3", "latest.safetensors"))
+    assert sorted(sa) == sorted(sb)
+    assert any(k.startswith("adam.m.") for k in sa) and any(k.endswith("running_var") for k in sa)
+    diff = [k for k in sa if not torch.equal(sa[k], sb[k])]
+    worst = max((float((sa[k].double() - sb[k].double()).abs().max()) for k in diff), default=0.0)
+    print(f"\n2-process resume: {len(sa)} tensors, {len(diff)} differ (max |diff| {worst:.1e}); "
+          f"losses {[r['loss'] for r in a]}")
+    assert not diff
+    assert {k: v for k, v in ma.items() if k != "best_val_epe"} == {k: v for k, v in mb.items() if k != "best_val_epe"}
+    assert (mb["step"], mb["epoch"], mb["batch"]) == (str(RESUME_STEPS), "3", "0")
 
 
 # --------------------------------------------------------------------------
