@@ -246,27 +246,64 @@ fn bad_segmentation_inputs_are_typed_errors() {
     ));
 }
 
+/// The scene of the depth band, photometric evidence and growth tests: on a 60×40 image, a
+/// 20×20 object (rows 10..30, columns 20..40) at 10 m inside a region `margin` px wider on
+/// every side; the background is at `background_m`. The residual `u(inside, y, x)` is set on
+/// the region (object and ring), 0 elsewhere; `v` is 0.
+struct ObjectScene {
+    w: usize,
+    h: usize,
+    u: Vec<f32>,
+    v: Vec<f32>,
+    depth: Vec<f32>,
+    /// The object's pixels.
+    object: Vec<bool>,
+    /// The object and the ring around it.
+    region: Vec<bool>,
+}
+
+impl ObjectScene {
+    fn new(margin: usize, background_m: f32, u_at: impl Fn(bool, usize, usize) -> f32) -> Self {
+        let (w, h) = (60usize, 40usize);
+        let mut scene = Self {
+            w,
+            h,
+            u: vec![0.0; w * h],
+            v: vec![0.0; w * h],
+            depth: vec![background_m; w * h],
+            object: vec![false; w * h],
+            region: vec![false; w * h],
+        };
+        for y in 10 - margin..30 + margin {
+            for x in 20 - margin..40 + margin {
+                let i = y * w + x;
+                let inside = (10..30).contains(&y) && (20..40).contains(&x);
+                scene.u[i] = u_at(inside, y, x);
+                scene.region[i] = true;
+                scene.object[i] = inside;
+                if inside {
+                    scene.depth[i] = 10.0;
+                }
+            }
+        }
+        scene
+    }
+}
+
 /// Step 3's depth band: a 20×20 object at 10 m moves by 3 px, and the residual spills
 /// (2 px) onto a 4-pixel ring of background at 25 m around it, as a smooth learned residual
 /// does. Without the band the region is object + ring; with it, exactly the object.
 #[test]
 fn the_depth_band_trims_a_residual_that_spills_onto_the_background() {
-    let (w, h) = (60usize, 40usize);
-    let mut u = vec![0.0f32; w * h];
-    let v = vec![0.0f32; w * h];
-    let mut depth = vec![25.0f32; w * h];
-    let mut object = vec![0u32; w * h];
-    for y in 6..34 {
-        for x in 16..44 {
-            let i = y * w + x;
-            let inside = (10..30).contains(&y) && (20..40).contains(&x);
-            u[i] = if inside { 3.0 } else { 2.0 };
-            if inside {
-                depth[i] = 10.0;
-                object[i] = 1;
-            }
-        }
-    }
+    let ObjectScene {
+        w,
+        h,
+        u,
+        v,
+        depth,
+        object,
+        ..
+    } = ObjectScene::new(4, 25.0, |inside, _, _| if inside { 3.0 } else { 2.0 });
     let flow = FlowView::dense(w, h, &u, &v);
     let off = SegmentConfig {
         depth_band_rel: 0.0,
@@ -286,8 +323,7 @@ fn the_depth_band_trims_a_residual_that_spills_onto_the_background() {
     assert_eq!(seg.instances.len(), 1);
     assert_eq!(seg.instances[0].pixels, 400, "the object alone");
     let labelled: Vec<bool> = seg.labels.iter().map(|&l| l > 0).collect();
-    let truth: Vec<bool> = object.iter().map(|&l| l > 0).collect();
-    assert_eq!(labelled, truth);
+    assert_eq!(labelled, object);
 }
 
 /// g(p) is the box mean of e_rig − e_tot, the box clipped to the image: on a 4×3 image with
@@ -341,25 +377,21 @@ fn photometric_evidence_is_a_clipped_box_mean() {
 /// them, object and ring.
 #[test]
 fn the_photometric_evidence_trims_a_spill_at_the_objects_depth() {
-    let (w, h) = (60usize, 40usize);
-    let mut u = vec![0.0f32; w * h];
-    let v = vec![0.0f32; w * h];
-    let depth = vec![10.0f32; w * h];
-    let (mut rigid, mut total) = (vec![0.0f32; w * h], vec![0.0f32; w * h]);
-    let mut object = vec![false; w * h];
-    for y in 6..34 {
-        for x in 16..44 {
-            let i = y * w + x;
-            let inside = (10..30).contains(&y) && (20..40).contains(&x);
-            u[i] = if inside { 3.0 } else { 2.0 };
-            object[i] = inside;
-            if inside {
-                rigid[i] = 0.3;
-            } else {
-                total[i] = 0.3;
-            }
-        }
-    }
+    let ObjectScene {
+        w,
+        h,
+        u,
+        v,
+        depth,
+        object,
+        region,
+    } = ObjectScene::new(4, 10.0, |inside, _, _| if inside { 3.0 } else { 2.0 });
+    // 0.3 on the object (`on`) or on the ring around it (`!on`), 0 elsewhere.
+    let error_on = |on: bool| -> Vec<f32> {
+        let at = |i: usize| region[i] && object[i] == on;
+        (0..w * h).map(|i| if at(i) { 0.3 } else { 0.0 }).collect()
+    };
+    let (rigid, total) = (error_on(true), error_on(false));
     let flow = FlowView::dense(w, h, &u, &v);
     let config = SegmentConfig {
         evidence_window: 1,
@@ -397,23 +429,18 @@ fn the_photometric_evidence_trims_a_spill_at_the_objects_depth() {
 /// the core; with it, exactly the object (the background is outside the depth band).
 #[test]
 fn hysteresis_grows_a_faded_residual_to_the_objects_outline() {
-    let (w, h) = (60usize, 40usize);
-    let mut u = vec![0.0f32; w * h];
-    let v = vec![0.0f32; w * h];
-    let mut depth = vec![25.0f32; w * h];
-    let mut object = vec![false; w * h];
-    for y in 4..36 {
-        for x in 14..46 {
-            let i = y * w + x;
-            let inside = (10..30).contains(&y) && (20..40).contains(&x);
-            let core = (15..25).contains(&y) && (25..35).contains(&x);
-            u[i] = if core { 3.0 } else { 0.3 };
-            object[i] = inside;
-            if inside {
-                depth[i] = 10.0;
-            }
-        }
-    }
+    let ObjectScene {
+        w,
+        h,
+        u,
+        v,
+        depth,
+        object,
+        ..
+    } = ObjectScene::new(6, 25.0, |_, y, x| {
+        let core = (15..25).contains(&y) && (25..35).contains(&x);
+        if core { 3.0 } else { 0.3 }
+    });
     let flow = FlowView::dense(w, h, &u, &v);
     let off = SegmentConfig {
         grow_min_flow_px: 0.0,
