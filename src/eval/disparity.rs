@@ -6,8 +6,8 @@
 
 use super::resize::{ResizeMode, resize_bilinear};
 use super::stats::{
-    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, check_object_map,
-    near_object_mask, require_dense,
+    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, pixel_errors,
+    require_dense,
 };
 use super::{Result, check};
 use crate::data::kitti::DispMap;
@@ -102,16 +102,17 @@ pub fn disparity_errors(
         pred.height,
         gt.height,
     )?;
-    check_object_map(obj_map, n)?;
-    let mut errors = ImageErrors::new(obj_map.is_some());
-    let near = obj_map.map(|m| near_object_mask(m, gt.width));
-    let object = |i: usize| obj_map.zip(near.as_ref()).map(|(m, near)| (m[i], near[i]));
-    for i in (0..n).filter(|&i| gt.is_valid(i)) {
-        let dg = f64::from(gt.disp[i]);
-        let epe = (f64::from(pred.disp[i]) - dg).abs();
-        errors.push(epe, rule.is_outlier(epe, dg.abs()), object(i));
-    }
-    Ok(errors)
+    pixel_errors(
+        n,
+        gt.width,
+        obj_map,
+        rule,
+        |i| gt.is_valid(i),
+        |i| {
+            let dg = f64::from(gt.disp[i]);
+            ((f64::from(pred.disp[i]) - dg).abs(), dg.abs())
+        },
+    )
 }
 
 /// Settings of a disparity evaluation (D1 rule, KITTI: 3 px and 5%).

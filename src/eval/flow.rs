@@ -4,14 +4,13 @@
 //! EPE > 3 px **and** EPE > 5% of ‖F_gt(p)‖ ([`OutlierRule`]). `flow_noc` and `flow_occ` are
 //! just different ground-truth maps: evaluate each with its own [`FlowAccumulator`].
 
-use serde::{Deserialize, Serialize};
-
 use super::resize::{ResizeMode, resize_bilinear};
 use super::stats::{
-    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, check_object_map,
-    near_object_mask, require_dense,
+    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, pixel_errors,
+    require_dense,
 };
 use super::{Result, check};
+use crate::data::kitti::FlowMap;
 
 /// A borrowed flow field: row-major `u`, `v` (pixels, displacement from frame t to t+1) of
 /// `width × height`, with an optional validity mask (`None` = all valid).
@@ -60,29 +59,10 @@ impl<'a> FlowView<'a> {
     }
 }
 
-/// An owned dense flow field (the result of [`resize_flow`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct FlowField {
-    /// Width in pixels.
-    pub width: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Horizontal component.
-    pub u: Vec<f32>,
-    /// Vertical component.
-    pub v: Vec<f32>,
-}
-
-impl FlowField {
-    /// A dense view of this field.
-    pub fn view(&self) -> FlowView<'_> {
-        FlowView::dense(self.width, self.height, &self.u, &self.v)
-    }
-}
-
 /// Resizes a dense predicted flow to `width × height` (the ground-truth size) by bilinear
 /// interpolation ([`ResizeMode`]) and rescales the vectors to the new pixel units:
-/// u' = u·W_gt/W, v' = v·H_gt/H (SPEC §9).
+/// u' = u·W_gt/W, v' = v·H_gt/H (SPEC §9). The result is a [`FlowMap`] with every pixel
+/// valid.
 ///
 /// Errors: empty or mis-sized input, non-finite values, a prediction with invalid pixels.
 pub fn resize_flow(
@@ -90,7 +70,7 @@ pub fn resize_flow(
     width: usize,
     height: usize,
     mode: ResizeMode,
-) -> Result<FlowField> {
+) -> Result<FlowMap> {
     pred.check("predicted flow")?;
     require_dense("predicted flow", pred.valid)?;
     check::pixel_count("target size", width, height)?;
@@ -102,11 +82,12 @@ pub fn resize_flow(
             .map(|x| (f64::from(x) * s) as f32)
             .collect()
     };
-    Ok(FlowField {
+    Ok(FlowMap {
         width,
         height,
         u: scale(pred.u, sx),
         v: scale(pred.v, sy),
+        valid: vec![true; width * height],
     })
 }
 
@@ -131,19 +112,19 @@ pub fn flow_errors(
         pred.height,
         gt.height,
     )?;
-    check_object_map(obj_map, n)?;
-    let mut errors = ImageErrors::new(obj_map.is_some());
-    let near = obj_map.map(|m| near_object_mask(m, gt.width));
-    let object = |i: usize| obj_map.zip(near.as_ref()).map(|(m, near)| (m[i], near[i]));
-    for i in (0..n).filter(|&i| gt.is_valid(i)) {
-        let (ug, vg) = (f64::from(gt.u[i]), f64::from(gt.v[i]));
-        let du = f64::from(pred.u[i]) - ug;
-        let dv = f64::from(pred.v[i]) - vg;
-        let epe = du.hypot(dv);
-        let outlier = rule.is_outlier(epe, ug.hypot(vg));
-        errors.push(epe, outlier, object(i));
-    }
-    Ok(errors)
+    pixel_errors(
+        n,
+        gt.width,
+        obj_map,
+        rule,
+        |i| gt.is_valid(i),
+        |i| {
+            let (ug, vg) = (f64::from(gt.u[i]), f64::from(gt.v[i]));
+            let du = f64::from(pred.u[i]) - ug;
+            let dv = f64::from(pred.v[i]) - vg;
+            (du.hypot(dv), ug.hypot(vg))
+        },
+    )
 }
 
 /// Settings of a flow evaluation (Fl rule, KITTI: 3 px and 5%).
@@ -174,7 +155,8 @@ impl Scored for Flow {
         } else {
             gt.check("ground-truth flow")?;
             let resized = resize_flow(pred, gt.width, gt.height, config.resize)?;
-            flow_errors(&resized.view(), gt, obj_map, &config.rule)
+            let dense = FlowView::dense(resized.width, resized.height, &resized.u, &resized.v);
+            flow_errors(&dense, gt, obj_map, &config.rule)
         }
     }
 }

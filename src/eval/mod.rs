@@ -30,9 +30,7 @@ pub mod stats;
 pub use disparity::{
     DispAccumulator, DispEvalConfig, DispMetrics, DispView, disparity_errors, resize_disparity,
 };
-pub use flow::{
-    FlowAccumulator, FlowEvalConfig, FlowField, FlowMetrics, FlowView, flow_errors, resize_flow,
-};
+pub use flow::{FlowAccumulator, FlowEvalConfig, FlowMetrics, FlowView, flow_errors, resize_flow};
 pub use motion::{
     InstanceMotion, MotionConfig, MotionDirection, MotionError, MotionEstimate, MotionEstimator,
     MotionScene, RansacConfig, RansacMotion, Refinement, ReprojectionConfig,

@@ -431,6 +431,30 @@ pub(crate) fn check_object_map(obj_map: Option<&[u32]>, pixels: usize) -> Result
     Ok(())
 }
 
+/// The per-pixel pass of [`flow_errors`](super::flow::flow_errors) and
+/// [`disparity_errors`](super::disparity::disparity_errors), once their maps are checked:
+/// over the `n` pixels of a `width`-wide image that `valid` accepts (the ground truth's),
+/// `error(i)` gives the end-point error and the ground truth's magnitude, which `rule` turns
+/// into an outlier; `obj_map` (0 = background) splits the counts.
+pub(crate) fn pixel_errors(
+    n: usize,
+    width: usize,
+    obj_map: Option<&[u32]>,
+    rule: &OutlierRule,
+    valid: impl Fn(usize) -> bool,
+    error: impl Fn(usize) -> (f64, f64),
+) -> Result<ImageErrors> {
+    check_object_map(obj_map, n)?;
+    let mut errors = ImageErrors::new(obj_map.is_some());
+    let near = obj_map.map(|m| near_object_mask(m, width));
+    let object = |i: usize| obj_map.zip(near.as_ref()).map(|(m, near)| (m[i], near[i]));
+    for i in (0..n).filter(|&i| valid(i)) {
+        let (epe, magnitude) = error(i);
+        errors.push(epe, rule.is_outlier(epe, magnitude), object(i));
+    }
+    Ok(errors)
+}
+
 /// Rejects a prediction whose validity mask has holes: the KITTI devkit fills such holes by
 /// background interpolation, which is not implemented here, so predictions must be dense.
 pub(crate) fn require_dense(what: &'static str, valid: Option<&[bool]>) -> Result<()> {

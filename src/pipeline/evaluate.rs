@@ -79,15 +79,8 @@ fn upscale_flow(f: &FlowMap, w: usize, h: usize) -> Result<FlowMap> {
         return Ok(f.clone());
     }
     let view = FlowView::dense(f.width, f.height, &f.u, &f.v);
-    let r = crate::eval::flow::resize_flow(&view, w, h, Default::default())
-        .map_err(|e| PipelineError::Failed(e.to_string()))?;
-    Ok(FlowMap {
-        width: w,
-        height: h,
-        u: r.u,
-        v: r.v,
-        valid: vec![true; w * h],
-    })
+    crate::eval::flow::resize_flow(&view, w, h, Default::default())
+        .map_err(|e| PipelineError::Failed(e.to_string()))
 }
 
 /// Runs `sys` on every pair of a KITTI-2015-layout folder at the configuration's resolution

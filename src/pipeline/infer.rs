@@ -281,20 +281,13 @@ pub fn infer_files(files: &PairFiles, a: &InferOptions) -> Result<InferReport> {
 
     // Flows, at the input resolution, coloured on one scale.
     let to_input = |f: &[Vec<f32>; 2]| -> Result<FlowMap> {
-        let r = resize_flow(
+        resize_flow(
             &FlowView::dense(w, h, &f[0], &f[1]),
             w0,
             h0,
             ResizeMode::default(),
         )
-        .map_err(PipelineError::eval_at(&left_t))?;
-        Ok(FlowMap {
-            width: w0,
-            height: h0,
-            u: r.u,
-            v: r.v,
-            valid: vec![true; w0 * h0],
-        })
+        .map_err(PipelineError::eval_at(&left_t))
     };
     let flows = [
         ("rigid", to_input(&out.rigid)?),
