@@ -11,10 +11,10 @@ use super::{PipelineError, Result, failed};
 use crate::data::kitti::{
     DispMap, FlowMap, list_png_stems, read_disp_png, read_flow_png, read_obj_map_png,
 };
-use crate::eval::{
-    DispAccumulator, DispEvalConfig, DispMetrics, DispView, FlowAccumulator, FlowEvalConfig,
-    FlowMetrics, FlowView, ImageErrors,
-};
+use crate::eval::disparity::Disparity;
+use crate::eval::flow::Flow;
+use crate::eval::stats::{Accumulator, EvalConfig, Scored};
+use crate::eval::{DispView, FlowView, ImageErrors, OutlierMetrics};
 
 /// The KITTI-2015 split folder holding `folder`: `gt` itself, or `gt/training`.
 pub fn split_dir(gt: &Path, folder: &str) -> Result<PathBuf> {
@@ -214,45 +214,118 @@ pub fn fill_invalid_like_devkit(
     invalid_before - valid.iter().filter(|v| !**v).count()
 }
 
-fn flow_gt_view(g: &FlowMap) -> FlowView<'_> {
-    FlowView {
-        width: g.width,
-        height: g.height,
-        u: &g.u,
-        v: &g.v,
-        valid: Some(&g.valid),
+/// What `score flow|stereo` needs to know of a KITTI map type: its folders and table labels,
+/// how to read it, fill its holes and view it (as a dense prediction or as ground truth with
+/// its validity), so that one [`score_dirs`] serves both.
+trait KittiMap: Sized {
+    /// How the map is scored ([`Flow`], [`Disparity`]).
+    type Scored: Scored;
+    /// The command's word (`score flow`, `score stereo`).
+    const KIND: &'static str;
+    /// The ground-truth folders, non-occluded and all pixels.
+    const FOLDERS: [&'static str; 2];
+    /// The accumulators' labels, in the order of `FOLDERS`.
+    const LABELS: [&'static str; 2];
+    /// Why a prediction with no valid pixel is one.
+    const NO_VALID: &'static str;
+    fn read(path: &Path) -> Result<Self>;
+    fn size(&self) -> (usize, usize);
+    fn valid_count(&self) -> usize;
+    /// [`fill_invalid_like_devkit`] on every channel; the pixels filled.
+    fn fill_invalid(&mut self) -> usize;
+    /// The map as a prediction (every pixel valid, after the filling).
+    fn dense(&self) -> <Self::Scored as Scored>::View<'_>;
+    /// The map as ground truth, with its validity.
+    fn gt_view(&self) -> <Self::Scored as Scored>::View<'_>;
+}
+
+impl KittiMap for FlowMap {
+    type Scored = Flow;
+    const KIND: &'static str = "flow";
+    const FOLDERS: [&'static str; 2] = ["flow_noc", "flow_occ"];
+    const LABELS: [&'static str; 2] = ["flow noc", "flow occ"];
+    const NO_VALID: &'static str = "the B channel is 0 everywhere";
+    fn read(path: &Path) -> Result<Self> {
+        Ok(read_flow_png(path)?)
+    }
+    fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+    fn valid_count(&self) -> usize {
+        FlowMap::valid_count(self)
+    }
+    fn fill_invalid(&mut self) -> usize {
+        let (w, h) = self.size();
+        let FlowMap { u, v, valid, .. } = self;
+        fill_invalid_like_devkit(w, h, &mut [u.as_mut_slice(), v.as_mut_slice()], valid)
+    }
+    fn dense(&self) -> FlowView<'_> {
+        FlowView::dense(self.width, self.height, &self.u, &self.v)
+    }
+    fn gt_view(&self) -> FlowView<'_> {
+        FlowView {
+            valid: Some(&self.valid),
+            ..self.dense()
+        }
     }
 }
 
-fn disp_gt_view(g: &DispMap) -> DispView<'_> {
-    DispView {
-        width: g.width,
-        height: g.height,
-        disp: &g.disp,
-        valid: Some(&g.valid),
+impl KittiMap for DispMap {
+    type Scored = Disparity;
+    const KIND: &'static str = "stereo";
+    const FOLDERS: [&'static str; 2] = ["disp_noc_0", "disp_occ_0"];
+    const LABELS: [&'static str; 2] = ["disp noc 0", "disp occ 0"];
+    const NO_VALID: &'static str = "every disparity is 0";
+    fn read(path: &Path) -> Result<Self> {
+        Ok(read_disp_png(path)?)
+    }
+    fn size(&self) -> (usize, usize) {
+        (self.width, self.height)
+    }
+    fn valid_count(&self) -> usize {
+        DispMap::valid_count(self)
+    }
+    fn fill_invalid(&mut self) -> usize {
+        let (w, h) = self.size();
+        let DispMap { disp, valid, .. } = self;
+        fill_invalid_like_devkit(w, h, &mut [disp.as_mut_slice()], valid)
+    }
+    fn dense(&self) -> DispView<'_> {
+        DispView::dense(self.width, self.height, &self.disp)
+    }
+    fn gt_view(&self) -> DispView<'_> {
+        DispView {
+            valid: Some(&self.valid),
+            ..self.dense()
+        }
     }
 }
 
-// ---------------------------------------------------------------------------------------------
-// score flow
-// ---------------------------------------------------------------------------------------------
-
-/// The errors of one scored flow image.
+/// The errors of one scored image.
 #[derive(Clone, Debug, Serialize)]
-pub struct FlowImageScore {
+pub struct ImageScore {
     /// File name, e.g. `000000_10.png`.
     pub name: String,
-    /// Predicted pixels that were invalid (B = 0) and filled.
+    /// Predicted pixels that were invalid (flow: B = 0; disparity: 0) and filled.
     pub filled_pixels: usize,
-    /// Counts against `flow_noc`.
+    /// Counts against the non-occluded ground truth (`flow_noc`, `disp_noc_0`).
     pub noc: ImageErrors,
-    /// Counts against `flow_occ`.
+    /// Counts against the all-pixel ground truth (`flow_occ`, `disp_occ_0`).
     pub occ: ImageErrors,
 }
 
-/// The result of `score flow`: the KITTI flow tables for non-occluded and all pixels.
+/// The errors of one scored flow image.
+pub type FlowImageScore = ImageScore;
+/// The errors of one scored disparity image.
+pub type StereoImageScore = ImageScore;
+
+/// The result of `score flow|stereo`: the KITTI tables (EPE and Fl, or EPE and D1) for
+/// non-occluded and all pixels.
 #[derive(Clone, Debug, Serialize)]
-pub struct FlowScore {
+pub struct DirScore {
+    /// `flow` or `stereo`, for the printed header.
+    #[serde(skip)]
+    kind: &'static str,
     /// Prediction folder.
     pub pred: PathBuf,
     /// Ground-truth split folder.
@@ -263,57 +336,110 @@ pub struct FlowScore {
     pub object_maps: bool,
     /// Predicted pixels filled over all images (see [`fill_invalid_like_devkit`]).
     pub filled_pixels: usize,
-    /// EPE and Fl against `flow_noc`.
-    pub noc: FlowMetrics,
-    /// EPE and Fl against `flow_occ`.
-    pub occ: FlowMetrics,
+    /// Against the non-occluded ground truth (`flow_noc`, `disp_noc_0`).
+    pub noc: OutlierMetrics,
+    /// Against the all-pixel ground truth (`flow_occ`, `disp_occ_0`).
+    pub occ: OutlierMetrics,
     /// Per image.
-    pub per_image: Vec<FlowImageScore>,
+    pub per_image: Vec<ImageScore>,
 }
 
-impl fmt::Display for FlowScore {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let header = (
-            self.images,
-            self.pred.as_path(),
-            self.gt.as_path(),
-            self.object_maps,
-        );
-        fmt_dir_score(f, "flow", header, self.filled_pixels, &self.noc, &self.occ)
-    }
-}
+/// The result of `score flow`: EPE and Fl.
+pub type FlowScore = DirScore;
+/// The result of `score stereo`: EPE and D1.
+pub type StereoScore = DirScore;
 
 /// The printed table of `score flow|stereo`: a header line, the filled pixels, then the
 /// non-occluded and the all-pixel tables.
-fn fmt_dir_score(
-    f: &mut fmt::Formatter<'_>,
-    kind: &str,
-    (images, pred, gt, object_maps): (usize, &Path, &Path, bool),
-    filled_pixels: usize,
-    noc: &dyn fmt::Display,
-    occ: &dyn fmt::Display,
-) -> fmt::Result {
-    writeln!(
-        f,
-        "score {kind}: {} images of {} against {}{}",
-        images,
-        pred.display(),
-        gt.display(),
-        if object_maps {
-            " (obj_map: background/foreground)"
-        } else {
-            " (no obj_map/)"
+impl fmt::Display for DirScore {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "score {}: {} images of {} against {}{}",
+            self.kind,
+            self.images,
+            self.pred.display(),
+            self.gt.display(),
+            if self.object_maps {
+                " (obj_map: background/foreground)"
+            } else {
+                " (no obj_map/)"
+            }
+        )?;
+        writeln!(
+            f,
+            "invalid predicted pixels filled as the KITTI devkit: {}",
+            self.filled_pixels
+        )?;
+        writeln!(f)?;
+        writeln!(f, "{}", self.noc)?;
+        writeln!(f)?;
+        write!(f, "{}", self.occ)
+    }
+}
+
+/// Scores the KITTI PNGs `pred/NNNNNN_10.png` of `M` against the two ground-truth folders
+/// `M::FOLDERS` of `gt` (a KITTI-2015 `training/` folder, or its parent), with `gt/obj_map`
+/// for the background/foreground split when that folder exists.
+fn score_dirs<M: KittiMap>(pred: &Path, gt: &Path) -> Result<DirScore> {
+    let [noc_folder, occ_folder] = M::FOLDERS;
+    let gt_dir = split_dir(gt, noc_folder)?;
+    if !gt_dir.join(occ_folder).is_dir() {
+        return Err(failed(format!(
+            "{}: no `{occ_folder}/` folder",
+            gt_dir.display()
+        )));
+    }
+    let files = match_predictions(pred, &gt_dir, noc_folder)?;
+    let config = EvalConfig::default();
+    let mut noc = Accumulator::<M::Scored>::new(M::LABELS[0], config);
+    let mut occ = Accumulator::<M::Scored>::new(M::LABELS[1], config);
+    let mut per_image = Vec::with_capacity(files.len());
+    let mut object_maps = false;
+    for (stem, path) in &files {
+        let mut p = M::read(path)?;
+        let noc_path = gt_dir.join(noc_folder).join(format!("{stem}.png"));
+        let occ_path = gt_dir.join(occ_folder).join(format!("{stem}.png"));
+        let g_noc = M::read(&noc_path)?;
+        let g_occ = M::read(&occ_path)?;
+        let size = g_noc.size();
+        check_same_size(path, p.size(), &noc_path, size)?;
+        check_same_size(&occ_path, g_occ.size(), &noc_path, size)?;
+        let obj = load_obj_ids(&gt_dir, stem, size, &noc_path)?;
+        object_maps |= obj.is_some();
+        if p.valid_count() == 0 {
+            return Err(failed(format!(
+                "{}: no valid pixel ({})",
+                path.display(),
+                M::NO_VALID
+            )));
         }
-    )?;
-    writeln!(
-        f,
-        "invalid predicted pixels filled as the KITTI devkit: {}",
-        filled_pixels
-    )?;
-    writeln!(f)?;
-    writeln!(f, "{}", noc)?;
-    writeln!(f)?;
-    write!(f, "{}", occ)
+        let filled = p.fill_invalid();
+        let view = p.dense();
+        let e_noc = noc
+            .add(&view, &g_noc.gt_view(), obj.as_deref())
+            .map_err(PipelineError::eval_at(path))?;
+        let e_occ = occ
+            .add(&view, &g_occ.gt_view(), obj.as_deref())
+            .map_err(PipelineError::eval_at(path))?;
+        per_image.push(ImageScore {
+            name: format!("{stem}.png"),
+            filled_pixels: filled,
+            noc: e_noc,
+            occ: e_occ,
+        });
+    }
+    Ok(DirScore {
+        kind: M::KIND,
+        pred: pred.to_path_buf(),
+        gt: gt_dir,
+        images: files.len(),
+        object_maps,
+        filled_pixels: per_image.iter().map(|i| i.filled_pixels).sum(),
+        noc: noc.metrics(),
+        occ: occ.metrics(),
+        per_image,
+    })
 }
 
 /// Scores KITTI flow PNGs `pred/NNNNNN_10.png` against `gt/flow_noc` and `gt/flow_occ`
@@ -321,187 +447,11 @@ fn fmt_dir_score(
 /// background/foreground split when that folder exists. See the module doc for the rules on
 /// holes, sizes and files.
 pub fn score_flow_dirs(pred: &Path, gt: &Path) -> Result<FlowScore> {
-    let gt_dir = split_dir(gt, "flow_noc")?;
-    if !gt_dir.join("flow_occ").is_dir() {
-        return Err(failed(format!(
-            "{}: no `flow_occ/` folder",
-            gt_dir.display()
-        )));
-    }
-    let files = match_predictions(pred, &gt_dir, "flow_noc")?;
-    let config = FlowEvalConfig::default();
-    let mut noc = FlowAccumulator::new("flow noc", config);
-    let mut occ = FlowAccumulator::new("flow occ", config);
-    let mut per_image = Vec::with_capacity(files.len());
-    let mut object_maps = false;
-    for (stem, path) in &files {
-        let mut p = read_flow_png(path)?;
-        let noc_path = gt_dir.join("flow_noc").join(format!("{stem}.png"));
-        let occ_path = gt_dir.join("flow_occ").join(format!("{stem}.png"));
-        let g_noc = read_flow_png(&noc_path)?;
-        let g_occ = read_flow_png(&occ_path)?;
-        let size = (g_noc.width, g_noc.height);
-        check_same_size(path, (p.width, p.height), &noc_path, size)?;
-        check_same_size(&occ_path, (g_occ.width, g_occ.height), &noc_path, size)?;
-        let obj = load_obj_ids(&gt_dir, stem, size, &noc_path)?;
-        object_maps |= obj.is_some();
-        if p.valid_count() == 0 {
-            return Err(failed(format!(
-                "{}: no valid pixel (the B channel is 0 everywhere)",
-                path.display()
-            )));
-        }
-        let filled = {
-            let FlowMap { u, v, valid, .. } = &mut p;
-            fill_invalid_like_devkit(
-                size.0,
-                size.1,
-                &mut [u.as_mut_slice(), v.as_mut_slice()],
-                valid,
-            )
-        };
-        let view = FlowView::dense(p.width, p.height, &p.u, &p.v);
-        let e_noc = noc
-            .add(&view, &flow_gt_view(&g_noc), obj.as_deref())
-            .map_err(PipelineError::eval_at(path))?;
-        let e_occ = occ
-            .add(&view, &flow_gt_view(&g_occ), obj.as_deref())
-            .map_err(PipelineError::eval_at(path))?;
-        per_image.push(FlowImageScore {
-            name: format!("{stem}.png"),
-            filled_pixels: filled,
-            noc: e_noc,
-            occ: e_occ,
-        });
-    }
-    Ok(FlowScore {
-        pred: pred.to_path_buf(),
-        gt: gt_dir,
-        images: files.len(),
-        object_maps,
-        filled_pixels: per_image.iter().map(|i| i.filled_pixels).sum(),
-        noc: noc.metrics(),
-        occ: occ.metrics(),
-        per_image,
-    })
-}
-
-// ---------------------------------------------------------------------------------------------
-// score stereo
-// ---------------------------------------------------------------------------------------------
-
-/// The errors of one scored disparity image.
-#[derive(Clone, Debug, Serialize)]
-pub struct StereoImageScore {
-    /// File name.
-    pub name: String,
-    /// Predicted pixels that were 0 (invalid) and filled.
-    pub filled_pixels: usize,
-    /// Counts against `disp_noc_0`.
-    pub noc: ImageErrors,
-    /// Counts against `disp_occ_0`.
-    pub occ: ImageErrors,
-}
-
-/// The result of `score stereo`: EPE and D1 for non-occluded and all pixels.
-#[derive(Clone, Debug, Serialize)]
-pub struct StereoScore {
-    /// Prediction folder.
-    pub pred: PathBuf,
-    /// Ground-truth split folder.
-    pub gt: PathBuf,
-    /// Images scored.
-    pub images: usize,
-    /// Whether `obj_map/` gave the background/foreground split.
-    pub object_maps: bool,
-    /// Predicted pixels filled over all images.
-    pub filled_pixels: usize,
-    /// Against `disp_noc_0`.
-    pub noc: DispMetrics,
-    /// Against `disp_occ_0`.
-    pub occ: DispMetrics,
-    /// Per image.
-    pub per_image: Vec<StereoImageScore>,
-}
-
-impl fmt::Display for StereoScore {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let header = (
-            self.images,
-            self.pred.as_path(),
-            self.gt.as_path(),
-            self.object_maps,
-        );
-        fmt_dir_score(
-            f,
-            "stereo",
-            header,
-            self.filled_pixels,
-            &self.noc,
-            &self.occ,
-        )
-    }
+    score_dirs::<FlowMap>(pred, gt)
 }
 
 /// Scores KITTI disparity PNGs `pred/NNNNNN_10.png` against `gt/disp_noc_0` and
 /// `gt/disp_occ_0` (same rules as [`score_flow_dirs`]).
 pub fn score_stereo_dirs(pred: &Path, gt: &Path) -> Result<StereoScore> {
-    let gt_dir = split_dir(gt, "disp_noc_0")?;
-    if !gt_dir.join("disp_occ_0").is_dir() {
-        return Err(failed(format!(
-            "{}: no `disp_occ_0/` folder",
-            gt_dir.display()
-        )));
-    }
-    let files = match_predictions(pred, &gt_dir, "disp_noc_0")?;
-    let config = DispEvalConfig::default();
-    let mut noc = DispAccumulator::new("disp noc 0", config);
-    let mut occ = DispAccumulator::new("disp occ 0", config);
-    let mut per_image = Vec::with_capacity(files.len());
-    let mut object_maps = false;
-    for (stem, path) in &files {
-        let mut p = read_disp_png(path)?;
-        let noc_path = gt_dir.join("disp_noc_0").join(format!("{stem}.png"));
-        let occ_path = gt_dir.join("disp_occ_0").join(format!("{stem}.png"));
-        let g_noc = read_disp_png(&noc_path)?;
-        let g_occ = read_disp_png(&occ_path)?;
-        let size = (g_noc.width, g_noc.height);
-        check_same_size(path, (p.width, p.height), &noc_path, size)?;
-        check_same_size(&occ_path, (g_occ.width, g_occ.height), &noc_path, size)?;
-        let obj = load_obj_ids(&gt_dir, stem, size, &noc_path)?;
-        object_maps |= obj.is_some();
-        if p.valid_count() == 0 {
-            return Err(failed(format!(
-                "{}: no valid pixel (every disparity is 0)",
-                path.display()
-            )));
-        }
-        let filled = {
-            let DispMap { disp, valid, .. } = &mut p;
-            fill_invalid_like_devkit(size.0, size.1, &mut [disp.as_mut_slice()], valid)
-        };
-        let view = DispView::dense(p.width, p.height, &p.disp);
-        let e_noc = noc
-            .add(&view, &disp_gt_view(&g_noc), obj.as_deref())
-            .map_err(PipelineError::eval_at(path))?;
-        let e_occ = occ
-            .add(&view, &disp_gt_view(&g_occ), obj.as_deref())
-            .map_err(PipelineError::eval_at(path))?;
-        per_image.push(StereoImageScore {
-            name: format!("{stem}.png"),
-            filled_pixels: filled,
-            noc: e_noc,
-            occ: e_occ,
-        });
-    }
-    Ok(StereoScore {
-        pred: pred.to_path_buf(),
-        gt: gt_dir,
-        images: files.len(),
-        object_maps,
-        filled_pixels: per_image.iter().map(|i| i.filled_pixels).sum(),
-        noc: noc.metrics(),
-        occ: occ.metrics(),
-        per_image,
-    })
+    score_dirs::<DispMap>(pred, gt)
 }

@@ -118,7 +118,7 @@ use crate::train::RunError;
 pub use evaluate::{EvalReport, PairOutput, evaluate_kitti2015};
 pub use infer::{InferOptions, InferReport, PairFiles, infer_files, infer_folder};
 pub use kitti_dirs::{
-    FlowScore, StereoScore, fill_invalid_like_devkit, score_flow_dirs, score_stereo_dirs,
+    DirScore, FlowScore, StereoScore, fill_invalid_like_devkit, score_flow_dirs, score_stereo_dirs,
 };
 pub use motion::{MotionEval, MotionOptions, eval_motion, ground_truth_instance_motions};
 pub use odom_pnp::{PnpFallback, PnpPairStats, PnpSummary};
