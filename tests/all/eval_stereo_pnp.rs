@@ -12,31 +12,15 @@ use resflow::cli::CliError;
 use resflow::cli::args::{EvalOdomArgs, OdomMatches, OdomMethod};
 use resflow::cli::eval_cmd::eval_odom;
 use resflow::data::kitti::read_poses;
-use resflow::data::synth::{Scene, SynthConfig, SynthPair, generate, render_scene_pair};
+use resflow::data::synth::{SynthConfig, SynthPair, generate, render_sequence_pairs};
 use resflow::eval::odometry::{
     LkPyramid, MatchSource, PnpFrame, StereoPnpConfig, chain_relative_poses,
     estimate_stereo_motion, gray_from_rgb, isometry_from_matrix, rotation_error,
 };
 
-/// The frame pairs (n, n+1) of sequence `q` of `cfg`: the same scene and frames that
-/// `generate` writes as `sequences/QQ/` (rendered in memory, with exact f32 ground truth).
-fn sequence_pairs(cfg: &SynthConfig, q: u64) -> Vec<SynthPair> {
-    let mut rng = cfg.sequence_rng(q);
-    let scene = Scene::random(cfg, &mut rng, cfg.frames);
-    (0..cfg.frames - 1)
-        .map(|n| {
-            render_scene_pair(
-                &scene,
-                &cfg.rig(),
-                n as f64,
-                cfg.render_options(),
-                cfg.frame_interval,
-            )
-        })
-        .collect()
-}
-
-fn config(frames: usize, seed: u64) -> SynthConfig {
+/// A 208×64 odometry sequence of `frames` frames from `seed`, supersampled 2× (also the
+/// sequences of `geometry_direct_align`).
+pub(crate) fn config(frames: usize, seed: u64) -> SynthConfig {
     SynthConfig {
         width: 208,
         height: 64,
@@ -73,7 +57,7 @@ fn errors(est: &Isometry3<f64>, gt: &Isometry3<f64>) -> (f64, f64) {
 #[test]
 fn ground_truth_depth_and_flow_recover_the_true_motion() {
     let cfg = config(7, 21);
-    let pairs = sequence_pairs(&cfg, 0);
+    let pairs = render_sequence_pairs(&cfg, 0).unwrap();
     let pnp = StereoPnpConfig {
         flow_stride: 1,
         ..StereoPnpConfig::default()
@@ -132,7 +116,7 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
 #[test]
 fn noisy_flow_with_gross_outliers_stays_within_bounds() {
     let cfg = config(5, 7);
-    let pairs = sequence_pairs(&cfg, 1);
+    let pairs = render_sequence_pairs(&cfg, 1).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(99);
     let mut worst = (0.0f64, 0.0f64);
     for (n, p) in pairs.iter().enumerate() {
@@ -182,7 +166,7 @@ fn noisy_flow_with_gross_outliers_stays_within_bounds() {
 #[test]
 fn lucas_kanade_tracks_with_ground_truth_depth() {
     let cfg = config(6, 3);
-    let pairs = sequence_pairs(&cfg, 0);
+    let pairs = render_sequence_pairs(&cfg, 0).unwrap();
     let pnp = StereoPnpConfig::default();
     let mut worst = (0.0f64, 0.0f64);
     for (n, p) in pairs.iter().enumerate() {

@@ -4,7 +4,7 @@
 //! start; misuse panics naming the op.
 
 use nalgebra::Isometry3;
-use resflow::data::synth::{Scene, SynthConfig, SynthPair, render_scene_pair};
+use resflow::data::synth::{SynthPair, render_sequence_pairs};
 use resflow::eval::odometry::{isometry_from_matrix, rotation_error};
 use resflow::geometry::{
     DirectAlignConfig, direct_align, isometry_to_pose_vec, pose_vec_to_isometry,
@@ -12,27 +12,7 @@ use resflow::geometry::{
 use resflow::tensor::Tensor;
 
 fn pairs(frames: usize, seed: u64) -> Vec<SynthPair> {
-    let cfg = SynthConfig {
-        width: 208,
-        height: 64,
-        frames,
-        seed,
-        supersample: 2,
-        ..SynthConfig::default()
-    };
-    let mut rng = cfg.sequence_rng(0);
-    let scene = Scene::random(&cfg, &mut rng, cfg.frames);
-    (0..frames - 1)
-        .map(|n| {
-            render_scene_pair(
-                &scene,
-                &cfg.rig(),
-                n as f64,
-                cfg.render_options(),
-                cfg.frame_interval,
-            )
-        })
-        .collect()
+    render_sequence_pairs(&super::eval_stereo_pnp::config(frames, seed), 0).unwrap()
 }
 
 fn image(p: &SynthPair, k: usize) -> Tensor<f32> {

@@ -620,6 +620,26 @@ pub fn render_pair(cfg: &SynthConfig, index: u64) -> Result<SynthPair> {
     ))
 }
 
+/// The frame pairs (n, n+1), n = 0 … frames − 2, of odometry sequence `q` of `cfg`: the scene
+/// [`generate`] writes as `sequences/QQ/`, rendered in memory with exact ground truth.
+pub fn render_sequence_pairs(cfg: &SynthConfig, q: u64) -> Result<Vec<SynthPair>> {
+    cfg.validate()?;
+    let mut rng = cfg.sequence_rng(q);
+    let scene = Scene::random(cfg, &mut rng, cfg.frames);
+    let rig = cfg.rig();
+    Ok((0..cfg.frames.saturating_sub(1))
+        .map(|n| {
+            render_scene_pair(
+                &scene,
+                &rig,
+                n as f64,
+                cfg.render_options(),
+                cfg.frame_interval,
+            )
+        })
+        .collect())
+}
+
 /// Most frames [`render_pair_skip`] spans: the scene of a pair reaches 110 m beyond its
 /// second frame, so even at 2 m/frame the view at t = 16 still has ≥ 78 m of street ahead.
 pub const MAX_PAIR_SKIP: usize = 16;
