@@ -18,7 +18,6 @@ use resflow::data::kitti::{
 use resflow::data::synth::{SynthConfig, generate, read_motion_json};
 use resflow::eval::{MotionConfig, motion_error};
 use resflow::pipeline::ground_truth_instance_motions;
-use resflow::train::TrainConfig;
 use resflow::vis::{draw_arrow, draw_line};
 
 fn message(e: CliError) -> String {
@@ -30,13 +29,7 @@ fn message(e: CliError) -> String {
 /// A run folder with the tiny networks at `w × h`, untrained, saved as phase 3's best checkpoint
 /// (also used by `eval_stereo_pnp`).
 pub(crate) fn make_run(dir: &Path, w: usize, h: usize) -> PathBuf {
-    let mut cfg = TrainConfig::demo();
-    cfg.width = w;
-    cfg.height = h;
-    cfg.batch_size = 2;
-    cfg.posenet_preset = "tiny".into();
-    cfg.resflownet_preset = "tiny".into();
-    cfg.stereo_preset = "tiny".into();
+    let cfg = super::train_common::tiny_networks(w, h);
     let run = dir.join("run");
     std::fs::create_dir_all(run.join("phase3")).unwrap();
     std::fs::write(run.join("config.toml"), cfg.to_toml()).unwrap();

@@ -3,6 +3,7 @@
 
 mod models_common;
 mod tensor_common;
+mod train_common;
 
 mod cli_infer;
 mod cli_score;

@@ -22,23 +22,9 @@ use resflow::train::{RunError, TrainConfig};
 
 /// 64×32, batch 2, tiny networks, the (untrained, deterministic) stereo network's depths.
 fn config() -> TrainConfig {
-    let mut c = TrainConfig::demo();
-    c.width = 64;
-    c.height = 32;
-    c.batch_size = 2;
-    c.posenet_preset = "tiny".into();
-    c.resflownet_preset = "tiny".into();
-    c.stereo_preset = "tiny".into();
+    let mut c = super::train_common::tiny_training();
     c.resflownet_cost_radius = 0;
     c.use_gt_depth = false;
-    c.synth_sequences = 2;
-    c.synth_frames = 3;
-    c.val_fraction = 0.2;
-    c.num_scales = 3;
-    for p in [&mut c.phase1, &mut c.phase2, &mut c.phase3] {
-        p.epochs = 100;
-        p.max_steps = 0;
-    }
     c
 }
 

@@ -3,39 +3,26 @@
 
 use std::path::Path;
 
+use resflow::data::loader::Loader;
 use resflow::models::system::ResidualFlowSystem;
 use resflow::nn::{Module, load_module};
 use resflow::tensor::Tensor;
 use resflow::train::phases::{
-    RunOptions, batch_depths, batch_pose, latest_checkpoint, phase_objective, run_phase,
-    set_trainable,
+    PhaseReport, RunOptions, Validation, batch_depths, batch_pose, latest_checkpoint,
+    phase_objective, run_phase, set_trainable,
 };
 use resflow::train::runner::{DataSource, build_system, loaders};
 use resflow::train::{RunError, TrainConfig};
 
 /// 64×32, batch 2, tiny networks, ground-truth depth (no stereo pre-training), few pairs.
 fn tiny_config() -> TrainConfig {
-    let mut c = TrainConfig::demo();
-    c.width = 64;
-    c.height = 32;
-    c.batch_size = 2;
-    c.posenet_preset = "tiny".into();
-    c.resflownet_preset = "tiny".into();
-    c.stereo_preset = "tiny".into();
+    let mut c = super::train_common::tiny_training();
     c.use_gt_depth = true;
-    c.synth_sequences = 2;
-    c.synth_frames = 3;
-    c.val_fraction = 0.2;
-    c.num_scales = 3;
     // PoseNet's own pose (the paper), unless a test turns the refinement on
     c.pose_refine_iterations = 0;
     c.pose_distill = 0.0;
     c.pose_replay_steps = 0;
     c.checkpoint_metric = resflow::train::config::CheckpointMetric::Epe;
-    for p in [&mut c.phase1, &mut c.phase2, &mut c.phase3] {
-        p.epochs = 100;
-        p.max_steps = 0;
-    }
     c
 }
 
@@ -159,13 +146,20 @@ fn resume_continues_bit_for_bit() {
     );
 }
 
-#[test]
-fn an_interrupted_checkpoint_write_leaves_the_previous_checkpoint_loadable() {
+/// Phase 1 of [`tiny_config`] for `steps` steps into a fresh run folder: the settings, the
+/// training loader, the folder (with the phase's checkpoints) and the trained system.
+fn phase1_for(steps: usize) -> (TrainConfig, Loader, tempfile::TempDir, ResidualFlowSystem) {
     let cfg = tiny_config();
     let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let mut sys = build_system(&cfg).unwrap();
-    run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(1)).unwrap();
+    run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(steps)).unwrap();
+    (cfg, train, dir, sys)
+}
+
+#[test]
+fn an_interrupted_checkpoint_write_leaves_the_previous_checkpoint_loadable() {
+    let (cfg, train, dir, mut sys) = phase1_for(1);
     let latest = latest_checkpoint(dir.path(), 1);
     let good = std::fs::read(&latest).unwrap();
     // A crash in the middle of the next write: the writer only ever writes the temporary
@@ -194,11 +188,7 @@ fn an_interrupted_checkpoint_write_leaves_the_previous_checkpoint_loadable() {
 
 #[test]
 fn a_nan_in_the_input_stops_the_run_naming_the_step_and_keeps_the_last_checkpoint() {
-    let cfg = tiny_config();
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let mut sys = build_system(&cfg).unwrap();
-    run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(2)).unwrap();
+    let (cfg, train, dir, mut sys) = phase1_for(2);
     let before = std::fs::read(latest_checkpoint(dir.path(), 1)).unwrap();
     let opts = RunOptions {
         resume: true,
@@ -246,13 +236,9 @@ fn validation_reports_the_camera_motion_error() {
     assert!(v0.pose_t_err.is_none());
 }
 
-/// Phase 2 starts from phase 1's checkpoint (which holds an untrained ResFlowNet, so loading
-/// it clears `use_residual`); its validation must still measure the total flow
-/// `F^rig + F^res` — once ResFlowNet has trained, the validation EPE differs from the rigid
-/// EPE — and `best.safetensors` must be the weights of the best *total*-flow EPE.
-#[test]
-fn phase2_validates_the_total_flow_after_starting_from_phase1() {
-    let mut cfg = tiny_config();
+/// Phases 1 (2 steps) and 2 (6 steps at lr 1e-2) of `cfg` in a fresh run folder, quietly:
+/// the settings run, the folder and the phases' reports.
+fn phases_1_and_2(mut cfg: TrainConfig) -> (TrainConfig, tempfile::TempDir, Vec<PhaseReport>) {
     cfg.phase1.max_steps = 2;
     cfg.phase2.max_steps = 6;
     cfg.phase2.lr = 1e-2;
@@ -269,6 +255,39 @@ fn phase2_validates_the_total_flow_after_starting_from_phase1() {
         &opts,
     )
     .unwrap();
+    (cfg, dir, reports)
+}
+
+/// Phase 2's validations of the run in `run` as `metrics.jsonl` logged them (their `key`:
+/// "epe", "loss"; at least two), the lowest of them, and phase 2's `best.safetensors`
+/// validated again.
+fn phase2_validations(cfg: &TrainConfig, run: &Path, key: &str) -> (Vec<f64>, f64, Validation) {
+    let log = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let values: Vec<f64> = log
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["phase"] == 2 && v.get("validation").is_some())
+        .map(|v| v["validation"][key].as_f64().unwrap())
+        .collect();
+    assert!(
+        values.len() >= 2,
+        "phase 2 validated {} times",
+        values.len()
+    );
+    let min = values.iter().cloned().fold(f64::INFINITY, f64::min);
+    let (_, val) = loaders(cfg, &DataSource::Synthetic, true, 1).unwrap();
+    let mut sys = build_system(cfg).unwrap();
+    resflow::train::runner::load_phase_checkpoint(&mut sys, run, 2).unwrap();
+    let vb = resflow::train::phases::validate(&mut sys, 2, &val, cfg).unwrap();
+    (values, min, vb)
+}
+/// Phase 2 starts from phase 1's checkpoint (which holds an untrained ResFlowNet, so loading
+/// it clears `use_residual`); its validation must still measure the total flow
+/// `F^rig + F^res` — once ResFlowNet has trained, the validation EPE differs from the rigid
+/// EPE — and `best.safetensors` must be the weights of the best *total*-flow EPE.
+#[test]
+fn phase2_validates_the_total_flow_after_starting_from_phase1() {
+    let (cfg, dir, reports) = phases_1_and_2(tiny_config());
     let v1 = reports[0].validation.as_ref().expect("phase 1 validated");
     assert_eq!(v1.epe, v1.epe_rigid, "phase 1's flow is the rigid flow");
     let v2 = reports[1].validation.as_ref().expect("phase 2 validated");
@@ -280,19 +299,7 @@ fn phase2_validates_the_total_flow_after_starting_from_phase1() {
     );
     // the best checkpoint is the one whose total-flow EPE was lowest of phase 2's
     // validations (metrics.jsonl): re-validate it
-    let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
-    let epes: Vec<f64> = log
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter(|v| v["phase"] == 2 && v.get("validation").is_some())
-        .map(|v| v["validation"]["epe"].as_f64().unwrap())
-        .collect();
-    assert!(epes.len() >= 2, "phase 2 validated {} times", epes.len());
-    let min = epes.iter().cloned().fold(f64::INFINITY, f64::min);
-    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
-    let mut sys = build_system(&cfg).unwrap();
-    resflow::train::runner::load_phase_checkpoint(&mut sys, dir.path(), 2).unwrap();
-    let vb = resflow::train::phases::validate(&mut sys, 2, &val, &cfg).unwrap();
+    let (epes, min, vb) = phase2_validations(&cfg, dir.path(), "epe");
     assert!(
         (vb.epe - min).abs() < 1e-6,
         "best.safetensors of phase 2 re-validates at {} px; the best validation was {min} px (all: {epes:?})",
@@ -306,7 +313,8 @@ fn phase2_validates_the_total_flow_after_starting_from_phase1() {
         &[2],
         &RunOptions {
             resume: true,
-            ..opts
+            quiet: true,
+            ..RunOptions::default()
         },
     )
     .unwrap();
@@ -370,33 +378,8 @@ fn the_refined_pose_enters_the_losses_and_posenet_still_trains() {
 fn the_loss_metric_keeps_the_validation_with_the_lowest_objective() {
     let mut cfg = tiny_config();
     cfg.checkpoint_metric = resflow::train::config::CheckpointMetric::Loss;
-    cfg.phase1.max_steps = 2;
-    cfg.phase2.max_steps = 6;
-    cfg.phase2.lr = 1e-2;
-    let dir = tempfile::tempdir().unwrap();
-    let opts = RunOptions {
-        quiet: true,
-        ..RunOptions::default()
-    };
-    resflow::train::runner::run_phases(&cfg, &DataSource::Synthetic, dir.path(), &[1, 2], &opts)
-        .unwrap();
-    let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
-    let losses: Vec<f64> = log
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter(|v| v["phase"] == 2 && v.get("validation").is_some())
-        .map(|v| v["validation"]["loss"].as_f64().unwrap())
-        .collect();
-    assert!(
-        losses.len() >= 2,
-        "phase 2 validated {} times",
-        losses.len()
-    );
-    let min = losses.iter().cloned().fold(f64::INFINITY, f64::min);
-    let (_, val) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
-    let mut sys = build_system(&cfg).unwrap();
-    resflow::train::runner::load_phase_checkpoint(&mut sys, dir.path(), 2).unwrap();
-    let vb = resflow::train::phases::validate(&mut sys, 2, &val, &cfg).unwrap();
+    let (cfg, dir, _) = phases_1_and_2(cfg);
+    let (losses, min, vb) = phase2_validations(&cfg, dir.path(), "loss");
     assert!(
         (vb.loss - min).abs() < 1e-7,
         "best re-validates at loss {}; the lowest validation loss was {min} (all: {losses:?})",
