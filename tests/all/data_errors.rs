@@ -96,6 +96,17 @@ fn corrupt_png() {
     names(&e, &p);
 }
 
+/// The calibration of the small KITTI layouts below (8 px wide images).
+fn calib() -> resflow::data::Calib {
+    resflow::data::Calib {
+        fx: 10.0,
+        fy: 10.0,
+        cx: 4.0,
+        cy: 2.0,
+        baseline: 0.5,
+    }
+}
+
 fn sceneflow_fixture(root: &Path, right_w: usize, flow_w: usize) {
     let t = root.join("training");
     let img = |w: usize| ImageF32::from_fn(w, 4, |x, y| [x as f32 / 10.0, y as f32 / 4.0, 0.5]);
@@ -108,63 +119,41 @@ fn sceneflow_fixture(root: &Path, right_w: usize, flow_w: usize) {
     let mut f = FlowMap::new(flow_w, 4);
     f.valid[0] = true;
     write_flow_png(t.join("flow_occ/000000_10.png"), &f).unwrap();
-    let c = resflow::data::Calib {
-        fx: 10.0,
-        fy: 10.0,
-        cx: 4.0,
-        cy: 2.0,
-        baseline: 0.5,
-    };
+    let c = calib();
     resflow::data::kitti::write_cam_to_cam(t.join("calib_cam_to_cam/000000.txt"), &c, (8, 4))
         .unwrap();
 }
 
 #[test]
 fn size_mismatches() {
+    // A scene-flow sample whose right image is `right_w` and flow `flow_w` wide (the left
+    // image: 8) is a size mismatch of width `found_w`, naming `folder`.
+    let sceneflow = |right_w: usize, flow_w: usize, found: usize, folder: &str| {
+        let dir = tempfile::tempdir().unwrap();
+        sceneflow_fixture(dir.path(), right_w, flow_w);
+        let ds = SceneFlowDataset::open(dir.path()).unwrap();
+        let e = ds.load_sample(0).unwrap_err();
+        assert!(
+            matches!(
+                e,
+                DataError::SizeMismatch {
+                    expected_w: 8,
+                    found_w,
+                    ..
+                } if found_w == found
+            ),
+            "{e:?}"
+        );
+        assert!(e.to_string().contains(folder));
+    };
     // Left vs right.
-    let a = tempfile::tempdir().unwrap();
-    sceneflow_fixture(a.path(), 9, 8);
-    let ds = SceneFlowDataset::open(a.path()).unwrap();
-    let e = ds.load_sample(0).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            DataError::SizeMismatch {
-                expected_w: 8,
-                found_w: 9,
-                ..
-            }
-        ),
-        "{e:?}"
-    );
-    assert!(e.to_string().contains("image_3"));
+    sceneflow(9, 8, 9, "image_3");
     // Image vs ground truth.
-    let b = tempfile::tempdir().unwrap();
-    sceneflow_fixture(b.path(), 8, 7);
-    let ds = SceneFlowDataset::open(b.path()).unwrap();
-    let e = ds.load_sample(0).unwrap_err();
-    assert!(
-        matches!(
-            e,
-            DataError::SizeMismatch {
-                expected_w: 8,
-                found_w: 7,
-                ..
-            }
-        ),
-        "{e:?}"
-    );
-    assert!(e.to_string().contains("flow_occ"));
+    sceneflow(8, 7, 7, "flow_occ");
     // Raw image vs S_rect_02.
     let c = tempfile::tempdir().unwrap();
     let date = c.path().join("2011_09_26");
-    let calib = resflow::data::Calib {
-        fx: 10.0,
-        fy: 10.0,
-        cx: 4.0,
-        cy: 2.0,
-        baseline: 0.5,
-    };
+    let calib = calib();
     resflow::data::kitti::write_cam_to_cam(date.join("calib_cam_to_cam.txt"), &calib, (8, 5))
         .unwrap();
     let img = ImageF32::new(8, 4);
@@ -193,13 +182,7 @@ fn size_mismatches() {
 fn missing_right_frame_and_empty_layouts() {
     let c = tempfile::tempdir().unwrap();
     let date = c.path().join("2011_09_26");
-    let calib = resflow::data::Calib {
-        fx: 10.0,
-        fy: 10.0,
-        cx: 4.0,
-        cy: 2.0,
-        baseline: 0.5,
-    };
+    let calib = calib();
     resflow::data::kitti::write_cam_to_cam(date.join("calib_cam_to_cam.txt"), &calib, (8, 4))
         .unwrap();
     let drive = date.join("2011_09_26_drive_0002_sync");

@@ -2,11 +2,29 @@
 
 use resflow::eval::flow::{flow_errors, resize_flow};
 use resflow::eval::{
-    EvalError, FlowAccumulator, FlowEvalConfig, FlowView, OutlierRule, ResizeMode,
+    EvalError, FlowAccumulator, FlowEvalConfig, FlowView, ImageErrors, OutlierRule, ResizeMode,
 };
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
     (a - b).abs() <= tol
+}
+
+/// [`flow_errors`] of the dense prediction `[u, v]` against the dense ground truth, both
+/// `w × h`.
+fn dense_errors(
+    (w, h): (usize, usize),
+    [up, vp]: [&[f32]; 2],
+    [ug, vg]: [&[f32]; 2],
+    obj_map: Option<&[u32]>,
+    rule: &OutlierRule,
+) -> ImageErrors {
+    flow_errors(
+        &FlowView::dense(w, h, up, vp),
+        &FlowView::dense(w, h, ug, vg),
+        obj_map,
+        rule,
+    )
+    .unwrap()
 }
 
 /// GT u = 10, v = 0 everywhere; prediction off by (3, 4): EPE = 5 at every pixel.
@@ -18,13 +36,13 @@ fn constant_error_field_gives_that_epe_and_all_outliers() {
     let vg = vec![0.0f32; w * h];
     let up = vec![13.0f32; w * h];
     let vp = vec![4.0f32; w * h];
-    let e = flow_errors(
-        &FlowView::dense(w, h, &up, &vp),
-        &FlowView::dense(w, h, &ug, &vg),
+    let e = dense_errors(
+        (w, h),
+        [&up, &vp],
+        [&ug, &vg],
         None,
         &OutlierRule::default(),
-    )
-    .unwrap();
+    );
     assert_eq!(e.all.pixels, 12);
     assert!(close(e.all.epe().unwrap(), 5.0, 1e-6));
     assert_eq!(e.all.outliers, 12);
@@ -41,26 +59,14 @@ fn fl_needs_both_thresholds() {
     let up = vec![11.2f32; w * h]; // error (1.2, 1.6) → 2
     let vp = vec![1.6f32; w * h];
     let rule = OutlierRule::default();
-    let e = flow_errors(
-        &FlowView::dense(w, h, &up, &vp),
-        &FlowView::dense(w, h, &ug, &vg),
-        None,
-        &rule,
-    )
-    .unwrap();
+    let e = dense_errors((w, h), [&up, &vp], [&ug, &vg], None, &rule);
     assert!(close(e.all.epe().unwrap(), 2.0, 1e-5));
     assert_eq!(e.all.outliers, 0);
 
     let ug = vec![200.0f32; w * h];
     let up = vec![203.0f32; w * h]; // error (3, 4) → 5
     let vp = vec![4.0f32; w * h];
-    let e = flow_errors(
-        &FlowView::dense(w, h, &up, &vp),
-        &FlowView::dense(w, h, &ug, &vg),
-        None,
-        &rule,
-    )
-    .unwrap();
+    let e = dense_errors((w, h), [&up, &vp], [&ug, &vg], None, &rule);
     assert!(close(e.all.epe().unwrap(), 5.0, 1e-5));
     assert_eq!(e.all.outliers, 0);
 }
@@ -340,13 +346,13 @@ fn near_object_row_is_the_masked_part_of_the_background() {
     let up: Vec<f32> = (0..w * h)
         .map(|i| if i % 2 == 0 { 20.0 } else { 10.0 })
         .collect();
-    let e = flow_errors(
-        &FlowView::dense(w, h, &up, &vg),
-        &FlowView::dense(w, h, &ug, &vg),
+    let e = dense_errors(
+        (w, h),
+        [&up, &vg],
+        [&ug, &vg],
         Some(&obj),
         &OutlierRule::default(),
-    )
-    .unwrap();
+    );
     let n = e.near_objects.unwrap();
     let expect_px = near.iter().filter(|&&m| m).count() as u64;
     let expect_out = (0..w * h).filter(|&i| near[i] && i % 2 == 0).count() as u64;

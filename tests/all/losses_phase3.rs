@@ -6,8 +6,9 @@
 use resflow::geometry::{MaskConfig, validity_mask};
 use resflow::losses::{
     DepthAwareSmoothness, FirstOrderSmoothness, FramePair, Lambda, LossConfig, MultiScaleLoss,
-    Photometric, TotalMask, depth_aware_smoothness, first_order_smoothness, masked_mean,
-    multi_scale_loss, phase3_loss, resflownet_input, total_flow, total_warping_loss, warping_loss,
+    Photometric, ScaleTerms, TotalMask, depth_aware_smoothness, first_order_smoothness,
+    masked_mean, multi_scale_loss, phase3_loss, resflownet_input, total_flow, total_warping_loss,
+    warping_loss,
 };
 use resflow::tensor::{Element, GradcheckOptions, Tensor, gradcheck};
 use serde_json::Value;
@@ -504,40 +505,58 @@ fn terms_can_be_swapped() {
     assert!(direct > 0.0);
 }
 
+/// The objective of phase 2 and of phase 3 on the fixture (at its pose, detached), without
+/// and with a prior `prior` switches on: `(phase settings, without, with)` per phase.
+fn with_and_without_a_prior(
+    inp: &Inputs<f64>,
+    prior: impl Fn(LossConfig) -> LossConfig,
+) -> Vec<(LossConfig, MultiScaleLoss<f64>, MultiScaleLoss<f64>)> {
+    let pose = inp.pose.detach();
+    let pair = inp.pair(&pose);
+    let ms = |cfg: &LossConfig| {
+        multi_scale_loss(
+            &pair,
+            Some(&inp.res),
+            None,
+            cfg,
+            &Photometric::default(),
+            &DepthAwareSmoothness,
+        )
+    };
+    [LossConfig::phase2(), LossConfig::phase3()]
+        .into_iter()
+        .map(|base| {
+            let (plain, with) = (ms(&base), ms(&prior(base.clone())));
+            (base, plain, with)
+        })
+        .collect()
+}
+
+/// The forward and backward masks `L_tot` uses at a scale: `M^tot` (phase 3), else `M^rig`.
+fn mask_of_l_tot(t: &ScaleTerms<f64>) -> (Tensor<f64>, Tensor<f64>) {
+    match (&t.mask_tot_fwd, &t.mask_tot_bwd) {
+        (Some(f), Some(b)) => (f.clone(), b.clone()),
+        _ => (t.mask_rig_fwd.clone(), t.mask_rig_bwd.clone()),
+    }
+}
+
 /// The two residual priors (departures, 0 in the paper) enter the objective as
 /// `λ_sp·Σ_s L_sp,s + λ_uo·Σ_s L_uo,s` on top of the paper's terms, each the average of the
 /// two directions, `L_uo` with the mask `L_tot` uses (`M^rig` in phase 2, `M^tot` in 3).
 #[test]
 fn the_residual_priors_add_their_weighted_terms_with_the_mask_of_l_tot() {
     use resflow::losses::{residual_sparsity, unobserved_residual};
-    let c = fixture();
-    let inp = Inputs::<f64>::load(&c);
-    let pose = inp.pose.detach();
-    let pair = inp.pair(&pose);
-    for base in [LossConfig::phase2(), LossConfig::phase3()] {
-        let ms = |cfg: &LossConfig| {
-            multi_scale_loss(
-                &pair,
-                Some(&inp.res),
-                None,
-                cfg,
-                &Photometric::default(),
-                &DepthAwareSmoothness,
-            )
-        };
-        let plain = ms(&base);
-        let with = ms(&LossConfig {
-            residual_sparsity: 0.3,
-            residual_unobserved_prior: 0.7,
-            ..base.clone()
-        });
+    let inp = Inputs::<f64>::load(&fixture());
+    let runs = with_and_without_a_prior(&inp, |base| LossConfig {
+        residual_sparsity: 0.3,
+        residual_unobserved_prior: 0.7,
+        ..base
+    });
+    for (_, plain, with) in runs {
         let mut extra = 0.0;
         for (t, r) in with.scales.iter().zip(&inp.res) {
             let (rf, rb) = (r.narrow(0, 0, 1), r.narrow(0, 1, 1));
-            let (mf, mb) = match (&t.mask_tot_fwd, &t.mask_tot_bwd) {
-                (Some(f), Some(b)) => (f.clone(), b.clone()),
-                _ => (t.mask_rig_fwd.clone(), t.mask_rig_bwd.clone()),
-            };
+            let (mf, mb) = mask_of_l_tot(t);
             let sp = 0.5 * (residual_sparsity(&rf).item() + residual_sparsity(&rb).item());
             let uo =
                 0.5 * (unobserved_residual(&rf, &mf).item() + unobserved_residual(&rb, &mb).item());
@@ -563,34 +582,17 @@ fn the_residual_priors_add_their_weighted_terms_with_the_mask_of_l_tot() {
 fn the_occluded_residual_prior_acts_inside_the_view_where_the_mask_of_l_tot_rejects() {
     use resflow::geometry::forward_backward_check;
     use resflow::losses::unobserved_residual;
-    let c = fixture();
-    let inp = Inputs::<f64>::load(&c);
-    let pose = inp.pose.detach();
-    let pair = inp.pair(&pose);
-    for base in [LossConfig::phase2(), LossConfig::phase3()] {
-        let ms = |cfg: &LossConfig| {
-            multi_scale_loss(
-                &pair,
-                Some(&inp.res),
-                None,
-                cfg,
-                &Photometric::default(),
-                &DepthAwareSmoothness,
-            )
-        };
-        let plain = ms(&base);
-        let with = ms(&LossConfig {
-            residual_occluded_prior: 0.4,
-            ..base.clone()
-        });
+    let inp = Inputs::<f64>::load(&fixture());
+    let runs = with_and_without_a_prior(&inp, |base| LossConfig {
+        residual_occluded_prior: 0.4,
+        ..base
+    });
+    for (base, plain, with) in runs {
         assert!(plain.scales.iter().all(|t| t.occ.is_none()));
         let mut extra = 0.0;
         for (t, r) in with.scales.iter().zip(&inp.res) {
             let (rf, rb) = (r.narrow(0, 0, 1), r.narrow(0, 1, 1));
-            let (mf, mb) = match (&t.mask_tot_fwd, &t.mask_tot_bwd) {
-                (Some(f), Some(b)) => (f.clone(), b.clone()),
-                _ => (t.mask_rig_fwd.clone(), t.mask_rig_bwd.clone()),
-            };
+            let (mf, mb) = mask_of_l_tot(t);
             let inside_f =
                 forward_backward_check(&t.fwd_rigid_flow, &t.bwd_rigid_flow, &base.mask).inside;
             let inside_b =

@@ -235,15 +235,13 @@ fn no_grad_bn(
 
 // ---- misuse ---------------------------------------------------------------------------------
 
-#[test]
-#[should_panic(
-    expected = "batch_norm: gamma has shape [4], expected [3] for input shape [2, 3, 4, 5]"
-)]
-fn gamma_must_match_the_channels() {
-    let x = Tensor::<f32>::zeros(&[2, 3, 4, 5]);
+/// A training step of batch norm on zeros of `shape` with `gamma_channels` scales and β and the
+/// running buffers of 3 channels (what the misuse tests vary).
+fn train_batch_norm_of_zeros(shape: &[usize], gamma_channels: usize) {
+    let x = Tensor::<f32>::zeros(shape);
     let (mut rm, mut rv) = (Tensor::zeros(&[3]), Tensor::ones(&[3]));
     x.batch_norm(
-        &Tensor::ones(&[4]),
+        &Tensor::ones(&[gamma_channels]),
         &Tensor::zeros(&[3]),
         &mut rm,
         &mut rv,
@@ -251,6 +249,14 @@ fn gamma_must_match_the_channels() {
         0.1,
         1e-5,
     );
+}
+
+#[test]
+#[should_panic(
+    expected = "batch_norm: gamma has shape [4], expected [3] for input shape [2, 3, 4, 5]"
+)]
+fn gamma_must_match_the_channels() {
+    train_batch_norm_of_zeros(&[2, 3, 4, 5], 4);
 }
 
 #[test]
@@ -258,17 +264,7 @@ fn gamma_must_match_the_channels() {
     expected = "batch_norm: expected more than 1 value per channel when training, got input shape [1, 3, 1, 1]"
 )]
 fn training_needs_two_values_per_channel() {
-    let x = Tensor::<f32>::zeros(&[1, 3, 1, 1]);
-    let (mut rm, mut rv) = (Tensor::zeros(&[3]), Tensor::ones(&[3]));
-    x.batch_norm(
-        &Tensor::ones(&[3]),
-        &Tensor::zeros(&[3]),
-        &mut rm,
-        &mut rv,
-        true,
-        0.1,
-        1e-5,
-    );
+    train_batch_norm_of_zeros(&[1, 3, 1, 1], 3);
 }
 
 #[test]
@@ -276,17 +272,7 @@ fn training_needs_two_values_per_channel() {
     expected = "batch_norm: expected a 4-d (N,C,H,W) or 5-d (N,C,D,H,W) tensor, got shape [2, 3]"
 )]
 fn batch_norm_rejects_rank_2() {
-    let x = Tensor::<f32>::zeros(&[2, 3]);
-    let (mut rm, mut rv) = (Tensor::zeros(&[3]), Tensor::ones(&[3]));
-    x.batch_norm(
-        &Tensor::ones(&[3]),
-        &Tensor::zeros(&[3]),
-        &mut rm,
-        &mut rv,
-        true,
-        0.1,
-        1e-5,
-    );
+    train_batch_norm_of_zeros(&[2, 3], 3);
 }
 
 // ---- group norm (nn::GroupNorm, composed of tensor ops) -----------------------------------
