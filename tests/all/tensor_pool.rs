@@ -217,19 +217,7 @@ fn misc_json_pools_match_pytorch_in_f32() {
                 t[0].avg_pool2d(op, op)
             }
         });
-        let ey = assert_close(
-            &format!("{name} y"),
-            &y,
-            &tensor::<f64>(&c["outputs"]["y"]).to_vec(),
-            1e-5,
-        );
-        let eg = assert_close(
-            &format!("{name} grad_x"),
-            &g[0],
-            &tensor::<f64>(&c["grads"]["grad_x"]).to_vec(),
-            1e-4,
-        );
-        eprintln!("{name}: max rel err y {ey:.2e}, grad {eg:.2e}");
+        check_f32_vjp(name, c, &y, &g, &["grad_x"]);
     }
 }
 

@@ -235,25 +235,7 @@ fn flow_warp_json_matches_pytorch_in_f32() {
         let flow: Tensor<f32> = tensor(&c["inputs"]["flow"]);
         let cot: Tensor<f32> = tensor(&c["inputs"]["cot_y"]);
         let (y, g) = f32_vjp(&[img, flow], &cot, |t| t[0].flow_warp(&t[1], pad));
-        let ey = assert_close(
-            &format!("{name} y"),
-            &y,
-            &tensor::<f64>(&c["outputs"]["y"]).to_vec(),
-            1e-5,
-        );
-        let ei = assert_close(
-            &format!("{name} grad_img"),
-            &g[0],
-            &tensor::<f64>(&c["grads"]["grad_img"]).to_vec(),
-            1e-4,
-        );
-        let ef = assert_close(
-            &format!("{name} grad_flow"),
-            &g[1],
-            &tensor::<f64>(&c["grads"]["grad_flow"]).to_vec(),
-            1e-4,
-        );
-        eprintln!("{name}: max rel err y {ey:.2e}, grad_img {ei:.2e}, grad_flow {ef:.2e}");
+        check_f32_vjp(name, c, &y, &g, &["grad_img", "grad_flow"]);
     }
 }
 

@@ -62,6 +62,21 @@ pub fn assert_close(what: &str, got: &[f64], want: &[f64], rtol: f64) -> f64 {
     worst
 }
 
+/// Checks an [`f32_vjp`] result against fixture case `c`: the output `y` against
+/// `outputs.y` (rtol 1e-5) and `grads[i]` against `grads.<names[i]>` (rtol 1e-4); prints the
+/// largest relative errors under `name`.
+pub fn check_f32_vjp(name: &str, c: &Value, y: &[f64], grads: &[Vec<f64>], names: &[&str]) {
+    assert_eq!(grads.len(), names.len(), "{name}: gradients vs names");
+    let want = |v: &Value| tensor::<f64>(v).to_vec();
+    let ey = assert_close(&format!("{name} y"), y, &want(&c["outputs"]["y"]), 1e-5);
+    let mut report = format!("{name}: max rel err y {ey:.2e}");
+    for (g, n) in grads.iter().zip(names) {
+        let e = assert_close(&format!("{name} {n}"), g, &want(&c["grads"][*n]), 1e-4);
+        report.push_str(&format!(", {n} {e:.2e}"));
+    }
+    eprintln!("{report}");
+}
+
 /// f32 forward and vector-Jacobian product of `f` at the fixture's inputs: returns
 /// `(output, grads)` where `grads[i]` is `d/d input_i Σ cot · f(inputs)`.
 pub fn f32_vjp(
