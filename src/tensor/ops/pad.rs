@@ -104,6 +104,20 @@ pub(crate) fn reflect_index(i: isize, n: usize) -> usize {
     j as usize
 }
 
+/// What reflection padding of an `h × w` plane by `[top, bottom, left, right]` reads: the
+/// padded size `[oh, ow]`, and for each padded row and each padded column the source row and
+/// column ([`reflect_index`]).
+fn reflect_sources(hw: [usize; 2], pad: [usize; 4]) -> ([usize; 2], Vec<usize>, Vec<usize>) {
+    let [h, w] = hw;
+    let (oh, ow) = (h + pad[0] + pad[1], w + pad[2] + pad[3]);
+    let sources = |n: usize, before: usize, len: usize| -> Vec<usize> {
+        (0..len)
+            .map(|i| reflect_index(i as isize - before as isize, n))
+            .collect()
+    };
+    ([oh, ow], sources(h, pad[0], oh), sources(w, pad[2], ow))
+}
+
 /// Reflection padding of the last two axes (`planes × h × w`), `[top, bottom, left, right]`:
 /// `y[p, i, j] = x[p, reflect(i − top), reflect(j − left)]`.
 pub(crate) fn reflect_pad2d_forward<T: Element>(
@@ -113,15 +127,11 @@ pub(crate) fn reflect_pad2d_forward<T: Element>(
     pad: [usize; 4],
 ) -> Vec<T> {
     let [h, w] = hw;
-    let (oh, ow) = (h + pad[0] + pad[1], w + pad[2] + pad[3]);
-    let cols: Vec<usize> = (0..ow)
-        .map(|j| reflect_index(j as isize - pad[2] as isize, w))
-        .collect();
+    let ([oh, ow], rows, cols) = reflect_sources(hw, pad);
     let mut y = vec![T::zero(); planes * oh * ow];
     for_each_plane(&mut y, oh * ow, planes * oh * ow, |p, yp| {
         let xp = &x[p * h * w..(p + 1) * h * w];
-        for i in 0..oh {
-            let r = reflect_index(i as isize - pad[0] as isize, h);
+        for (i, &r) in rows.iter().enumerate() {
             let src = &xp[r * w..(r + 1) * w];
             for (o, &c) in yp[i * ow..(i + 1) * ow].iter_mut().zip(&cols) {
                 *o = src[c];
@@ -140,15 +150,11 @@ pub(crate) fn reflect_pad2d_backward<T: Element>(
     pad: [usize; 4],
 ) -> Vec<T> {
     let [h, w] = hw;
-    let (oh, ow) = (h + pad[0] + pad[1], w + pad[2] + pad[3]);
-    let cols: Vec<usize> = (0..ow)
-        .map(|j| reflect_index(j as isize - pad[2] as isize, w))
-        .collect();
+    let ([oh, ow], rows, cols) = reflect_sources(hw, pad);
     let mut gx = vec![T::zero(); planes * h * w];
     for_each_plane(&mut gx, h * w, planes * oh * ow, |p, gp| {
         let go = &g[p * oh * ow..(p + 1) * oh * ow];
-        for i in 0..oh {
-            let r = reflect_index(i as isize - pad[0] as isize, h);
+        for (i, &r) in rows.iter().enumerate() {
             let dst = &mut gp[r * w..(r + 1) * w];
             for (&gv, &c) in go[i * ow..(i + 1) * ow].iter().zip(&cols) {
                 dst[c] += gv;
