@@ -37,6 +37,19 @@ impl<'a> DispView<'a> {
         }
     }
 
+    /// A KITTI disparity map as a dense prediction (its validity not consulted).
+    pub fn dense_map(map: &'a DispMap) -> Self {
+        Self::dense(map.width, map.height, &map.disp)
+    }
+
+    /// A KITTI disparity map with its validity (as ground truth is scored).
+    pub fn of_map(map: &'a DispMap) -> Self {
+        Self {
+            valid: Some(&map.valid),
+            ..Self::dense_map(map)
+        }
+    }
+
     /// Whether pixel `i` is valid.
     pub fn is_valid(&self, i: usize) -> bool {
         self.valid.is_none_or(|v| v[i])
@@ -143,8 +156,7 @@ impl Scored for Disparity {
         } else {
             gt.check("ground-truth disparity")?;
             let resized = resize_disparity(pred, gt.width, gt.height, config.resize)?;
-            let dense = DispView::dense(resized.width, resized.height, &resized.disp);
-            disparity_errors(&dense, gt, obj_map, &config.rule)
+            disparity_errors(&DispView::dense_map(&resized), gt, obj_map, &config.rule)
         }
     }
 }

@@ -40,6 +40,19 @@ impl<'a> FlowView<'a> {
         }
     }
 
+    /// A KITTI flow map as a dense prediction (its validity not consulted).
+    pub fn dense_map(map: &'a FlowMap) -> Self {
+        Self::dense(map.width, map.height, &map.u, &map.v)
+    }
+
+    /// A KITTI flow map with its validity (as ground truth is scored).
+    pub fn of_map(map: &'a FlowMap) -> Self {
+        Self {
+            valid: Some(&map.valid),
+            ..Self::dense_map(map)
+        }
+    }
+
     /// Whether pixel `i` is valid.
     pub fn is_valid(&self, i: usize) -> bool {
         self.valid.is_none_or(|v| v[i])
@@ -155,8 +168,7 @@ impl Scored for Flow {
         } else {
             gt.check("ground-truth flow")?;
             let resized = resize_flow(pred, gt.width, gt.height, config.resize)?;
-            let dense = FlowView::dense(resized.width, resized.height, &resized.u, &resized.v);
-            flow_errors(&dense, gt, obj_map, &config.rule)
+            flow_errors(&FlowView::dense_map(&resized), gt, obj_map, &config.rule)
         }
     }
 }

@@ -8,13 +8,13 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 use super::input::{intrinsics_tensor, to_network_size};
-use super::pair::{inference_settings, predict_pair};
+use super::pair::{disparity_at_input_size, inference_settings, predict_pair};
 use super::{PipelineError, Result};
 use crate::data::image::ImageF32;
 use crate::data::kitti::scene_flow::SceneFlowDataset;
-use crate::data::kitti::{Calib, DispMap, FlowMap, write_disp_png, write_flow_png};
+use crate::data::kitti::{Calib, FlowMap, write_disp_png, write_flow_png};
 use crate::data::synth::MotionFile;
-use crate::eval::disparity::DispAccumulator;
+use crate::eval::disparity::{DispAccumulator, DispView};
 use crate::eval::flow::{FlowAccumulator, FlowEvalConfig, FlowMetrics, FlowView};
 use crate::geometry::rigid_flow;
 use crate::models::system::{Prediction, ResidualFlowSystem};
@@ -78,8 +78,7 @@ fn upscale_flow(f: &FlowMap, w: usize, h: usize) -> Result<FlowMap> {
     if (f.width, f.height) == (w, h) {
         return Ok(f.clone());
     }
-    let view = FlowView::dense(f.width, f.height, &f.u, &f.v);
-    crate::eval::flow::resize_flow(&view, w, h, Default::default())
+    crate::eval::flow::resize_flow(&FlowView::dense_map(f), w, h, Default::default())
         .map_err(|e| PipelineError::Failed(e.to_string()))
 }
 
@@ -165,18 +164,7 @@ pub fn evaluate_kitti2015(
         // scored as written: quantised as the KITTI PNG stores it (what the devkit reads)
         let total = upscale_flow(&flow_map(&pred.total_flow, 0), gw, gh)?.quantized();
         let rigid = upscale_flow(&flow_map(&pred.rigid_flow, 0), gw, gh)?.quantized();
-        fn view(f: &FlowMap) -> FlowView<'_> {
-            FlowView::dense(f.width, f.height, &f.u, &f.v)
-        }
-        fn gtv(f: &FlowMap) -> FlowView<'_> {
-            FlowView {
-                width: f.width,
-                height: f.height,
-                u: &f.u,
-                v: &f.v,
-                valid: Some(&f.valid),
-            }
-        }
+        let (view, gtv) = (FlowView::dense_map, FlowView::of_map);
         if let Some(g) = &s.flow_noc {
             noc.add(&view(&total), &gtv(g), obj.as_deref())
                 .map_err(|e| io(&e))?;
@@ -198,36 +186,15 @@ pub fn evaluate_kitti2015(
             }
         }
         // disparity at the ground truth's size, values rescaled to its pixels
-        let dm = {
-            let d = &pred.disp_t;
-            let n = w * h;
-            let m = FlowMap {
-                width: w,
-                height: h,
-                u: d.data()[..n].to_vec(),
-                v: vec![0.0; n],
-                valid: vec![true; n],
-            };
-            let up = upscale_flow(&m, gw, gh)?;
-            DispMap {
-                width: gw,
-                height: gh,
-                disp: up.u.iter().map(|&d| d.max(0.0)).collect(),
-                valid: vec![true; gw * gh],
-            }
-            .quantized()
-        };
+        let dm = disparity_at_input_size(&pred.disp_t.data()[..w * h], (w, h), (gw, gh))
+            .map_err(|e| io(&e))?
+            .quantized();
         if let Some(g) = &s.disp_occ_0 {
             any_disp = true;
             disp_acc
                 .add(
-                    &crate::eval::disparity::DispView::dense(gw, gh, &dm.disp),
-                    &crate::eval::disparity::DispView {
-                        width: gw,
-                        height: gh,
-                        disp: &g.disp,
-                        valid: Some(&g.valid),
-                    },
+                    &DispView::dense_map(&dm),
+                    &DispView::of_map(g),
                     obj.as_deref(),
                 )
                 .map_err(|e| io(&e))?;

@@ -10,14 +10,14 @@ use serde::Serialize;
 
 use super::input::resize_labels;
 use super::motion::write_labels_png;
-use super::pair::{depth_source_note, inference_settings, run_pair};
+use super::pair::{depth_source_note, disparity_at_input_size, inference_settings, run_pair};
 use super::{PipelineError, Result, failed, write_json_atomic};
 use crate::data::kitti::{
     FlowMap, SceneFlowDataset, StereoQuad, read_calib_any, write_disp_png, write_flow_png,
 };
 use crate::eval::{
-    DispView, FlowView, MotionConfig, MotionEstimate, ResizeMode, SegmentConfig, instance_motions,
-    median, resize_disparity, resize_flow, segment_residual_flow,
+    FlowView, MotionConfig, MotionEstimate, ResizeMode, SegmentConfig, instance_motions, median,
+    resize_flow, segment_residual_flow,
 };
 use crate::geometry::pose_vec_to_isometry;
 use crate::train::runner::load_trained_phase;
@@ -265,16 +265,8 @@ pub fn infer_files(files: &PairFiles, a: &InferOptions) -> Result<InferReport> {
     let file = |name: &str| a.out.join(name);
 
     // Disparity.
-    let mut disp_map = resize_disparity(
-        &DispView::dense(w, h, &out.disp_t),
-        w0,
-        h0,
-        ResizeMode::default(),
-    )
-    .map_err(PipelineError::eval_at(&left_t))?;
-    for d in &mut disp_map.disp {
-        *d = d.max(0.0);
-    }
+    let disp_map = disparity_at_input_size(&out.disp_t, (w, h), (w0, h0))
+        .map_err(PipelineError::eval_at(&left_t))?;
     write_disp_png(file("disparity.png"), &disp_map)?;
     crate::vis::disparity_to_image(&disp_map, None).save_png(file("disparity_color.png"))?;
     files.extend([file("disparity.png"), file("disparity_color.png")]);

@@ -260,13 +260,10 @@ impl KittiMap for FlowMap {
         fill_invalid_like_devkit(w, h, &mut [u.as_mut_slice(), v.as_mut_slice()], valid)
     }
     fn dense(&self) -> FlowView<'_> {
-        FlowView::dense(self.width, self.height, &self.u, &self.v)
+        FlowView::dense_map(self)
     }
     fn gt_view(&self) -> FlowView<'_> {
-        FlowView {
-            valid: Some(&self.valid),
-            ..self.dense()
-        }
+        FlowView::of_map(self)
     }
 }
 
@@ -291,13 +288,10 @@ impl KittiMap for DispMap {
         fill_invalid_like_devkit(w, h, &mut [disp.as_mut_slice()], valid)
     }
     fn dense(&self) -> DispView<'_> {
-        DispView::dense(self.width, self.height, &self.disp)
+        DispView::dense_map(self)
     }
     fn gt_view(&self) -> DispView<'_> {
-        DispView {
-            valid: Some(&self.valid),
-            ..self.dense()
-        }
+        DispView::of_map(self)
     }
 }
 

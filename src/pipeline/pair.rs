@@ -15,6 +15,26 @@ use crate::models::system::{Prediction, ResidualFlowSystem};
 use crate::tensor::{Tensor, no_grad};
 use crate::train::TrainConfig;
 
+/// A predicted disparity of the network size `w × h` at the input's size `w0 × h0`, as `eval`
+/// scores it and `eval` and `infer` write it: bilinear, in the input's pixels
+/// ([`resize_disparity`](crate::eval::resize_disparity)), negative values set to 0.
+pub(crate) fn disparity_at_input_size(
+    disp: &[f32],
+    (w, h): (usize, usize),
+    (w0, h0): (usize, usize),
+) -> std::result::Result<DispMap, crate::eval::EvalError> {
+    let mut map = crate::eval::resize_disparity(
+        &crate::eval::DispView::dense(w, h, disp),
+        w0,
+        h0,
+        crate::eval::ResizeMode::default(),
+    )?;
+    for d in &mut map.disp {
+        *d = d.max(0.0);
+    }
+    Ok(map)
+}
+
 /// What one inference pass gives, as plain row-major arrays at the network resolution.
 pub struct PairOutputs {
     /// Network width.

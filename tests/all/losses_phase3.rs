@@ -526,7 +526,7 @@ fn with_and_without_a_prior(
     [LossConfig::phase2(), LossConfig::phase3()]
         .into_iter()
         .map(|base| {
-            let (plain, with) = (ms(&base), ms(&prior(base.clone())));
+            let (plain, with) = (ms(&base), ms(&prior(base)));
             (base, plain, with)
         })
         .collect()
