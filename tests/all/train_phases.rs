@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use resflow::data::loader::Loader;
+use resflow::data::loader::{Batch, BatchTensors, Loader};
 use resflow::models::system::ResidualFlowSystem;
 use resflow::nn::{Module, load_module};
 use resflow::tensor::Tensor;
@@ -322,6 +322,27 @@ fn phase2_validates_the_total_flow_after_starting_from_phase1() {
     assert_eq!(again[0].steps, 6);
 }
 
+/// The system of `cfg` set up to train `phase`, the first batch of that phase's training
+/// loader (also as tensors) and its depths at t and t+1.
+fn first_batch(
+    cfg: &TrainConfig,
+    phase: u8,
+) -> (
+    ResidualFlowSystem,
+    Batch,
+    BatchTensors,
+    Tensor<f32>,
+    Tensor<f32>,
+) {
+    let (train, _) = loaders(cfg, &DataSource::Synthetic, true, phase).unwrap();
+    let mut sys = build_system(cfg).unwrap();
+    set_trainable(&mut sys, phase, cfg);
+    let b = train.batch(0, 0).unwrap();
+    let t = b.to_tensors();
+    let (z0, z1) = batch_depths(&mut sys, &b, &t, cfg);
+    (sys, b, t, z0, z1)
+}
+
 /// With `pose_refine_iterations > 0` the pose the losses see is the direct photometric
 /// alignment started from PoseNet's output (value), while PoseNet still gets the gradient
 /// (straight-through) and, with `pose_distill`, a term pulling it towards that alignment.
@@ -330,12 +351,7 @@ fn the_refined_pose_enters_the_losses_and_posenet_still_trains() {
     let mut cfg = tiny_config();
     cfg.pose_refine_iterations = 3;
     cfg.pose_distill = 1.0;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
-    let mut sys = build_system(&cfg).unwrap();
-    set_trainable(&mut sys, 1, &cfg);
-    let b = train.batch(0, 0).unwrap();
-    let t = b.to_tensors();
-    let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
+    let (mut sys, _, t, z0, z1) = first_batch(&cfg, 1);
     let (pose, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg, false);
     let net = net.expect("PoseNet ran");
     let refined = resflow::geometry::direct_align(
@@ -520,12 +536,7 @@ fn the_stereo_pnp_start_rescues_the_alignment_from_an_untrained_posenet() {
     cfg.batch_size = 4;
     cfg.pose_refine_iterations = 3;
     cfg.pose_refine_from = PoseRefineFrom::PosenetAndStereoPnp;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
-    let mut sys = build_system(&cfg).unwrap();
-    set_trainable(&mut sys, 1, &cfg);
-    let b = train.batch(0, 0).unwrap();
-    let t = b.to_tensors();
-    let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
+    let (mut sys, _, t, z0, z1) = first_batch(&cfg, 1);
     let gt = t
         .pose
         .as_ref()
@@ -615,12 +626,7 @@ fn the_frozen_posenet_motion_is_cached_exactly_and_invalidated_by_new_weights() 
     use resflow::train::pose_cache::with_thread_cache;
     let mut cfg = tiny_config();
     cfg.pose_refine_iterations = 2;
-    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 2).unwrap();
-    let mut sys = build_system(&cfg).unwrap();
-    set_trainable(&mut sys, 2, &cfg);
-    let b = train.batch(0, 0).unwrap();
-    let t = b.to_tensors();
-    let (z0, z1) = batch_depths(&mut sys, &b, &t, &cfg);
+    let (mut sys, b, t, z0, z1) = first_batch(&cfg, 2);
     with_thread_cache(|c| c.clear());
     let before = with_thread_cache(|c| c.stats());
     let (first, net) = batch_pose(&mut sys, &t, (&z0, &z1), &cfg, true);
