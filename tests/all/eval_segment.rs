@@ -4,8 +4,8 @@ use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use resflow::eval::segment::{
-    connected_components, photometric_evidence, precision_recall, residual_motion_3d,
-    segment_residual_flow,
+    PrecisionRecall, connected_components, photometric_evidence, precision_recall,
+    residual_motion_3d, segment_residual_flow,
 };
 use resflow::eval::{Connectivity, EvalError, FlowView, SegmentConfig, WarpErrors};
 
@@ -14,6 +14,18 @@ const H: usize = 80;
 
 fn intrinsics() -> Matrix3<f64> {
     Matrix3::new(100.0, 0.0, 59.5, 0.0, 100.0, 39.5, 0.0, 0.0, 1.0)
+}
+
+/// (predicted, ground-truth, matched) instances of a score.
+fn instance_counts(pr: &PrecisionRecall) -> (usize, usize, usize) {
+    let i = &pr.instance;
+    (i.predicted, i.ground_truth, i.matched)
+}
+
+/// (true-positive, false-positive, false-negative) pixels of a score.
+fn pixel_counts(pr: &PrecisionRecall) -> (u64, u64, u64) {
+    let p = &pr.pixel;
+    (p.true_positives, p.false_positives, p.false_negatives)
 }
 
 /// m(p) = D·K⁻¹·(Δu, Δv, 0): 4 px at 10 m with f = 100 is 0.4 m.
@@ -81,14 +93,7 @@ fn two_moving_blobs_are_found() {
         pr.pixel.precision.unwrap() >= 0.9 && pr.pixel.recall.unwrap() >= 0.9,
         "{pr:?}"
     );
-    assert_eq!(
-        (
-            pr.instance.predicted,
-            pr.instance.ground_truth,
-            pr.instance.matched
-        ),
-        (2, 2, 2)
-    );
+    assert_eq!(instance_counts(&pr), (2, 2, 2));
     assert_eq!(pr.instance.precision, Some(1.0));
     assert_eq!(pr.instance.recall, Some(1.0));
     assert!(pr.instance.mean_matched_iou.unwrap() > 0.9);
@@ -163,24 +168,10 @@ fn precision_recall_by_hand() {
     let pred = [1, 1, 0, 0, 2, 2, 0, 3];
     let gt = [1, 1, 1, 0, 0, 2, 0, 0];
     let pr = precision_recall(&pred, &gt, 4, 2, None, 0.5).unwrap();
-    assert_eq!(
-        (
-            pr.pixel.true_positives,
-            pr.pixel.false_positives,
-            pr.pixel.false_negatives
-        ),
-        (3, 2, 1)
-    );
+    assert_eq!(pixel_counts(&pr), (3, 2, 1));
     assert_eq!(pr.pixel.precision, Some(0.6));
     assert_eq!(pr.pixel.recall, Some(0.75));
-    assert_eq!(
-        (
-            pr.instance.predicted,
-            pr.instance.ground_truth,
-            pr.instance.matched
-        ),
-        (3, 2, 2)
-    );
+    assert_eq!(instance_counts(&pr), (3, 2, 2));
     assert!((pr.instance.precision.unwrap() - 2.0 / 3.0).abs() < 1e-12);
     assert_eq!(pr.instance.recall, Some(1.0));
     assert!((pr.instance.mean_matched_iou.unwrap() - 7.0 / 12.0).abs() < 1e-12);
