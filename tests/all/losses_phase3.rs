@@ -129,27 +129,13 @@ fn torch_phase3_loss() {
     let stage = resflownet_input(&pair, &Photometric::default(), &cfg, false);
     let o = &c["outputs"];
     // inputs in [0,1], flows up to a few px, errors < 1: absolute 2e-5 covers f32 cancellation
-    assert_close(
-        "resflownet_input",
-        &stage.input.to_f64_vec(),
-        &values(&o["resflownet_input"]),
-        1e-5,
-        2e-5,
-    );
-    assert_close(
-        "fwd_rigid_flow_s0",
-        &stage.fwd_flow.to_f64_vec(),
-        &values(&o["fwd_rigid_flow_s0"]),
-        1e-5,
-        1e-5,
-    );
-    assert_close(
-        "bwd_rigid_flow_s0",
-        &stage.bwd_flow.to_f64_vec(),
-        &values(&o["bwd_rigid_flow_s0"]),
-        1e-5,
-        1e-5,
-    );
+    for (name, got, atol) in [
+        ("resflownet_input", &stage.input, 2e-5),
+        ("fwd_rigid_flow_s0", &stage.fwd_flow, 1e-5),
+        ("bwd_rigid_flow_s0", &stage.bwd_flow, 1e-5),
+    ] {
+        assert_close(name, &got.to_f64_vec(), &values(&o[name]), 1e-5, atol);
+    }
 
     let out = multi_scale_loss(
         &pair,
@@ -184,27 +170,14 @@ fn torch_phase3_loss() {
             "mask_tot_bwd s{s}"
         );
         let term = |name: &str| values(&o[format!("{name}{s}")]);
-        assert_close(
-            &format!("rig{s}"),
-            &[t.rig.item() as f64],
-            &term("rig"),
-            1e-5,
-            0.0,
-        );
-        assert_close(
-            &format!("tot{s}"),
-            &[t.tot.as_ref().unwrap().item() as f64],
-            &term("tot"),
-            1e-5,
-            0.0,
-        );
-        assert_close(
-            &format!("das{s}"),
-            &[t.das.as_ref().unwrap().item() as f64],
-            &term("das"),
-            1e-5,
-            0.0,
-        );
+        for (name, got) in [
+            ("rig", &t.rig),
+            ("tot", t.tot.as_ref().unwrap()),
+            ("das", t.das.as_ref().unwrap()),
+        ] {
+            let got = [got.item() as f64];
+            assert_close(&format!("{name}{s}"), &got, &term(name), 1e-5, 0.0);
+        }
     }
     assert_close(
         "loss",
