@@ -6,8 +6,8 @@
 
 use super::resize::{ResizeMode, resize_bilinear};
 use super::stats::{
-    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, check_object_map,
-    near_object_mask, require_dense,
+    Accumulator, EvalConfig, ImageErrors, OutlierMetrics, OutlierRule, Scored, pixel_errors,
+    require_dense,
 };
 use super::{Result, check};
 use crate::data::kitti::DispMap;
@@ -34,6 +34,19 @@ impl<'a> DispView<'a> {
             height,
             disp,
             valid: None,
+        }
+    }
+
+    /// A KITTI disparity map as a dense prediction (its validity not consulted).
+    pub fn dense_map(map: &'a DispMap) -> Self {
+        Self::dense(map.width, map.height, &map.disp)
+    }
+
+    /// A KITTI disparity map with its validity (as ground truth is scored).
+    pub fn of_map(map: &'a DispMap) -> Self {
+        Self {
+            valid: Some(&map.valid),
+            ..Self::dense_map(map)
         }
     }
 
@@ -102,16 +115,17 @@ pub fn disparity_errors(
         pred.height,
         gt.height,
     )?;
-    check_object_map(obj_map, n)?;
-    let mut errors = ImageErrors::new(obj_map.is_some());
-    let near = obj_map.map(|m| near_object_mask(m, gt.width));
-    let object = |i: usize| obj_map.zip(near.as_ref()).map(|(m, near)| (m[i], near[i]));
-    for i in (0..n).filter(|&i| gt.is_valid(i)) {
-        let dg = f64::from(gt.disp[i]);
-        let epe = (f64::from(pred.disp[i]) - dg).abs();
-        errors.push(epe, rule.is_outlier(epe, dg.abs()), object(i));
-    }
-    Ok(errors)
+    pixel_errors(
+        n,
+        gt.width,
+        obj_map,
+        rule,
+        |i| gt.is_valid(i),
+        |i| {
+            let dg = f64::from(gt.disp[i]);
+            ((f64::from(pred.disp[i]) - dg).abs(), dg.abs())
+        },
+    )
 }
 
 /// Settings of a disparity evaluation (D1 rule, KITTI: 3 px and 5%).
@@ -142,8 +156,7 @@ impl Scored for Disparity {
         } else {
             gt.check("ground-truth disparity")?;
             let resized = resize_disparity(pred, gt.width, gt.height, config.resize)?;
-            let dense = DispView::dense(resized.width, resized.height, &resized.disp);
-            disparity_errors(&dense, gt, obj_map, &config.rule)
+            disparity_errors(&DispView::dense_map(&resized), gt, obj_map, &config.rule)
         }
     }
 }
