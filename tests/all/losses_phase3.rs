@@ -609,7 +609,7 @@ fn full_resolution_residual_terms_warp_scale_zero_with_the_upsampled_residual() 
     let base = LossConfig::phase2();
     let full = LossConfig {
         residual_loss_full_resolution: true,
-        ..base.clone()
+        ..base
     };
     // zero residuals: L_tot,s = L_rig,0 with the key, L_rig,s without
     let zeros: Vec<Tensor<f64>> = inp.res.iter().map(|r| Tensor::zeros(r.shape())).collect();
