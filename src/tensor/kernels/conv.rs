@@ -25,8 +25,12 @@
 //! convolutions with few output (resp. input) channels skip im2col / col2im altogether and
 //! run the register-blocked kernel of [`super::direct_conv`], one generic body built for each
 //! of those instruction sets (`RESFLOW_SIMD` picks one; see [`super::direct_conv::suits`] and
-//! [`super::direct_conv::suits_input_grad`] for when, and why); [`ConvOptions::direct`] or
-//! `RESFLOW_CONV=im2col` turns that off. The weight gradient always takes the path below.
+//! [`super::direct_conv::suits_input_grad`] for when, and why); so does the weight gradient
+//! of convolutions with few output channels at high resolution, where its GEMM is skinny and
+//! position-deep ([`super::direct_conv::suits_weight_grad`]: a reduction over output
+//! positions in vector lanes, [`super::direct_conv::conv_weight_grad_with`]).
+//! [`ConvOptions::direct`] or `RESFLOW_CONV=im2col` turns all of that off; every other
+//! weight gradient takes the path below.
 //!
 //! ## Parallelism (rayon)
 //! - forward and weight gradient: tasks are `(n, tile)`; the tile count is raised (down to a
@@ -36,7 +40,8 @@
 //!   group splits `Wᵀ` by rows;
 //! - weight gradient: the tasks are cut into one contiguous chunk per thread, each chunk
 //!   accumulates a private `dW` partial with its GEMMs, and the partials are summed in chunk
-//!   order at the end (deterministic for a given thread count);
+//!   order at the end (deterministic for a given thread count; the direct weight gradient's
+//!   chunks come from the geometry alone, so its result does not depend on the thread count);
 //! - every GEMM inside a rayon task is sequential. When there are too few tasks to share out
 //!   (e.g. batch 1 and a single small tile) the tasks run one after the other and each GEMM
 //!   uses faer's parallelism instead. Called from inside a rayon task, GEMMs are never parallel.
@@ -324,8 +329,9 @@ pub struct ConvOptions {
     /// (`merges_weight_grad`).
     pub merge_below: usize,
     /// Run `f32` forward convolutions (and stride-1 input gradients) that
-    /// [`direct_conv::suits`], and strided input gradients that
-    /// [`direct_conv::suits_input_grad`], with the direct kernel instead of im2col + GEMM /
+    /// [`direct_conv::suits`], strided input gradients that
+    /// [`direct_conv::suits_input_grad`], and weight gradients that
+    /// [`direct_conv::suits_weight_grad`], with the direct kernels instead of im2col + GEMM /
     /// col2im, when the CPU has one of its instruction sets ([`direct_conv::selected_isa`]:
     /// AVX-512, AVX2 + FMA or NEON; `RESFLOW_SIMD` overrides the choice). Off, every
     /// convolution takes the im2col path (tests compare the two).
@@ -1230,6 +1236,14 @@ pub fn conv_backward_weight<T: Element>(
             ("dw", dw.len(), g.w_len()),
         ],
     );
+    if opts.direct
+        && direct_conv::suits_weight_grad(g)
+        && direct_conv::available()
+        && let (Some(x), Some(dy), Some(dw)) = (as_f32(x), as_f32(dy), as_f32_mut(dw))
+    {
+        direct_conv::conv_weight_grad_direct(x, dy, dw, g, accumulate, threads(opts) > 1);
+        return;
+    }
     let (k, p, s_in, cout) = (g.col_rows(), g.out_spatial(), g.in_spatial(), g.c_out);
     if merges_weight_grad(g, opts) {
         // dW (+)= dy_all · col_allᵀ, dy_all[o, n·P + q] = dy[n, o, q]: one GEMM N·P deep

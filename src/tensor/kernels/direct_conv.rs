@@ -1,7 +1,8 @@
 //! Direct convolution for `f32`, without a column matrix: the forward pass, the stride-1
-//! input gradient (through [`super::conv`]'s flipped-kernel rewrite, a forward convolution)
-//! and the strided input gradient, which is also the forward of a transposed convolution
-//! ([`conv_input_grad_with`]: one stride-1 correlation per stride phase).
+//! input gradient (through [`super::conv`]'s flipped-kernel rewrite, a forward convolution),
+//! the strided input gradient, which is also the forward of a transposed convolution
+//! ([`conv_input_grad_with`]: one stride-1 correlation per stride phase), and the weight
+//! gradient ([`conv_weight_grad_with`]: a reduction over output positions, below).
 //!
 //! `y[n, o, od, oh, ow] = bias[o] + Σ_{c,a,b,e} w[o, c, a, b, e] · xp[n, c, od·sd + a·dd,
 //! oh·sh + b·dh, ow·sw + e·dw]`, where `xp` is the input with its zero padding made explicit.
@@ -70,6 +71,35 @@
 //! fused multiply–add per tap, whatever the instruction set, so every [`Isa`] gives the same
 //! bits (the tests check that), and the results differ from the im2col + GEMM path only by
 //! rounding (tests compare both with an f64 reference).
+//!
+//! ## Weight gradient
+//! `dw[o, c, a, b, e] = Σ_n Σ_{od,oh,ow} dy[n, o, od, oh, ow] · xp[n, c, od·sd + a·dd,
+//! oh·sh + b·dh, ow·sw + e·dw]`: per `(o, K column)` a dot product over all `N·P` output
+//! positions, so the lanes run along the output width instead (lanes = consecutive `ow`,
+//! whose inputs are consecutive in `xp` for every column, as above):
+//!
+//! | [`Isa`] | lanes | block `mr × nk` | accumulators + `dy` + input | registers |
+//! |---|---|---|---|---|
+//! | `Avx512` | 16 | 4 × 6 | 24 + 4 + 1 | 32 zmm |
+//! | `Avx2` | 8 | 2 × 6 | 12 + 2 + 1 | 16 ymm |
+//! | `Neon`, `Scalar` | 4 | 4 × 6 | 24 + 4 + 1 | 32 q |
+//!
+//! - A block is `mr` output channels × `nk` columns `(c, a, b, e)` of `K` (both cut as evenly
+//!   as possible, as the forward's channel blocks), held in `mr·nk` vector accumulators over
+//!   a chunk of output rows: per vector of `L` outputs, `mr` loads of `dy` kept in registers,
+//!   `nk` loads of input streamed through, `mr·nk` fused multiply–adds. A row's last
+//!   `Wo mod L` outputs are loaded through their first lanes only, both operands (zeros
+//!   elsewhere, which add exactly 0); nothing past a row is read. At the end of the chunk each
+//!   accumulator's lanes are summed in lane order.
+//! - The `N·Do·Ho` output rows are cut into chunks of whole rows, about 4096 positions each,
+//!   from the geometry alone; tasks are (chunk, block of output channels) pairs spread over
+//!   the rayon pool, each writing its rows of its chunk's partial `dW`, and `dW` is the sum
+//!   of the partials in chunk order. The result is the same bits whatever the thread count
+//!   (the tests check that); it depends on the lane count (the order of the sums), so the
+//!   instruction sets differ by rounding only, each checked against the f64 loops.
+//! - The padding is `xp`'s (the forward's padded input).
+//! - It runs where [`suits_weight_grad_for`] says: few output channels at high resolution,
+//!   where the GEMM `dy · colᵀ` is skinny and deep.
 
 use std::mem::MaybeUninit;
 use std::sync::OnceLock;
@@ -107,9 +137,23 @@ pub struct Blocking {
     pub nv: usize,
 }
 
+/// The register block of the weight gradient on an [`Isa`] ([`conv_weight_grad_with`]):
+/// `mr` output channels × `nk` columns of `K = Cin·kD·kH·kW`, one vector of `lanes` output
+/// positions each.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct GradBlocking {
+    /// `f32` lanes per vector (output positions summed at once).
+    pub lanes: usize,
+    /// Output channels per block (`dy` vectors held in registers).
+    pub mr: usize,
+    /// Columns `(c, a, b, e)` of `K` per block (input vectors streamed through).
+    pub nk: usize,
+}
+
 /// The widest blocks over all instruction sets (fixed-size scratch in the kernel).
 const MAX_LANES: usize = 16;
 const MAX_MR: usize = 8;
+const MAX_GNK: usize = 6;
 
 impl Isa {
     /// Every instruction set, best first.
@@ -149,6 +193,27 @@ impl Isa {
                 lanes: 4,
                 mr: 8,
                 nv: 3,
+            },
+        }
+    }
+
+    /// The weight gradient's register block (see the module doc's second table).
+    pub const fn grad_blocking(self) -> GradBlocking {
+        match self {
+            Isa::Avx512 => GradBlocking {
+                lanes: 16,
+                mr: 4,
+                nk: 6,
+            },
+            Isa::Avx2 => GradBlocking {
+                lanes: 8,
+                mr: 2,
+                nk: 6,
+            },
+            Isa::Neon | Isa::Scalar => GradBlocking {
+                lanes: 4,
+                mr: 4,
+                nk: 6,
             },
         }
     }
@@ -262,6 +327,9 @@ trait Simd {
     const LANES: usize = Self::ISA.blocking().lanes;
     const MR: usize = Self::ISA.blocking().mr;
     const NV: usize = Self::ISA.blocking().nv;
+    /// The weight gradient's block ([`Isa::grad_blocking`]): output channels, `K` columns.
+    const GMR: usize = Self::ISA.grad_blocking().mr;
+    const GNK: usize = Self::ISA.grad_blocking().nk;
     type F32s: Copy;
 
     unsafe fn splat(v: f32) -> Self::F32s;
@@ -301,11 +369,18 @@ trait Simd {
     /// # Safety
     /// The CPU has `Self::ISA`, `M ≤ MR`, `V ≤ NV`, and `job` obeys [`Block`]'s contract.
     unsafe fn block<const M: usize, const V: usize>(job: &Block);
+
+    /// [`grad_kernel`]`::<Self, M, N>(job)`, compiled with this instruction set's features.
+    ///
+    /// # Safety
+    /// The CPU has `Self::ISA`, `M ≤ GMR`, `N ≤ GNK`, and `job` obeys [`GradBlock`]'s
+    /// contract.
+    unsafe fn grad_block<const M: usize, const N: usize>(job: &GradBlock);
 }
 
-/// The `Simd::block` entry of an instruction set: a `#[target_feature]` function around the
-/// generic kernel, so that the kernel and the trait's `#[inline(always)]` methods are
-/// compiled with those features.
+/// The `Simd::block` and `Simd::grad_block` entries of an instruction set: `#[target_feature]`
+/// functions around the generic kernels, so that the kernels and the trait's
+/// `#[inline(always)]` methods are compiled with those features.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 macro_rules! block_entry {
     ($isa:ty, $features:literal) => {
@@ -319,12 +394,23 @@ macro_rules! block_entry {
             // SAFETY: the caller guarantees the CPU has these features.
             unsafe { entry::<M, V>(job) }
         }
+
+        #[inline]
+        unsafe fn grad_block<const M: usize, const N: usize>(job: &GradBlock) {
+            #[target_feature(enable = $features)]
+            unsafe fn entry<const M: usize, const N: usize>(job: &GradBlock) {
+                // SAFETY: the caller's contract.
+                unsafe { grad_kernel::<$isa, M, N>(job) }
+            }
+            // SAFETY: the caller guarantees the CPU has these features.
+            unsafe { entry::<M, N>(job) }
+        }
     };
 }
 
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::{Block, Isa, Simd, kernel};
+    use super::{Block, GradBlock, Isa, Simd, grad_kernel, kernel};
     use std::arch::x86_64::*;
 
     pub(super) struct Avx512;
@@ -422,7 +508,7 @@ mod x86 {
 
 #[cfg(target_arch = "aarch64")]
 mod arm {
-    use super::{Block, Isa, Simd, kernel};
+    use super::{Block, GradBlock, Isa, Simd, grad_kernel, kernel};
     use std::arch::aarch64::*;
 
     pub(super) struct Neon;
@@ -498,6 +584,12 @@ impl Simd for Scalar {
         // SAFETY: the caller's contract.
         unsafe { kernel::<Scalar, M, V>(job) }
     }
+
+    #[inline]
+    unsafe fn grad_block<const M: usize, const N: usize>(job: &GradBlock) {
+        // SAFETY: the caller's contract.
+        unsafe { grad_kernel::<Scalar, M, N>(job) }
+    }
 }
 
 /// Floats of slack after a padded input: the widest block reads up to `lanes − 1` floats
@@ -508,6 +600,8 @@ const _: () = {
     while i < Isa::ALL.len() {
         let b = Isa::ALL[i].blocking();
         assert!(b.lanes * (b.nv + 1) <= SLACK && b.lanes <= MAX_LANES && b.mr <= MAX_MR);
+        let gb = Isa::ALL[i].grad_blocking();
+        assert!(gb.lanes == b.lanes && gb.mr <= 4 && gb.nk <= MAX_GNK);
         i += 1;
     }
 };
@@ -1384,5 +1478,369 @@ fn input_grad_by_phases(
     } else {
         let mut state = scratch();
         (0..rows_total).for_each(|t| task(&mut state, t));
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// weight gradient: a reduction over output positions
+
+/// Whether the direct weight gradient is the faster choice for this geometry, with the
+/// instruction set the direct path uses ([`selected_isa`]; without one, `Scalar`'s lane
+/// count, though then [`available`] is false). See [`suits_weight_grad_for`].
+pub fn suits_weight_grad(g: &ConvGeom) -> bool {
+    suits_weight_grad_for(selected_isa().unwrap_or(Isa::Scalar), g)
+}
+
+/// Whether the direct weight gradient ([`conv_weight_grad_with`]) is the faster choice for
+/// this geometry on `isa`: the GEMM `dW (Cout × K) = dy (Cout × P) · colᵀ (P × K)` is skinny
+/// (few output channels, a short `K`) and deep (many positions `P`), where faer's GEMM reads
+/// and writes `dW` per tile and im2col copies every input `K / Cin` times:
+/// - not a 1×1 stride-1 convolution (its column matrix is the input itself);
+/// - `Cout ≤ 64` and `K = Cin·kD·kH·kW ≤ 1024`;
+/// - rows of at least one full vector (`lanes` outputs) and at least 1024 output positions
+///   per image.
+pub fn suits_weight_grad_for(isa: Isa, g: &ConvGeom) -> bool {
+    !g.is_pointwise()
+        && g.c_out <= 64
+        && g.col_rows() <= 1024
+        && g.output[2] >= isa.grad_blocking().lanes
+        && g.out_spatial() >= 1024
+}
+
+/// `dw = (accumulate ? dw : 0) + Σ_n Σ_q dy[n, o, q] · xp[n, c, q·s + (a, b, e)·d]` for
+/// `f32` with the direct kernel of `isa` (`xp`: the input with its zero padding explicit),
+/// whatever the geometry (also where [`suits_weight_grad_for`] would say im2col is faster).
+/// Shapes as [`super::conv::conv_backward_weight`]: `x: (N, Cin, D, H, W)`,
+/// `dy: (N, Cout, Do, Ho, Wo)`, `dw: (Cout, Cin, kD, kH, kW)`; `parallel` spreads the tasks
+/// over the rayon pool. The result does not depend on `parallel` or on the pool's size
+/// (bit for bit); it depends on the lane count of `isa` (the order of the sums).
+///
+/// # Panics
+/// If the CPU cannot run `isa` ([`Isa::is_supported`]), or the lengths or the geometry are
+/// inconsistent.
+pub fn conv_weight_grad_with(
+    isa: Isa,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    assert!(
+        isa.is_supported(),
+        "conv_weight_grad_with: this CPU cannot run {isa:?}"
+    );
+    check_call(
+        "conv_weight_grad_with",
+        g,
+        &[
+            ("x", x.len(), g.x_len()),
+            ("dy", dy.len(), g.y_len()),
+            ("dw", dw.len(), g.w_len()),
+        ],
+    );
+    weight_grad(isa, x, dy, dw, g, accumulate, parallel);
+}
+
+/// [`conv_weight_grad_with`] with [`selected_isa`]. The caller ([`super::conv`]) has checked
+/// the lengths and that [`available`] holds.
+pub(crate) fn conv_weight_grad_direct(
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    let isa = selected_isa().expect("conv_weight_grad_direct: no SIMD instruction set");
+    weight_grad(isa, x, dy, dw, g, accumulate, parallel);
+}
+
+/// Output positions per chunk of the weight gradient (a chunk is whole output rows; the
+/// last one may be shorter): one task's `dy` rows and input rows stay in L2 across its
+/// register blocks, and the lane sums at the end of each block are ~2 % of its FMAs.
+const GRAD_CHUNK_POSITIONS: usize = 4096;
+
+/// At most this many floats of per-chunk partial sums (`chunks × Cout·K`); past it the
+/// chunks grow.
+const GRAD_PARTIALS_MAX: usize = 1 << 22;
+
+/// The weight gradient; `isa` is supported and the lengths and geometry are checked.
+///
+/// The `N·Do·Ho` output rows are cut into chunks of whole rows (about
+/// [`GRAD_CHUNK_POSITIONS`] positions, from the geometry alone); a task is a (chunk, block of
+/// `mr` output channels) pair and computes that block's rows of the chunk's partial `dW`,
+/// one register block of `mr × nk` (output channel, `K` column) sums at a time, each summed
+/// over all the chunk's positions in vector lanes and then across its lanes. `dW` is then
+/// `(accumulate ? dW : 0) + Σ_chunks partial`, in chunk order: the same sums in the same
+/// order whatever the thread count or timing.
+fn weight_grad(
+    isa: Isa,
+    x: &[f32],
+    dy: &[f32],
+    dw: &mut [f32],
+    g: &ConvGeom,
+    accumulate: bool,
+    parallel: bool,
+) {
+    let wl = g.w_len();
+    if wl == 0 {
+        return;
+    }
+    if g.y_len() == 0 {
+        if !accumulate {
+            dw.fill(0.0);
+        }
+        return;
+    }
+    let pd = Padded::new(g);
+    let xp = pad_input(x, g, pd, parallel);
+    let bl = isa.grad_blocking();
+    let (k, rl) = (g.col_rows(), pd.row_len());
+    let [od_n, ho, wo] = g.output;
+    let po = g.out_spatial();
+    let [kd, kh, kw] = g.kernel;
+    let [sd, sh, sw] = g.stride;
+    let [dd, dh, dw_] = g.dilation;
+    // per K column (c, a, b, e): its offset in xp for the output row (n, od, oh) = (0, 0, 0)
+    let mut cols = Vec::with_capacity(k);
+    for c in 0..g.c_in {
+        for a in 0..kd {
+            for b in 0..kh {
+                for e in 0..kw {
+                    let tap = (e * dw_ % sw) * pd.wq + e * dw_ / sw;
+                    cols.push(((c * pd.dp + a * dd) * pd.hp + b * dh) * rl + tap);
+                }
+            }
+        }
+    }
+    // per output row (n, od, oh): its shift in xp and its start in dy (channel 0)
+    let rows: Vec<(usize, usize)> = (0..g.batch * od_n * ho)
+        .map(|t| {
+            let (n, od, oh) = (t / (od_n * ho), (t / ho) % od_n, t % ho);
+            (
+                n * g.c_in * pd.chan_len() + (od * sd * pd.hp + oh * sh) * rl,
+                n * g.c_out * po + (od * ho + oh) * wo,
+            )
+        })
+        .collect();
+    let mut per_chunk = GRAD_CHUNK_POSITIONS.div_ceil(wo).max(1);
+    while rows.len().div_ceil(per_chunk) * wl > GRAD_PARTIALS_MAX {
+        per_chunk *= 2;
+    }
+    let chunks = rows.len().div_ceil(per_chunk);
+    let co_blocks: Vec<(usize, usize)> = channel_blocks(g.c_out, bl.mr).collect();
+    let k_blocks: Vec<(usize, usize)> = channel_blocks(k, bl.nk).collect();
+    let mut partials = vec![0.0f32; chunks * wl];
+    let part_ptr = SharedPtr(partials.as_mut_ptr());
+    let task = |t: usize| {
+        let (chunk, (o0, mr)) = (t / co_blocks.len(), co_blocks[t % co_blocks.len()]);
+        let rows = &rows[chunk * per_chunk..((chunk + 1) * per_chunk).min(rows.len())];
+        for &(k0, nk) in &k_blocks {
+            let mut offs = [0usize; MAX_GNK];
+            offs[..nk].copy_from_slice(&cols[k0..k0 + nk]);
+            let job = GradBlock {
+                x: xp.as_ptr(),
+                x_len: xp.len(),
+                cols: offs,
+                dy: dy[o0 * po..].as_ptr(),
+                dy_len: dy.len() - o0 * po,
+                dy_stride: po,
+                rows,
+                width: wo,
+                // SAFETY: in bounds of `partials` (chunk < chunks, o0 + mr ≤ Cout, k0 + nk ≤ K).
+                out: unsafe { part_ptr.get().add(chunk * wl + o0 * k + k0) },
+                out_stride: k,
+            };
+            // SAFETY: the CPU has `isa` (the callers check); the padding of `xp` covers every
+            // read (each output's taps lie in the padded input, `check_call`); `dy` rows are
+            // whole rows of the checked `dy`; this task alone writes rows o0..o0 + mr of its
+            // chunk's partial.
+            unsafe { run_grad_block(isa, mr, nk, &job) };
+        }
+    };
+    let tasks = chunks * co_blocks.len();
+    if parallel {
+        (0..tasks).into_par_iter().for_each(task);
+    } else {
+        (0..tasks).for_each(task);
+    }
+    let sum = |(i, d): (usize, &mut f32)| {
+        let mut s = if accumulate { *d } else { 0.0 };
+        for c in 0..chunks {
+            s += partials[c * wl + i];
+        }
+        *d = s;
+    };
+    if parallel && chunks * wl >= 1 << 16 {
+        dw.par_iter_mut().enumerate().for_each(sum);
+    } else {
+        dw.iter_mut().enumerate().for_each(sum);
+    }
+}
+
+/// One register block of the weight gradient. Memory contract, with `L` the lanes of the
+/// instruction set: for every row `(xs, ys)` and column `j < N`, the `width` floats at
+/// `x + xs + cols[j]` lie in the first `x_len` floats, and for `m < M` those at
+/// `dy + ys + m·dy_stride` in the first `dy_len`; `out + m·out_stride + j` is writable.
+struct GradBlock<'a> {
+    x: *const f32,
+    x_len: usize,
+    /// Offsets in `x` of the block's `K` columns (the first `N` used).
+    cols: [usize; MAX_GNK],
+    /// `dy` at the block's first output channel.
+    dy: *const f32,
+    dy_len: usize,
+    /// Floats between output channels in `dy` (`P`).
+    dy_stride: usize,
+    /// Per output row: its shift in `x` and its start in `dy`.
+    rows: &'a [(usize, usize)],
+    /// Output positions per row (`Wo`).
+    width: usize,
+    out: *mut f32,
+    out_stride: usize,
+}
+
+/// Runs the weight-gradient kernel of `isa` for an `mr × nk` block.
+///
+/// # Safety
+/// The CPU has `isa`, `mr ≤ GMR`, `nk ≤ GNK` of `isa`, and `job` obeys [`GradBlock`]'s
+/// contract.
+unsafe fn run_grad_block(isa: Isa, mr: usize, nk: usize, job: &GradBlock) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => grad_dispatch::<x86::Avx512>(mr, nk, job),
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => grad_dispatch::<x86::Avx2>(mr, nk, job),
+            #[cfg(target_arch = "aarch64")]
+            Isa::Neon => grad_dispatch::<arm::Neon>(mr, nk, job),
+            Isa::Scalar => grad_dispatch::<Scalar>(mr, nk, job),
+            other => unreachable!("direct weight gradient: {other:?} is not built for this target"),
+        }
+    }
+}
+
+/// Runs the weight-gradient kernel of `S` instantiated for `mr` output channels and `nk`
+/// columns (only the `mr ≤ S::GMR`, `nk ≤ S::GNK` instances are built).
+///
+/// # Safety
+/// The CPU has `S::ISA` and `job` obeys [`GradBlock`]'s contract.
+unsafe fn grad_dispatch<S: Simd>(mr: usize, nk: usize, job: &GradBlock) {
+    debug_assert!(job.rows.iter().all(|&(xs, ys)| {
+        job.cols[..nk].iter().all(|&c| xs + c + job.width <= job.x_len)
+            && ys + (mr - 1) * job.dy_stride + job.width <= job.dy_len
+    }));
+    macro_rules! go {
+        ($(($m:literal, $n:literal)),*) => {
+            $(
+                if const { $m <= S::GMR && $n <= S::GNK } && mr == $m && nk == $n {
+                    // SAFETY: the caller's contract; `M ≤ GMR`, `N ≤ GNK` by the test above.
+                    return unsafe { S::grad_block::<$m, $n>(job) };
+                }
+            )*
+        };
+    }
+    go!(
+        (1, 1),
+        (1, 2),
+        (1, 3),
+        (1, 4),
+        (1, 5),
+        (1, 6),
+        (2, 1),
+        (2, 2),
+        (2, 3),
+        (2, 4),
+        (2, 5),
+        (2, 6),
+        (3, 1),
+        (3, 2),
+        (3, 3),
+        (3, 4),
+        (3, 5),
+        (3, 6),
+        (4, 1),
+        (4, 2),
+        (4, 3),
+        (4, 4),
+        (4, 5),
+        (4, 6)
+    );
+    unreachable!("direct weight gradient block {mr}×{nk} on {:?}", S::ISA)
+}
+
+/// One step of [`grad_kernel`]: the `LANES` outputs at `o` (the first `tail` of them when
+/// `MASKED`, zeros in the other lanes of both operands, so that those add exactly 0).
+///
+/// # Safety
+/// As [`Simd::grad_block`], for the floats at `dy[m] + o` and `x[j] + o`.
+#[inline(always)]
+unsafe fn grad_step<S: Simd, const M: usize, const N: usize, const MASKED: bool>(
+    acc: &mut [[S::F32s; N]; M],
+    dy: &[*const f32; M],
+    x: &[*const f32; N],
+    o: usize,
+    tail: usize,
+) {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let load = |p: *const f32| {
+            if MASKED {
+                S::load_first(p.add(o), tail)
+            } else {
+                S::load(p.add(o))
+            }
+        };
+        let mut d = [S::splat(0.0); M];
+        for (d, &p) in d.iter_mut().zip(dy) {
+            *d = load(p);
+        }
+        for (j, &p) in x.iter().enumerate() {
+            let xv = load(p);
+            for (row, &d) in acc.iter_mut().zip(&d) {
+                row[j] = S::fma(d, xv, row[j]);
+            }
+        }
+    }
+}
+
+/// The weight-gradient micro-kernel, once for every instruction set:
+/// `out[m·out_stride + j] = Σ_rows Σ_{ow < width} dy[ys + m·dy_stride + ow] · x[xs + cols[j] + ow]`
+/// for `m < M` output channels × `j < N` columns of `K`, in `M·N` vector accumulators (lanes
+/// = consecutive `ow`; per vector step `M` loads of `dy` held in registers, `N` loads of the
+/// input streamed through, `M·N` fused multiply–adds), then each accumulator's lanes summed
+/// in lane order and stored. A row's last `width mod LANES` outputs are loaded through their
+/// first lanes only (both operands), so nothing past a row is read. Always inlined into
+/// `S::grad_block`'s `#[target_feature]` entry.
+///
+/// # Safety
+/// As [`Simd::grad_block`].
+#[inline(always)]
+unsafe fn grad_kernel<S: Simd, const M: usize, const N: usize>(job: &GradBlock) {
+    let lanes = S::LANES;
+    let (full, tail) = (job.width / lanes, job.width % lanes);
+    // SAFETY: the caller guarantees the CPU has `S::ISA` and `GradBlock`'s memory contract.
+    unsafe {
+        let mut acc = [[S::splat(0.0); N]; M];
+        for &(xs, ys) in job.rows {
+            let x: [*const f32; N] = std::array::from_fn(|j| job.x.add(xs + job.cols[j]));
+            let dy: [*const f32; M] = std::array::from_fn(|m| job.dy.add(ys + m * job.dy_stride));
+            for v in 0..full {
+                grad_step::<S, M, N, false>(&mut acc, &dy, &x, v * lanes, lanes);
+            }
+            if tail > 0 {
+                grad_step::<S, M, N, true>(&mut acc, &dy, &x, full * lanes, tail);
+            }
+        }
+        let mut buf = [0.0f32; MAX_LANES];
+        for (m, row) in acc.iter().enumerate() {
+            for (j, &a) in row.iter().enumerate() {
+                S::store(buf.as_mut_ptr(), a);
+                *job.out.add(m * job.out_stride + j) = buf[..lanes].iter().sum();
+            }
+        }
     }
 }
