@@ -7,7 +7,8 @@
 //! threads); plus adjointness in f64:
 //! ⟨conv(x), y⟩ = ⟨x, convᵀ(y)⟩, ⟨conv(x; w), y⟩ = ⟨w, dW(x, y)⟩, ⟨im2col x, c⟩ = ⟨x, col2im c⟩,
 //! and the transposed convolution against its own naive scatter formula (PyTorch's,
-//! `reference::TransposedGeom`).
+//! `reference::TransposedGeom`); and the direct weight gradient (`conv_weight_grad_with`,
+//! every instruction set) against the f64 loops and the im2col path.
 
 use proptest::prelude::*;
 use resflow::tensor::kernels::conv::{
@@ -158,6 +159,89 @@ fn every_isa(
                         "{isa:?} and {i0:?} give different bits, {g:?} bias {with_bias} acc {acc}"
                     ));
                 }
+            }
+        }
+    }
+    Ok(isas)
+}
+
+/// The unit roundoff of f32 (round to nearest).
+const U32: f64 = 1.0 / (1u64 << 24) as f64;
+
+/// The direct weight gradient (`direct_conv::conv_weight_grad_with`) of `g` with every
+/// instruction set this CPU runs, against the f64 loops, entry by entry:
+/// `|got − want| ≤ γ(depth) · (Σ_terms |dy·x| + |dw0|)`, `γ(k) = k·u / (1 − k·u)` with `u` the
+/// f32 unit roundoff — the classical bound of a recursive f32 sum (Higham, §4.2) for exact
+/// f32 inputs, each term added by one fused multiply–add (the product is not rounded apart).
+/// Its depth is the longest chain of roundings of one entry: one per vector step of a lane
+/// (`N·Do·Ho·⌈Wo/L⌉`, `L` the lanes of the instruction set), the `L` lane sums, one per chunk
+/// partial (fewer than the output rows: bounded by the same count) and the accumulation.
+/// A missing or wrong term moves an entry by about a term, `Σ|terms| / terms`, tens of times
+/// this bound at these sizes. Outputs start as NaN unless accumulating (an entry never
+/// written fails), the `GUARD_LEN` floats after `dw` must stay untouched, and the result must
+/// be the same bits serial, parallel on 3 threads and parallel on 1 (the chunks come from the
+/// geometry, not the pool). Returns the instruction sets checked.
+fn weight_grad_every_isa(g: &ConvGeom, acc: bool, seed: u64) -> Result<Vec<Isa>, String> {
+    let mut s = seed;
+    let x = to64(&to32(&lcg_vec(&mut s, g.x_len())));
+    let dy = to64(&to32(&lcg_vec(&mut s, g.y_len())));
+    let dw0 = to64(&to32(&lcg_vec(&mut s, g.w_len())));
+    let want = accumulated(reference::conv_backward_weight(&x, &dy, g), &dw0, acc);
+    let abs = |v: &[f64]| v.iter().map(|a| a.abs()).collect::<Vec<_>>();
+    let magnitude = accumulated(
+        reference::conv_backward_weight(&abs(&x), &abs(&dy), g),
+        &abs(&dw0),
+        acc,
+    );
+    let (x32, dy32) = (to32(&x), to32(&dy));
+    let nw = g.w_len();
+    let rows = g.batch * g.output[0] * g.output[1];
+    let isas = direct_conv::supported_isas();
+    for &isa in &isas {
+        let lanes = isa.grad_blocking().lanes;
+        let depth = (2 * rows * g.output[2].div_ceil(lanes) + lanes + 1) as f64;
+        let gamma = depth * U32 / (1.0 - depth * U32);
+        let run = |pool: Option<usize>| {
+            let mut dw = if acc { to32(&dw0) } else { vec![f32::NAN; nw] };
+            dw.extend([GUARD; GUARD_LEN]);
+            let mut go = || {
+                direct_conv::conv_weight_grad_with(
+                    isa,
+                    &x32,
+                    &dy32,
+                    &mut dw[..nw],
+                    g,
+                    acc,
+                    pool.is_some(),
+                )
+            };
+            match pool {
+                None => go(),
+                Some(t) => in_pool(Pool::Threads(t), go),
+            }
+            dw
+        };
+        let dw = run(None);
+        if !dw[nw..].iter().all(|v| v.to_bits() == GUARD.to_bits()) {
+            return Err(format!("{isa:?} wrote past dw, {g:?}"));
+        }
+        for (i, ((&got, &w), &m)) in dw.iter().zip(&want).zip(&magnitude).enumerate() {
+            let err = (got as f64 - w).abs();
+            // `!(err <= bound)` also catches NaN
+            if !(err <= gamma * m) {
+                return Err(format!(
+                    "{isa:?}: dw[{i}] = {got}, f64 {w} (error {err:e} > γ·Σ|terms| = {:e}), \
+                     {g:?} acc {acc}",
+                    gamma * m
+                ));
+            }
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for t in [3, 1] {
+            if bits(&run(Some(t))) != bits(&dw) {
+                return Err(format!(
+                    "{isa:?}: parallel on {t} threads differs from serial, {g:?} acc {acc}"
+                ));
             }
         }
     }
@@ -442,6 +526,32 @@ proptest! {
             [dims(s.min(2), 1), s, s], [dims(p.min(1), 0), p.min(k - 1), p], [dims(d, 1), d, d]);
         prop_assume!(g.is_ok());
         if let Err(msg) = every_isa(&g.unwrap(), with_bias, acc, parallel, seed) {
+            prop_assert!(false, "{}", msg);
+        }
+    }
+
+    /// The direct weight gradient with every instruction set the CPU runs
+    /// (`weight_grad_every_isa`: per-entry f32 summation bound against the f64 loops, no write
+    /// past `dw`, the same bits serial and parallel), on any geometry, also those
+    /// `suits_weight_grad` leaves to im2col: kernels 1, 3, 5, 7 (K columns in blocks of 1 to
+    /// 6, uneven splits), 1–9 output channels (blocks of 1 to 4), output rows of 1–60 (shorter
+    /// than one vector, not a multiple of 4, 8 or 16 lanes: the masked tail), strides 1–3,
+    /// dilation 1–2, padding, 2-D and 3-D, batch 1–2, accumulating or not.
+    #[test]
+    fn direct_weight_grad_every_isa_matches_naive_f32(
+        (n, ci, co) in (1usize..3, 1usize..6, 1usize..10),
+        three_d: bool,
+        k in prop_oneof![Just(1usize), Just(3), Just(5), Just(7)],
+        (s, p, d) in (1usize..4, 0usize..4, 1usize..3),
+        (h, wo) in (1usize..5, 1usize..61),
+        acc: bool, seed: u64,
+    ) {
+        let w_in = (wo - 1) * s + d * (k - 1) + 1 - 2 * p.min(((wo - 1) * s + d * (k - 1)).div_ceil(2));
+        let dims = |v: usize, one: usize| if three_d { v } else { one };
+        let g = ConvGeom::new(n, ci, co, [dims(h, 1), h.max(k), w_in], [dims(k.min(3), 1), k, k],
+            [dims(s.min(2), 1), s, s], [dims(p.min(1), 0), p.min(k - 1), p], [dims(d, 1), d, d]);
+        prop_assume!(g.is_ok());
+        if let Err(msg) = weight_grad_every_isa(&g.unwrap(), acc, seed) {
             prop_assert!(false, "{}", msg);
         }
     }
@@ -803,4 +913,198 @@ fn simd_setting_falls_back_to_what_the_cpu_runs() {
     assert_eq!(Isa::Avx512.blocking().lanes, 16);
     assert_eq!(Isa::Avx2.blocking().lanes, 8);
     assert_eq!(Isa::Neon.blocking(), Isa::Scalar.blocking());
+}
+
+// ---------------------------------------------------------------------------------------------
+// the direct weight gradient
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    /// `conv_backward_weight` on geometries the selected instruction set takes
+    /// (`suits_weight_grad`: ≥ 1024 output positions per image, rows of at least one vector):
+    /// kernels 3, 5, 7 at strides 1–2, dilation, padding, 1–16 output channels, 2-D and 3-D,
+    /// batch 1–2, accumulating or not; the direct path against the f64 loops (the summation
+    /// bound of `weight_grad_every_isa` with the lanes of the selected set) and against the
+    /// im2col path (both bounds added), serial and parallel. (On a CPU without SIMD the
+    /// direct path is not taken and this compares im2col with itself.)
+    #[test]
+    fn direct_weight_grad_through_conv_matches_im2col(
+        (n, ci, co) in (1usize..3, 1usize..5, 1usize..17),
+        three_d: bool,
+        k in prop_oneof![Just(3usize), Just(5), Just(7)],
+        (s, p, d) in (1usize..3, 0usize..4, 1usize..3),
+        (h, wo) in (16usize..24, 64usize..100),
+        acc: bool, parallel: bool, seed: u64,
+    ) {
+        let w_in = (wo - 1) * s + d * (k - 1) + 1 - 2 * p.min(((wo - 1) * s + d * (k - 1)).div_ceil(2));
+        let h_in = (h - 1) * s + d * (k - 1) + 1 - 2 * p.min(k - 1);
+        let g = if three_d {
+            ConvGeom::new(n, ci, co, [3, h_in / 2, w_in], [3, k.min(3), k], [1, s, s],
+                [1, p.min(k - 1), p], [1, 1, d])
+        } else {
+            ConvGeom::new_2d(n, ci, co, [h_in, w_in], [k, k], [s, s], [p.min(k - 1), p], [d, d])
+        };
+        prop_assume!(g.is_ok());
+        let g = g.unwrap();
+        prop_assume!(direct_conv::suits_weight_grad(&g));
+        let mut sd = seed;
+        let x = to64(&to32(&lcg_vec(&mut sd, g.x_len())));
+        let dy = to64(&to32(&lcg_vec(&mut sd, g.y_len())));
+        let dw0 = to64(&to32(&lcg_vec(&mut sd, g.w_len())));
+        let run = |direct: bool| {
+            let o = ConvOptions { direct, parallel, ..ConvOptions::default() };
+            let mut dw = if acc { to32(&dw0) } else { vec![f32::NAN; g.w_len()] };
+            conv_backward_weight(&to32(&x), &to32(&dy), &mut dw, &g, acc, &o);
+            to64(&dw)
+        };
+        let (dw, dw_gemm) = (run(true), run(false));
+        let want = accumulated(reference::conv_backward_weight(&x, &dy, &g), &dw0, acc);
+        let abs = |v: &[f64]| v.iter().map(|a| a.abs()).collect::<Vec<_>>();
+        let magnitude = accumulated(reference::conv_backward_weight(&abs(&x), &abs(&dy), &g), &abs(&dw0), acc);
+        // direct: as in `weight_grad_every_isa`; im2col: one rounding per position and tile
+        // (≤ 2·N·P), lanes of the selected set (4 without SIMD: the most roundings)
+        let lanes = direct_conv::selected_isa().map_or(4, |i| i.grad_blocking().lanes);
+        let rows = g.batch * g.output[0] * g.output[1];
+        let gamma = |depth: usize| depth as f64 * U32 / (1.0 - depth as f64 * U32);
+        let g_direct = gamma(2 * rows * g.output[2].div_ceil(lanes) + lanes + 1);
+        let g_gemm = gamma(2 * g.batch * g.out_spatial() + 1);
+        for i in 0..want.len() {
+            let (e_ref, e_gemm) = ((dw[i] - want[i]).abs(), (dw[i] - dw_gemm[i]).abs());
+            prop_assert!(e_ref <= g_direct * magnitude[i] && e_gemm <= (g_direct + g_gemm) * magnitude[i],
+                "dw[{i}]: direct {}, im2col {}, f64 {} (Σ|terms| {}), {g:?} acc {acc}",
+                dw[i], dw_gemm[i], want[i], magnitude[i]);
+        }
+    }
+}
+
+/// The direct weight gradient with every instruction set the CPU runs
+/// (`weight_grad_every_isa`) on fixed shapes around each lane count (4: NEON / Scalar, 8:
+/// AVX2, 16: AVX-512): output rows of `L − 1`, `L`, `L + 1`, `2L + 3`; output channel counts
+/// around the blocks (MR 4 and 2: 1, 3, 5, 7, 9) and K around the 6-column blocks (1×1 on 1,
+/// 5, 7 channels, 5×5 on 1); strides 2 and 3, dilation 2, the layers it is meant for scaled
+/// down (PoseNet's 7×7 and 5×5 stride 2, the refinement's dilated 3×3 16 → 16 and its 16 → 1
+/// head), 3-D, a transposed convolution's geometry (its output cropped below the formula);
+/// each without and with accumulation.
+#[test]
+fn direct_weight_grad_every_isa_fixed_shapes() {
+    let g2 = |n, ci, co, h, w, k, s, p, d| {
+        ConvGeom::new_2d(n, ci, co, [h, w], [k, k], [s, s], [p, p], [d, d]).unwrap()
+    };
+    let mut shapes = Vec::new();
+    for wo in [3, 4, 5, 7, 8, 9, 11, 15, 16, 17, 19, 35] {
+        shapes.push(g2(2, 3, 5, 3, wo, 3, 1, 1, 1));
+    }
+    for co in [1, 3, 7, 9] {
+        shapes.push(g2(1, 2, co, 4, 21, 3, 1, 1, 1));
+    }
+    for ci in [1, 5, 7] {
+        shapes.push(g2(2, ci, 6, 3, 19, 1, 1, 0, 1));
+    }
+    shapes.push(g2(1, 1, 4, 6, 23, 5, 1, 2, 1));
+    shapes.push(g2(2, 6, 16, 20, 70, 7, 2, 3, 1));
+    shapes.push(g2(1, 16, 32, 12, 38, 5, 2, 2, 1));
+    shapes.push(g2(1, 5, 6, 9, 40, 3, 3, 1, 1));
+    shapes.push(g2(2, 16, 16, 12, 37, 3, 1, 2, 2));
+    shapes.push(g2(1, 16, 16, 20, 40, 3, 1, 8, 8));
+    shapes.push(g2(2, 16, 1, 8, 33, 3, 1, 1, 1));
+    shapes.push(ConvGeom::new(2, 3, 5, [4, 5, 23], [3; 3], [1; 3], [1; 3], [1; 3]).unwrap());
+    shapes.push(ConvGeom::new(1, 4, 3, [5, 6, 35], [3; 3], [2; 3], [1; 3], [1; 3]).unwrap());
+    shapes.push(
+        ConvGeom::transposed(1, 6, 5, [3, 4, 13], [3; 3], [2; 3], [1; 3], [1; 3], [1; 3]).unwrap(),
+    );
+    let mut checked = Vec::new();
+    for (i, g) in shapes.iter().enumerate() {
+        for acc in [false, true] {
+            match weight_grad_every_isa(g, acc, 2000 + i as u64) {
+                Ok(isas) => checked = isas,
+                Err(msg) => panic!("{msg}"),
+            }
+        }
+    }
+    eprintln!("direct weight gradient checked with {checked:?}");
+    assert!(checked.contains(&Isa::Scalar));
+}
+
+/// The shapes the direct weight gradient is for take it (with the selected instruction set)
+/// and those it is not for do not: the refinement's 16 → 16 3×3 at 208×64, PoseNet's first
+/// layers at 416×128; not a 1×1, not ResNet's 3×3 256 → 256 at 26×8, not a row shorter than a
+/// vector.
+#[test]
+fn direct_weight_grad_is_chosen_by_shape() {
+    let g2 = |ci, co, h, w, k, s, p, d| {
+        ConvGeom::new_2d(4, ci, co, [h, w], [k, k], [s, s], [p, p], [d, d]).unwrap()
+    };
+    for isa in Isa::ALL {
+        let lanes = isa.grad_blocking().lanes;
+        assert!(direct_conv::suits_weight_grad_for(
+            isa,
+            &g2(16, 16, 64, 208, 3, 1, 2, 2)
+        ));
+        assert!(direct_conv::suits_weight_grad_for(
+            isa,
+            &g2(6, 16, 128, 416, 7, 2, 3, 1)
+        ));
+        assert!(direct_conv::suits_weight_grad_for(
+            isa,
+            &g2(16, 32, 64, 208, 5, 2, 2, 1)
+        ));
+        assert!(!direct_conv::suits_weight_grad_for(
+            isa,
+            &g2(16, 16, 64, 208, 1, 1, 0, 1)
+        ));
+        assert!(!direct_conv::suits_weight_grad_for(
+            isa,
+            &g2(256, 256, 8, 26, 3, 1, 1, 1)
+        ));
+        assert!(!direct_conv::suits_weight_grad_for(
+            isa,
+            &g2(16, 16, 2048, lanes - 1, 3, 1, 1, 1)
+        ));
+    }
+}
+
+#[test]
+#[should_panic(expected = "conv_weight_grad_with: dw has 10 elements, geometry")]
+fn direct_weight_grad_rejects_a_wrong_length() {
+    let g = ConvGeom::new_2d(1, 2, 3, [5, 9], [3, 3], [1, 1], [1, 1], [1, 1]).unwrap();
+    let (x, dy) = (vec![0.0; g.x_len()], vec![0.0; g.y_len()]);
+    let mut dw = vec![0.0; 10];
+    direct_conv::conv_weight_grad_with(Isa::Scalar, &x, &dy, &mut dw, &g, false, false);
+}
+
+#[test]
+#[should_panic(expected = "conv_weight_grad_with: output size [1, 9, 9] does not fit geometry")]
+fn direct_weight_grad_rejects_an_output_larger_than_the_formula() {
+    let g = ConvGeom::new_2d(1, 2, 3, [5, 9], [3, 3], [1, 1], [1, 1], [1, 1]).unwrap();
+    let g = ConvGeom {
+        output: [1, 9, 9],
+        ..g
+    };
+    let (x, dy) = (vec![0.0; g.x_len()], vec![0.0; g.y_len()]);
+    let mut dw = vec![0.0; g.w_len()];
+    direct_conv::conv_weight_grad_with(Isa::Scalar, &x, &dy, &mut dw, &g, false, false);
+}
+
+#[test]
+fn direct_weight_grad_rejects_an_instruction_set_the_cpu_lacks() {
+    let Some(&missing) = Isa::ALL.iter().find(|i| !i.is_supported()) else {
+        return;
+    };
+    let g = ConvGeom::new_2d(1, 2, 3, [5, 9], [3, 3], [1, 1], [1, 1], [1, 1]).unwrap();
+    let (x, dy) = (vec![0.0; g.x_len()], vec![0.0; g.y_len()]);
+    let mut dw = vec![0.0; g.w_len()];
+    let r = std::panic::catch_unwind(move || {
+        direct_conv::conv_weight_grad_with(missing, &x, &dy, &mut dw, &g, false, false)
+    });
+    let msg = r.expect_err("must panic");
+    let msg = msg
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| msg.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_default();
+    assert!(
+        msg.contains("conv_weight_grad_with: this CPU cannot run"),
+        "{msg}"
+    );
 }

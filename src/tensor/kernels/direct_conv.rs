@@ -1730,7 +1730,9 @@ unsafe fn run_grad_block(isa: Isa, mr: usize, nk: usize, job: &GradBlock) {
 /// The CPU has `S::ISA` and `job` obeys [`GradBlock`]'s contract.
 unsafe fn grad_dispatch<S: Simd>(mr: usize, nk: usize, job: &GradBlock) {
     debug_assert!(job.rows.iter().all(|&(xs, ys)| {
-        job.cols[..nk].iter().all(|&c| xs + c + job.width <= job.x_len)
+        job.cols[..nk]
+            .iter()
+            .all(|&c| xs + c + job.width <= job.x_len)
             && ys + (mr - 1) * job.dy_stride + job.width <= job.dy_len
     }));
     macro_rules! go {
