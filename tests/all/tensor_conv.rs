@@ -227,8 +227,7 @@ fn weight_grad_every_isa(g: &ConvGeom, acc: bool, seed: u64) -> Result<Vec<Isa>,
         }
         for (i, ((&got, &w), &m)) in dw.iter().zip(&want).zip(&magnitude).enumerate() {
             let err = (got as f64 - w).abs();
-            // `!(err <= bound)` also catches NaN
-            if !(err <= gamma * m) {
+            if err.is_nan() || err > gamma * m {
                 return Err(format!(
                     "{isa:?}: dw[{i}] = {got}, f64 {w} (error {err:e} > γ·Σ|terms| = {:e}), \
                      {g:?} acc {acc}",
