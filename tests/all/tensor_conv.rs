@@ -533,7 +533,7 @@ proptest! {
     /// (`weight_grad_every_isa`: per-entry f32 summation bound against the f64 loops, no write
     /// past `dw`, the same bits serial and parallel), on any geometry, also those
     /// `suits_weight_grad` leaves to im2col: kernels 1, 3, 5, 7 (K columns in blocks of 1 to
-    /// 6, uneven splits), 1–9 output channels (blocks of 1 to 4), output rows of 1–60 (shorter
+    /// 6, uneven splits), 1–9 output channels (blocks of 1 to 6), output rows of 1–60 (shorter
     /// than one vector, not a multiple of 4, 8 or 16 lanes: the masked tail), strides 1–3,
     /// dilation 1–2, padding, 2-D and 3-D, batch 1–2, accumulating or not.
     #[test]
@@ -980,7 +980,7 @@ proptest! {
 /// The direct weight gradient with every instruction set the CPU runs
 /// (`weight_grad_every_isa`) on fixed shapes around each lane count (4: NEON / Scalar, 8:
 /// AVX2, 16: AVX-512): output rows of `L − 1`, `L`, `L + 1`, `2L + 3`; output channel counts
-/// around the blocks (MR 4 and 2: 1, 3, 5, 7, 9) and K around the 6-column blocks (1×1 on 1,
+/// around the blocks (MR 4 and 6: 1, 3, 5, 7, 9) and K around the 6-column blocks (1×1 on 1,
 /// 5, 7 channels, 5×5 on 1); strides 2 and 3, dilation 2, the layers it is meant for scaled
 /// down (PoseNet's 7×7 and 5×5 stride 2, the refinement's dilated 3×3 16 → 16 and its 16 → 1
 /// head), 3-D, a transposed convolution's geometry (its output cropped below the formula);

@@ -78,16 +78,16 @@
 //! positions, so the lanes run along the output width instead (lanes = consecutive `ow`,
 //! whose inputs are consecutive in `xp` for every column, as above):
 //!
-//! | [`Isa`] | lanes | block `mr × nk` | accumulators + `dy` + input | registers |
+//! | [`Isa`] | lanes | block `mr × nk` | accumulators + input + `dy` | registers |
 //! |---|---|---|---|---|
-//! | `Avx512` | 16 | 4 × 6 | 24 + 4 + 1 | 32 zmm |
-//! | `Avx2` | 8 | 2 × 6 | 12 + 2 + 1 | 16 ymm |
-//! | `Neon`, `Scalar` | 4 | 4 × 6 | 24 + 4 + 1 | 32 q |
+//! | `Avx512` | 16 | 4 × 6 | 24 + 6 + 1 | 32 zmm |
+//! | `Avx2` | 8 | 6 × 2 | 12 + 2 + 1 | 16 ymm |
+//! | `Neon`, `Scalar` | 4 | 4 × 6 | 24 + 6 + 1 | 32 q |
 //!
 //! - A block is `mr` output channels × `nk` columns `(c, a, b, e)` of `K` (both cut as evenly
 //!   as possible, as the forward's channel blocks), held in `mr·nk` vector accumulators over
-//!   a chunk of output rows: per vector of `L` outputs, `mr` loads of `dy` kept in registers,
-//!   `nk` loads of input streamed through, `mr·nk` fused multiply–adds. A row's last
+//!   a chunk of output rows: per vector of `L` outputs, `nk` loads of input kept in
+//!   registers, `mr` loads of `dy` streamed through, `mr·nk` fused multiply–adds. A row's last
 //!   `Wo mod L` outputs are loaded through their first lanes only, both operands (zeros
 //!   elsewhere, which add exactly 0); nothing past a row is read. At the end of the chunk each
 //!   accumulator's lanes are summed in lane order.
@@ -144,9 +144,9 @@ pub struct Blocking {
 pub struct GradBlocking {
     /// `f32` lanes per vector (output positions summed at once).
     pub lanes: usize,
-    /// Output channels per block (`dy` vectors held in registers).
+    /// Output channels per block (`dy` vectors streamed through).
     pub mr: usize,
-    /// Columns `(c, a, b, e)` of `K` per block (input vectors streamed through).
+    /// Columns `(c, a, b, e)` of `K` per block (input vectors held in registers).
     pub nk: usize,
 }
 
@@ -207,8 +207,8 @@ impl Isa {
             },
             Isa::Avx2 => GradBlocking {
                 lanes: 8,
-                mr: 2,
-                nk: 6,
+                mr: 6,
+                nk: 2,
             },
             Isa::Neon | Isa::Scalar => GradBlocking {
                 lanes: 4,
@@ -601,7 +601,7 @@ const _: () = {
         let b = Isa::ALL[i].blocking();
         assert!(b.lanes * (b.nv + 1) <= SLACK && b.lanes <= MAX_LANES && b.mr <= MAX_MR);
         let gb = Isa::ALL[i].grad_blocking();
-        assert!(gb.lanes == b.lanes && gb.mr <= 4 && gb.nk <= MAX_GNK);
+        assert!(gb.lanes == b.lanes && gb.mr <= 6 && gb.nk <= MAX_GNK && gb.mr * gb.nk <= 24);
         i += 1;
     }
 };
@@ -1769,21 +1769,30 @@ unsafe fn grad_dispatch<S: Simd>(mr: usize, nk: usize, job: &GradBlock) {
         (4, 3),
         (4, 4),
         (4, 5),
-        (4, 6)
+        (4, 6),
+        (5, 1),
+        (5, 2),
+        (6, 1),
+        (6, 2)
     );
     unreachable!("direct weight gradient block {mr}×{nk} on {:?}", S::ISA)
 }
 
-/// One step of [`grad_kernel`]: the `LANES` outputs at `o` (the first `tail` of them when
-/// `MASKED`, zeros in the other lanes of both operands, so that those add exactly 0).
+/// One step of [`grad_kernel`], shaped as the forward's: the `N` input vectors at `o`
+/// loaded first, then per output channel one `dy` vector and `N` fused multiply–adds. (With
+/// the `dy` vectors held and the inputs streamed, LLVM kept the accumulators in memory: a
+/// store after every FMA.) `MASKED`: the first `tail` lanes only, zeros in the others of
+/// both operands, so that those add exactly 0.
 ///
 /// # Safety
-/// As [`Simd::grad_block`], for the floats at `dy[m] + o` and `x[j] + o`.
+/// As [`Simd::grad_block`], for the floats at `x + cols[j] + o` and `dy + m·dy_stride + o`.
 #[inline(always)]
 unsafe fn grad_step<S: Simd, const M: usize, const N: usize, const MASKED: bool>(
     acc: &mut [[S::F32s; N]; M],
-    dy: &[*const f32; M],
-    x: &[*const f32; N],
+    x: *const f32,
+    cols: &[usize; MAX_GNK],
+    dy: *const f32,
+    dy_stride: usize,
     o: usize,
     tail: usize,
 ) {
@@ -1791,19 +1800,19 @@ unsafe fn grad_step<S: Simd, const M: usize, const N: usize, const MASKED: bool>
     unsafe {
         let load = |p: *const f32| {
             if MASKED {
-                S::load_first(p.add(o), tail)
+                S::load_first(p, tail)
             } else {
-                S::load(p.add(o))
+                S::load(p)
             }
         };
-        let mut d = [S::splat(0.0); M];
-        for (d, &p) in d.iter_mut().zip(dy) {
-            *d = load(p);
+        let mut xv = [S::splat(0.0); N];
+        for (j, xv) in xv.iter_mut().enumerate() {
+            *xv = load(x.add(cols[j] + o));
         }
-        for (j, &p) in x.iter().enumerate() {
-            let xv = load(p);
-            for (row, &d) in acc.iter_mut().zip(&d) {
-                row[j] = S::fma(d, xv, row[j]);
+        for (m, row) in acc.iter_mut().enumerate() {
+            let d = load(dy.add(m * dy_stride + o));
+            for (a, &xv) in row.iter_mut().zip(&xv) {
+                *a = S::fma(d, xv, *a);
             }
         }
     }
@@ -1812,8 +1821,8 @@ unsafe fn grad_step<S: Simd, const M: usize, const N: usize, const MASKED: bool>
 /// The weight-gradient micro-kernel, once for every instruction set:
 /// `out[m·out_stride + j] = Σ_rows Σ_{ow < width} dy[ys + m·dy_stride + ow] · x[xs + cols[j] + ow]`
 /// for `m < M` output channels × `j < N` columns of `K`, in `M·N` vector accumulators (lanes
-/// = consecutive `ow`; per vector step `M` loads of `dy` held in registers, `N` loads of the
-/// input streamed through, `M·N` fused multiply–adds), then each accumulator's lanes summed
+/// = consecutive `ow`; per vector step `N` loads of the input held in registers, `M` loads of
+/// `dy` streamed through, `M·N` fused multiply–adds), then each accumulator's lanes summed
 /// in lane order and stored. A row's last `width mod LANES` outputs are loaded through their
 /// first lanes only (both operands), so nothing past a row is read. Always inlined into
 /// `S::grad_block`'s `#[target_feature]` entry.
@@ -1828,13 +1837,14 @@ unsafe fn grad_kernel<S: Simd, const M: usize, const N: usize>(job: &GradBlock) 
     unsafe {
         let mut acc = [[S::splat(0.0); N]; M];
         for &(xs, ys) in job.rows {
-            let x: [*const f32; N] = std::array::from_fn(|j| job.x.add(xs + job.cols[j]));
-            let dy: [*const f32; M] = std::array::from_fn(|m| job.dy.add(ys + m * job.dy_stride));
+            let (x, dy) = (job.x.add(xs), job.dy.add(ys));
             for v in 0..full {
-                grad_step::<S, M, N, false>(&mut acc, &dy, &x, v * lanes, lanes);
+                let o = v * lanes;
+                grad_step::<S, M, N, false>(&mut acc, x, &job.cols, dy, job.dy_stride, o, lanes);
             }
             if tail > 0 {
-                grad_step::<S, M, N, true>(&mut acc, &dy, &x, full * lanes, tail);
+                let o = full * lanes;
+                grad_step::<S, M, N, true>(&mut acc, x, &job.cols, dy, job.dy_stride, o, tail);
             }
         }
         let mut buf = [0.0f32; MAX_LANES];
