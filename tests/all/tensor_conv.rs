@@ -1036,29 +1036,30 @@ fn direct_weight_grad_is_chosen_by_shape() {
     };
     for isa in Isa::ALL {
         let lanes = isa.grad_blocking().lanes;
+        // the measured win: the refinement's one-channel head
         assert!(direct_conv::suits_weight_grad_for(
             isa,
-            &g2(16, 16, 64, 208, 3, 1, 2, 2)
+            &g2(16, 1, 128, 416, 3, 1, 1, 1)
         ));
-        assert!(direct_conv::suits_weight_grad_for(
+        // measured slower than im2col: 16–64 output channels
+        for g in [
+            g2(16, 16, 64, 208, 3, 1, 2, 2),
+            g2(6, 16, 128, 416, 7, 2, 3, 1),
+            g2(16, 32, 64, 208, 5, 2, 2, 1),
+        ] {
+            assert!(!direct_conv::suits_weight_grad_for(isa, &g));
+        }
+        assert!(!direct_conv::suits_weight_grad_for(
             isa,
-            &g2(6, 16, 128, 416, 7, 2, 3, 1)
-        ));
-        assert!(direct_conv::suits_weight_grad_for(
-            isa,
-            &g2(16, 32, 64, 208, 5, 2, 2, 1)
+            &g2(16, 1, 64, 208, 1, 1, 0, 1)
         ));
         assert!(!direct_conv::suits_weight_grad_for(
             isa,
-            &g2(16, 16, 64, 208, 1, 1, 0, 1)
+            &g2(256, 1, 8, 26, 3, 1, 1, 1)
         ));
         assert!(!direct_conv::suits_weight_grad_for(
             isa,
-            &g2(256, 256, 8, 26, 3, 1, 1, 1)
-        ));
-        assert!(!direct_conv::suits_weight_grad_for(
-            isa,
-            &g2(16, 16, 2048, lanes - 1, 3, 1, 1, 1)
+            &g2(16, 1, 2048, lanes - 1, 3, 1, 1, 1)
         ));
     }
 }

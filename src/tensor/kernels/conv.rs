@@ -26,9 +26,10 @@
 //! run the register-blocked kernel of [`super::direct_conv`], one generic body built for each
 //! of those instruction sets (`RESFLOW_SIMD` picks one; see [`super::direct_conv::suits`] and
 //! [`super::direct_conv::suits_input_grad`] for when, and why); so does the weight gradient
-//! of convolutions with few output channels at high resolution, where its GEMM is skinny and
-//! position-deep ([`super::direct_conv::suits_weight_grad`]: a reduction over output
-//! positions in vector lanes, [`super::direct_conv::conv_weight_grad_with`]).
+//! of a convolution with one output channel at high resolution, where its GEMM is a single
+//! row ([`super::direct_conv::suits_weight_grad`], measured: with 16–64 output channels
+//! im2col + GEMM is still the faster; [`super::direct_conv::conv_weight_grad_with`] is a
+//! reduction over output positions in vector lanes).
 //! [`ConvOptions::direct`] or `RESFLOW_CONV=im2col` turns all of that off; every other
 //! weight gradient takes the path below.
 //!

@@ -1492,16 +1492,21 @@ pub fn suits_weight_grad(g: &ConvGeom) -> bool {
 }
 
 /// Whether the direct weight gradient ([`conv_weight_grad_with`]) is the faster choice for
-/// this geometry on `isa`: the GEMM `dW (Cout × K) = dy (Cout × P) · colᵀ (P × K)` is skinny
-/// (few output channels, a short `K`) and deep (many positions `P`), where faer's GEMM reads
-/// and writes `dW` per tile and im2col copies every input `K / Cin` times:
+/// this geometry on `isa`. Measured (`DIRECT_BENCH_ONLY=dW cargo bench --bench direct_conv`,
+/// 2 threads, batch 4, AMD EPYC Zen 5, 2026-12-21): im2col + faer's GEMM was faster on every
+/// shape with 16–64 output channels (the stereo refinement's 3×3 16→16 at 208×64: 1.68 ms
+/// against 2.28 on AVX-512 and 1.71 on AVX2; 3×3 64→64 at 104×32: 3.77 against 8.52 / 5.95 —
+/// the compiled AVX-512 block keeps its accumulators on the stack), and slower only where
+/// the GEMM degenerates to one row: the refinement's 3×3 16→1 head at 416×128, 3.05 ms against
+/// 1.46 (AVX-512) and 1.91 (AVX2). So, until the kernel's blocks stay in registers:
+/// - a single output channel (`Cout = 1`);
 /// - not a 1×1 stride-1 convolution (its column matrix is the input itself);
-/// - `Cout ≤ 64` and `K = Cin·kD·kH·kW ≤ 1024`;
+/// - `K = Cin·kD·kH·kW ≤ 1024`;
 /// - rows of at least one full vector (`lanes` outputs) and at least 1024 output positions
 ///   per image.
 pub fn suits_weight_grad_for(isa: Isa, g: &ConvGeom) -> bool {
     !g.is_pointwise()
-        && g.c_out <= 64
+        && g.c_out == 1
         && g.col_rows() <= 1024
         && g.output[2] >= isa.grad_blocking().lanes
         && g.out_spatial() >= 1024
