@@ -339,18 +339,27 @@ pub fn probe_loss_against(
                 let lz = multi_scale_loss(&fp, Some(&zero), Some(&stage), &lc, &photo, &smooth);
                 let lo = multi_scale_loss(&fp, Some(&orc), Some(&stage), &lc, &photo, &smooth);
                 if network.is_none() {
+                    // α = 0 and α = 1 are the two losses above
                     for (ai, &a) in alphas.iter().enumerate() {
-                        let scaled: Vec<Tensor<f32>> =
-                            orc.iter().map(|r| r.mul_scalar(a)).collect();
-                        let l = multi_scale_loss(
-                            &fp,
-                            Some(&scaled),
-                            Some(&stage),
-                            &lc,
-                            &photo,
-                            &smooth,
-                        );
-                        report.residual_scale.loss[pi].1[ai] += l.loss.item() as f64;
+                        let l = match a {
+                            0.0 => lz.loss.item(),
+                            1.0 => lo.loss.item(),
+                            _ => {
+                                let scaled: Vec<Tensor<f32>> =
+                                    orc.iter().map(|r| r.mul_scalar(a)).collect();
+                                multi_scale_loss(
+                                    &fp,
+                                    Some(&scaled),
+                                    Some(&stage),
+                                    &lc,
+                                    &photo,
+                                    &smooth,
+                                )
+                                .loss
+                                .item()
+                            }
+                        };
+                        report.residual_scale.loss[pi].1[ai] += l as f64;
                     }
                 }
                 totals[pi].0 += lz.loss.item() as f64;

@@ -799,7 +799,8 @@ fn pack_weights(w: &[f32], c_out: usize, k: usize, mr_max: usize) -> Vec<f32> {
 /// Panics unless `g` is a geometry the kernels may trust (each output size at most its
 /// formula's, so every tap of every output lies in the padded input) and the slices have its
 /// lengths. The `*_with` entry points are public and safe; the kernels behind them are not.
-fn check_call(what: &str, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
+fn check_call(what: &str, isa: Isa, g: &ConvGeom, lens: &[(&str, usize, usize)]) {
+    assert!(isa.is_supported(), "{what}: this CPU cannot run {isa:?}");
     for a in 0..3 {
         let full = conv_out_size(
             g.input[a],
@@ -834,12 +835,9 @@ pub fn conv_forward_with(
     accumulate: bool,
     parallel: bool,
 ) {
-    assert!(
-        isa.is_supported(),
-        "conv_forward_with: this CPU cannot run {isa:?}"
-    );
     check_call(
         "conv_forward_with",
+        isa,
         g,
         &[
             ("x", x.len(), g.x_len()),
@@ -1259,12 +1257,9 @@ pub fn conv_input_grad_with(
     accumulate: bool,
     parallel: bool,
 ) {
-    assert!(
-        isa.is_supported(),
-        "conv_input_grad_with: this CPU cannot run {isa:?}"
-    );
     check_call(
         "conv_input_grad_with",
+        isa,
         g,
         &[
             ("dy", dy.len(), g.y_len()),
@@ -1532,12 +1527,9 @@ pub fn conv_weight_grad_with(
     accumulate: bool,
     parallel: bool,
 ) {
-    assert!(
-        isa.is_supported(),
-        "conv_weight_grad_with: this CPU cannot run {isa:?}"
-    );
     check_call(
         "conv_weight_grad_with",
+        isa,
         g,
         &[
             ("x", x.len(), g.x_len()),
