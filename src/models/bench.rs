@@ -28,6 +28,7 @@ use crate::tensor::{Tensor, no_grad};
 pub const WORKLOADS: &[&str] = &[
     "posenet_fwd",
     "posenet_fwd_bwd",
+    "posenet_cv_gn_fwd_bwd",
     "resflownet_fwd",
     "resflownet_fwd_bwd",
     "stereo_fwd",
@@ -244,6 +245,29 @@ pub fn run_benchmarks(opts: &BenchOptions) -> Vec<BenchRow> {
                     }),
                 );
             }
+        }
+        if wanted("posenet_cv_gn_fwd_bwd") {
+            // the `cpu-small` preset's PoseNet: group norm (4 groups) and the local cost volume
+            // of I_t against I_t+1 (radius 3 at 1/2, 49 more input channels) — what each pose
+            // replay step runs, before its Adam step
+            let cfg = PoseNetConfig {
+                group_norm: 4,
+                cost_volume: Some(crate::geometry::CostVolumeConfig {
+                    radius: 3,
+                    level: 1,
+                    temperature: 0.02,
+                }),
+                ..opts.nets.posenet.clone()
+            };
+            let mut pose = PoseNet::<f32>::new(cfg, &mut rng);
+            pose.train();
+            row(
+                "posenet_cv_gn_fwd_bwd",
+                time_ms(wu, it, || {
+                    pose.zero_grad();
+                    pose.forward(&x.pose_in).square().sum().backward();
+                }),
+            );
         }
         if wanted("resflownet_fwd") || wanted("resflownet_fwd_bwd") {
             let mut rf = ResFlowNet::<f32>::new(opts.nets.resflownet.clone(), &mut rng);

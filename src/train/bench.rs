@@ -51,6 +51,10 @@ memory while the workload ran. Networks: PoseNet full (1.59 M parameters), ResFl
 
   posenet_fwd          PoseNet forward on (4, 6, H, W), eval mode, no gradient
   posenet_fwd_bwd      zero grads, PoseNet forward (train mode), sum(pose^2), backward
+  posenet_cv_gn_fwd_bwd  posenet_fwd_bwd for cpu-small's PoseNet: group norm (4 groups) after
+                       every convolution and a local cost volume of I_t against I_t+1 (radius
+                       3 at 1/2: 49 more input channels), as each pose replay step runs it (the
+                       PyTorch reference's bench.py has no such row)
   resflownet_fwd       ResFlowNet forward on a random (4, 12, H, W) input, eval, no gradient
   resflownet_fwd_bwd   zero grads, train-mode forward, sum over scales of mean(F_s^2), backward
   stereo_fwd           PSMNet small() forward on a (4, 3, H, W) left/right pair, eval, no grad

@@ -155,7 +155,7 @@ fn bench_harness_produces_one_row_per_workload_and_resolution() {
         seed: 0,
     };
     let rows = bench::run_benchmarks(&opts);
-    assert_eq!(rows.len(), 10);
+    assert_eq!(rows.len(), 12);
     assert_eq!(rows[0].name, "posenet_fwd");
     assert_eq!(rows[0].resolution, "64x32");
     assert!(
