@@ -625,9 +625,9 @@ impl TrainConfig {
         }
     }
 
-    /// 208×64, narrow ResFlowNet, small StereoNet with the stereo refinement: about 70 min on
-    /// the 2-core development VM (65 min measured with 1 000 phase-2 steps, 51 min before the
-    /// refinement; README, "The `cpu-small` run").
+    /// 208×64, narrow ResFlowNet, small StereoNet with the stereo refinement: under an hour on
+    /// the 2-core development VM (65.4 min measured as one run with 1 000 phase-1 steps, about
+    /// 8 min less with the 700 of this preset; README, "The `cpu-small` run").
     pub fn cpu_small() -> Self {
         let mut c = Self::paper();
         c.preset = "cpu-small".into();
@@ -655,13 +655,13 @@ impl TrainConfig {
         c.phase1.epochs = 15;
         c.phase2.epochs = 10;
         c.phase3.epochs = 10;
-        // (choice) step caps for about an hour on 2 cores with the refinement's and the pose
+        // (choice) step caps for under an hour on 2 cores with the refinement's and the pose
         // replay's cost (README: the measured minutes per stage; phase 2 at 1 000 steps is the
-        // run that measured "One drive per phase"). Phase 1 at 1 000 steps: with the direct
-        // alignment's fused warp a phase-1 step is a fraction of what it was, and PoseNet's own
-        // motion (not the flow: phase 1's validation flow is flat from its 225th step) keeps
-        // learning from the replay
-        c.phase1.max_steps = 1000;
+        // run that measured "One drive per phase"). Phase 1 at 700 steps: its validation flow
+        // and refined camera motion are flat from the 225th step (0.0258 m/frame there, 0.0262
+        // at 1 000 in `cs10`); only PoseNet's own motion learns on, from the replay, whose 8
+        // PoseNet steps are half of a 1.56 s phase-1 step. 1 000 steps made the run 65.4 min
+        c.phase1.max_steps = 700;
         // (choice) phase 2 at 1 500 steps: at 1 000 its validation outliers on the cars were
         // still falling by 3–5 points an epoch; 500 more steps took the held-out Fl-fg from
         // 0.53× to 0.49× of the rigid flow's and let phase 3 end below phase 2's Fl-all on all

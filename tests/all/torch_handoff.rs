@@ -50,11 +50,12 @@ pub fn case_config(case: &str) -> TrainConfig {
     let mut c = match case {
         // the preset as the committed PyTorch fixture was written (before cpu-small's stereo
         // refinement — this case has no stereo network in the fixture, and the refinement has
-        // its own case below — and before its phase 2 went from 1 000 to 1 500 steps, which no
-        // network output depends on)
+        // its own case below — and before its phases 1 and 2 went from 1 000 to 700 and 1 500
+        // steps, which no network output depends on)
         "cpu_small_tiny" => {
             let mut c = TrainConfig::cpu_small();
             c.stereo_refinement = resflow::train::config::StereoRefinement::None;
+            c.phase1.max_steps = 1000;
             c.phase2.max_steps = 1000;
             c
         }
