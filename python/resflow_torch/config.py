@@ -33,6 +33,7 @@ REQUIRED_KEYS = (
 OPTIONAL_KEYS = (
     "posenet_output_scale", "posenet_input_centering", "posenet_antisymmetric", "posenet_coord_channels",
     "posenet_init", "posenet_leaky_slope", "posenet_group_norm", "posenet_cost_radius", "posenet_cost_level",
+    "posenet_cost_at_level",
     "checkpoint_metric", "pose_refine_iterations", "pose_refine_max_depth", "pose_distill", "pose_supervision",
     "pose_replay_steps", "pose_replay_capacity", "pose_replay_reverse", "phase3_train_posenet",
     "pose_replay_frozen", "pose_refine_from", "stereo_maxdisp", "stereo_cache_mb", "pose_cache", "photometric_pre_smooth",
@@ -208,6 +209,7 @@ class TrainConfig:
         p.leaky_slope = self.posenet_leaky_slope
         p.group_norm = self.posenet_group_norm
         p.cost_volume = self.posenet_cost_volume()
+        p.cost_volume_at_level = self.posenet_cost_at_level
         if self.stereo_maxdisp > 0:
             sc.stereo = replace(sc.stereo, maxdisp=self.stereo_maxdisp)
         sc.stereo = replace(sc.stereo, refinement=_REFINEMENTS[self.stereo_refinement]())
@@ -245,6 +247,9 @@ class TrainConfig:
             f = 1 << self.posenet_cost_level
             if self.width % f or self.height % f:
                 bad("posenet_cost_level", "width and height must be divisible by 2^level")
+            if (self.posenet_cost_at_level and self.posenet_preset in ("full", "small", "tiny")
+                    and self.posenet_cost_level >= len(PoseNetConfig.preset(self.posenet_preset).channels)):
+                bad("posenet_cost_level", "with posenet_cost_at_level, must be below PoseNet's number of convolutions")
         if self.posenet_group_norm > 0 and self.posenet_preset in ("full", "small", "tiny"):
             if any(c % self.posenet_group_norm for c in PoseNetConfig.preset(self.posenet_preset).channels):
                 bad("posenet_group_norm", "must divide every channel count of the PoseNet preset")

@@ -55,9 +55,17 @@ def local_cost_volume(a: torch.Tensor, b: torch.Tensor, cfg: CostVolumeConfig) -
     area-downsample both by 2^level, c_d(p) = box3(mean_c |a(p) - b(p+d)|) (zeros outside b,
     3x3 box mean with reflection at the border) for d = (dy, dx) in [-r, r]^2 row-major,
     softmax(-c/tau) over d, nearest-upsampled to H x W. (N, (2r+1)^2, H, W), no gradient."""
+    h, w = a.shape[-2:]
+    p = local_cost_volume_coarse(a, b, cfg)
+    return p if cfg.level == 0 else F.interpolate(p, size=(h, w), mode="nearest")
+
+
+@torch.no_grad()
+def local_cost_volume_coarse(a: torch.Tensor, b: torch.Tensor, cfg: CostVolumeConfig) -> torch.Tensor:
+    """`geometry::local_cost_volume_coarse`: `local_cost_volume` at its matching level, before
+    the upsampling: (N, (2r+1)^2, H/2^level, W/2^level), no gradient."""
     if a.shape != b.shape:
         raise ValueError(f"local_cost_volume: images {tuple(a.shape)} and {tuple(b.shape)} differ in shape")
-    n, c, h, w = a.shape
     a, b = a.detach(), b.detach()
     if cfg.level > 0:
         f = 1 << cfg.level
@@ -72,8 +80,7 @@ def local_cost_volume(a: torch.Tensor, b: torch.Tensor, cfg: CostVolumeConfig) -
             if hl > 1 and wl > 1:
                 e = F.avg_pool2d(F.pad(e, (1, 1, 1, 1), mode="reflect"), 3, 1)
             costs.append(e)
-    p = torch.softmax(torch.cat(costs, dim=1) * (-1.0 / cfg.temperature), dim=1)
-    return p if cfg.level == 0 else F.interpolate(p, size=(h, w), mode="nearest")
+    return torch.softmax(torch.cat(costs, dim=1) * (-1.0 / cfg.temperature), dim=1)
 
 
 # --------------------------------------------------------------------------
@@ -95,6 +102,12 @@ class PoseNetConfig:
     leaky_slope: float = 0.0
     group_norm: int = 0
     cost_volume: Optional[CostVolumeConfig] = None
+    # join the volume to the features of the first `level` convolutions (`cost_volume_at_level`)
+    cost_volume_at_level: bool = False
+
+    def cost_volume_join(self) -> int:
+        """`PoseNetConfig::cost_volume_join`: the convolution whose input the volume joins."""
+        return self.cost_volume.level if self.cost_volume is not None and self.cost_volume_at_level else 0
 
     @staticmethod
     def full() -> "PoseNetConfig":
@@ -138,10 +151,15 @@ class PoseNet(nn.Module):
             raise ValueError("PoseNetConfig: antisymmetric needs one source frame (6 input channels)")
         if not 0.0 <= cfg.leaky_slope < 1.0:
             raise ValueError("PoseNetConfig: leaky_slope must be in [0, 1)")
+        if cfg.cost_volume is not None and cfg.cost_volume_at_level and cfg.cost_volume.level >= len(cfg.channels):
+            raise ValueError(f"PoseNetConfig: a cost volume at level {cfg.cost_volume.level} joins the features of "
+                             f"convolution {cfg.cost_volume.level}, but there are {len(cfg.channels)} convolutions")
         self.cfg = cfg
         layers: List[nn.Module] = []
-        c = cfg.in_channels + (2 if cfg.coord_channels else 0) + (cfg.cost_volume.channels if cfg.cost_volume else 0)
-        for co, k in zip(cfg.channels, cfg.kernels):
+        c = cfg.in_channels + (2 if cfg.coord_channels else 0)
+        for i, (co, k) in enumerate(zip(cfg.channels, cfg.kernels)):
+            if i == cfg.cost_volume_join():
+                c += cfg.cost_volume.channels if cfg.cost_volume else 0
             if cfg.group_norm > 0:
                 layers += [nn.Conv2d(c, co, k, stride=2, padding=(k - 1) // 2, bias=False),
                            nn.GroupNorm(cfg.group_norm, co, eps=1e-5)]
@@ -180,13 +198,23 @@ class PoseNet(nn.Module):
 
     def network(self, x: torch.Tensor) -> torch.Tensor:
         n, c, h, w = x.shape
+        tgt, src = x[:, :3], x[:, c - 3:]
+        join = self.cfg.cost_volume_join()
         parts = [x * 2.0 - 1.0 if self.cfg.input_centering else x]
-        if self.cfg.cost_volume is not None:
-            parts.append(local_cost_volume(x[:, :3], x[:, c - 3:], self.cfg.cost_volume))
+        if self.cfg.cost_volume is not None and join == 0:
+            parts.append(local_cost_volume(tgt, src, self.cfg.cost_volume))
         if self.cfg.coord_channels:
             parts.append(coordinate_planes(n, h, w, x.dtype, x.device))
         y = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-        p = self.pred(self.encoder(y))
+        if join > 0:
+            # the first `join` blocks, then the volume at their resolution
+            per_block = 3 if self.cfg.group_norm > 0 else 2
+            early = self.encoder[:join * per_block](y)
+            y = torch.cat([early, local_cost_volume_coarse(tgt, src, self.cfg.cost_volume)], dim=1)
+            y = self.encoder[join * per_block:](y)
+        else:
+            y = self.encoder(y)
+        p = self.pred(y)
         return (p.mean(dim=(2, 3)) * self.cfg.output_scale).reshape(n, 6 * self.cfg.num_source)
 
 
@@ -380,7 +408,7 @@ def param_count(m: nn.Module) -> int:
 
 
 __all__ = [
-    "CostVolumeConfig", "input_cost_volume", "local_cost_volume", "coordinate_planes",
+    "CostVolumeConfig", "input_cost_volume", "local_cost_volume", "local_cost_volume_coarse", "coordinate_planes",
     "PoseNetConfig", "PoseNet", "ResFlowNetConfig", "ResFlowNet", "Bottleneck", "UpConv",
     "PSMNetConfig", "PSMNet", "StereoNet", "RefinementConfig", "DisparityRefinement", "SystemConfig", "ResidualFlowSystem", "param_count",
 ]

@@ -15,7 +15,7 @@ from conftest import REPO
 
 TOL = 1e-4
 EXPORT = os.environ.get("RESFLOW_TORCH_EXPORT", os.path.join(REPO, "target", "torch_parity"))
-CASES = ["cpu_small_tiny", "switches_tiny", "refine_tiny"]
+CASES = ["cpu_small_tiny", "switches_tiny", "refine_tiny", "cost_at_level_tiny"]
 
 
 def files(case):

@@ -1,10 +1,12 @@
 """PyTorch -> Rust: writes `tests/fixtures/torch_handoff/` once, for the Rust test
 `tests/all/torch_handoff.rs` (which needs no Python).
 
-Two tiny configurations, the same as that test's `case_config`:
+Three tiny configurations, the same as that test's `case_config`:
   cpu_small_tiny  the `cpu-small` preset with tiny networks: PoseNet with group norm (4) and a
                   local cost volume (r 3, level 1) as input, output scale 1; ResFlowNet with
                   zero-initialised coarse-to-fine heads and 12 + 49 input channels; PSMNet tiny.
+  cost_at_level_tiny  cpu_small_tiny with PoseNet's cost volume joined to the features of its
+                  first convolution (`posenet_cost_at_level`) instead of to the input images.
   switches_tiny   the `paper` preset with tiny networks and the other switches: an
                   antisymmetric, CoordConv, leaky (0.1), centred, kaiming PoseNet; an
                   input-normalised ResFlowNet with identity shortcuts; stereo maxdisp 32
@@ -28,7 +30,7 @@ REPO = os.path.dirname(os.path.dirname(HERE))
 from resflow_torch import TrainConfig, build_system, module_state, save_checkpoint  # noqa: E402
 from resflow_torch.parity import outputs, resflownet_input  # noqa: E402
 
-CASES = ("cpu_small_tiny", "switches_tiny")
+CASES = ("cpu_small_tiny", "switches_tiny", "cost_at_level_tiny")
 
 
 def case_config(case: str) -> TrainConfig:
@@ -36,6 +38,11 @@ def case_config(case: str) -> TrainConfig:
         cfg = TrainConfig.preset("cpu-small")
         # as the committed fixture was written (the crate's case pins it the same way)
         cfg.stereo_refinement = "none"
+        cfg.posenet_cost_at_level = False
+    elif case == "cost_at_level_tiny":
+        cfg = TrainConfig.preset("cpu-small")
+        cfg.stereo_refinement = "none"
+        cfg.posenet_cost_at_level = True
     elif case == "switches_tiny":
         cfg = TrainConfig.preset("paper")
         cfg.posenet_antisymmetric = True

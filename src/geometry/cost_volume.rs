@@ -3,7 +3,9 @@
 //! correlation layers of FlowNetC / PWC-Net), here as a constant input feature.
 
 use super::pyramid;
-use crate::tensor::{Element, PadMode, Tensor, no_grad};
+use rayon::prelude::*;
+
+use crate::tensor::{Element, Tensor, no_grad};
 
 /// Settings of [`local_cost_volume`].
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -19,6 +21,19 @@ pub struct CostVolumeConfig {
 }
 
 impl CostVolumeConfig {
+    /// The softmin temperature the networks' input volumes use, `τ = 0.02` (a cost
+    /// difference of 0.02 — 2 % of the intensity range — is a factor `e` in probability).
+    pub const TEMPERATURE: f64 = 0.02;
+
+    /// Radius `r` at level `ℓ`, temperature [`CostVolumeConfig::TEMPERATURE`].
+    pub fn new(radius: usize, level: usize) -> Self {
+        CostVolumeConfig {
+            radius,
+            level,
+            temperature: Self::TEMPERATURE,
+        }
+    }
+
     /// Number of channels, `(2r+1)²`.
     pub fn channels(&self) -> usize {
         (2 * self.radius + 1).pow(2)
@@ -37,7 +52,25 @@ pub fn local_cost_volume<T: Element>(
     b: &Tensor<T>,
     cfg: &CostVolumeConfig,
 ) -> Tensor<T> {
-    let [n, c, h, w] = a.dims::<4>("local_cost_volume");
+    let [_, _, h, w] = a.dims::<4>("local_cost_volume");
+    let p = local_cost_volume_coarse(a, b, cfg);
+    if cfg.level == 0 {
+        p
+    } else {
+        no_grad(|| p.resize_nearest([h, w]))
+    }
+}
+
+/// [`local_cost_volume`] at its matching level, before the upsampling:
+/// `(N, (2r+1)², H/2^ℓ, W/2^ℓ)`, a constant (no gradient). The costs are one pass over the
+/// images per displacement (no intermediate tensors: a pose step builds this volume for every
+/// pair it sees, `resflow bench`'s `posenet_cv1_gn_fwd_bwd`), then [`Tensor::softmax`].
+pub fn local_cost_volume_coarse<T: Element>(
+    a: &Tensor<T>,
+    b: &Tensor<T>,
+    cfg: &CostVolumeConfig,
+) -> Tensor<T> {
+    let [n, c, _, _] = a.dims::<4>("local_cost_volume");
     assert_eq!(
         b.shape(),
         a.shape(),
@@ -45,7 +78,6 @@ pub fn local_cost_volume<T: Element>(
         a.shape(),
         b.shape()
     );
-    let _ = (n, c);
     no_grad(|| {
         let (a, b) = (a.detach(), b.detach());
         let (al, bl) = if cfg.level == 0 {
@@ -57,29 +89,69 @@ pub fn local_cost_volume<T: Element>(
             )
         };
         let [_, _, hl, wl] = al.dims::<4>("local_cost_volume");
-        let r = cfg.radius;
-        let bp = bl.pad2d([r, r, r, r], PadMode::Zeros);
-        let mut costs = Vec::with_capacity(cfg.channels());
-        for dy in 0..=2 * r {
-            for dx in 0..=2 * r {
-                let shifted = bp.narrow(2, dy, hl).narrow(3, dx, wl);
-                let e = al.sub(&shifted).abs().mean_axes(&[1], true);
-                let e = if hl > 1 && wl > 1 {
-                    e.pad2d([1, 1, 1, 1], PadMode::Reflect).avg_pool2d(3, 1)
+        let (r, d) = (cfg.radius as isize, cfg.channels());
+        let (ad, bd) = (al.data(), bl.data());
+        let plane = hl * wl;
+        let inv_c = T::of(1.0 / c as f64);
+        let mut costs = vec![T::zero(); n * d * plane];
+        costs
+            .par_chunks_mut(plane)
+            .enumerate()
+            .for_each(|(k, out)| {
+                let (i, delta) = (k / d, (k % d) as isize);
+                let (dy, dx) = (delta / (2 * r + 1) - r, delta % (2 * r + 1) - r);
+                let (ai, bi) = (&ad[i * c * plane..], &bd[i * c * plane..]);
+                // e_δ(p) = mean_c |a(p) − b(p + δ)|, b = 0 outside the image
+                let mut e = vec![T::zero(); plane];
+                for y in 0..hl {
+                    let sy = y as isize + dy;
+                    let row_in = (0..hl as isize).contains(&sy);
+                    for x in 0..wl {
+                        let sx = x as isize + dx;
+                        let inside = row_in && (0..wl as isize).contains(&sx);
+                        let mut s = T::zero();
+                        for ch in 0..c {
+                            let av = ai[ch * plane + y * wl + x];
+                            let bv = if inside {
+                                bi[ch * plane + sy as usize * wl + sx as usize]
+                            } else {
+                                T::zero()
+                            };
+                            s += (av - bv).abs();
+                        }
+                        e[y * wl + x] = s * inv_c;
+                    }
+                }
+                if hl > 1 && wl > 1 {
+                    // the 3×3 box mean, reflected at the border (index −1 → 1, len → len − 2)
+                    let refl = |i: isize, len: usize| -> usize {
+                        if i < 0 {
+                            1
+                        } else if i as usize >= len {
+                            len - 2
+                        } else {
+                            i as usize
+                        }
+                    };
+                    let ninth = T::of(1.0 / 9.0);
+                    for y in 0..hl {
+                        for x in 0..wl {
+                            let mut s = T::zero();
+                            for v in -1..=1 {
+                                let row = refl(y as isize + v, hl) * wl;
+                                for u in -1..=1 {
+                                    s += e[row + refl(x as isize + u, wl)];
+                                }
+                            }
+                            out[y * wl + x] = s * ninth;
+                        }
+                    }
                 } else {
-                    e
-                };
-                costs.push(e);
-            }
-        }
-        let refs: Vec<&Tensor<T>> = costs.iter().collect();
-        let p = Tensor::cat(&refs, 1)
+                    out.copy_from_slice(&e);
+                }
+            });
+        Tensor::from_vec(costs, &[n, d, hl, wl])
             .mul_scalar(-1.0 / cfg.temperature)
-            .softmax(1);
-        if cfg.level == 0 {
-            p
-        } else {
-            p.resize_nearest([h, w])
-        }
+            .softmax(1)
     })
 }

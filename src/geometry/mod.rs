@@ -28,7 +28,7 @@ pub use camera::{
     DEFAULT_MAX_DEPTH, Intrinsics, PrincipalPointRule, StereoCamera, depth_to_disparity,
     disparity_to_depth, intrinsics_from_k, k_tensor, scale_intrinsics, scale_k,
 };
-pub use cost_volume::{CostVolumeConfig, local_cost_volume};
+pub use cost_volume::{CostVolumeConfig, local_cost_volume, local_cost_volume_coarse};
 pub use direct_align::{DirectAlignConfig, DirectAlignment, direct_align};
 pub use mask::{ForwardBackward, MaskConfig, forward_backward_check, validity_mask};
 pub use pose::{

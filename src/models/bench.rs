@@ -29,6 +29,7 @@ pub const WORKLOADS: &[&str] = &[
     "posenet_fwd",
     "posenet_fwd_bwd",
     "posenet_cv_gn_fwd_bwd",
+    "posenet_cv1_gn_fwd_bwd",
     "resflownet_fwd",
     "resflownet_fwd_bwd",
     "stereo_fwd",
@@ -224,6 +225,14 @@ pub fn run_benchmarks(opts: &BenchOptions) -> Vec<BenchRow> {
             reset_peak_rss();
         };
         let (wu, it) = (opts.warmup, opts.iters);
+        // zero grads, train-mode forward, sum(pose²), backward
+        let pose_step = |pose: &mut PoseNet<f32>| {
+            pose.train();
+            time_ms(wu, it, || {
+                pose.zero_grad();
+                pose.forward(&x.pose_in).square().sum().backward();
+            })
+        };
         if wanted("posenet_fwd") || wanted("posenet_fwd_bwd") {
             let mut pose = PoseNet::<f32>::new(opts.nets.posenet.clone(), &mut rng);
             if wanted("posenet_fwd") {
@@ -236,38 +245,26 @@ pub fn run_benchmarks(opts: &BenchOptions) -> Vec<BenchRow> {
                 );
             }
             if wanted("posenet_fwd_bwd") {
-                pose.train();
-                row(
-                    "posenet_fwd_bwd",
-                    time_ms(wu, it, || {
-                        pose.zero_grad();
-                        pose.forward(&x.pose_in).square().sum().backward();
-                    }),
-                );
+                row("posenet_fwd_bwd", pose_step(&mut pose));
             }
         }
-        if wanted("posenet_cv_gn_fwd_bwd") {
-            // the `cpu-small` preset's PoseNet: group norm (4 groups) and the local cost volume
-            // of I_t against I_t+1 (radius 3 at 1/2, 49 more input channels) — what each pose
-            // replay step runs, before its Adam step
-            let cfg = PoseNetConfig {
-                group_norm: 4,
-                cost_volume: Some(crate::geometry::CostVolumeConfig {
-                    radius: 3,
-                    level: 1,
-                    temperature: 0.02,
-                }),
-                ..opts.nets.posenet.clone()
-            };
-            let mut pose = PoseNet::<f32>::new(cfg, &mut rng);
-            pose.train();
-            row(
-                "posenet_cv_gn_fwd_bwd",
-                time_ms(wu, it, || {
-                    pose.zero_grad();
-                    pose.forward(&x.pose_in).square().sum().backward();
-                }),
-            );
+        // the `cpu-small` preset's PoseNet: group norm (4 groups) and the local cost volume of
+        // I_t against I_t+1 (radius 3 at 1/2) joined to the input images (49 more channels for
+        // the 7×7 first convolution) or to the features of the first convolution — what each
+        // pose replay step runs, before its Adam step
+        for (name, at_level) in [
+            ("posenet_cv_gn_fwd_bwd", false),
+            ("posenet_cv1_gn_fwd_bwd", true),
+        ] {
+            if wanted(name) {
+                let cfg = PoseNetConfig {
+                    group_norm: 4,
+                    cost_volume: Some(crate::geometry::CostVolumeConfig::new(3, 1)),
+                    cost_volume_at_level: at_level,
+                    ..opts.nets.posenet.clone()
+                };
+                row(name, pose_step(&mut PoseNet::<f32>::new(cfg, &mut rng)));
+            }
         }
         if wanted("resflownet_fwd") || wanted("resflownet_fwd_bwd") {
             let mut rf = ResFlowNet::<f32>::new(opts.nets.resflownet.clone(), &mut rng);

@@ -7,7 +7,7 @@
 
 use rand::Rng;
 
-use crate::geometry::{CostVolumeConfig, local_cost_volume};
+use crate::geometry::{CostVolumeConfig, local_cost_volume, local_cost_volume_coarse};
 use crate::nn::{
     Conv2d, ConvOptions, GroupNorm, Layer, LeakyRelu, Module, Relu, Sequential, Visitor,
     WeightInit, child,
@@ -58,6 +58,14 @@ pub struct PoseNetConfig {
     /// the input: the displacement of each patch is then read off the input instead of being
     /// discovered by the first convolutions. `None` = the SPEC's 6 channels. **(choice)**
     pub cost_volume: Option<CostVolumeConfig>,
+    /// Where the cost volume joins the network: `false` = the input (upsampled from its
+    /// level `ℓ` to `H×W` by nearest neighbour, `(2r+1)²` more channels for the first
+    /// convolution), `true` = the features of the first `ℓ` convolutions, which are at the
+    /// volume's own resolution `H/2^ℓ × W/2^ℓ` (`(2r+1)²` more channels for convolution
+    /// `ℓ + 1`), as FlowNetC's correlation joins its features. At `ℓ = 1` the 7×7 first
+    /// convolution then sees 6 channels instead of 55 — the cost of a pose step
+    /// (`resflow bench`, `posenet_cv_gn_fwd_bwd`). Needs `ℓ < channels.len()`. **(choice)**
+    pub cost_volume_at_level: bool,
 }
 
 impl PoseNetConfig {
@@ -76,6 +84,7 @@ impl PoseNetConfig {
             leaky_slope: 0.0,
             group_norm: 0,
             cost_volume: None,
+            cost_volume_at_level: false,
         }
     }
 
@@ -84,6 +93,15 @@ impl PoseNetConfig {
         PoseNetConfig {
             channels: vec![4, 8, 16, 32, 64, 64, 64],
             ..Self::full()
+        }
+    }
+
+    /// The index of the convolution whose input the cost volume joins (0 = the input
+    /// images; `ℓ` with [`PoseNetConfig::cost_volume_at_level`]).
+    pub fn cost_volume_join(&self) -> usize {
+        match (&self.cost_volume, self.cost_volume_at_level) {
+            (Some(cv), true) => cv.level,
+            _ => 0,
         }
     }
 
@@ -137,11 +155,21 @@ impl<T: Element> PoseNet<T> {
             "PoseNetConfig: leaky_slope must be in [0, 1), got {}",
             config.leaky_slope
         );
+        if let (Some(cv), true) = (&config.cost_volume, config.cost_volume_at_level) {
+            assert!(
+                cv.level < config.channels.len(),
+                "PoseNetConfig: a cost volume at level {} joins the features of convolution {}, but there are {} convolutions",
+                cv.level,
+                cv.level,
+                config.channels.len()
+            );
+        }
         let mut encoder = Sequential::new();
-        let mut c = config.in_channels
-            + if config.coord_channels { 2 } else { 0 }
-            + config.cost_volume.map_or(0, |cv| cv.channels());
-        for (&co, &k) in config.channels.iter().zip(&config.kernels) {
+        let mut c = config.in_channels + if config.coord_channels { 2 } else { 0 };
+        for (i, (&co, &k)) in config.channels.iter().zip(&config.kernels).enumerate() {
+            if i == config.cost_volume_join() {
+                c += config.cost_volume.map_or(0, |cv| cv.channels());
+            }
             let conv = opts.stride(2).padding((k - 1) / 2);
             if config.group_norm > 0 {
                 encoder = encoder
@@ -202,14 +230,12 @@ impl<T: Element> PoseNet<T> {
         } else {
             x.clone()
         };
+        let c = self.config.in_channels;
+        let (tgt, src) = (x.narrow(1, 0, 3), x.narrow(1, c - 3, 3));
+        let join = self.config.cost_volume_join();
         let mut parts = vec![images];
-        if let Some(cv) = &self.config.cost_volume {
-            let c = self.config.in_channels;
-            parts.push(local_cost_volume(
-                &x.narrow(1, 0, 3),
-                &x.narrow(1, c - 3, 3),
-                cv,
-            ));
+        if let (Some(cv), 0) = (&self.config.cost_volume, join) {
+            parts.push(local_cost_volume(&tgt, &src, cv));
         }
         if self.config.coord_channels {
             parts.push(coordinate_planes(n, h, w));
@@ -219,7 +245,26 @@ impl<T: Element> PoseNet<T> {
         } else {
             Tensor::cat(&parts.iter().collect::<Vec<_>>(), 1)
         };
-        let p = self.pred.forward(&self.encoder.forward(&x));
+        let features = match &self.config.cost_volume {
+            Some(cv) if join > 0 => {
+                // the first `join` blocks, then the volume at their resolution
+                let per_block = if self.config.group_norm > 0 { 3 } else { 2 };
+                let early = self.encoder.forward_range(&x, 0..join * per_block);
+                let volume = local_cost_volume_coarse(&tgt, &src, cv);
+                assert_eq!(
+                    early.shape()[2..],
+                    volume.shape()[2..],
+                    "PoseNet::forward: features {:?} after {join} convolutions and cost volume {:?} differ in size (H and W must be divisible by 2^{join})",
+                    early.shape(),
+                    volume.shape()
+                );
+                let joined = Tensor::cat(&[&early, &volume], 1);
+                self.encoder
+                    .forward_range(&joined, join * per_block..self.encoder.len())
+            }
+            _ => self.encoder.forward(&x),
+        };
+        let p = self.pred.forward(&features);
         p.mean_axes(&[2, 3], false)
             .mul_scalar(self.config.output_scale)
             .reshape(&[n, 6 * self.config.num_source])

@@ -467,6 +467,21 @@ impl<T: Element> Sequential<T> {
     pub fn is_empty(&self) -> bool {
         self.layers.is_empty()
     }
+
+    /// Applies layers `range` only (`forward` is `forward_range(x, 0..len)`): a network
+    /// that joins a side input between two layers runs its chain in two parts.
+    pub fn forward_range(&mut self, x: &Tensor<T>, range: std::ops::Range<usize>) -> Tensor<T> {
+        assert!(
+            range.start <= range.end && range.end <= self.layers.len(),
+            "Sequential::forward_range: layers {range:?} of a chain of {}",
+            self.layers.len()
+        );
+        let mut y = x.clone();
+        for l in &mut self.layers[range] {
+            y = l.forward(&y);
+        }
+        y
+    }
 }
 
 impl<T: Element> Module<T> for Sequential<T> {
@@ -479,10 +494,6 @@ impl<T: Element> Module<T> for Sequential<T> {
 
 impl<T: Element> Layer<T> for Sequential<T> {
     fn forward(&mut self, x: &Tensor<T>) -> Tensor<T> {
-        let mut y = x.clone();
-        for l in &mut self.layers {
-            y = l.forward(&y);
-        }
-        y
+        self.forward_range(x, 0..self.layers.len())
     }
 }

@@ -55,6 +55,8 @@ memory while the workload ran. Networks: PoseNet full (1.59 M parameters), ResFl
                        every convolution and a local cost volume of I_t against I_t+1 (radius
                        3 at 1/2: 49 more input channels), as each pose replay step runs it (the
                        PyTorch reference's bench.py has no such row)
+  posenet_cv1_gn_fwd_bwd  the same with the cost volume joined to the first convolution's
+                       features at 1/2 (posenet_cost_at_level) instead of to the input images
   resflownet_fwd       ResFlowNet forward on a random (4, 12, H, W) input, eval, no gradient
   resflownet_fwd_bwd   zero grads, train-mode forward, sum over scales of mean(F_s^2), backward
   stereo_fwd           PSMNet small() forward on a (4, 3, H, W) left/right pair, eval, no grad

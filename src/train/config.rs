@@ -146,13 +146,9 @@ impl PoseNetInit {
 }
 
 /// A network's input cost volume of radius `radius` at `level` (0 = none), softmin
-/// temperature 0.02.
+/// temperature [`crate::geometry::CostVolumeConfig::TEMPERATURE`].
 fn input_cost_volume(radius: usize, level: usize) -> Option<crate::geometry::CostVolumeConfig> {
-    (radius > 0).then_some(crate::geometry::CostVolumeConfig {
-        radius,
-        level,
-        temperature: 0.02,
-    })
+    (radius > 0).then(|| crate::geometry::CostVolumeConfig::new(radius, level))
 }
 
 fn default_smoothness_order() -> SmoothnessOrder {
@@ -282,6 +278,13 @@ pub struct TrainConfig {
     /// Level of that cost volume (images matched at `1/2^level`). Omitted in a file: 1.
     #[serde(default = "default_cost_level")]
     pub posenet_cost_level: usize,
+    /// Join that cost volume to the features of PoseNet's first `posenet_cost_level`
+    /// convolutions, at the volume's own resolution, instead of to the input images
+    /// (`models::PoseNetConfig::cost_volume_at_level`): the 7×7 first convolution sees 6
+    /// channels instead of 55, and a pose replay step costs a fraction (README, "What a pose
+    /// step costs"). **(choice)** Omitted in a file: `false` (the input).
+    #[serde(default)]
+    pub posenet_cost_at_level: bool,
     /// What phases 1–3 keep as `best.safetensors`: `epe` (validation flow EPE against ground
     /// truth) or `loss` (the validation objective). Measured in the demo: EPE-all picked phase
     /// 2's first epoch, whose held-out Fl-fg was 27.1 % against the last weights' 14.7 %
@@ -534,6 +537,7 @@ impl TrainConfig {
             posenet_group_norm: 0,
             posenet_cost_radius: 0,
             posenet_cost_level: 1,
+            posenet_cost_at_level: false,
             checkpoint_metric: CheckpointMetric::Epe,
             pose_refine_iterations: 0,
             pose_refine_max_depth: 0.0,
@@ -998,6 +1002,14 @@ impl TrainConfig {
                     "width and height must be divisible by 2^level",
                 );
             }
+            let convs = crate::models::PoseNetConfig::preset(&self.posenet_preset)
+                .map_or(usize::MAX, |p| p.channels.len());
+            if self.posenet_cost_at_level && self.posenet_cost_level >= convs {
+                return bad(
+                    "posenet_cost_level",
+                    "with posenet_cost_at_level, must be below PoseNet's number of convolutions",
+                );
+            }
         }
         if self.posenet_group_norm > 0 {
             // an unknown preset name is reported where the networks are built
@@ -1181,6 +1193,7 @@ mod tests {
                 "posenet_group_norm",
                 "posenet_cost_radius",
                 "posenet_cost_level",
+                "posenet_cost_at_level",
                 "use_gt_pose",
                 "checkpoint_metric",
                 "pose_refine_iterations",
@@ -1223,6 +1236,22 @@ mod tests {
         c.pose_refine_iterations = 5;
         let ok = TrainConfig::from_toml(&c.to_toml(), "x.toml").unwrap();
         assert_eq!(ok.pose_refinement().map(|r| r.iterations), Some(5));
+    }
+
+    #[test]
+    fn a_cost_volume_joined_below_the_last_convolution_is_refused_naming_the_key() {
+        let mut c = TrainConfig::cpu_small();
+        c.posenet_cost_at_level = true;
+        assert!(TrainConfig::from_toml(&c.to_toml(), "x.toml").is_ok());
+        // PoseNet has 7 convolutions: level 7 would join after the last one
+        c.posenet_cost_level = 7;
+        let e = TrainConfig::from_toml(&c.to_toml(), "x.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("posenet_cost_level") && e.contains("x.toml"),
+            "{e}"
+        );
     }
 
     #[test]

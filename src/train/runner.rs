@@ -131,6 +131,7 @@ pub fn build_system(cfg: &TrainConfig) -> Result<ResidualFlowSystem, RunError> {
     sc.posenet.leaky_slope = cfg.posenet_leaky_slope;
     sc.posenet.group_norm = cfg.posenet_group_norm;
     sc.posenet.cost_volume = cfg.posenet_cost_volume();
+    sc.posenet.cost_volume_at_level = cfg.posenet_cost_at_level;
     if cfg.stereo_maxdisp > 0 {
         sc.stereo.maxdisp = cfg.stereo_maxdisp;
     }

@@ -219,6 +219,71 @@ fn the_cost_volume_peaks_at_the_displacement_between_the_images() {
     assert_eq!(p1.shape(), &[1, 49, h, w]);
 }
 
+/// The cost volume by its definition, one tensor op at a time (the form the crate computed it
+/// in before its one-pass loop): shifts of the zero-padded `b`, `mean_c |a − b_δ|`, a
+/// reflect-padded 3×3 box mean, the softmin over δ.
+fn cost_volume_by_definition(
+    a: &Tensor<f64>,
+    b: &Tensor<f64>,
+    cfg: &CostVolumeConfig,
+) -> Tensor<f64> {
+    use resflow::tensor::PadMode;
+    let (al, bl) = if cfg.level == 0 {
+        (a.clone(), b.clone())
+    } else {
+        (
+            resflow::geometry::pyramid(a, cfg.level + 1).swap_remove(cfg.level),
+            resflow::geometry::pyramid(b, cfg.level + 1).swap_remove(cfg.level),
+        )
+    };
+    let [_, _, hl, wl] = al.dims::<4>("test");
+    let r = cfg.radius;
+    let bp = bl.pad2d([r, r, r, r], PadMode::Zeros);
+    let mut costs = Vec::new();
+    for dy in 0..=2 * r {
+        for dx in 0..=2 * r {
+            let shifted = bp.narrow(2, dy, hl).narrow(3, dx, wl);
+            let e = al.sub(&shifted).abs().mean_axes(&[1], true);
+            costs.push(if hl > 1 && wl > 1 {
+                e.pad2d([1, 1, 1, 1], PadMode::Reflect).avg_pool2d(3, 1)
+            } else {
+                e
+            });
+        }
+    }
+    let refs: Vec<&Tensor<f64>> = costs.iter().collect();
+    Tensor::cat(&refs, 1)
+        .mul_scalar(-1.0 / cfg.temperature)
+        .softmax(1)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+    /// The one-pass cost volume is its definition (f64, within rounding), at every level and
+    /// radius, on images down to 1 and 2 pixels at the matching level (the box mean's
+    /// reflection has one neighbour there).
+    #[test]
+    fn the_one_pass_cost_volume_is_its_definition(
+        radius in 1usize..4,
+        level in 0usize..3,
+        hl in 1usize..6,
+        wl in 1usize..9,
+        n in 1usize..3,
+        seed in 0u64..1000,
+    ) {
+        let (h, w) = (hl << level, wl << level);
+        let a = rand(&[n, 3, h, w], 0.0, 1.0, seed);
+        let b = rand(&[n, 3, h, w], 0.0, 1.0, seed + 1);
+        let cfg = CostVolumeConfig { radius, level, temperature: 0.1 };
+        let fast = resflow::geometry::local_cost_volume_coarse(&a, &b, &cfg);
+        let slow = cost_volume_by_definition(&a, &b, &cfg);
+        prop_assert_eq!(fast.shape(), slow.shape());
+        for (f, s) in fast.data().iter().zip(slow.data()) {
+            prop_assert!((f - s).abs() < 1e-12, "{} vs {}", f, s);
+        }
+    }
+}
+
 #[test]
 fn zero_initialised_heads_predict_no_residual_and_coarse_to_fine_adds_the_coarser_flow() {
     let mut cfg = ResFlowNetConfig::tiny();

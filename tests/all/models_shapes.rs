@@ -155,7 +155,7 @@ fn bench_harness_produces_one_row_per_workload_and_resolution() {
         seed: 0,
     };
     let rows = bench::run_benchmarks(&opts);
-    assert_eq!(rows.len(), 12);
+    assert_eq!(rows.len(), 14);
     assert_eq!(rows[0].name, "posenet_fwd");
     assert_eq!(rows[0].resolution, "64x32");
     assert!(
@@ -241,4 +241,70 @@ fn posenet_antisymmetric_reverses_exactly_and_extra_inputs_widen_the_first_layer
         vec![4],
         "group norm right after the first convolution"
     );
+}
+
+/// With `cost_volume_at_level` the volume joins the features of the first `ℓ` convolutions
+/// (no upsampling): the first convolution sees only the images, convolution `ℓ + 1` the
+/// volume's channels more; the output keeps its shape and the antisymmetric form its exact
+/// reversal; the parameters before and after the join both get gradients.
+#[test]
+fn posenet_cost_volume_at_its_level_widens_the_convolution_after_it() {
+    use resflow::geometry::CostVolumeConfig;
+    use resflow::nn::Module;
+    for level in [1, 2] {
+        let cfg = PoseNetConfig {
+            antisymmetric: true,
+            group_norm: 4,
+            cost_volume: Some(CostVolumeConfig::new(2, level)),
+            cost_volume_at_level: true,
+            ..PoseNetConfig::small()
+        };
+        let mut net = PoseNet::<f32>::new(cfg, &mut rng());
+        let state = resflow::nn::state_dict(&mut net);
+        // conv, group norm, ReLU per block: block ℓ's convolution is encoder.{3ℓ}
+        assert_eq!(state["encoder.0.weight"].shape(), vec![4, 6, 7, 7]);
+        let joined = &state[&format!("encoder.{}.weight", 3 * level)];
+        let before = [4, 8][level - 1];
+        assert_eq!(joined.shape()[1], before + 25, "level {level}");
+        let mut r = rng();
+        let w = Tensor::<f32>::rand_uniform(net.pred.weight.shape(), -0.1, 0.1, &mut r);
+        net.pred.weight.assign_values(w.data());
+        let a = Tensor::<f32>::rand_uniform(&[2, 3, 16, 32], 0.0, 1.0, &mut r);
+        let b = Tensor::<f32>::rand_uniform(&[2, 3, 16, 32], 0.0, 1.0, &mut r);
+        net.train();
+        net.zero_grad();
+        let fwd = net.forward(&Tensor::cat(&[&a, &b], 1));
+        fwd.square().sum().backward();
+        let bwd = net.forward(&Tensor::cat(&[&b, &a], 1));
+        assert_eq!(fwd.shape(), &[2, 6]);
+        for (f, g) in fwd.data().iter().zip(bwd.data()) {
+            assert_eq!(*f, -*g, "level {level}, reversed pair: {f} vs {g}");
+        }
+        for name in [
+            "encoder.0.weight".to_string(),
+            format!("encoder.{}.weight", 3 * level),
+        ] {
+            let mut grads = Vec::new();
+            net.visit_params(&mut |n, p| {
+                if n == name {
+                    grads = p.grad().map(|g| g.data().to_vec()).unwrap_or_default();
+                }
+            });
+            assert!(
+                grads.iter().any(|g| *g != 0.0),
+                "level {level}: {name} has no gradient"
+            );
+        }
+    }
+}
+
+#[test]
+#[should_panic(expected = "joins the features of convolution 7")]
+fn posenet_refuses_a_cost_volume_level_past_its_convolutions() {
+    let cfg = PoseNetConfig {
+        cost_volume: Some(resflow::geometry::CostVolumeConfig::new(1, 7)),
+        cost_volume_at_level: true,
+        ..PoseNetConfig::tiny()
+    };
+    let _ = PoseNet::<f32>::new(cfg, &mut rng());
 }

@@ -57,6 +57,15 @@ pub fn case_config(case: &str) -> TrainConfig {
             c.stereo_refinement = resflow::train::config::StereoRefinement::None;
             c.phase1.max_steps = 1000;
             c.phase2.max_steps = 1000;
+            c.posenet_cost_at_level = false;
+            c
+        }
+        // `cpu-small` (as of 2026-12-21) with PoseNet's cost volume joined to its first
+        // convolution's features
+        "cost_at_level_tiny" => {
+            let mut c = TrainConfig::cpu_small();
+            c.stereo_refinement = resflow::train::config::StereoRefinement::None;
+            c.posenet_cost_at_level = true;
             c
         }
         "switches_tiny" => {
@@ -212,6 +221,11 @@ fn pytorch_fixture_reproduces_cpu_small_tiny() {
 #[test]
 fn pytorch_fixture_reproduces_switches_tiny() {
     check_case("switches_tiny", false);
+}
+
+#[test]
+fn pytorch_fixture_reproduces_cost_at_level_tiny() {
+    check_case("cost_at_level_tiny", false);
 }
 
 #[test]
@@ -595,7 +609,12 @@ fn export_for_pytorch() {
         .map(PathBuf::from)
         .unwrap_or_else(|| manifest().join("target/torch_parity"));
     std::fs::create_dir_all(&dir).unwrap();
-    for case in ["cpu_small_tiny", "switches_tiny", "refine_tiny"] {
+    for case in [
+        "cpu_small_tiny",
+        "switches_tiny",
+        "refine_tiny",
+        "cost_at_level_tiny",
+    ] {
         export_case(case, &dir);
     }
     export_pose_refinement(&dir);
