@@ -57,14 +57,17 @@ pub fn case_config(case: &str) -> TrainConfig {
             c.stereo_refinement = resflow::train::config::StereoRefinement::None;
             c.phase1.max_steps = 1000;
             c.phase2.max_steps = 1000;
+            c.pose_replay_steps = 8;
             c.posenet_cost_at_level = false;
             c
         }
-        // `cpu-small` (as of 2026-12-21) with PoseNet's cost volume joined to its first
-        // convolution's features
+        // `cpu-small` as the fixture was written (2026-12-21: phase 1 at 700 steps, 8 replay
+        // steps) with PoseNet's cost volume joined to its first convolution's features
         "cost_at_level_tiny" => {
             let mut c = TrainConfig::cpu_small();
             c.stereo_refinement = resflow::train::config::StereoRefinement::None;
+            c.phase1.max_steps = 700;
+            c.pose_replay_steps = 8;
             c.posenet_cost_at_level = true;
             c
         }
