@@ -664,10 +664,11 @@ impl TrainConfig {
         // run that measured "One drive per phase"). Phase 1 at 700 steps: its validation flow
         // and refined camera motion are flat from the 225th step (0.0258 m/frame there, 0.0262
         // at 1 000 in `cs10`); only PoseNet's own motion learns on, from the replay. 1 000
-        // steps with 8 replay steps made the run 65.4 min. Phase 1 at 500 steps with 16 replay
-        // steps (below) costs what 700 with 8 did (README, "More PoseNet steps for the same
-        // minutes")
-        c.phase1.max_steps = 500;
+        // steps made the run 65.4 min. (500 steps with 16 replay steps, at about the same
+        // minutes, taught PoseNet more but its one full run ended phase 2 with the background
+        // 1.12 points worse and 0.49 / 0.47 segmentation recall: README, "More PoseNet steps
+        // for the same minutes")
+        c.phase1.max_steps = 700;
         // (choice) phase 2 at 1 500 steps: at 1 000 its validation outliers on the cars were
         // still falling by 3–5 points an epoch; 500 more steps took the held-out Fl-fg from
         // 0.53× to 0.49× of the rigid flow's and let phase 3 end below phase 2's Fl-all on all
@@ -711,12 +712,6 @@ impl TrainConfig {
         c.posenet_cost_radius = 3;
         c.posenet_cost_level = 1;
         c.pose_replay_reverse = true;
-        // (choice) 16 PoseNet replay steps per step instead of 8: PoseNet's own error on the
-        // held-out constant / varied drives, 700 phase-1 steps with 8: 5.6 / 13.0 / 8.2 % and
-        // 11.9 / 17.4 / 9.3 % (Sim3 0.85–1.00); 700 with 16: 4.2 / 5.0 / 3.9 % and 7.0 / 8.2 /
-        // 6.2 % (Sim3 0.98–1.06); 500 with 16 (this preset): 5.5 / 5.7 / 4.8 % and 10.5 / 9.3 /
-        // 5.9 % (Sim3 0.99–1.09) (README, "More PoseNet steps for the same minutes")
-        c.pose_replay_steps = 16;
         c.phase1.synth_speed_profile = Some(crate::data::synth::SpeedProfile::Varied);
         // (choice) phases 2 and 3 on constant-speed drives: on the varied ones ResFlowNet
         // learned no residual even with the true camera motion (held-out Fl-fg 53.4 → 53.4 %);
