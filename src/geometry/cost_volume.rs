@@ -94,15 +94,14 @@ pub fn local_cost_volume_coarse<T: Element>(
         let plane = hl * wl;
         let inv_c = T::of(1.0 / c as f64);
         let mut costs = vec![T::zero(); n * d * plane];
-        costs
-            .par_chunks_mut(plane)
-            .enumerate()
-            .for_each(|(k, out)| {
+        costs.par_chunks_mut(plane).enumerate().for_each_init(
+            // one scratch plane of raw costs per worker, reused across displacements
+            || vec![T::zero(); plane],
+            |e, (k, out)| {
                 let (i, delta) = (k / d, (k % d) as isize);
                 let (dy, dx) = (delta / (2 * r + 1) - r, delta % (2 * r + 1) - r);
                 let (ai, bi) = (&ad[i * c * plane..], &bd[i * c * plane..]);
                 // e_δ(p) = mean_c |a(p) − b(p + δ)|, b = 0 outside the image
-                let mut e = vec![T::zero(); plane];
                 for y in 0..hl {
                     let sy = y as isize + dy;
                     let row_in = (0..hl as isize).contains(&sy);
@@ -147,9 +146,10 @@ pub fn local_cost_volume_coarse<T: Element>(
                         }
                     }
                 } else {
-                    out.copy_from_slice(&e);
+                    out.copy_from_slice(e);
                 }
-            });
+            },
+        );
         Tensor::from_vec(costs, &[n, d, hl, wl])
             .mul_scalar(-1.0 / cfg.temperature)
             .softmax(1)

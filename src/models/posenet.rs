@@ -230,11 +230,13 @@ impl<T: Element> PoseNet<T> {
         } else {
             x.clone()
         };
+        // the two frames the cost volume matches (target first, source last)
         let c = self.config.in_channels;
-        let (tgt, src) = (x.narrow(1, 0, 3), x.narrow(1, c - 3, 3));
+        let frames = || (x.narrow(1, 0, 3), x.narrow(1, c - 3, 3));
         let join = self.config.cost_volume_join();
         let mut parts = vec![images];
         if let (Some(cv), 0) = (&self.config.cost_volume, join) {
+            let (tgt, src) = frames();
             parts.push(local_cost_volume(&tgt, &src, cv));
         }
         if self.config.coord_channels {
@@ -247,9 +249,11 @@ impl<T: Element> PoseNet<T> {
         };
         let features = match &self.config.cost_volume {
             Some(cv) if join > 0 => {
-                // the first `join` blocks, then the volume at their resolution
-                let per_block = if self.config.group_norm > 0 { 3 } else { 2 };
+                // the first `join` blocks (conv[, group norm], activation each), then the
+                // volume at their resolution
+                let per_block = self.encoder.len() / self.config.channels.len();
                 let early = self.encoder.forward_range(&x, 0..join * per_block);
+                let (tgt, src) = frames();
                 let volume = local_cost_volume_coarse(&tgt, &src, cv);
                 assert_eq!(
                     early.shape()[2..],
