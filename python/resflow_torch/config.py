@@ -35,7 +35,8 @@ OPTIONAL_KEYS = (
     "posenet_init", "posenet_leaky_slope", "posenet_group_norm", "posenet_cost_radius", "posenet_cost_level",
     "posenet_cost_at_level",
     "checkpoint_metric", "pose_refine_iterations", "pose_refine_max_depth", "pose_distill", "pose_supervision",
-    "pose_replay_steps", "pose_replay_capacity", "pose_replay_reverse", "phase3_train_posenet",
+    "pose_replay_steps", "pose_replay_capacity", "pose_replay_reverse", "pose_replay_batch", "pose_rotation_weight",
+    "phase3_train_posenet",
     "pose_replay_frozen", "pose_refine_from", "stereo_maxdisp", "stereo_cache_mb", "pose_cache", "photometric_pre_smooth",
     "smoothness_order", "smoothness_guide", "smoothness_scale_decay", "residual_loss_full_resolution", "phase2_mask", "phase3_mask",
     "motion_estimator", "resflownet_zero_init", "resflownet_input_norm", "resflownet_coarse_to_fine",
@@ -50,7 +51,8 @@ LAMBDA_KEYS = ("rig", "tot", "das")
 # the crate's f64 fields: an integer in a file is read as a float
 FLOAT_KEYS = {
     "beta1", "beta2", "alpha", "gamma1", "gamma2", "stereo_lr", "val_fraction", "posenet_output_scale",
-    "posenet_leaky_slope", "pose_refine_max_depth", "pose_distill", "pose_supervision", "residual_sparsity",
+    "posenet_leaky_slope", "pose_refine_max_depth", "pose_distill", "pose_supervision", "pose_rotation_weight",
+    "residual_sparsity",
     "residual_unobserved_prior", "residual_occluded_prior", "lr", "rig", "tot", "das",
 }
 
@@ -175,6 +177,11 @@ class TrainConfig:
         """ResFlowNet's input cost volume (`resflownet_cost_radius`, `resflownet_cost_level`)."""
         return input_cost_volume(self.resflownet_cost_radius, self.resflownet_cost_level)
 
+    def replay_batch(self, step_batch: int) -> int:
+        """`TrainConfig::replay_batch`: pairs per replay step after a step on `step_batch` pairs
+        (`pose_replay_batch`, 0 = the step's batch)."""
+        return self.pose_replay_batch or step_batch
+
     def trains_posenet(self, phase: int) -> bool:
         return phase == 1 or (phase == 3 and self.phase3_train_posenet)
 
@@ -236,6 +243,10 @@ class TrainConfig:
             bad("posenet_leaky_slope", "must be in [0, 1)")
         if not (self.posenet_output_scale > 0 and math.isfinite(self.posenet_output_scale)):
             bad("posenet_output_scale", "must be positive")
+        if not (self.pose_rotation_weight > 0 and math.isfinite(self.pose_rotation_weight)):
+            bad("pose_rotation_weight", "must be a finite weight > 0 (per radian)")
+        if self.pose_replay_steps > 0 and self.pose_replay_capacity < self.replay_batch(self.batch_size):
+            bad("pose_replay_capacity", "must hold at least one replay batch")
         if self.stereo_maxdisp % 16 != 0:
             bad("stereo_maxdisp", "must be a multiple of 16 (0 = the preset's)")
         if self.stereo_refinement not in _REFINEMENTS:

@@ -43,7 +43,7 @@ weights.
 The direct alignment of the pose (`pose_refine_iterations > 0`, `direct_align.py`, the
 crate's `geometry::direct_align` step for step, no gradient): the losses see the refined pose
 with PoseNet's gradient (`refined + (PoseNet - sg(PoseNet))`), a frozen PoseNet's motion is
-refined too, `pose_distill` adds |PoseNet - refined| (weights 1 per metre, 10 per radian), and
+refined too, `pose_distill` adds |PoseNet - refined| (weights 1 per metre, `pose_rotation_weight` = 10 per radian), and
 the PoseNet replay (`pose_replay_steps / capacity / reverse`, `PoseReplay`) makes that many
 PoseNet-only Adam steps after each training step on pairs drawn from the buffer of the pairs
 seen and their refined motion (gathered over the processes; its draws come from torch's
@@ -93,7 +93,10 @@ from .data import DataError, FolderDataset, PairSet, collate
 from .models import ResidualFlowSystem
 
 MAX_DEPTH = 80.0
-POSE_TERM_WEIGHTS = (1.0, 1.0, 1.0, 10.0, 10.0, 10.0)
+def pose_term_weights(cfg) -> tuple:
+    """`phases::pose_term_weights`: 1 per metre, `pose_rotation_weight` (10) per radian."""
+    r = float(cfg.pose_rotation_weight)
+    return (1.0, 1.0, 1.0, r, r, r)
 
 
 # --------------------------------------------------------------------------
@@ -298,7 +301,7 @@ def phase_parts(sys_: ResidualFlowSystem, cfg: TrainConfig, phase: int, b, d_t, 
         res = sys_.resflownet(inp)
     loss, parts = L.phase_objective(cfg, phase, tgt, src, d_t, d_s, pose, K, res, rig0)
     if trains_pose and net is not None and cfg.pose_distill > 0.0:
-        w = net.new_tensor(POSE_TERM_WEIGHTS).view(1, 6)
+        w = net.new_tensor(pose_term_weights(cfg)).view(1, 6)
         dd = ((net - pose.detach()) * w).abs().mean()
         parts["pose_distill"] = dd
         loss = loss + cfg.pose_distill * dd
@@ -400,15 +403,15 @@ def gather_batch(d: "Dist", *tensors: torch.Tensor) -> List[torch.Tensor]:
 
 
 def replay_steps(sys_: ResidualFlowSystem, opt: torch.optim.Optimizer, replay: PoseReplay, steps: int, n: int,
-                 d: "Dist") -> float:
+                 d: "Dist", weights: tuple) -> float:
     """`phases::replay_steps`: `steps` PoseNet-only Adam steps, each on n pairs drawn from the
-    buffer, on |PoseNet - target| weighted (1, 1, 1, 10, 10, 10), mean; returns the mean of the
+    buffer, on |PoseNet - target| weighted `weights` (1, 1, 1, 10, 10, 10), mean; returns the mean of the
     losses. Only PoseNet gets gradients (the others' stay None, so Adam leaves them and their
     moments alone). With several processes every rank holds the whole buffer and the same draws,
     takes its n / world of them, and the gradients are averaged (the mean over the n draws)."""
     total = 0.0
     dtype = next(sys_.posenet.parameters()).dtype
-    w = torch.tensor(POSE_TERM_WEIGHTS, dtype=dtype, device=d.device).view(1, 6)
+    w = torch.tensor(weights, dtype=dtype, device=d.device).view(1, 6)
     for _ in range(steps):
         draws = replay.draws(n)
         share = n // d.world
@@ -699,7 +702,8 @@ def run_phase(sys_: ResidualFlowSystem, cfg: TrainConfig, cfg_text: str, phase: 
                 replay.push(*gather_batch(d, b["left_t"], b["left_t1"], step_module.last_pose))
                 if frozen_replay:
                     sys_.posenet.requires_grad_(True)
-                mean = replay_steps(sys_, opt, replay, cfg.pose_replay_steps, B, d)
+                mean = replay_steps(sys_, opt, replay, cfg.pose_replay_steps, cfg.replay_batch(B), d,
+                                    pose_term_weights(cfg))
                 if frozen_replay:
                     sys_.posenet.requires_grad_(False)
                 if not math.isfinite(mean):

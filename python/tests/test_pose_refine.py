@@ -197,8 +197,8 @@ def test_replay_steps_train_posenet_only_towards_the_targets():
                 torch.tensor([[0.0, 0.0, 0.8, 0.0, 0.01, 0.0]] * 4))
     res0 = {k: v.clone() for k, v in sys_.resflownet.state_dict().items()}
     pose0 = {k: v.clone() for k, v in sys_.posenet.state_dict().items()}
-    first = T.replay_steps(sys_, opt, replay, 1, 4, T.Dist())
-    later = [T.replay_steps(sys_, opt, replay, 8, 4, T.Dist()) for _ in range(4)]
+    first = T.replay_steps(sys_, opt, replay, 1, 4, T.Dist(), T.pose_term_weights(c))
+    later = [T.replay_steps(sys_, opt, replay, 8, 4, T.Dist(), T.pose_term_weights(c)) for _ in range(4)]
     assert all(torch.equal(v, res0[k]) for k, v in sys_.resflownet.state_dict().items())
     assert any(not torch.equal(v, pose0[k]) for k, v in sys_.posenet.state_dict().items())
     assert all(p.grad is None for p in sys_.parameters())

@@ -234,6 +234,19 @@ impl<T: Element> PoseNet<T> {
         let c = self.config.in_channels;
         let frames = || (x.narrow(1, 0, 3), x.narrow(1, c - 3, 3));
         let join = self.config.cost_volume_join();
+        if let Some(cv) = self
+            .config
+            .cost_volume
+            .filter(|cv| join == 0 && cv.level == 1)
+        {
+            // the volume's nearest ×2 upsampling under the stride-2 first convolution is a
+            // stride-1 convolution of the volume itself (`Tensor::conv2d_nearest_up`)
+            let (tgt, src) = frames();
+            let volume = local_cost_volume_coarse(&tgt, &src, &cv);
+            let first = self.first_conv_folded(&images, &volume, n, h, w);
+            let features = self.encoder.forward_range(&first, 1..self.encoder.len());
+            return self.predict(&features, n);
+        }
         let mut parts = vec![images];
         if let (Some(cv), 0) = (&self.config.cost_volume, join) {
             let (tgt, src) = frames();
@@ -268,10 +281,59 @@ impl<T: Element> PoseNet<T> {
             }
             _ => self.encoder.forward(&x),
         };
-        let p = self.pred.forward(&features);
+        self.predict(&features, n)
+    }
+
+    /// The prediction layer, the mean over H and W and the output scale: `(n, 6·num_source)`.
+    fn predict(&mut self, features: &Tensor<T>, n: usize) -> Tensor<T> {
+        let p = self.pred.forward(features);
         p.mean_axes(&[2, 3], false)
             .mul_scalar(self.config.output_scale)
             .reshape(&[n, 6 * self.config.num_source])
+    }
+
+    /// The first convolution (stride 2) on `[images | up₂(volume) | coordinates]` without
+    /// building the upsampled volume: its weight split by input channels, the images' (and
+    /// coordinates') part as a stride-2 convolution at `H×W`, the volume's part as
+    /// [`Tensor::conv2d_nearest_up`] of the volume at `H/2×W/2` — the same sum, 16 instead of
+    /// 49 taps per volume channel at a 7×7 kernel. `images (n, in_channels, h, w)`, `volume
+    /// (n, (2r+1)², h/2, w/2)`; output `(n, channels[0], h/2, w/2)`, before its norm and
+    /// activation.
+    fn first_conv_folded(
+        &mut self,
+        images: &Tensor<T>,
+        volume: &Tensor<T>,
+        n: usize,
+        h: usize,
+        w: usize,
+    ) -> Tensor<T> {
+        let (mut weight, mut bias) = (None, None);
+        self.encoder.visit_params(&mut |name, t| match name {
+            "0.weight" => weight = Some(t.clone()),
+            "0.bias" => bias = Some(t.clone()),
+            _ => {}
+        });
+        let weight = weight.expect("PoseNet: the encoder starts with a convolution");
+        let [_, _, k, _] = weight.dims::<4>("PoseNet::forward");
+        let c_img = self.config.in_channels;
+        let c_vol = volume.shape()[1];
+        let (x, w_img) = if self.config.coord_channels {
+            (
+                Tensor::cat(&[images, &coordinate_planes(n, h, w)], 1),
+                Tensor::cat(
+                    &[
+                        &weight.narrow(1, 0, c_img),
+                        &weight.narrow(1, c_img + c_vol, 2),
+                    ],
+                    1,
+                ),
+            )
+        } else {
+            (images.clone(), weight.narrow(1, 0, c_img))
+        };
+        let p = (k - 1) / 2;
+        x.conv2d(&w_img, bias.as_ref(), [2, 2], [p, p], [1, 1])
+            .add(&volume.conv2d_nearest_up(&weight.narrow(1, c_img, c_vol), None, 2, p))
     }
 }
 

@@ -120,6 +120,10 @@ fn default_pose_replay_capacity() -> usize {
     512
 }
 
+fn default_pose_rotation_weight() -> f64 {
+    10.0
+}
+
 fn default_true() -> bool {
     true
 }
@@ -334,6 +338,17 @@ pub struct TrainConfig {
     /// PoseNet must infer from the photometric loss). **(choice)** Omitted in a file: false.
     #[serde(default)]
     pub pose_replay_reverse: bool,
+    /// Pairs per replay step; 0 = `batch_size`. Half the batch at twice the steps costs about
+    /// the same PoseNet passes and makes twice the updates (README, "More PoseNet steps for the
+    /// same minutes"). **(choice)** Omitted in a file: 0.
+    #[serde(default)]
+    pub pose_replay_batch: usize,
+    /// Weight of each rotation component (per radian) in the pose terms `|PoseNet − target|₁`
+    /// (`pose_distill`, `pose_supervision`, the replay); the translation's weigh 1 per metre.
+    /// At 10, 0.1° weighs as 1.7 cm of translation. **(choice)** Omitted in a
+    /// file: 10.
+    #[serde(default = "default_pose_rotation_weight")]
+    pub pose_rotation_weight: f64,
     /// Whether phase 3 trains PoseNet (the paper: PoseNet and ResFlowNet jointly on
     /// `λ_rig·L_rig + L_tot`). `false` keeps phase 1's PoseNet (and skips the pose replay) so
     /// that phase 3 trains ResFlowNet alone under `M^tot`. **(choice)** Omitted in a file: true.
@@ -546,6 +561,8 @@ impl TrainConfig {
             pose_replay_steps: 0,
             pose_replay_capacity: 512,
             pose_replay_reverse: false,
+            pose_replay_batch: 0,
+            pose_rotation_weight: 10.0,
             phase3_train_posenet: true,
             pose_replay_frozen: false,
             pose_refine_from: PoseRefineFrom::Posenet,
@@ -894,6 +911,16 @@ impl TrainConfig {
         phase == 1 || (phase == 3 && self.phase3_train_posenet)
     }
 
+    /// Pairs per pose-replay step after a step on `step_batch` pairs: `pose_replay_batch`, or
+    /// `step_batch` when it is 0 (the last batch of an epoch may be short).
+    pub fn replay_batch(&self, step_batch: usize) -> usize {
+        if self.pose_replay_batch == 0 {
+            step_batch
+        } else {
+            self.pose_replay_batch
+        }
+    }
+
     /// Whether phase `phase` (0–3) runs the pose replay: `pose_replay_steps > 0` with the
     /// direct refinement on and PoseNet's own motion in use, in the phases that train PoseNet,
     /// and with `pose_replay_frozen` in phases 2 and 3 as well.
@@ -988,8 +1015,19 @@ impl TrainConfig {
                 "needs pose_refine_iterations > 0 (it chooses where the alignment starts)",
             );
         }
-        if self.pose_replay_steps > 0 && self.pose_replay_capacity < self.batch_size {
-            return bad("pose_replay_capacity", "must hold at least one batch");
+        if self.pose_replay_steps > 0
+            && self.pose_replay_capacity < self.replay_batch(self.batch_size)
+        {
+            return bad(
+                "pose_replay_capacity",
+                "must hold at least one replay batch",
+            );
+        }
+        if !(self.pose_rotation_weight > 0.0 && self.pose_rotation_weight.is_finite()) {
+            return bad(
+                "pose_rotation_weight",
+                "must be a finite weight > 0 (per radian)",
+            );
         }
         if self.resflownet_cost_radius > 6 {
             return bad("resflownet_cost_radius", "must be at most 6 (169 channels)");
@@ -1207,6 +1245,8 @@ mod tests {
                 "pose_replay_steps",
                 "pose_replay_capacity",
                 "pose_replay_reverse",
+                "pose_replay_batch",
+                "pose_rotation_weight",
                 "phase3_train_posenet",
                 "pose_replay_frozen",
                 "pose_refine_from",

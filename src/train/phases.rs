@@ -431,7 +431,7 @@ pub fn phase_objective_parts(
         if cfg.pose_distill > 0.0 {
             let d = net
                 .sub(&pose.detach())
-                .mul(&pose_term_weights(net.shape()[0]))
+                .mul(&pose_term_weights(net.shape()[0], cfg.pose_rotation_weight))
                 .abs()
                 .mean();
             terms.push(("pose_distill".into(), d.item() as f64));
@@ -444,7 +444,7 @@ pub fn phase_objective_parts(
                 .expect("pose_supervision: the loader gave no ground-truth camera motion");
             let d = net
                 .sub(gt)
-                .mul(&pose_term_weights(net.shape()[0]))
+                .mul(&pose_term_weights(net.shape()[0], cfg.pose_rotation_weight))
                 .abs()
                 .mean();
             terms.push(("pose_supervised".into(), d.item() as f64));
@@ -470,13 +470,18 @@ fn replay_steps(
     replay: &mut PoseReplay,
     steps: usize,
     n: usize,
+    rotation_weight: f64,
 ) -> f64 {
     let mut sum = 0.0;
     for _ in 0..steps {
         let (x, target) = replay.sample(n);
         adam.zero_grad(sys);
         let net = sys.posenet.forward(&x);
-        let d = net.sub(&target).mul(&pose_term_weights(n)).abs().mean();
+        let d = net
+            .sub(&target)
+            .mul(&pose_term_weights(n, rotation_weight))
+            .abs()
+            .mean();
         sum += d.item() as f64;
         d.backward();
         adam.step(sys);
@@ -485,12 +490,12 @@ fn replay_steps(
     sum / steps.max(1) as f64
 }
 
-/// Weights of the pose terms' components `[tx, ty, tz, rx, ry, rz]`: 1 per metre, 10 per
-/// radian (0.1° then weighs as 1.7 cm, so the rotation is not left to drift), `(N,6)`.
-fn pose_term_weights(n: usize) -> Tensor<f32> {
-    let w: Vec<f32> = (0..n)
-        .flat_map(|_| [1.0, 1.0, 1.0, 10.0, 10.0, 10.0])
-        .collect();
+/// Weights of the pose terms' components `[tx, ty, tz, rx, ry, rz]`: 1 per metre,
+/// `rotation` per radian (`pose_rotation_weight`; at 10, 0.1° weighs as 1.7 cm, so the
+/// rotation is not left to drift), `(N,6)`.
+fn pose_term_weights(n: usize, rotation: f64) -> Tensor<f32> {
+    let r = rotation as f32;
+    let w: Vec<f32> = (0..n).flat_map(|_| [1.0, 1.0, 1.0, r, r, r]).collect();
     Tensor::from_vec(w, &[n, 6])
 }
 
@@ -861,7 +866,14 @@ pub fn run_phase(
                 if frozen {
                     sys.posenet.set_requires_grad(true);
                 }
-                let mean = replay_steps(sys, &mut adam, r, cfg.pose_replay_steps, b.batch_size);
+                let mean = replay_steps(
+                    sys,
+                    &mut adam,
+                    r,
+                    cfg.pose_replay_steps,
+                    cfg.replay_batch(b.batch_size),
+                    cfg.pose_rotation_weight,
+                );
                 if frozen {
                     sys.posenet.set_requires_grad(false);
                 }

@@ -6,7 +6,7 @@ use rand_chacha::ChaCha8Rng;
 use resflow::models::{
     PoseNet, PoseNetConfig, PsmNet, PsmNetConfig, ResFlowNet, ResFlowNetConfig, bench,
 };
-use resflow::nn::Module;
+use resflow::nn::{Layer, Module};
 use resflow::tensor::{Tensor, no_grad};
 
 fn rng() -> ChaCha8Rng {
@@ -307,4 +307,96 @@ fn posenet_refuses_a_cost_volume_level_past_its_convolutions() {
         ..PoseNetConfig::tiny()
     };
     let _ = PoseNet::<f32>::new(cfg, &mut rng());
+}
+
+/// A cost volume at level 1 joining the input: PoseNet computes its first convolution on the
+/// volume at half resolution (`Tensor::conv2d_nearest_up`) instead of on the volume upsampled
+/// to `H×W`. Same output and same gradients (f64, within rounding) as the definition — the
+/// first convolution on `cat(images, up₂(volume), coordinates)` — with and without the
+/// coordinate channels and the bias (group norm has none).
+#[test]
+fn posenet_first_convolution_on_the_coarse_volume_is_the_upsampled_definition() {
+    use resflow::geometry::{CostVolumeConfig, local_cost_volume};
+    for (coord, gn) in [(false, 4), (true, 0), (true, 4)] {
+        let cfg = PoseNetConfig {
+            coord_channels: coord,
+            group_norm: gn,
+            input_centering: true,
+            cost_volume: Some(CostVolumeConfig::new(2, 1)),
+            ..PoseNetConfig::tiny()
+        };
+        let mut net = PoseNet::<f64>::new(cfg, &mut rng());
+        let mut r = rng();
+        let w = Tensor::<f64>::rand_uniform(net.pred.weight.shape(), -0.5, 0.5, &mut r);
+        net.pred.weight.assign_values(w.data());
+        let a = Tensor::<f64>::rand_uniform(&[2, 3, 16, 24], 0.0, 1.0, &mut r);
+        let b = Tensor::<f64>::rand_uniform(&[2, 3, 16, 24], 0.0, 1.0, &mut r);
+        let x = Tensor::cat(&[&a, &b], 1);
+        let cot = Tensor::<f64>::rand_uniform(&[2, 6], -1.0, 1.0, &mut r);
+        let grads = |net: &mut PoseNet<f64>| {
+            let mut g = Vec::new();
+            net.visit_params(&mut |n, p| {
+                g.push((
+                    n.to_string(),
+                    p.grad().map(|t| t.data().to_vec()).unwrap_or_default(),
+                ))
+            });
+            g
+        };
+        net.zero_grad();
+        let fast = net.forward(&x);
+        fast.mul(&cot).sum().backward();
+        let fast_grads = grads(&mut net);
+        // the definition: the volume upsampled, concatenated, the whole encoder
+        net.zero_grad();
+        let mut parts = vec![
+            x.mul_scalar(2.0).add_scalar(-1.0),
+            local_cost_volume(&a, &b, &CostVolumeConfig::new(2, 1)),
+        ];
+        if coord {
+            let (h, w) = (16, 24);
+            let xs: Vec<f64> = (0..w)
+                .map(|j| 2.0 * j as f64 / (w - 1) as f64 - 1.0)
+                .collect();
+            let ys: Vec<f64> = (0..h)
+                .map(|i| 2.0 * i as f64 / (h - 1) as f64 - 1.0)
+                .collect();
+            let mut planes = Vec::new();
+            for _ in 0..2 {
+                planes.extend((0..h).flat_map(|_| xs.clone()));
+                planes.extend((0..h).flat_map(|i| vec![ys[i]; w]));
+            }
+            parts.push(Tensor::from_vec(planes, &[2, 2, h, w]));
+        }
+        let joined = Tensor::cat(&parts.iter().collect::<Vec<_>>(), 1);
+        let features = net.encoder.forward(&joined);
+        let slow = net
+            .pred
+            .forward(&features)
+            .mean_axes(&[2, 3], false)
+            .mul_scalar(net.config.output_scale)
+            .reshape(&[2, 6]);
+        slow.mul(&cot).sum().backward();
+        let slow_grads = grads(&mut net);
+        for (f, s) in fast.data().iter().zip(slow.data()) {
+            assert!(
+                (f - s).abs() <= 1e-12 * (1.0 + s.abs()),
+                "coord {coord}, gn {gn}: {f} vs {s}"
+            );
+        }
+        assert_eq!(fast_grads.len(), slow_grads.len());
+        for ((name, f), (_, s)) in fast_grads.iter().zip(&slow_grads) {
+            assert_eq!(f.len(), s.len(), "{name}");
+            assert!(
+                f.iter().any(|v| *v != 0.0) || s.iter().all(|v| *v == 0.0),
+                "{name}"
+            );
+            for (a, b) in f.iter().zip(s) {
+                assert!(
+                    (a - b).abs() <= 1e-10 * (1.0 + b.abs()),
+                    "coord {coord}, gn {gn}, {name}: {a} vs {b}"
+                );
+            }
+        }
+    }
 }

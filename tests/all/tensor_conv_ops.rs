@@ -7,7 +7,7 @@
 use proptest::prelude::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use resflow::tensor::{GradcheckOptions, Tensor, gradcheck};
+use resflow::tensor::{GradcheckOptions, Tensor, gradcheck, no_grad};
 
 fn rand_t(shape: &[usize], rng: &mut ChaCha8Rng) -> Tensor<f64> {
     Tensor::rand_uniform(shape, -1.0, 1.0, rng)
@@ -28,6 +28,49 @@ fn opts(seed: u64) -> GradcheckOptions {
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(40))]
+
+    /// `conv2d_nearest_up` (the folded kernel on the coarse input) is the stride-`f`
+    /// convolution of the input upsampled ×`f` by nearest neighbour: the same output and the
+    /// same gradients of the input, weight and bias (f64, within rounding), at factors 1–3 and
+    /// paddings up to past the kernel (where the coarse input is padded after, or cropped);
+    /// and its own gradients against central differences.
+    #[test]
+    fn conv2d_nearest_up_is_the_convolution_of_the_upsampled_input(
+        n in 1usize..3, ci in 1usize..3, co in 1usize..3, h in 1usize..5, w in 1usize..6,
+        k in 1usize..8, f in 1usize..4, p in 0usize..5, bias: bool, seed: u64,
+    ) {
+        prop_assume!(f * h + 2 * p >= k && f * w + 2 * p >= k);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut inputs = vec![rand_t(&[n, ci, h, w], &mut rng), rand_t(&[co, ci, k, k], &mut rng)];
+        if bias {
+            inputs.push(rand_t(&[co], &mut rng));
+        }
+        let fast = |xs: &[Tensor<f64>]| xs[0].conv2d_nearest_up(&xs[1], xs.get(2), f, p);
+        let slow = |xs: &[Tensor<f64>]| {
+            xs[0].resize_nearest([f * h, f * w]).conv2d(&xs[1], xs.get(2), [f, f], [p, p], [1, 1])
+        };
+        let leaves: Vec<Tensor<f64>> = inputs.iter().map(|t| t.detach().requires_grad()).collect();
+        let (yf, ys) = no_grad(|| (fast(&leaves), slow(&leaves)));
+        prop_assert_eq!(yf.shape(), ys.shape());
+        for (a, b) in yf.data().iter().zip(ys.data()) {
+            prop_assert!((a - b).abs() < 1e-12, "{} vs {}", a, b);
+        }
+        let cot = rand_t(ys.shape(), &mut rng);
+        // one graph per backward: each pass builds its own
+        let grads = |f: &dyn Fn(&[Tensor<f64>]) -> Tensor<f64>| {
+            for l in &leaves {
+                l.zero_grad();
+            }
+            f(&leaves).mul(&cot).sum().backward();
+            leaves.iter().map(|l| l.grad().unwrap().data().to_vec()).collect::<Vec<_>>()
+        };
+        let (gf, gs) = (grads(&fast), grads(&slow));
+        for (a, b) in gf.iter().flatten().zip(gs.iter().flatten()) {
+            prop_assert!((a - b).abs() < 1e-11, "gradient {} vs {}", a, b);
+        }
+        let r = gradcheck(fast, &inputs, &opts(seed));
+        prop_assert!(r.is_ok(), "{:?}", r.err());
+    }
 
     #[test]
     fn conv2d_gradcheck(n in 1usize..3, ci in 1usize..4, co in 1usize..4, h in 1usize..7, w in 1usize..7,

@@ -441,6 +441,79 @@ fn pose_replay_adds_posenet_steps_towards_the_refined_motion() {
     );
 }
 
+/// `pose_replay_batch`: the replay's steps draw that many pairs instead of the step's batch —
+/// a different PoseNet from the same seed, and still a repeatable one; a capacity below it is
+/// refused naming the key.
+#[test]
+fn pose_replay_batch_sets_the_pairs_per_replay_step() {
+    let mut cfg = tiny_config();
+    cfg.pose_refine_iterations = 2;
+    cfg.pose_distill = 1.0;
+    cfg.pose_replay_steps = 2;
+    cfg.pose_replay_capacity = 4;
+    assert!(cfg.batch_size >= 2, "the test needs a batch of at least 2");
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
+    let run = |cfg: &TrainConfig| {
+        let mut sys = build_system(cfg).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        run_phase(&mut sys, 1, cfg, &train, None, dir.path(), &quiet(2)).unwrap();
+        params(&mut sys.posenet)
+    };
+    let full = run(&cfg);
+    cfg.pose_replay_batch = 1;
+    let single = run(&cfg);
+    assert_ne!(single, full, "one pair per replay step is another PoseNet");
+    assert_eq!(run(&cfg), single, "same seed, same run");
+    cfg.pose_replay_batch = 5;
+    let err = cfg.validate("x.toml").unwrap_err().to_string();
+    assert!(
+        err.contains("pose_replay_capacity") && err.contains("x.toml"),
+        "{err}"
+    );
+}
+
+/// `pose_rotation_weight` weighs the rotation components of `|PoseNet − sg(refined)|₁`: the
+/// first step's distillation term (same seed, same refined target, so only the weight
+/// differs) is affine in the weight, `a + b·w`, with `a > 0` the translation's part.
+#[test]
+fn pose_rotation_weight_weighs_the_rotation_of_the_pose_terms() {
+    let mut cfg = tiny_config();
+    cfg.pose_refine_iterations = 2;
+    cfg.pose_distill = 1.0;
+    let (train, _) = loaders(&cfg, &DataSource::Synthetic, true, 1).unwrap();
+    let distill_at = |w: f64| {
+        let mut cfg = cfg.clone();
+        cfg.pose_rotation_weight = w;
+        let mut sys = build_system(&cfg).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        run_phase(&mut sys, 1, &cfg, &train, None, dir.path(), &quiet(1)).unwrap();
+        let log = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+        let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+        let terms = first["terms"].as_array().unwrap();
+        let d = terms
+            .iter()
+            .find(|t| t[0] == "pose_distill")
+            .expect("a pose_distill term");
+        d[1].as_f64().unwrap()
+    };
+    let (d0, d10, d20, d30) = (
+        distill_at(1e-9),
+        distill_at(10.0),
+        distill_at(20.0),
+        distill_at(30.0),
+    );
+    assert!(d0 > 0.0, "the translation's part: {d0}");
+    assert!(d10 > d0, "the rotation's part adds: {d0} → {d10}");
+    let b = (d20 - d10) / 10.0;
+    for (w, d) in [(1e-9, d0), (30.0, d30)] {
+        let affine = d10 + b * (w - 10.0);
+        assert!(
+            (d - affine).abs() <= 1e-4 * d.abs().max(1e-6),
+            "weight {w}: {d} against a + b·w = {affine}"
+        );
+    }
+}
+
 type NetParams = Vec<(String, Vec<f32>)>;
 
 /// Two steps of `phase` from fresh networks: (PoseNet, ResFlowNet, StereoNet) parameters

@@ -277,6 +277,65 @@ impl<T: Element> Tensor<T> {
         conv_nd("conv2d", self, w, bias, stride, padding, dilation)
     }
 
+    /// A square convolution of stride `f` over `self` upsampled ×`f` by nearest neighbour,
+    /// computed on `self` itself: equal (up to rounding) to
+    /// `self.resize_nearest([f·H, f·W]).conv2d(w, bias, [f, f], [p, p], [1, 1])`.
+    ///
+    /// Why: with stride = upsampling factor, output `o` reads the fine rows `f·o − p + t`
+    /// (`t < k`), which are the coarse rows `o + j(t)`, `j(t) = ⌊(t − p)/f⌋`; so the fine
+    /// convolution is a stride-1 convolution of the coarse input with the folded kernel
+    /// `w'[·,·,a,b] = Σ_{j(t)=a+j₀} Σ_{j(u)=b+j₀} w[·,·,t,u]` (`j₀ = −⌈p/f⌉`, `⌈(k+q)/f⌉` taps per
+    /// axis, `q = f⌈p/f⌉ − p`), zero-padded by `⌈p/f⌉` before and whatever the output size needs
+    /// after — `k²` taps on `f²`-times more positions become `⌈(k+q)/f⌉²` taps on the coarse
+    /// ones (PoseNet's 7×7 first convolution on its ×2 cost volume: 16 taps instead of 49,
+    /// and no upsampled copy). The fold is a pad, a reshape and a sum of `w`, so the gradients
+    /// of `self`, `w` and `bias` are those of the composition.
+    ///
+    /// `self: (N, C, H, W)`, `w: (Cout, C, k, k)`, `bias: (Cout)`; output
+    /// `(N, Cout, ⌊(fH + 2p − k)/f⌋ + 1, ⌊(fW + 2p − k)/f⌋ + 1)`. Panics naming the op and the
+    /// shapes on a channel mismatch, a non-square kernel, `f = 0`, or a kernel larger than the
+    /// padded upsampled input.
+    pub fn conv2d_nearest_up(
+        &self,
+        w: &Tensor<T>,
+        bias: Option<&Tensor<T>>,
+        factor: usize,
+        padding: usize,
+    ) -> Tensor<T> {
+        let [_, c, h, wd] = self.dims::<4>("conv2d_nearest_up");
+        let [co, ci, kh, kw] = w.dims::<4>("conv2d_nearest_up");
+        let (f, p, k) = (factor, padding, kh);
+        assert!(
+            ci == c && kh == kw && f > 0 && f * h + 2 * p >= k && f * wd + 2 * p >= k,
+            "conv2d_nearest_up: input {:?}, weight {:?}, factor {f}, padding {p}: needs matching channels, a square kernel, factor ≥ 1 and a kernel within the padded upsampled input",
+            self.shape(),
+            w.shape()
+        );
+        let before = p.div_ceil(f);
+        let q = f * before - p;
+        let kc = (k + q).div_ceil(f);
+        let folded = w
+            .pad_zeros(&[(0, 0), (0, 0), (q, kc * f - k - q), (q, kc * f - k - q)])
+            .reshape(&[co, c, kc, f, kc, f])
+            .sum_axes(&[3, 5], false);
+        // the padded coarse length is `out + kc − 1`: pad after, or drop the rows no output reads
+        let fit = |x: Tensor<T>, axis: usize, len: usize| {
+            let out = (f * len + 2 * p - k) / f + 1;
+            let need = out + kc - 1;
+            if need >= before + len {
+                let mut pads = [(0, 0); 4];
+                pads[axis] = (before, need - before - len);
+                x.pad_zeros(&pads)
+            } else {
+                let mut pads = [(0, 0); 4];
+                pads[axis] = (before, 0);
+                x.narrow(axis, 0, need - before).pad_zeros(&pads)
+            }
+        };
+        let x = fit(fit(self.clone(), 2, h), 3, wd);
+        x.conv2d(&folded, bias, [1, 1], [0, 0], [1, 1])
+    }
+
     /// 2-D transposed convolution, PyTorch `F.conv_transpose2d` (dilation 1), the adjoint of
     /// `conv2d` in its input: `y[n,o, i·s − p + a, j·s − p + e] += x[n,c,i,j] · w[c,o,a,e]`,
     /// plus `b[o]`.
