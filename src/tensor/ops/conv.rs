@@ -318,21 +318,19 @@ impl<T: Element> Tensor<T> {
             .pad_zeros(&[(0, 0), (0, 0), (q, kc * f - k - q), (q, kc * f - k - q)])
             .reshape(&[co, c, kc, f, kc, f])
             .sum_axes(&[3, 5], false);
-        // the padded coarse length is `out + kc − 1`: pad after, or drop the rows no output reads
-        let fit = |x: Tensor<T>, axis: usize, len: usize| {
-            let out = (f * len + 2 * p - k) / f + 1;
-            let need = out + kc - 1;
-            if need >= before + len {
-                let mut pads = [(0, 0); 4];
-                pads[axis] = (before, need - before - len);
-                x.pad_zeros(&pads)
-            } else {
-                let mut pads = [(0, 0); 4];
-                pads[axis] = (before, 0);
-                x.narrow(axis, 0, need - before).pad_zeros(&pads)
+        // the padded coarse length is `out + kc − 1`: `before` zeros, then the rows some output
+        // reads (all of them, or fewer), then zeros after; one crop at most and one padded copy
+        let mut x = self.clone();
+        let mut pads = [(0, 0); 4];
+        for (axis, len) in [(2, h), (3, wd)] {
+            let need = (f * len + 2 * p - k) / f + kc;
+            let kept = len.min(need - before);
+            if kept < len {
+                x = x.narrow(axis, 0, kept);
             }
-        };
-        let x = fit(fit(self.clone(), 2, h), 3, wd);
+            pads[axis] = (before, need - before - kept);
+        }
+        let x = x.pad_zeros(&pads);
         x.conv2d(&folded, bias, [1, 1], [0, 0], [1, 1])
     }
 
